@@ -1,0 +1,205 @@
+"""Evaluation machinery shared by every group: one formula, two back ends.
+
+Each group writes its closed forms once, as *component kernels*: plain functions of the scalar components of their
+arguments that use only arithmetic and the functions of a back end ``m`` (``m.sin``, ``m.guard``, ...). The same
+kernel then runs
+
+* on Python floats with the :mod:`math` module, for single elements, where a numpy ufunc call (~1 µs each) would
+  dominate the cost, and
+* on numpy arrays, one array per component, for batches, in cache-sized chunks so that the temporaries stay in
+  cache and are recycled by the allocator instead of page-faulting fresh memory on every operation.
+
+Keeping a single formula per operation is what keeps the two paths comparable (the tests check that they agree)
+and the code short.
+
+The small-angle coefficient functions live here too. Each evaluates its closed form written without catastrophic
+cancellation (1 - cos x is always 2 sin²(x/2)) and switches to a truncated series below a threshold chosen so that
+both sides are accurate to a few ulp of the quantities they end up multiplying; ``test/test_precision.py`` checks
+this against mpmath. They take the half-angle sine and cosine precomputed by the kernel, since sin/cos dominate the
+cost of a batched call.
+"""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+from typing import Any, Callable
+
+import numpy as np
+
+__all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
+
+CHUNK = 8192
+"""Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
+
+
+def _guard_scalar(x: float, small: bool, series: Callable, direct: Callable, *extra: Any) -> float:
+    return series(x, *extra) if small else direct(x, *extra)
+
+
+def _guard_vector(x: np.ndarray, small: np.ndarray, series: Callable, direct: Callable, *extra: Any) -> np.ndarray:
+    # The series is evaluated only where needed, and only if needed at all: random batches rarely hold tiny angles.
+    if not np.any(small):
+        return direct(x, *extra)
+    # direct() may divide by the extras' small entries too; whatever it leaves there is overwritten below.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.array(direct(np.where(small, 1.0, x), *extra), dtype=np.float64)
+    out[small] = series(x[small], *(e[small] if np.ndim(e) else e for e in extra))
+    return out
+
+
+SCALAR = SimpleNamespace(
+    sin=math.sin, cos=math.cos, sqrt=math.sqrt, atan2=math.atan2, abs=abs, copysign=math.copysign,
+    guard=_guard_scalar, where=lambda c, a, b: a if c else b,
+)
+"""Back end for single elements: Python floats and the math module."""
+
+VECTOR = SimpleNamespace(
+    sin=np.sin, cos=np.cos, sqrt=np.sqrt, atan2=np.arctan2, abs=np.abs, copysign=np.copysign,
+    guard=_guard_vector, where=np.where,
+)
+"""Back end for batches: one numpy array per component.
+
+``guard(x, small, series, direct, *extra)`` returns ``series(x, *extra)`` where ``small`` holds and
+``direct(x, *extra)`` elsewhere; in the vector back end ``direct`` sees 1.0 in place of the small entries of ``x``, so
+it may divide by ``x`` freely, and ``series`` sees only the small entries of ``x`` and of the ``extra`` arrays.
+"""
+
+
+def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
+    """Run a component kernel on group values or float64 arrays whose last axis holds the components.
+
+    When every operand is a single element (or a single vector) the kernel runs on Python floats and its tuple of
+    results is returned as is: single elements keep their parameters as that tuple until an array is asked for,
+    which saves building and reading back a numpy array at every step of a chain of operations. Otherwise the
+    leading axes broadcast and the result is an array of shape ``broadcast(leading shapes) + (k,)``.
+    """
+    args: list = []
+    for o in operands:
+        if type(o) is not np.ndarray:
+            o = o._v  # a group value: a tuple of floats (single, fresh from a kernel) or its params array
+            if type(o) is tuple:
+                args += o
+                continue
+        if o.ndim != 1:
+            break
+        args += o.tolist()
+    else:
+        return kernel(SCALAR, *args)
+    arrays = [o if type(o) is np.ndarray else o.params for o in operands]
+    shape = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    n = math.prod(shape)
+    flat = []
+    for a in arrays:
+        if a.ndim == 1:
+            flat.append(a.tolist())  # shared by every element: passed as Python floats
+        else:
+            flat.append(np.broadcast_to(a, shape + a.shape[-1:]).reshape(n, a.shape[-1]))
+    out = None
+    for start in range(0, max(n, 1), CHUNK):
+        stop = min(start + CHUNK, n)
+        args: list = []
+        for a in flat:
+            if type(a) is list:
+                args.extend(a)
+            else:
+                args.extend(np.ascontiguousarray(a[start:stop].T))
+        values = kernel(VECTOR, *args)
+        if out is None:
+            out = np.empty((n, len(values)))
+        block = out[start:stop]
+        for i, v in enumerate(values):
+            block[:, i] = v
+    return out.reshape(shape + (out.shape[-1],))
+
+
+def as_array(raw: Any) -> np.ndarray:
+    """A kernel result as an array (..., k)."""
+    return np.array(raw) if type(raw) is tuple else raw
+
+
+def as_matrix(raw: Any, rows: int, cols: int) -> np.ndarray:
+    """A kernel result holding a row-major matrix as an array (..., rows, cols)."""
+    if type(raw) is tuple:
+        return np.array(raw).reshape(rows, cols)
+    return raw.reshape(raw.shape[:-1] + (rows, cols))
+
+
+# --- Small-angle safe coefficient functions -------------------------------------------------------------------
+# Arguments: t = |θ| >= 0, t2 = t², sh = sin(t/2), ch = cos(t/2). Series are truncated where the first omitted term
+# is below 1e-17 relative at the threshold.
+
+def _sinc_half_series(x, sh):
+    return 1.0 - x * x / 24.0
+
+
+def _sinc_half_direct(x, sh):
+    return sh / (0.5 * x)
+
+
+def sinc_half(m: Any, t: Any, sh: Any) -> Any:
+    """sin(t/2)/(t/2)."""
+    return m.guard(t, t < 2e-4, _sinc_half_series, _sinc_half_direct, sh)
+
+
+def c_cos(m: Any, t: Any, sh: Any) -> Any:
+    """(1 - cos t)/t² = ½ sinc²(t/2), exact to rounding everywhere."""
+    s = sinc_half(m, t, sh)
+    return 0.5 * s * s
+
+
+def _c_sin_series(x, sh, ch):
+    x2 = x * x
+    return 1.0 / 6.0 + x2 * (-1.0 / 120.0 + x2 * (1.0 / 5040.0 + x2 * (-1.0 / 362880.0 + x2 / 39916800.0)))
+
+
+def _c_sin_direct(x, sh, ch):
+    return (x - 2.0 * sh * ch) / (x * x * x)
+
+
+def c_sin(m: Any, t: Any, sh: Any, ch: Any) -> Any:
+    """(t - sin t)/t³, eq. (143); series below 0.05 where the difference cancels."""
+    return m.guard(t, t < 0.05, _c_sin_series, _c_sin_direct, sh, ch)
+
+
+def _c_cot_series(x, sh, ch):
+    x2 = x * x
+    return 1.0 / 12.0 + x2 * (1.0 / 720.0 + x2 * (1.0 / 30240.0 + x2 * (1.0 / 1209600.0 + x2 / 47900160.0)))
+
+
+def _c_cot_direct(x, sh, ch):
+    return (1.0 - 0.5 * x * ch / sh) / (x * x)
+
+
+def c_cot(m: Any, t: Any, sh: Any, ch: Any) -> Any:
+    """1/t² - (1 + cos t)/(2 t sin t) = (1 - (t/2) cot(t/2))/t², eq. (144); equals 1/π² at t = π."""
+    return m.guard(t, t < 0.05, _c_cot_series, _c_cot_direct, sh, ch)
+
+
+def _b_series(x, c2):
+    x2 = x * x
+    return 1.0 / 24.0 + x2 * (-1.0 / 720.0 + x2 * (1.0 / 40320.0 - x2 / 3628800.0))
+
+
+def _b_direct(x, c2):
+    return (0.5 - c2) / (x * x)
+
+
+def _c_series(x, a, c2):
+    x2 = x * x
+    return 1.0 / 120.0 + x2 * (-1.0 / 2520.0 + x2 * (1.0 / 120960.0 - x2 / 9979200.0))
+
+
+def _c_direct(x, a, c2):
+    return (3.0 * a - c2) / (2.0 * x * x)
+
+
+def c_quint(m: Any, t: Any, a: Any, c2: Any) -> tuple:
+    """The two higher-order coefficients of SE(3)'s Q(ρ, θ), eq. (180), given a = c_sin and c2 = c_cos.
+
+    b = (t² + 2 cos t - 2)/(2 t⁴) = (½ - c2)/t² and c = (2t - 3 sin t + t cos t)/(2 t⁵) = (3a - c2)/(2 t²); the
+    rewritten forms lose only an absolute eps/t² in the coefficient, which the O(t²) and O(t³) matrices they
+    multiply turn into an O(eps) error in Q.
+    """
+    small = t < 0.01
+    return m.guard(t, small, _b_series, _b_direct, c2), m.guard(t, small, _c_series, _c_direct, a, c2)

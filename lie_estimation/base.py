@@ -1,0 +1,372 @@
+"""The Lie group base class: every generic operation of the paper, written once on a few group primitives.
+
+A concrete group (``so2.py``, ``se2.py``, ...) supplies, as in manif, only its primitives:
+
+* parameter handling: ``_normalize`` (validation of user input), ``_identity_params``, ``_random_params``,
+  ``_from_matrix_params``;
+* the maps ``_exp`` (tangent -> params), ``_log`` (params -> tangent), ``_compose``, ``_inverse``, ``_act``;
+* the matrices ``_adjoint``, ``_matrix``, ``_act_jacobian`` (J_X of the action; J_p is the rotation matrix),
+  ``hat``/``vee`` and the right Jacobian ``jr`` with its inverse ``jr_inv``.
+
+From these, this class derives ⊕, ⊖, between, interpolation, the left Jacobians and every Jacobian of section III
+(eqs. 62-83), with broadcasting over leading batch axes. Conventions are documented in ``docs/conventions.md``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, Sequence, TypeVar, Union
+
+import numpy as np
+
+__all__ = ["LieGroup", "ArrayLike"]
+
+ArrayLike = Union[np.ndarray, Sequence[float], float]
+G = TypeVar("G", bound="LieGroup")
+
+
+def _as_float_array(x: ArrayLike, last: int, what: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] != last:
+        raise ValueError(f"{what} must have shape (..., {last}), got {a.shape}")
+    return a
+
+
+def _broadcast_matrix(J: np.ndarray, shape: tuple) -> np.ndarray:
+    """Give a Jacobian the batch shape of the result (a fresh, writable array)."""
+    if J.shape[:-2] == shape:
+        return J
+    return np.array(np.broadcast_to(J, shape + J.shape[-2:]))
+
+
+def _eye(n: int, shape: tuple) -> np.ndarray:
+    return np.array(np.broadcast_to(np.eye(n), shape + (n, n)))
+
+
+def _first_bad_index(mask: np.ndarray) -> tuple:
+    return tuple(int(i) for i in np.argwhere(mask)[0]) if mask.ndim else ()
+
+
+class LieGroup:
+    """An immutable, batch-shaped element (or array of elements) of a matrix Lie group.
+
+    ``params`` holds float64 parameters with the group's storage on the last axis and any leading batch shape
+    (``X.shape``). Construct with ``G(params)`` (validated), ``G.identity``, ``G.exp``, ``G.from_matrix`` or
+    ``G.random``. Operations broadcast over the leading axes like numpy.
+    """
+
+    DoF: ClassVar[int]
+    """Size of the tangent space."""
+    dim: ClassVar[int]
+    """Size of the vectors the group acts on."""
+    _nparams: ClassVar[int]
+
+    # A single element computed by the library keeps its parameters as a tuple of floats until someone reads
+    # ``params`` (see _math.evaluate); everything else holds a read-only float64 array.
+    __slots__ = ("_v",)
+
+    # ----------------------------------------------------------------------------------------------------------
+    # Construction
+    # ----------------------------------------------------------------------------------------------------------
+    def __init__(self, params: ArrayLike) -> None:
+        p = _as_float_array(params, self._nparams, f"{type(self).__name__} parameters")
+        bad = ~np.isfinite(p).all(axis=-1)
+        if bad.any():
+            raise ValueError(
+                f"{type(self).__name__} parameters contain NaN or Inf at batch index {_first_bad_index(bad)}"
+            )
+        p = self._normalize(np.array(p))
+        p.setflags(write=False)
+        object.__setattr__(self, "_v", p)
+
+    @classmethod
+    def _wrap(cls: type[G], params: Any) -> G:
+        """Wrap trusted parameters (an array, or a kernel's tuple for one element) without validation."""
+        obj = object.__new__(cls)
+        if type(params) is not tuple:
+            params.setflags(write=False)
+        object.__setattr__(obj, "_v", params)
+        return obj
+
+    @property
+    def params(self) -> np.ndarray:
+        """The parameters, a read-only float64 array (..., n) in the group's storage order."""
+        v = self._v
+        if type(v) is tuple:
+            v = np.array(v)
+            v.setflags(write=False)
+            object.__setattr__(self, "_v", v)
+        return v
+
+    @classmethod
+    def _normalize(cls, p: np.ndarray) -> np.ndarray:
+        """Validate user parameters (finite already checked); renormalise rotations within tolerance."""
+        return p
+
+    @classmethod
+    def identity(cls: type[G], shape: tuple = ()) -> G:
+        """The identity element, broadcast to ``shape``."""
+        return cls._wrap(np.array(np.broadcast_to(cls._identity_params(), tuple(shape) + (cls._nparams,))))
+
+    @classmethod
+    def random(cls: type[G], rng: np.random.Generator | int | None = None, shape: tuple = ()) -> G:
+        """Random elements (rotations uniform on the group; translations standard normal)."""
+        return cls._wrap(cls._random_params(np.random.default_rng(rng), tuple(shape)))
+
+    @classmethod
+    def from_matrix(cls: type[G], M: ArrayLike) -> G:
+        """From the matrix representation (rotation matrix, or homogeneous transform for SE(n))."""
+        M = np.asarray(M, dtype=np.float64)
+        return cls(cls._from_matrix_params(M))
+
+    @classmethod
+    def exp(cls: type[G], tau: ArrayLike, jacobians: bool = False) -> Any:
+        """Exp: tangent vector (..., DoF) -> group element, eq. (23). Jacobian: Jr(τ), eq. (67)."""
+        tau = _as_float_array(tau, cls.DoF, "tangent vector")
+        X = cls._wrap(cls._exp(tau))
+        if jacobians:
+            return X, cls.jr(tau)
+        return X
+
+    # ----------------------------------------------------------------------------------------------------------
+    # Primitives supplied by each group
+    # ----------------------------------------------------------------------------------------------------------
+    @classmethod
+    def _identity_params(cls) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def _random_params(cls, rng: np.random.Generator, shape: tuple) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def _from_matrix_params(cls, M: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def _exp(cls, tau: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _log(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _compose(self, other: "LieGroup") -> np.ndarray:
+        raise NotImplementedError
+
+    def _inverse(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _act(self, p: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _act_jacobian(self, p: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _rotation_matrix(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _adjoint(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _matrix(self) -> np.ndarray:
+        raise NotImplementedError
+
+    @classmethod
+    def hat(cls, tau: ArrayLike) -> np.ndarray:
+        """Tangent vector (..., DoF) -> Lie algebra matrix, eq. (10)."""
+        raise NotImplementedError
+
+    @classmethod
+    def vee(cls, m: ArrayLike) -> np.ndarray:
+        """Lie algebra matrix -> tangent vector (..., DoF), eq. (11)."""
+        raise NotImplementedError
+
+    @classmethod
+    def jr(cls, tau: ArrayLike) -> np.ndarray:
+        """Right Jacobian Jr(τ) of Exp, eq. (67), shape (..., DoF, DoF)."""
+        raise NotImplementedError
+
+    @classmethod
+    def jr_inv(cls, tau: ArrayLike) -> np.ndarray:
+        """Inverse right Jacobian Jr⁻¹(τ), shape (..., DoF, DoF)."""
+        raise NotImplementedError
+
+    # ----------------------------------------------------------------------------------------------------------
+    # Derived class methods
+    # ----------------------------------------------------------------------------------------------------------
+    @classmethod
+    def jl(cls, tau: ArrayLike) -> np.ndarray:
+        """Left Jacobian Jl(τ) = Jr(-τ), eq. (71, 76)."""
+        return cls.jr(-np.asarray(tau, dtype=np.float64))
+
+    @classmethod
+    def jl_inv(cls, tau: ArrayLike) -> np.ndarray:
+        """Inverse left Jacobian Jl⁻¹(τ) = Jr⁻¹(-τ)."""
+        return cls.jr_inv(-np.asarray(tau, dtype=np.float64))
+
+    # ----------------------------------------------------------------------------------------------------------
+    # Batch handling
+    # ----------------------------------------------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple:
+        """Leading batch shape (``()`` for a single element)."""
+        v = self._v
+        return () if type(v) is tuple else v.shape[:-1]
+
+    def __len__(self) -> int:
+        if not self.shape:
+            raise TypeError(f"len() of a single {type(self).__name__} element")
+        return self.shape[0]
+
+    def __getitem__(self: G, index: Any) -> G:
+        if not self.shape:
+            raise IndexError(f"cannot index a single {type(self).__name__} element")
+        if isinstance(index, tuple):
+            index = index + (slice(None),)
+        else:
+            index = (index, slice(None))
+        return type(self)._wrap(np.array(self.params[index]))
+
+    def __iter__(self):
+        for i in range(len(self)):
+            yield self[i]
+
+    def reshape(self: G, *shape: Any) -> G:
+        """The same elements with another batch shape."""
+        if len(shape) == 1 and isinstance(shape[0], tuple):
+            shape = shape[0]
+        return type(self)._wrap(self.params.reshape(tuple(shape) + (self._nparams,)).copy())
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"{type(self).__name__} values are immutable")
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError(f"{type(self).__name__} values are immutable")
+
+    def __repr__(self) -> str:
+        body = np.array2string(self.params, precision=6, separator=", ", threshold=20)
+        return f"{type(self).__name__}({body})"
+
+    def __reduce__(self):
+        return (type(self), (np.array(self.params),))
+
+    def _check_same(self, other: Any, op: str) -> None:
+        if type(other) is not type(self):
+            raise TypeError(f"{op} needs two {type(self).__name__} values, got {type(other).__name__}")
+
+    # ----------------------------------------------------------------------------------------------------------
+    # Group operations with Jacobians (section III-B)
+    # ----------------------------------------------------------------------------------------------------------
+    def log(self, jacobians: bool = False) -> Any:
+        """Log: element -> tangent vector (..., DoF), eq. (24). Jacobian: Jr⁻¹(τ), eq. (79)."""
+        tau = self._log()
+        if jacobians:
+            return tau, self.jr_inv(tau)
+        return tau
+
+    def inverse(self: G, jacobians: bool = False) -> Any:
+        """X⁻¹. Jacobian: -Ad_X, eq. (62)."""
+        Xi = type(self)._wrap(self._inverse())
+        if jacobians:
+            return Xi, -self.adjoint()
+        return Xi
+
+    def compose(self: G, other: G, jacobians: bool = False) -> Any:
+        """X∘Y. Jacobians: Ad_Y⁻¹ and I, eqs. (65-66)."""
+        if type(other) is not type(self):  # inline: compose is on the hot path of every estimator
+            self._check_same(other, "compose")
+        Z = type(self)._wrap(self._compose(other))
+        if jacobians:
+            return Z, _broadcast_matrix(other._inverse_adjoint(), Z.shape), _eye(self.DoF, Z.shape)
+        return Z
+
+    def between(self: G, other: G, jacobians: bool = False) -> Any:
+        """X⁻¹∘Y. Jacobians: -Ad_{(X⁻¹Y)⁻¹} and I."""
+        self._check_same(other, "between")
+        Z = type(self)._wrap(type(self)._wrap(self._inverse())._compose(other))
+        if jacobians:
+            return Z, -Z._inverse_adjoint(), _eye(self.DoF, Z.shape)
+        return Z
+
+    def act(self, p: ArrayLike, jacobians: bool = False) -> Any:
+        """Group action X·p on points (..., dim). Jacobians: J_X (..., dim, DoF) and J_p = R, eqs. (77-78)."""
+        p = _as_float_array(p, self.dim, "point")
+        q = self._act(p)
+        if jacobians:
+            shape = q.shape[:-1]
+            return q, _broadcast_matrix(self._act_jacobian(p), shape), _broadcast_matrix(
+                self._rotation_matrix(), shape
+            )
+        return q
+
+    def adjoint(self) -> np.ndarray:
+        """Ad_X, the adjoint matrix (..., DoF, DoF), eq. (30-31)."""
+        return self._adjoint()
+
+    def _inverse_adjoint(self) -> np.ndarray:
+        """Ad_X⁻¹ = Ad_{X⁻¹}, eq. (33)."""
+        return type(self)._wrap(self._inverse())._adjoint()
+
+    def matrix(self) -> np.ndarray:
+        """Matrix representation: rotation matrix, or homogeneous transform (..., n+1, n+1) for SE(n)."""
+        return self._matrix()
+
+    def rplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
+        """Right plus X ⊕ τ = X∘Exp(τ), eq. (25). Jacobians: Ad_{Exp(τ)}⁻¹ and Jr(τ), eqs. (80-81)."""
+        tau = _as_float_array(tau, self.DoF, "tangent vector")
+        E = type(self)._wrap(self._exp(tau))
+        Y = type(self)._wrap(self._compose(E))
+        if jacobians:
+            return Y, _broadcast_matrix(E._inverse_adjoint(), Y.shape), _broadcast_matrix(self.jr(tau), Y.shape)
+        return Y
+
+    def rminus(self, other: "LieGroup", jacobians: bool = False) -> Any:
+        """Right minus X ⊖ Y = Log(Y⁻¹∘X), eq. (26). Jacobians: Jr⁻¹(τ) and -Jl⁻¹(τ), eqs. (82-83)."""
+        self._check_same(other, "rminus")
+        tau = type(self)._wrap(other._inverse())._compose(self)
+        tau = type(self)._wrap(tau)._log()
+        if jacobians:
+            return tau, self.jr_inv(tau), -self.jl_inv(tau)
+        return tau
+
+    def lplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
+        """Left plus τ ⊕ X = Exp(τ)∘X, eq. (27). Jacobians: I and Ad_X⁻¹ Jr(τ)."""
+        tau = _as_float_array(tau, self.DoF, "tangent vector")
+        E = type(self)._wrap(self._exp(tau))
+        Y = type(self)._wrap(E._compose(self))
+        if jacobians:
+            J_tau = _broadcast_matrix(self._inverse_adjoint() @ self.jr(tau), Y.shape)
+            return Y, _eye(self.DoF, Y.shape), J_tau
+        return Y
+
+    def lminus(self, other: "LieGroup", jacobians: bool = False) -> Any:
+        """Left minus X ⊖ Y = Log(X∘Y⁻¹), eq. (28). Jacobians: Jr⁻¹(τ)·Ad_Y and -Jr⁻¹(τ)·Ad_Y."""
+        self._check_same(other, "lminus")
+        tau = type(self)._wrap(self._compose(type(other)._wrap(other._inverse())))._log()
+        if jacobians:
+            J = self.jr_inv(tau) @ other._adjoint()
+            J = _broadcast_matrix(J, tau.shape[:-1])
+            return tau, J, -J
+        return tau
+
+    def interpolate(self: G, other: G, t: ArrayLike) -> G:
+        """Geodesic interpolation X ⊕ t·(Y ⊖ X); t broadcasts against the batch shape."""
+        t = np.asarray(t, dtype=np.float64)
+        return self.rplus(t[..., None] * other.rminus(self))
+
+    # ----------------------------------------------------------------------------------------------------------
+    # Operators: X @ Y (compose), X @ p (act), X + τ (rplus), X - Y (rminus)
+    # ----------------------------------------------------------------------------------------------------------
+    def __matmul__(self, other: Any) -> Any:
+        if isinstance(other, LieGroup):
+            return self.compose(other)
+        return self.act(other)
+
+    def __add__(self: G, tau: ArrayLike) -> G:
+        if isinstance(tau, LieGroup):
+            return NotImplemented
+        return self.rplus(tau)
+
+    def __sub__(self, other: "LieGroup") -> np.ndarray:
+        if not isinstance(other, LieGroup):
+            return NotImplemented
+        return self.rminus(other)
