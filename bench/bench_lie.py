@@ -631,8 +631,17 @@ def header_line(peers: Peers) -> str:
     )
     return (
         f"Lie bench | {versions} | python {platform.python_version()} | "
-        f"CPU: {_cpu_model()} ({os.cpu_count()} logical cores) | load avg {_load():.2f}"
+        f"CPU: {_cpu_model()} ({_usable_cores()} of {os.cpu_count()} logical cores usable) | load avg {_load():.2f}"
     )
+
+
+def _usable_cores() -> int:
+    # XLA spreads large batched kernels over every core it may use while numpy
+    # stays on one, so the batched ratios depend on this number.
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _load() -> float:
@@ -708,6 +717,7 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict[str, Any]:
         "versions": {name: _version(name) for name in ("numpy", "jax", "jaxlib", "jaxlie", "gtsam")},
         "cpu": _cpu_model(),
         "cpu_count": os.cpu_count(),
+        "usable_cores": _usable_cores(),
         "load_average_at_start": load_at_start,
         "load_average_at_end": _load(),
         "missing": {**peers.missing, **({"lie_estimation": lie_error} if lie_error else {})},

@@ -5,6 +5,7 @@ numbers in docstrings refer to that paper. Conventions (storage, tangent order, 
 mapping to ROS messages) are fixed in ``docs/conventions.md``.
 """
 
+from . import covariance, jacobians
 from .base import LieGroup
 from .bundle import Bundle
 from .rn import Rn
@@ -13,5 +14,5 @@ from .se3 import SE3
 from .so2 import SO2
 from .so3 import SO3
 
-__all__ = ["LieGroup", "SO2", "SE2", "SO3", "SE3", "Rn", "Bundle"]
+__all__ = ["LieGroup", "SO2", "SE2", "SO3", "SE3", "Rn", "Bundle", "covariance", "jacobians"]
 __version__ = "0.1.0"

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
+__all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
 
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
@@ -49,13 +49,13 @@ def _guard_vector(x: np.ndarray, small: np.ndarray, series: Callable, direct: Ca
 
 
 SCALAR = SimpleNamespace(
-    sin=math.sin, cos=math.cos, sqrt=math.sqrt, atan2=math.atan2, abs=abs, copysign=math.copysign,
+    sin=math.sin, cos=math.cos, tan=math.tan, sqrt=math.sqrt, atan2=math.atan2, abs=abs, copysign=math.copysign,
     guard=_guard_scalar, where=lambda c, a, b: a if c else b,
 )
 """Back end for single elements: Python floats and the math module."""
 
 VECTOR = SimpleNamespace(
-    sin=np.sin, cos=np.cos, sqrt=np.sqrt, atan2=np.arctan2, abs=np.abs, copysign=np.copysign,
+    sin=np.sin, cos=np.cos, tan=np.tan, sqrt=np.sqrt, atan2=np.arctan2, abs=np.abs, copysign=np.copysign,
     guard=_guard_vector, where=np.where,
 )
 """Back end for batches: one numpy array per component.
@@ -102,15 +102,21 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
         for a in flat:
             if type(a) is list:
                 args.extend(a)
+            elif a.strides[0] == a.itemsize:  # component-major (our own results): columns are contiguous
+                args.extend(a[start:stop, i] for i in range(a.shape[1]))
             else:
                 args.extend(np.ascontiguousarray(a[start:stop].T))
         values = kernel(VECTOR, *args)
         if out is None:
-            out = np.empty((n, len(values)))
-        block = out[start:stop]
-        for i, v in enumerate(values):
-            block[:, i] = v
-    return out.reshape(shape + (out.shape[-1],))
+            # Constant zeros (structural zeros of Jacobians and adjoints) are left to np.zeros, whose untouched
+            # pages cost nothing.
+            written = [i for i, v in enumerate(values) if not (type(v) is float and v == 0.0)]
+            out = np.zeros((len(values), n)) if len(written) < len(values) else np.empty((len(values), n))
+        for i in written:
+            out[i, start:stop] = values[i]
+    # Results stay component-major in memory (a transposed view, no copy): every write above is contiguous,
+    # and the next kernel reads the components back as contiguous columns.
+    return out.T.reshape(shape + (out.shape[0],))
 
 
 def as_array(raw: Any) -> np.ndarray:
@@ -123,6 +129,18 @@ def as_matrix(raw: Any, rows: int, cols: int) -> np.ndarray:
     if type(raw) is tuple:
         return np.array(raw).reshape(rows, cols)
     return raw.reshape(raw.shape[:-1] + (rows, cols))
+
+
+def sincos_half(m: Any, x: Any) -> tuple:
+    """(sin(x/2), cos(x/2)) through u = tan(x/4): sin = 2u/(1+u²), cos = (1-u²)/(1+u²).
+
+    numpy vectorises float64 tan but not sin and cos, so one tan is ~10x cheaper than the sin/cos pair in a batch;
+    the rational forms keep the relative accuracy of sin near 0 and lose nothing at x = π (u = 1).
+    """
+    u = m.tan(0.25 * x)
+    u2 = u * u
+    d = 1.0 + u2
+    return 2.0 * u / d, (1.0 - u2) / d
 
 
 # --- Small-angle safe coefficient functions -------------------------------------------------------------------
@@ -148,18 +166,18 @@ def c_cos(m: Any, t: Any, sh: Any) -> Any:
     return 0.5 * s * s
 
 
-def _c_sin_series(x, sh, ch):
+def _c_sin_series(x, sin_t):
     x2 = x * x
     return 1.0 / 6.0 + x2 * (-1.0 / 120.0 + x2 * (1.0 / 5040.0 + x2 * (-1.0 / 362880.0 + x2 / 39916800.0)))
 
 
-def _c_sin_direct(x, sh, ch):
-    return (x - 2.0 * sh * ch) / (x * x * x)
+def _c_sin_direct(x, sin_t):
+    return (x - sin_t) / (x * x * x)
 
 
-def c_sin(m: Any, t: Any, sh: Any, ch: Any) -> Any:
-    """(t - sin t)/t³, eq. (143); series below 0.05 where the difference cancels."""
-    return m.guard(t, t < 0.05, _c_sin_series, _c_sin_direct, sh, ch)
+def c_sin(m: Any, t: Any, sin_t: Any) -> Any:
+    """(t - sin t)/t³, eq. (143), given sin t; series below 0.05 where the difference cancels."""
+    return m.guard(t, t < 0.05, _c_sin_series, _c_sin_direct, sin_t)
 
 
 def _c_cot_series(x, sh, ch):

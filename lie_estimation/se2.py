@@ -6,24 +6,36 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import as_array, as_matrix, VECTOR, c_cos, c_sin, evaluate, sinc_half
+from ._math import VECTOR, as_array, as_matrix, c_sin, evaluate
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import SO2, check_rotation_matrix, normalize_unit
 
 __all__ = ["SE2"]
 
 
-def _exp_coefficients(m, th):
-    """A = sin θ/θ and D = (1 - cos θ)/θ² (eqs. 158, 163), cos θ and sin θ, from one sin/cos pair of θ/2."""
-    t = m.abs(th)
-    h = 0.5 * t
-    sh, ch = m.sin(h), m.cos(h)
-    sc = sinc_half(m, t, sh)
-    return sc * ch, 0.5 * sc * sc, 1.0 - 2.0 * sh * sh, m.copysign(2.0 * sh * ch, th), t, sh, ch
+def _ratio_series(x, v):
+    return 0.5
+
+
+def _ratio_direct(x, v):
+    return v / x
+
+
+def _trig(m, th):
+    """cos θ, sin θ, A = sin θ/θ and D = (1 - cos θ)/θ² (eqs. 158, 163), all from v = tan(θ/2).
+
+    One vectorised tan replaces a sin/cos pair; A = 2(v/θ)/(1+v²) and D = 2(v/θ)²/(1+v²) keep full relative
+    accuracy down to θ → 0, where only θ = 0 itself needs the limit v/θ = 1/2.
+    """
+    v = m.tan(0.5 * th)
+    v2 = v * v
+    d = 1.0 + v2
+    r = m.guard(th, th == 0.0, _ratio_series, _ratio_direct, v)
+    return (1.0 - v2) / d, 2.0 * v / d, 2.0 * r / d, 2.0 * r * r / d
 
 
 def _exp(m, rx, ry, th):  # eqs. (156, 158); B = (1 - cos θ)/θ = θ D
-    A, D, c, s, _, _, _ = _exp_coefficients(m, th)
+    c, s, A, D = _trig(m, th)
     B = th * D
     return A * rx - B * ry, B * rx + A * ry, c, s
 
@@ -81,8 +93,9 @@ def _adjoint(m, x, y, c, s):  # eq. (159)
 
 def _jr_parts(m, rx, ry, th):
     """Entries of Jr, eq. (163): [[A, B, ρx C - ρy D], [-B, A, ρx D + ρy C], [0, 0, 1]], C = (θ - sin θ)/θ²."""
-    A, D, c, s, t, sh, ch = _exp_coefficients(m, th)
-    C = th * c_sin(m, t, sh, ch)
+    c, s, A, D = _trig(m, th)
+    t = m.abs(th)
+    C = th * c_sin(m, t, t * A)
     return A, th * D, rx * C - ry * D, rx * D + ry * C, c, s
 
 

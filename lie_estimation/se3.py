@@ -33,7 +33,7 @@ def _exp(m, rx, ry, rz, wx, wy, wz):
     sc = sinc_half(m, t, sh)
     k = 0.5 * sc
     c2 = k * sc  # (1 - cos t)/t², as c_cos
-    a = c_sin(m, t, sh, ch)
+    a = c_sin(m, t, 2.0 * sh * ch)
     cx, cy, cz = _cross(wx, wy, wz, rx, ry, rz)
     dx, dy, dz = _cross(wx, wy, wz, cx, cy, cz)
     return (
@@ -75,25 +75,25 @@ def _act_jacobian(m, x, y, z, qx, qy, qz, qw, px, py, pz):  # eq. (182): [R, -R[
     return tuple(out)
 
 
+def _upper_block_triangular(a, b):
+    """[[A, B], [0, A]] row-major (36 entries) from the row-major 3x3 blocks A and B."""
+    z = (0.0, 0.0, 0.0)
+    return (
+        a[0:3] + b[0:3] + a[3:6] + b[3:6] + a[6:9] + b[6:9]
+        + z + a[0:3] + z + a[3:6] + z + a[6:9]
+    )
+
+
 def _adjoint(m, x, y, z, qx, qy, qz, qw):
-    """The blocks R and [t]x R of Ad = [[R, [t]x R], [0, R]], eq. (175), row-major."""
+    """Ad = [[R, [t]x R], [0, R]], eq. (175)."""
     r = rotation_matrix(m, qx, qy, qz, qw)
-    # row i of [t]x R is t × (column j of R) read along j: ([t]x R)_ij = (t × R_:j)_i
-    tr = []
-    for i in range(3):
-        tx = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))[i]
-        tr += [tx[0] * r[j] + tx[1] * r[3 + j] + tx[2] * r[6 + j] for j in range(3)]
-    return r + tuple(tr)
-
-
-def _upper_block_triangular(raw) -> np.ndarray:
-    """[[A, B], [0, A]] (..., 6, 6) from a kernel result holding A and B row-major."""
-    blocks = as_matrix(raw, 6, 3)
-    out = np.zeros(blocks.shape[:-2] + (6, 6))
-    out[..., :3, :3] = blocks[..., :3, :]
-    out[..., 3:, 3:] = blocks[..., :3, :]
-    out[..., :3, 3:] = blocks[..., 3:, :]
-    return out
+    # column j of [t]x R is t × (column j of R)
+    tr = (
+        y * r[6] - z * r[3], y * r[7] - z * r[4], y * r[8] - z * r[5],
+        z * r[0] - x * r[6], z * r[1] - x * r[7], z * r[2] - x * r[8],
+        x * r[3] - y * r[0], x * r[4] - y * r[1], x * r[5] - y * r[2],
+    )
+    return _upper_block_triangular(r, tr)
 
 
 def _q_block(m, rx, ry, rz, wx, wy, wz):
@@ -107,7 +107,7 @@ def _q_block(m, rx, ry, rz, wx, wy, wz):
     t, sh, ch = half_angle(m, wx, wy, wz)
     t2 = t * t
     c2 = c_cos(m, t, sh)
-    a = c_sin(m, t, sh, ch)
+    a = c_sin(m, t, 2.0 * sh * ch)
     b, c = c_quint(m, t, a, c2)
     s = wx * rx + wy * ry + wz * rz
     cx, cy, cz = _cross(wx, wy, wz, rx, ry, rz)
@@ -135,8 +135,8 @@ def _q_block(m, rx, ry, rz, wx, wy, wz):
 def _jr(m, rx, ry, rz, wx, wy, wz):
     """Blocks Jr(θ) and Q(-ρ, -θ) of Jr(ρ, θ) = Jl(-ρ, -θ) = [[Jr(θ), Q(-ρ, -θ)], [0, Jr(θ)]], eq. (179a)."""
     t, sh, ch = half_angle(m, wx, wy, wz)
-    j = jacobian_terms(m, wx, wy, wz, -c_cos(m, t, sh), c_sin(m, t, sh, ch))
-    return j + _q_block(m, -rx, -ry, -rz, -wx, -wy, -wz)
+    j = jacobian_terms(m, wx, wy, wz, -c_cos(m, t, sh), c_sin(m, t, 2.0 * sh * ch))
+    return _upper_block_triangular(j, _q_block(m, -rx, -ry, -rz, -wx, -wy, -wz))
 
 
 def _jr_inv_parts(m, rx, ry, rz, wx, wy, wz):
@@ -207,7 +207,7 @@ class SE3(LieGroup):
         return M
 
     def _adjoint(self) -> np.ndarray:
-        return _upper_block_triangular(evaluate(_adjoint, self))
+        return as_matrix(evaluate(_adjoint, self), 6, 6)
 
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:  # eq. (169)
@@ -224,7 +224,7 @@ class SE3(LieGroup):
 
     @classmethod
     def jr(cls, tau: ArrayLike) -> np.ndarray:
-        return _upper_block_triangular(evaluate(_jr, _as_float_array(tau, 6, "tangent vector")))
+        return as_matrix(evaluate(_jr, _as_float_array(tau, 6, "tangent vector")), 6, 6)
 
     @classmethod
     def jr_inv(cls, tau: ArrayLike) -> np.ndarray:

@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import as_array, as_matrix, c_cos, c_cot, c_sin, evaluate, sinc_half
+from ._math import as_array, as_matrix, c_cos, c_cot, c_sin, evaluate, sinc_half, sincos_half
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import check_rotation_matrix, normalize_unit
 
@@ -16,8 +16,8 @@ __all__ = ["SO3"]
 def half_angle(m, wx, wy, wz):
     """θ = |w|, sin(θ/2), cos(θ/2): the only transcendental calls most SO(3)/SE(3) kernels need."""
     t = m.sqrt(wx * wx + wy * wy + wz * wz)
-    h = 0.5 * t
-    return t, m.sin(h), m.cos(h)
+    sh, ch = sincos_half(m, t)
+    return t, sh, ch
 
 
 def exp_quaternion(m, wx, wy, wz):
@@ -97,7 +97,7 @@ def jacobian_terms(m, wx, wy, wz, sign, second):
 
 def _jr(m, wx, wy, wz):  # eq. (143)
     t, sh, ch = half_angle(m, wx, wy, wz)
-    return jacobian_terms(m, wx, wy, wz, -c_cos(m, t, sh), c_sin(m, t, sh, ch))
+    return jacobian_terms(m, wx, wy, wz, -c_cos(m, t, sh), c_sin(m, t, 2.0 * sh * ch))
 
 
 def _jr_inv(m, wx, wy, wz):  # eq. (144)

@@ -384,17 +384,16 @@ def test_operator_forms(case: GroupCase) -> None:
 def test_values_are_immutable(case: GroupCase) -> None:
     x = case.random(rng_for(case.name, "immutable"))
     before = case.params(x).copy()
-    if not case.is_bundle:
-        with pytest.raises(ValueError):
-            x.params[..., 0] = 5.0
-        with pytest.raises((AttributeError, TypeError)):
-            x.params = before
+    with pytest.raises(ValueError):
+        x.params[..., 0] = 5.0
+    with pytest.raises((AttributeError, TypeError)):
+        x.params = before
     with pytest.raises((AttributeError, TypeError)):
         x.some_new_attribute = 1
     assert np.array_equal(case.params(x), before)
 
 
-@matrix_cases
+@all_cases
 def test_constructor_copies_its_input(case: GroupCase) -> None:
     source = np.array(case.params(case.random(rng_for(case.name, "copy"))), dtype=float)
     x = case.cls(source)

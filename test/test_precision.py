@@ -25,6 +25,7 @@ from lie_estimation import SE2, SE3, SO2, SO3  # noqa: E402
 GROUP_CLASSES = {"SO2": SO2, "SE2": SE2, "SO3": SO3, "SE3": SE3}
 
 EXP_ATOL = 1e-13
+BATCH_SCALAR_ATOL = 4e-15  # a few ulp of O(1) values: batch and single paths agree to rounding
 JAC_ATOL = 1e-13
 LOG_ATOL = 1e-12
 LOG_ATOL_PI_MINUS_1E8 = 1e-8
@@ -308,7 +309,7 @@ def _batch_results(G, taus: np.ndarray) -> Dict[str, np.ndarray]:
 
 
 def _check_batch_against_scalar_and_reference(cases, batch: Dict[str, np.ndarray]) -> None:
-    """Every batch entry must equal the scalar call and meet the same reference bounds.
+    """Every batch entry must equal the scalar call (to a few ulp) and meet the same reference bounds.
 
     ``cases`` is a list (batch shape (N,)) or an object array laid out like the batch.
     """
@@ -319,7 +320,9 @@ def _check_batch_against_scalar_and_reference(cases, batch: Dict[str, np.ndarray
         for key, value in scalar.items():
             row = batch[key][idx]
             assert row.shape == value.shape, f"{case.id} batch {key}: shape {row.shape} != {value.shape}"
-            np.testing.assert_array_equal(row, value, err_msg=f"{case.id}: batch {key} != scalar {key}")
+            # The two paths run the same formulas; numpy's vectorised tan may differ from libm's by one ulp.
+            np.testing.assert_allclose(row, value, rtol=0, atol=BATCH_SCALAR_ATOL,
+                                       err_msg=f"{case.id}: batch {key} != scalar {key}")
         assert_close(batch["matrix"][idx], expected["matrix"], EXP_ATOL, f"{case.id} batch exp matrix")
         params = batch["params"][idx]
         assert_close(
@@ -379,4 +382,5 @@ def test_log_at_exact_pi_storage_batched(group: str) -> None:
     assert np.max(np.abs(angles - np.pi)) <= PI_ATOL, f"{group} exact-pi batch log angles {angles}"
     assert_close(G.exp(logs).matrix(), X.matrix(), PI_ATOL, f"{group} exact-pi batch exp(log(X)) vs X")
     for i, e in enumerate(elements):
-        np.testing.assert_array_equal(logs[i], np.asarray(e.log()), err_msg=f"{group} exact-pi row {i}")
+        np.testing.assert_allclose(logs[i], np.asarray(e.log()), rtol=0, atol=BATCH_SCALAR_ATOL,
+                                   err_msg=f"{group} exact-pi row {i}")

@@ -1,0 +1,709 @@
+"""Conversions between the ROS 2 messages of the bag schema and lie_estimation values.
+
+The schema is written out in ``docs/bag_schema.md``. Every reader here is duck-typed: it only reads attributes,
+so it works on the dataclasses of a rosbags typestore and on rclpy's generated messages alike (rosbags gives numpy
+arrays for ``float64[36]`` and ``uint8[]``, rclpy gives numpy arrays, ``array.array`` or lists; both are handled).
+Builders need to know which classes to instantiate: pass ``types=MessageTypes.rclpy()`` in a node, anything else
+defaults to the rosbags ROS 2 Jazzy typestore.
+
+Inputs that violate the schema raise :class:`MessageError`, a ``ValueError`` whose ``reason`` is a short code
+(see :data:`REASONS`) meant for counting rejections; no malformed message makes these functions raise anything
+else.
+
+This module needs numpy only; rosbags and rclpy are imported when their message classes are first asked for.
+"""
+
+from __future__ import annotations
+
+import array
+import importlib
+import math
+from typing import Any, Callable, NamedTuple
+
+import numpy as np
+
+from .covariance import from_ros_covariance, to_ros_covariance
+from .se2 import SE2
+from .se3 import SE3
+
+__all__ = [
+    "MAP_FRAME",
+    "ODOM_FRAME",
+    "BASE_FRAME",
+    "REASONS",
+    "MessageError",
+    "MessageTypes",
+    "TwistReading",
+    "PoseReading",
+    "LandmarkReading",
+    "stamp_to_ns",
+    "time_message",
+    "header_message",
+    "twist_from_message",
+    "planar_twist",
+    "check_twist_covariance",
+    "pose_to_element",
+    "pose_from_message",
+    "pose_message",
+    "pose_stamped",
+    "pose_with_covariance_stamped",
+    "odometry_message",
+    "twist_with_covariance_stamped",
+    "twist_stamped",
+    "landmarks_from_cloud",
+    "landmark_cloud",
+    "MAX_CLOUD_POINTS",
+]
+
+MAP_FRAME = "map"
+ODOM_FRAME = "odom"
+BASE_FRAME = "base_link"
+
+REASONS: dict[str, str] = {
+    "nonfinite_twist": "twist contains NaN or Inf",
+    "bad_covariance": "covariance not 6x6/36, non-finite, negative on the diagonal or not symmetric",
+    "nonfinite_pose": "pose position contains NaN or Inf",
+    "bad_quaternion": "orientation quaternion NaN/Inf or its norm is not 1 (tolerance QUATERNION_TOLERANCE)",
+    "bad_stamp": "header stamp out of range",
+    "big_endian": "PointCloud2 is_bigendian is set",
+    "too_many_points": "width*height exceeds the max_points limit",
+    "duplicate_field": "two PointFields with the same name",
+    "missing_field": "a field the schema requires is absent",
+    "bad_datatype": "a field has a datatype the schema does not allow",
+    "bad_count": "a field has PointField.count != 1",
+    "field_overlap": "two used fields overlap in the point layout",
+    "point_step": "a field extends beyond point_step",
+    "row_step": "row_step != width * point_step",
+    "data_length": "len(data) != height * row_step",
+    "nonfinite_point": "a landmark position is NaN or Inf",
+    "bad_variance": "a variance or sigma is zero, negative, NaN or Inf",
+    "not_psd": "a landmark covariance is not positive definite",
+    "bad_cdr": "raw CDR bytes truncated or with an unsupported encapsulation",
+    "malformed": "the message lacks the attributes of its type",
+}
+"""Reason codes carried by :class:`MessageError`, with their meaning."""
+
+QUATERNION_TOLERANCE = 1e-3
+"""Largest accepted | ‖q‖ − 1 | of an input quaternion; drivers publish float32-rounded ones, so 1e-6 is too tight."""
+
+MAX_CLOUD_POINTS = 65536
+"""Default bound on the points of one landmark cloud (a reading, not a lidar scan)."""
+
+
+class MessageError(ValueError):
+    """A message that violates the bag schema. ``reason`` is a code of :data:`REASONS`, ``detail`` free text."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Message classes
+# ---------------------------------------------------------------------------------------------------------------
+class MessageTypes:
+    """The message classes builders instantiate, from a rosbags typestore or from rclpy's generated modules.
+
+    ``types["nav_msgs/msg/Odometry"]`` returns the class. Both kinds accept every field as a keyword argument;
+    they differ in what a ``uint8[]`` field takes, which :meth:`uint8_sequence` hides.
+    """
+
+    def __init__(self, resolve: Callable[[str], type], uint8_sequence: Callable[[np.ndarray], Any], kind: str) -> None:
+        self._resolve = resolve
+        self._cache: dict[str, type] = {}
+        self.uint8_sequence = uint8_sequence
+        self.kind = kind
+
+    def __getitem__(self, msgtype: str) -> type:
+        cls = self._cache.get(msgtype)
+        if cls is None:
+            cls = self._cache[msgtype] = self._resolve(msgtype)
+        return cls
+
+    def __repr__(self) -> str:
+        return f"MessageTypes({self.kind})"
+
+    @classmethod
+    def rosbags(cls, typestore: Any = None) -> "MessageTypes":
+        """Classes of a rosbags typestore (default: the shared ROS 2 Jazzy store)."""
+        if typestore is None:
+            typestore = _jazzy_typestore()
+        return cls(typestore.types.__getitem__, _contiguous_uint8, "rosbags")
+
+    @classmethod
+    def rclpy(cls) -> "MessageTypes":
+        """Classes of the installed ROS 2 Python message packages (``nav_msgs.msg.Odometry`` etc.)."""
+
+        def resolve(msgtype: str) -> type:
+            package, _, name = msgtype.split("/")
+            return getattr(importlib.import_module(f"{package}.msg"), name)
+
+        # rclpy copies a numpy array element by element; array.array from bytes is taken as is.
+        return cls(resolve, lambda a: array.array("B", np.ascontiguousarray(a, dtype=np.uint8).tobytes()), "rclpy")
+
+
+def _contiguous_uint8(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.uint8)
+
+
+_JAZZY: list[Any] = []
+
+
+def _jazzy_typestore() -> Any:
+    if not _JAZZY:
+        from rosbags.typesys import Stores, get_typestore
+
+        _JAZZY.append(get_typestore(Stores.ROS2_JAZZY))
+    return _JAZZY[0]
+
+
+_DEFAULT_TYPES: list[MessageTypes] = []
+
+
+def _as_types(types: Any) -> MessageTypes:
+    if isinstance(types, MessageTypes):
+        return types
+    if types is None:
+        if not _DEFAULT_TYPES:
+            _DEFAULT_TYPES.append(MessageTypes.rosbags())
+        return _DEFAULT_TYPES[0]
+    if hasattr(types, "types") and hasattr(types, "serialize_cdr"):  # a rosbags Typestore
+        return MessageTypes.rosbags(types)
+    raise TypeError(f"types must be a MessageTypes, a rosbags Typestore or None, got {type(types).__name__}")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Time and header
+# ---------------------------------------------------------------------------------------------------------------
+_NS = 1_000_000_000
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * _NS + int(stamp.nanosec)
+
+
+def time_message(stamp_ns: int, types: Any = None) -> Any:
+    """Integer nanoseconds -> builtin_interfaces/Time (``sec`` floors, so ``nanosec`` is in [0, 1e9))."""
+    sec, nanosec = divmod(int(stamp_ns), _NS)
+    if not -(2**31) <= sec < 2**31:
+        raise MessageError("bad_stamp", f"{stamp_ns} ns does not fit builtin_interfaces/Time")
+    return _as_types(types)["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+
+
+def header_message(stamp_ns: int, frame_id: str, types: Any = None) -> Any:
+    """std_msgs/Header with the given stamp and frame."""
+    t = _as_types(types)
+    return t["std_msgs/msg/Header"](stamp=time_message(stamp_ns, t), frame_id=frame_id)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Twists
+# ---------------------------------------------------------------------------------------------------------------
+class TwistReading(NamedTuple):
+    """A body twist: ``twist`` (vx, vy, vz, wx, wy, wz) and its 6x6 ``covariance`` (same order) or None."""
+
+    stamp_ns: int
+    frame_id: str
+    """Frame the twist is expressed in: Odometry's child_frame_id, else header.frame_id."""
+    twist: np.ndarray
+    covariance: np.ndarray | None
+
+
+def check_twist_covariance(c: Any, default: np.ndarray | None = None) -> np.ndarray | None:
+    """Validate a 36-entry (or 6x6) twist covariance; returns a 6x6 array, or ``default`` if it is unknown.
+
+    "Unknown" follows ROS usage: element 0 equal to -1, or all zeros (drivers that do not fill it in).
+    """
+    c = np.asarray(c, dtype=np.float64)
+    if c.size != 36:
+        raise MessageError("bad_covariance", f"expected 36 entries, got {c.size}")
+    c = c.reshape(6, 6)
+    first = c[0, 0]
+    if first == -1.0 or not c.any():
+        return default
+    if not np.isfinite(c).all():
+        raise MessageError("bad_covariance", "NaN or Inf entries")
+    d = c.diagonal()
+    if d.min() < 0.0:
+        raise MessageError("bad_covariance", "negative variance on the diagonal")
+    if np.abs(c - c.T).max() > 1e-9 * max(1.0, d.max()):
+        raise MessageError("bad_covariance", "not symmetric")
+    return c
+
+
+def _default_covariance(default: Any) -> np.ndarray | None:
+    if default is None:
+        return None
+    d = np.asarray(default, dtype=np.float64)
+    if d.shape == (6,):
+        d = np.diag(d)
+    if d.shape != (6, 6):
+        raise ValueError(f"default twist covariance must be 6x6 or 6 variances, got shape {d.shape}")
+    return d
+
+
+def twist_from_message(msg: Any, default_covariance: Any = None) -> TwistReading:
+    """nav_msgs/Odometry, geometry_msgs/TwistWithCovarianceStamped or TwistStamped -> :class:`TwistReading`.
+
+    ``default_covariance`` (6x6, or 6 variances) is returned when the message has no covariance (TwistStamped)
+    or an unknown one (see :func:`check_twist_covariance`); with no default the reading's covariance is None.
+    """
+    try:
+        twc = msg.twist
+        if hasattr(twc, "covariance"):
+            tw, cov = twc.twist, twc.covariance
+        else:
+            tw, cov = twc, None
+        lin, ang = tw.linear, tw.angular
+        twist = np.array([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], dtype=np.float64)
+        frame = msg.child_frame_id if hasattr(msg, "child_frame_id") else msg.header.frame_id
+        stamp = stamp_to_ns(msg.header.stamp)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise MessageError("malformed", str(err)) from None
+    if not np.isfinite(twist).all():
+        raise MessageError("nonfinite_twist")
+    default = _default_covariance(default_covariance)
+    C = default if cov is None else check_twist_covariance(cov, default)
+    return TwistReading(stamp, str(frame), twist, C)
+
+
+_PLANAR = np.array([0, 1, 5])
+
+
+def planar_twist(twist: Any, covariance: Any = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """6-vector twist (and 6x6 covariance) -> SE2's (vx, vy, wz) (and its 3x3 block)."""
+    t = np.asarray(twist, dtype=np.float64)[..., _PLANAR]
+    if covariance is None:
+        return t, None
+    C = np.asarray(covariance, dtype=np.float64)
+    return t, C[..., _PLANAR[:, None], _PLANAR[None, :]]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Poses
+# ---------------------------------------------------------------------------------------------------------------
+class PoseReading(NamedTuple):
+    """A stamped pose as a group element, with the covariance of its local tangent perturbation (or None)."""
+
+    stamp_ns: int
+    frame_id: str
+    pose: SE2 | SE3
+    covariance: np.ndarray | None
+
+
+def pose_to_element(pose: Any, group: type = SE3) -> SE2 | SE3:
+    """geometry_msgs/Pose -> SE3, or SE2 (x, y and the yaw of the orientation; z, roll, pitch dropped)."""
+    try:
+        p, q = pose.position, pose.orientation
+        xyz = (float(p.x), float(p.y), float(p.z))
+        quat = (float(q.x), float(q.y), float(q.z), float(q.w))
+    except (AttributeError, TypeError, ValueError) as err:
+        raise MessageError("malformed", str(err)) from None
+    if not all(math.isfinite(v) for v in xyz):
+        raise MessageError("nonfinite_pose")
+    if not all(math.isfinite(v) for v in quat):
+        raise MessageError("bad_quaternion", "NaN or Inf")
+    n = math.sqrt(sum(v * v for v in quat))
+    if abs(n - 1.0) > QUATERNION_TOLERANCE:
+        raise MessageError("bad_quaternion", f"norm {n:.6g}")
+    x, y, z, w = (v / n for v in quat)
+    if group is SE2:
+        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+        return SE2(np.array([xyz[0], xyz[1], math.cos(yaw), math.sin(yaw)]))
+    if group is SE3:
+        return SE3(np.array([*xyz, x, y, z, w]))
+    raise TypeError(f"group must be SE2 or SE3, got {group!r}")
+
+
+def _pose_covariance(X: SE2 | SE3, cov: Any) -> np.ndarray | None:
+    c = np.asarray(cov, dtype=np.float64)
+    if c.size != 36:
+        raise MessageError("bad_covariance", f"expected 36 entries, got {c.size}")
+    if c.flat[0] == -1.0 or not c.any():
+        return None
+    if not np.isfinite(c).all():
+        raise MessageError("bad_covariance", "NaN or Inf entries")
+    return from_ros_covariance(X, c.reshape(36))
+
+
+def pose_from_message(msg: Any, group: type = SE3) -> PoseReading:
+    """PoseStamped, PoseWithCovarianceStamped or Odometry (its pose part) -> :class:`PoseReading`.
+
+    The ROS covariance (parent-frame errors) is converted to the local tangent covariance of the element with
+    :func:`lie_estimation.covariance.from_ros_covariance`; an unknown one (all zeros, or -1 first) gives None.
+    """
+    try:
+        pose = msg.pose
+        cov = None
+        if hasattr(pose, "covariance"):
+            pose, cov = pose.pose, pose.covariance
+        stamp = stamp_to_ns(msg.header.stamp)
+        frame = str(msg.header.frame_id)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise MessageError("malformed", str(err)) from None
+    X = pose_to_element(pose, group)
+    P = None if cov is None else _pose_covariance(X, cov)
+    return PoseReading(stamp, frame, X, P)
+
+
+def _pose_params(X: SE2 | SE3) -> tuple[float, ...]:
+    if X.shape:
+        raise ValueError(f"expected a single element, got batch shape {X.shape}")
+    p = X.params
+    if isinstance(X, SE2):
+        half = 0.5 * math.atan2(p[3], p[2])
+        return float(p[0]), float(p[1]), 0.0, 0.0, 0.0, math.sin(half), math.cos(half)
+    if isinstance(X, SE3):
+        return tuple(float(v) for v in p)
+    raise TypeError(f"poses are SE2 or SE3, got {type(X).__name__}")
+
+
+def pose_message(X: SE2 | SE3, types: Any = None) -> Any:
+    """SE2/SE3 -> geometry_msgs/Pose (an SE2 becomes z = 0 and a yaw-only quaternion)."""
+    t = _as_types(types)
+    x, y, z, qx, qy, qz, qw = _pose_params(X)
+    return t["geometry_msgs/msg/Pose"](
+        position=t["geometry_msgs/msg/Point"](x=x, y=y, z=z),
+        orientation=t["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+    )
+
+
+def _ros_covariance_36(X: SE2 | SE3, P: Any, planar_variance: float) -> np.ndarray:
+    P = np.asarray(P, dtype=np.float64)
+    if P.shape != (X.DoF, X.DoF):
+        raise ValueError(f"covariance of a {type(X).__name__} must be {X.DoF}x{X.DoF}, got shape {P.shape}")
+    return np.ascontiguousarray(to_ros_covariance(X, P, planar_variance).reshape(36))
+
+
+def pose_stamped(X: SE2 | SE3, stamp_ns: int, frame_id: str = MAP_FRAME, types: Any = None) -> Any:
+    """SE2/SE3 -> geometry_msgs/PoseStamped."""
+    t = _as_types(types)
+    return t["geometry_msgs/msg/PoseStamped"](header=header_message(stamp_ns, frame_id, t), pose=pose_message(X, t))
+
+
+def pose_with_covariance_stamped(
+    X: SE2 | SE3, P: Any, stamp_ns: int, frame_id: str = MAP_FRAME, types: Any = None, planar_variance: float = 0.0
+) -> Any:
+    """SE2/SE3 with local tangent covariance P -> geometry_msgs/PoseWithCovarianceStamped.
+
+    ``planar_variance`` fills z, rot_x, rot_y of an SE2 estimate (see ``covariance.to_ros_covariance``).
+    """
+    t = _as_types(types)
+    return t["geometry_msgs/msg/PoseWithCovarianceStamped"](
+        header=header_message(stamp_ns, frame_id, t),
+        pose=t["geometry_msgs/msg/PoseWithCovariance"](
+            pose=pose_message(X, t), covariance=_ros_covariance_36(X, P, planar_variance)
+        ),
+    )
+
+
+def _twist_parts(twist: Any, covariance: Any) -> tuple[np.ndarray, np.ndarray]:
+    tw = np.asarray(twist, dtype=np.float64)
+    if tw.shape != (6,):
+        raise ValueError(f"twist must be (vx, vy, vz, wx, wy, wz), got shape {tw.shape}")
+    c = np.zeros(36) if covariance is None else np.asarray(covariance, dtype=np.float64)
+    if c.size != 36:
+        raise ValueError(f"twist covariance must be 6x6 or 36 entries, got shape {c.shape}")
+    return tw, np.ascontiguousarray(c.reshape(36))
+
+
+def _twist(tw: np.ndarray, t: MessageTypes) -> Any:
+    V = t["geometry_msgs/msg/Vector3"]
+    return t["geometry_msgs/msg/Twist"](
+        linear=V(x=float(tw[0]), y=float(tw[1]), z=float(tw[2])),
+        angular=V(x=float(tw[3]), y=float(tw[4]), z=float(tw[5])),
+    )
+
+
+def odometry_message(
+    stamp_ns: int,
+    twist: Any,
+    twist_covariance: Any = None,
+    pose: SE2 | SE3 | None = None,
+    pose_covariance: Any = None,
+    frame_id: str = ODOM_FRAME,
+    child_frame_id: str = BASE_FRAME,
+    types: Any = None,
+    planar_variance: float = 0.0,
+) -> Any:
+    """nav_msgs/Odometry: body ``twist`` (6,) with 6x6 ``twist_covariance`` and an optional pose (dead reckoning).
+
+    Without a pose the identity is written; without covariances zeros (ROS for "not filled in").
+    """
+    t = _as_types(types)
+    tw, tc = _twist_parts(twist, twist_covariance)
+    X = SE3.identity() if pose is None else pose
+    pc = np.zeros(36) if pose_covariance is None else _ros_covariance_36(X, pose_covariance, planar_variance)
+    return t["nav_msgs/msg/Odometry"](
+        header=header_message(stamp_ns, frame_id, t),
+        child_frame_id=child_frame_id,
+        pose=t["geometry_msgs/msg/PoseWithCovariance"](pose=pose_message(X, t), covariance=pc),
+        twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=_twist(tw, t), covariance=tc),
+    )
+
+
+def twist_with_covariance_stamped(
+    stamp_ns: int, twist: Any, covariance: Any = None, frame_id: str = BASE_FRAME, types: Any = None
+) -> Any:
+    """geometry_msgs/TwistWithCovarianceStamped from a 6-vector twist and its covariance."""
+    t = _as_types(types)
+    tw, tc = _twist_parts(twist, covariance)
+    return t["geometry_msgs/msg/TwistWithCovarianceStamped"](
+        header=header_message(stamp_ns, frame_id, t),
+        twist=t["geometry_msgs/msg/TwistWithCovariance"](twist=_twist(tw, t), covariance=tc),
+    )
+
+
+def twist_stamped(stamp_ns: int, twist: Any, frame_id: str = BASE_FRAME, types: Any = None) -> Any:
+    """geometry_msgs/TwistStamped from a 6-vector twist."""
+    t = _as_types(types)
+    tw, _ = _twist_parts(twist, None)
+    return t["geometry_msgs/msg/TwistStamped"](header=header_message(stamp_ns, frame_id, t), twist=_twist(tw, t))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Landmark clouds
+# ---------------------------------------------------------------------------------------------------------------
+class LandmarkReading(NamedTuple):
+    """One landmark sensor reading: ``ids`` (k,) uint32, ``points`` (k, dim), ``covariances`` (k, dim, dim)."""
+
+    stamp_ns: int
+    frame_id: str
+    ids: np.ndarray
+    points: np.ndarray
+    covariances: np.ndarray
+
+
+# sensor_msgs/PointField datatype -> numpy little-endian format
+_FORMATS = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
+_FLOAT32, _FLOAT64, _UINT32 = 7, 8, 6
+_AXES = ("x", "y", "z")
+_COV_FIELDS = {
+    2: ("cov_xx", "cov_xy", "cov_yy"),
+    3: ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz"),
+}
+# (row, col) of each covariance field, upper triangle
+_COV_INDEX = {
+    2: ((0, 0), (0, 1), (1, 1)),
+    3: ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)),
+}
+
+
+def _buffer(data: Any) -> memoryview:
+    try:
+        view = memoryview(data)
+    except TypeError:  # a list of ints (rclpy accepts those)
+        return memoryview(np.asarray(data, dtype=np.uint8))
+    if view.ndim != 1 or view.itemsize != 1:
+        view = view.cast("B")
+    return view
+
+
+def _check_definite(C: np.ndarray) -> None:
+    """Raise unless each (k, n, n) matrix is symmetric positive definite (leading minors, Sylvester)."""
+    d = np.diagonal(C, axis1=-2, axis2=-1)
+    if not np.isfinite(C).all() or (d <= 0.0).any():
+        raise MessageError("bad_variance", "zero, negative or non-finite variance")
+    m2 = C[:, 0, 0] * C[:, 1, 1] - C[:, 0, 1] * C[:, 1, 0]
+    ok = m2 > 0.0
+    if C.shape[-1] == 3:
+        ok &= np.linalg.det(C) > 0.0
+    if not ok.all():
+        raise MessageError("not_psd", f"point {int(np.argmin(ok))} has a covariance that is not positive definite")
+
+
+def landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_POINTS) -> LandmarkReading:
+    """sensor_msgs/PointCloud2 of the landmark schema -> :class:`LandmarkReading` with points of size ``dim``.
+
+    Fields: ``x, y`` (and ``z`` when dim is 3) FLOAT64 or FLOAT32, ``id`` UINT32, and either the upper-triangle
+    covariance fields (``cov_xx, cov_xy, cov_yy``; for dim 3 ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, cov_zz``)
+    FLOAT64, or ``sigma`` (FLOAT64/FLOAT32, isotropic standard deviation). A cloud carrying the 3D covariance
+    fields is also a valid 2D cloud (its xy block is used). Anything else raises :class:`MessageError`.
+    """
+    if dim not in (2, 3):
+        raise ValueError(f"dim must be 2 or 3, got {dim}")
+    try:
+        return _decode_cloud(msg, dim, max_points)
+    except MessageError:
+        raise
+    except (AttributeError, TypeError, ValueError, OverflowError, IndexError) as err:
+        raise MessageError("malformed", str(err)) from None
+
+
+def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
+    stamp = stamp_to_ns(msg.header.stamp)
+    frame = str(msg.header.frame_id)
+    if msg.is_bigendian:
+        raise MessageError("big_endian")
+    height, width = int(msg.height), int(msg.width)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    k = height * width
+    if k > max_points:
+        raise MessageError("too_many_points", f"{width}x{height} > {max_points}")
+
+    fields: dict[str, tuple[int, int, int]] = {}
+    for f in msg.fields:
+        name = str(f.name)
+        if name in fields:
+            raise MessageError("duplicate_field", name)
+        fields[name] = (int(f.offset), int(f.datatype), int(f.count))
+
+    wanted = list(_AXES[:dim]) + ["id"]
+    cov_names = _COV_FIELDS[dim]
+    if all(n in fields for n in cov_names):
+        wanted += cov_names
+        mode = "full"
+    elif "sigma" in fields:
+        wanted.append("sigma")
+        mode = "sigma"
+    else:
+        missing = [n for n in cov_names if n not in fields]
+        raise MessageError("missing_field", f"{', '.join(missing)} (or sigma)")
+    for name in wanted:
+        if name not in fields:
+            raise MessageError("missing_field", name)
+
+    allowed = {"id": (_UINT32,), "sigma": (_FLOAT64, _FLOAT32)}
+    layout = []
+    for name in wanted:
+        offset, datatype, count = fields[name]
+        ok = allowed.get(name, (_FLOAT64, _FLOAT32) if name in _AXES else (_FLOAT64,))
+        if datatype not in ok:
+            raise MessageError("bad_datatype", f"{name} has datatype {datatype}")
+        if count != 1:
+            raise MessageError("bad_count", f"{name} has count {count}")
+        size = int(_FORMATS[datatype][-1])
+        if offset < 0 or offset + size > point_step:
+            raise MessageError("point_step", f"{name} at offset {offset} does not fit point_step {point_step}")
+        layout.append((offset, size, name, _FORMATS[datatype]))
+    layout.sort()
+    for (o1, s1, n1, _), (o2, _, n2, _) in zip(layout, layout[1:]):
+        if o1 + s1 > o2:
+            raise MessageError("field_overlap", f"{n1} and {n2}")
+
+    if row_step != width * point_step:
+        raise MessageError("row_step", f"row_step {row_step} != width {width} * point_step {point_step}")
+    buf = _buffer(msg.data)
+    if buf.nbytes != height * row_step:
+        raise MessageError("data_length", f"{buf.nbytes} bytes, expected {height} * {row_step}")
+
+    dtype = np.dtype(
+        {
+            "names": [n for _, _, n, _ in layout],
+            "formats": [f for _, _, _, f in layout],
+            "offsets": [o for o, _, _, _ in layout],
+            "itemsize": point_step,
+        }
+    )
+    rec = np.frombuffer(buf, dtype=dtype, count=k)
+    points = np.empty((k, dim))
+    for i, axis in enumerate(_AXES[:dim]):
+        points[:, i] = rec[axis]
+    if not np.isfinite(points).all():
+        raise MessageError("nonfinite_point")
+    ids = rec["id"].astype(np.uint32)
+    if mode == "full":
+        C = np.empty((k, dim, dim))
+        for name, (r, c) in zip(cov_names, _COV_INDEX[dim]):
+            C[:, r, c] = rec[name]
+            C[:, c, r] = rec[name]
+        if k:
+            _check_definite(C)
+    else:
+        sigma = rec["sigma"].astype(np.float64)
+        if not (np.isfinite(sigma) & (sigma > 0.0)).all():
+            raise MessageError("bad_variance", "sigma must be finite and positive")
+        C = (sigma * sigma)[:, None, None] * np.eye(dim)
+    return LandmarkReading(stamp, frame, ids, points, C)
+
+
+def landmark_cloud(
+    ids: Any,
+    points: Any,
+    covariances: Any = None,
+    *,
+    sigma: Any = None,
+    stamp_ns: int,
+    frame_id: str = BASE_FRAME,
+    types: Any = None,
+    point_datatype: str = "float64",
+    validate: bool = True,
+) -> Any:
+    """Build a landmark sensor_msgs/PointCloud2 (one row, little-endian, dense).
+
+    ``points`` (k, 2) or (k, 3) (z = 0 for 2D), ``ids`` (k,), and either ``covariances`` (k, dim, dim), written as
+    the upper-triangle ``cov_*`` fields, or ``sigma`` (scalar or (k,)), written as the ``sigma`` field.
+    ``point_datatype`` 'float32' writes x, y, z as FLOAT32 (sigma too). ``validate=False`` skips the value
+    checks so tests can build malformed clouds; shapes are always checked.
+    """
+    t = _as_types(types)
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise ValueError(f"points must have shape (k, 2) or (k, 3), got {pts.shape}")
+    k, dim = pts.shape
+    ids = np.asarray(ids)
+    if ids.shape != (k,):
+        raise ValueError(f"ids must have shape ({k},), got {ids.shape}")
+    if validate and ((ids < 0).any() or (ids > np.iinfo(np.uint32).max).any()):
+        raise ValueError("ids must fit uint32")
+    if (covariances is None) == (sigma is None):
+        raise ValueError("give exactly one of covariances and sigma")
+    if point_datatype not in ("float64", "float32"):
+        raise ValueError(f"point_datatype must be 'float64' or 'float32', got {point_datatype!r}")
+    fsize, fcode, ffmt = (8, _FLOAT64, "<f8") if point_datatype == "float64" else (4, _FLOAT32, "<f4")
+
+    names, formats, offsets, codes = [], [], [], []
+
+    def add(name: str, fmt: str, code: int, size: int, at: int) -> int:
+        names.append(name)
+        formats.append(fmt)
+        offsets.append(at)
+        codes.append(code)
+        return at + size
+
+    off = 0
+    for axis in _AXES:
+        off = add(axis, ffmt, fcode, fsize, off)
+    off = (off + 7) // 8 * 8
+    if covariances is not None:
+        C = np.asarray(covariances, dtype=np.float64)
+        if C.shape != (k, dim, dim):
+            raise ValueError(f"covariances must have shape ({k}, {dim}, {dim}), got {C.shape}")
+        if validate and k:
+            _check_definite(C)
+        for name in _COV_FIELDS[dim]:
+            off = add(name, "<f8", _FLOAT64, 8, off)
+    else:
+        s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (k,))
+        if validate and not (np.isfinite(s) & (s > 0.0)).all():
+            raise ValueError("sigma must be finite and positive")
+        off = add("sigma", ffmt, fcode, fsize, off)
+    off = add("id", "<u4", _UINT32, 4, off)
+    point_step = (off + 7) // 8 * 8
+    if validate and not np.isfinite(pts).all():
+        raise ValueError("points must be finite")
+
+    rec = np.zeros(k, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}))
+    for i in range(dim):
+        rec[_AXES[i]] = pts[:, i]
+    rec["id"] = ids
+    if covariances is not None:
+        for name, (r, c) in zip(_COV_FIELDS[dim], _COV_INDEX[dim]):
+            rec[name] = C[:, r, c]
+    else:
+        rec["sigma"] = s
+    PF = t["sensor_msgs/msg/PointField"]
+    fields = [PF(name=n, offset=o, datatype=c, count=1) for n, o, c in zip(names, offsets, codes)]
+    return t["sensor_msgs/msg/PointCloud2"](
+        header=header_message(stamp_ns, frame_id, t),
+        height=1,
+        width=k,
+        fields=fields,
+        is_bigendian=False,
+        point_step=point_step,
+        row_step=point_step * k,
+        data=t.uint8_sequence(rec.view(np.uint8).reshape(-1) if k else np.zeros(0, np.uint8)),
+        is_dense=True,
+    )
