@@ -36,7 +36,8 @@ setup(
     ],
     install_requires=['numpy', 'pyyaml'],
     entry_points={
-        # Node executables go here as 'name = localisation.module:main'.
-        'console_scripts': [],
+        # One command with subcommands (simulate, replay, ...). No script is named `node`: on the pip platform
+        # it would shadow Node.js; the ROS executable for `ros2 run localisation node` is added with the node.
+        'console_scripts': ['localisation = lie_estimation.cli:main'],
     },
 )

@@ -627,7 +627,8 @@ def format_table(rows: list[Row]) -> str:
 
 def header_line(peers: Peers) -> str:
     versions = ", ".join(
-        f"{name} {_version(name)}" for name in ("numpy", "jax", "jaxlib", "jaxlie", "gtsam")
+        f"{name} {_version(name)}" + (" (NOT IMPORTABLE)" if name in peers.missing else "")
+        for name in ("numpy", "jax", "jaxlib", "jaxlie", "gtsam")
     )
     return (
         f"Lie bench | {versions} | python {platform.python_version()} | "

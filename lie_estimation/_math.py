@@ -32,7 +32,6 @@ __all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sincos_half
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
 
-
 def _guard_scalar(x: float, small: bool, series: Callable, direct: Callable, *extra: Any) -> float:
     return series(x, *extra) if small else direct(x, *extra)
 
@@ -95,8 +94,8 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
             flat.append(a.tolist())  # shared by every element: passed as Python floats
         else:
             flat.append(np.broadcast_to(a, shape + a.shape[-1:]).reshape(n, a.shape[-1]))
-    out = None
-    for start in range(0, max(n, 1), CHUNK):
+
+    def chunk(start: int) -> tuple:
         stop = min(start + CHUNK, n)
         args: list = []
         for a in flat:
@@ -106,14 +105,21 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
                 args.extend(a[start:stop, i] for i in range(a.shape[1]))
             else:
                 args.extend(np.ascontiguousarray(a[start:stop].T))
-        values = kernel(VECTOR, *args)
-        if out is None:
-            # Constant zeros (structural zeros of Jacobians and adjoints) are left to np.zeros, whose untouched
-            # pages cost nothing.
-            written = [i for i, v in enumerate(values) if not (type(v) is float and v == 0.0)]
-            out = np.zeros((len(values), n)) if len(written) < len(values) else np.empty((len(values), n))
+        return kernel(VECTOR, *args)
+
+    def store(start: int, values: tuple) -> None:
+        stop = min(start + CHUNK, n)
         for i in written:
             out[i, start:stop] = values[i]
+
+    starts = range(0, max(n, 1), CHUNK)
+    values = chunk(0)
+    # Structural zeros (of Jacobians and adjoints) are left to np.zeros, whose untouched pages cost nothing.
+    written = [i for i, v in enumerate(values) if not (type(v) is float and v == 0.0)]
+    out = np.zeros((len(values), n)) if len(written) < len(values) else np.empty((len(values), n))
+    store(0, values)
+    for start in starts[1:]:
+        store(start, chunk(start))
     # Results stay component-major in memory (a transposed view, no copy): every write above is contiguous,
     # and the next kernel reads the components back as contiguous columns.
     return out.T.reshape(shape + (out.shape[0],))

@@ -272,9 +272,15 @@ class LieGroup:
 
     def compose(self: G, other: G, jacobians: bool = False) -> Any:
         """X∘Y. Jacobians: Ad_Y⁻¹ and I, eqs. (65-66)."""
-        if type(other) is not type(self):  # inline: compose is on the hot path of every estimator
+        cls = type(self)
+        if type(other) is not cls:
             self._check_same(other, "compose")
-        Z = type(self)._wrap(self._compose(other))
+        # _wrap inlined: compose is on the hot path of every estimator and of chains of single elements
+        raw = self._compose(other)
+        if type(raw) is not tuple:
+            raw.setflags(write=False)
+        Z = object.__new__(cls)
+        object.__setattr__(Z, "_v", raw)
         if jacobians:
             return Z, _broadcast_matrix(other._inverse_adjoint(), Z.shape), _eye(self.DoF, Z.shape)
         return Z

@@ -212,25 +212,24 @@ class TwistReading(NamedTuple):
 
 
 def check_twist_covariance(c: Any, default: np.ndarray | None = None) -> np.ndarray | None:
-    """Validate a 36-entry (or 6x6) twist covariance; returns a 6x6 array, or ``default`` if it is unknown.
+    """Validate a 36-entry (or 6x6) twist covariance; returns a new 6x6 array, or ``default`` if it is unknown.
 
     "Unknown" follows ROS usage: element 0 equal to -1, or all zeros (drivers that do not fill it in).
     """
-    c = np.asarray(c, dtype=np.float64)
-    if c.size != 36:
-        raise MessageError("bad_covariance", f"expected 36 entries, got {c.size}")
-    c = c.reshape(6, 6)
-    first = c[0, 0]
-    if first == -1.0 or not c.any():
+    # Written for the per-message hot path: a handful of whole-array numpy calls, no Python loop.
+    flat = np.array(c, dtype=np.float64).reshape(-1)
+    if flat.size != 36:
+        raise MessageError("bad_covariance", f"expected 36 entries, got {flat.size}")
+    if flat[0] == -1.0 or not flat.any():
         return default
-    if not np.isfinite(c).all():
+    if not math.isfinite(flat.sum()):  # any NaN or Inf (or absurd 1e308 entries) makes the sum non-finite
         raise MessageError("bad_covariance", "NaN or Inf entries")
-    d = c.diagonal()
-    if d.min() < 0.0:
+    if min(flat[::7].tolist()) < 0.0:
         raise MessageError("bad_covariance", "negative variance on the diagonal")
-    if np.abs(c - c.T).max() > 1e-9 * max(1.0, d.max()):
+    m = flat.reshape(6, 6)
+    if m.tobytes() != m.T.tobytes() and np.abs(m - m.T).max() > 1e-9 * max(1.0, max(flat[::7].tolist())):
         raise MessageError("bad_covariance", "not symmetric")
-    return c
+    return m
 
 
 def _default_covariance(default: Any) -> np.ndarray | None:
@@ -257,13 +256,14 @@ def twist_from_message(msg: Any, default_covariance: Any = None) -> TwistReading
         else:
             tw, cov = twc, None
         lin, ang = tw.linear, tw.angular
-        twist = np.array([lin.x, lin.y, lin.z, ang.x, ang.y, ang.z], dtype=np.float64)
+        values = (float(lin.x), float(lin.y), float(lin.z), float(ang.x), float(ang.y), float(ang.z))
         frame = msg.child_frame_id if hasattr(msg, "child_frame_id") else msg.header.frame_id
         stamp = stamp_to_ns(msg.header.stamp)
     except (AttributeError, TypeError, ValueError) as err:
         raise MessageError("malformed", str(err)) from None
-    if not np.isfinite(twist).all():
+    if not all(map(math.isfinite, values)):
         raise MessageError("nonfinite_twist")
+    twist = np.array(values)
     default = _default_covariance(default_covariance)
     C = default if cov is None else check_twist_covariance(cov, default)
     return TwistReading(stamp, str(frame), twist, C)
@@ -501,15 +501,21 @@ def _buffer(data: Any) -> memoryview:
     return view
 
 
+_MAX_VARIANCE = 1e100  # beyond this a product of two variances could overflow; no sensor reports such values
+
+
 def _check_definite(C: np.ndarray) -> None:
-    """Raise unless each (k, n, n) matrix is symmetric positive definite (leading minors, Sylvester)."""
-    d = np.diagonal(C, axis1=-2, axis2=-1)
-    if not np.isfinite(C).all() or (d <= 0.0).any():
-        raise MessageError("bad_variance", "zero, negative or non-finite variance")
-    m2 = C[:, 0, 0] * C[:, 1, 1] - C[:, 0, 1] * C[:, 1, 0]
+    """Raise unless each (k, n, n) symmetric matrix is positive definite (leading minors, Sylvester's criterion)."""
+    flat = C.reshape(len(C), -1)
+    d = flat[:, :: C.shape[-1] + 1]
+    if not math.isfinite(flat.sum()) or d.min() <= 0.0 or np.abs(flat).max() > _MAX_VARIANCE:
+        raise MessageError("bad_variance", "zero, negative, huge or non-finite variance")
+    a, b, e = flat[:, 0], flat[:, 1], flat[:, C.shape[-1] + 1]
+    m2 = a * e - b * b
     ok = m2 > 0.0
     if C.shape[-1] == 3:
-        ok &= np.linalg.det(C) > 0.0
+        c, f, i = flat[:, 2], flat[:, 5], flat[:, 8]
+        ok &= a * (e * i - f * f) - b * (b * i - f * c) + c * (b * f - e * c) > 0.0
     if not ok.all():
         raise MessageError("not_psd", f"point {int(np.argmin(ok))} has a covariance that is not positive definite")
 
@@ -528,36 +534,34 @@ def landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_POINTS)
         return _decode_cloud(msg, dim, max_points)
     except MessageError:
         raise
-    except (AttributeError, TypeError, ValueError, OverflowError, IndexError) as err:
+    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
         raise MessageError("malformed", str(err)) from None
 
 
-def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
-    stamp = stamp_to_ns(msg.header.stamp)
-    frame = str(msg.header.frame_id)
-    if msg.is_bigendian:
-        raise MessageError("big_endian")
-    height, width = int(msg.height), int(msg.width)
-    point_step, row_step = int(msg.point_step), int(msg.row_step)
-    k = height * width
-    if k > max_points:
-        raise MessageError("too_many_points", f"{width}x{height} > {max_points}")
+class _Layout(NamedTuple):
+    dtype: np.dtype
+    full: bool  # cov_* fields, else sigma
 
+
+# A bag uses one or two layouts; validating and building the dtype once per layout halves the decoding time.
+_LAYOUTS: dict[tuple, _Layout] = {}
+
+
+def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
     fields: dict[str, tuple[int, int, int]] = {}
-    for f in msg.fields:
-        name = str(f.name)
+    for name, offset, datatype, count in key_fields:
+        name = str(name)
         if name in fields:
             raise MessageError("duplicate_field", name)
-        fields[name] = (int(f.offset), int(f.datatype), int(f.count))
+        fields[name] = (int(offset), int(datatype), int(count))
 
     wanted = list(_AXES[:dim]) + ["id"]
     cov_names = _COV_FIELDS[dim]
-    if all(n in fields for n in cov_names):
+    full = all(n in fields for n in cov_names)
+    if full:
         wanted += cov_names
-        mode = "full"
     elif "sigma" in fields:
         wanted.append("sigma")
-        mode = "sigma"
     else:
         missing = [n for n in cov_names if n not in fields]
         raise MessageError("missing_field", f"{', '.join(missing)} (or sigma)")
@@ -582,13 +586,6 @@ def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
     for (o1, s1, n1, _), (o2, _, n2, _) in zip(layout, layout[1:]):
         if o1 + s1 > o2:
             raise MessageError("field_overlap", f"{n1} and {n2}")
-
-    if row_step != width * point_step:
-        raise MessageError("row_step", f"row_step {row_step} != width {width} * point_step {point_step}")
-    buf = _buffer(msg.data)
-    if buf.nbytes != height * row_step:
-        raise MessageError("data_length", f"{buf.nbytes} bytes, expected {height} * {row_step}")
-
     dtype = np.dtype(
         {
             "names": [n for _, _, n, _ in layout],
@@ -597,18 +594,44 @@ def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
             "itemsize": point_step,
         }
     )
-    rec = np.frombuffer(buf, dtype=dtype, count=k)
+    return _Layout(dtype, full)
+
+
+def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
+    stamp = stamp_to_ns(msg.header.stamp)
+    frame = str(msg.header.frame_id)
+    if msg.is_bigendian:
+        raise MessageError("big_endian")
+    height, width = int(msg.height), int(msg.width)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    k = height * width
+    if k > max_points:
+        raise MessageError("too_many_points", f"{width}x{height} > {max_points}")
+
+    key = (dim, point_step, tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields))
+    layout = _LAYOUTS.get(key)
+    if layout is None:
+        layout = _layout(dim, point_step, key[2])
+        if len(_LAYOUTS) < 256:
+            _LAYOUTS[key] = layout
+
+    if row_step != width * point_step:
+        raise MessageError("row_step", f"row_step {row_step} != width {width} * point_step {point_step}")
+    buf = _buffer(msg.data)
+    if buf.nbytes != height * row_step:
+        raise MessageError("data_length", f"{buf.nbytes} bytes, expected {height} * {row_step}")
+
+    rec = np.frombuffer(buf, dtype=layout.dtype, count=k)
     points = np.empty((k, dim))
     for i, axis in enumerate(_AXES[:dim]):
         points[:, i] = rec[axis]
-    if not np.isfinite(points).all():
+    if not math.isfinite(points.sum()):
         raise MessageError("nonfinite_point")
     ids = rec["id"].astype(np.uint32)
-    if mode == "full":
+    if layout.full:
         C = np.empty((k, dim, dim))
-        for name, (r, c) in zip(cov_names, _COV_INDEX[dim]):
-            C[:, r, c] = rec[name]
-            C[:, c, r] = rec[name]
+        for name, (r, c) in zip(_COV_FIELDS[dim], _COV_INDEX[dim]):
+            C[:, r, c] = C[:, c, r] = rec[name]
         if k:
             _check_definite(C)
     else:

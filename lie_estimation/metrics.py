@@ -17,8 +17,7 @@ import numpy as np
 from .base import LieGroup
 from .se2 import SE2
 from .se3 import SE3
-from .so3 import SO3
-from .trajectory import DEFAULT_MAX_DT, Association, Trajectory, associate, dead_reckoning
+from .trajectory import DEFAULT_MAX_DT, Trajectory, associate, dead_reckoning
 
 __all__ = [
     "ALIGNMENTS",
@@ -128,7 +127,7 @@ def align(est: LieGroup, gt: LieGroup, method: str = "none") -> LieGroup:
 # ----------------------------------------------------------------------------------------------------------------
 # ATE and RPE
 # ----------------------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AteResult:
     """Absolute trajectory error over associated poses.
 
@@ -169,7 +168,7 @@ def ate(est: LieGroup, gt: LieGroup, alignment: str = "none") -> AteResult:
     )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class RpeResult:
     """Relative pose error over a travelled distance.
 
@@ -328,7 +327,7 @@ def chi2_mean_test(values: Any, dof: Union[int, Any], probability: float = 0.95)
     return ChiSquareTest(float(x.mean()), total / n, float(lo), float(hi), n, total, probability)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MonteCarloConsistency:
     """NEES (or NIS) of M runs at the same K times.
 

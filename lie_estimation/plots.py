@@ -1,4 +1,4 @@
-"""The run figure of ``localisation replay --plot``: trajectory with covariance ellipses, errors with their bounds, NEES.
+"""The figure of ``localisation replay --plot``: trajectory with covariance ellipses, errors with their bounds, NEES.
 
 matplotlib is imported inside the functions and drawn through its Agg canvas directly (no pyplot), so importing
 this module costs nothing and plotting never changes the backend of an interactive session that imports it.
@@ -84,11 +84,13 @@ def build_figure(
 
     if est.group not in (SE2, SE3):
         raise TypeError(f"can plot SE2 or SE3 trajectories, not {est.group.__name__}")
+    if len(est) == 0:
+        raise ValueError("nothing to plot: the estimate trajectory is empty")
     is3d = est.group is SE3
     if max_dt is None:
         max_dt = getattr(report, "max_dt", DEFAULT_MAX_DT)
     if every is None:
-        every = max(1, len(est) // 25)
+        every = max(1, math.ceil(len(est) / 25))
     if every < 1:
         raise ValueError(f"every must be at least 1, got {every}")
     est_plot = _apply_alignment(est, report)
@@ -261,7 +263,7 @@ def plot_run(
 
     Panels: (a) x-y trajectory of the estimate, the ground truth and the dead reckoning, with the ``sigma``-σ
     ellipse of the map-frame position covariance (R̂ P_ρρ R̂ᵀ, the position block of the ROS covariance) every
-    ``every``-th estimate (default: about 25 ellipses); (b) position error t̂ − t_gt per map axis at the
+    ``every``-th estimate (default: at most 25 ellipses); (b) position error t̂ − t_gt per map axis at the
     ground-truth times with ±σ·√(C_ii) bands; (c) heading error (SE2) or rotation error Log(R̂·R_gtᵀ) per map axis
     (SE3) in degrees with the same bands; (d) NEES per time, log scale, with the expected value DoF, the per-sample
     two-sided 95% χ²(DoF) bounds and, given a ``report``, the mean NEES with its interval. SE3 adds (e) z over time

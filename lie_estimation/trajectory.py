@@ -23,7 +23,6 @@ import numpy as np
 from .base import LieGroup
 from .se2 import SE2
 from .se3 import SE3
-from .so3 import SO3
 
 __all__ = [
     "Trajectory",
@@ -52,7 +51,7 @@ def _check_group(poses: Any) -> None:
         raise ValueError(f"trajectory poses must have batch shape (N,), got {poses.shape}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Trajectory:
     """Poses at strictly increasing times.
 
@@ -116,7 +115,10 @@ class Trajectory:
                 and keeps, for each stamp, the sample given last. That is the right choice for the output of a filter
                 that rewinds for late measurements: the re-emitted estimate at a stamp supersedes the earlier one.
         """
-        st = np.array([int(s) for s in stamps], dtype=np.int64)
+        st = np.asarray(list(stamps))
+        if st.size and not np.issubdtype(st.dtype, np.integer):
+            raise TypeError(f"stamps must be integer nanoseconds, got dtype {st.dtype}")
+        st = st.astype(np.int64).reshape(-1)
         ps = list(poses)
         if len(ps) != st.size:
             raise ValueError(f"{st.size} stamps for {len(ps)} poses")
@@ -237,7 +239,7 @@ def map_rotation_covariance(poses: LieGroup, covariances: Any) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------------
 # Association
 # ----------------------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Association:
     """An estimate resampled at ground-truth times.
 
@@ -284,6 +286,8 @@ def associate(est: Trajectory, gt: Trajectory, max_dt: float = DEFAULT_MAX_DT) -
     if not max_dt >= 0.0:
         raise ValueError(f"max_dt must be non-negative, got {max_dt}")
     window = int(round(max_dt * _NS))
+    if len(est) == 0 or len(gt) == 0:
+        return Association(None, None, np.zeros(0, dtype=np.int64), len(gt), float(max_dt))
     te, tg = est.stamps, gt.stamps
     # b: first estimate at or after t; a: last estimate at or before t.
     b = np.searchsorted(te, tg, side="left")
@@ -392,7 +396,9 @@ def read_tum(path: PathLike, group: type = SE3, quaternion_tolerance: float = 1e
                 continue
             tokens = text.split()
             if len(tokens) != 8:
-                raise ValueError(f"{path}:{lineno}: expected 8 columns (timestamp tx ty tz qx qy qz qw), got {len(tokens)}")
+                raise ValueError(
+                    f"{path}:{lineno}: expected 8 columns (timestamp tx ty tz qx qy qz qw), got {len(tokens)}"
+                )
             try:
                 stamp = _parse_stamp(tokens[0])
                 values = [float(v) for v in tokens[1:]]

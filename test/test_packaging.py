@@ -110,12 +110,14 @@ def _numpy_only_path(tmp_path: Path) -> Path:
     return only
 
 
+# The Lie groups and the modules `import lie_estimation` loads must need numpy alone; the tool modules (bag I/O,
+# plots, the CLI, ...) may import their own dependencies, but only when they themselves are imported.
 _IMPORT_ALL = """
-import importlib, json, pkgutil, sys
+import json, sys
 import lie_estimation
-from lie_estimation import SO2, SE2, SO3, SE3, Rn, Bundle
-for mod in pkgutil.walk_packages(lie_estimation.__path__, 'lie_estimation.'):
-    importlib.import_module(mod.name)
+from lie_estimation import SO2, SE2, SO3, SE3, Rn, Bundle, covariance, jacobians
+X = SE3.exp([0.1, 0.2, 0.3, 0.4, 0.5, 0.6]) @ SE3.random(0, (3,))
+assert covariance.to_ros_covariance(X, [__import__('numpy').eye(6)] * 3).shape == (3, 6, 6)
 print(json.dumps({'file': lie_estimation.__file__, 'modules': sorted(sys.modules)}))
 """
 

@@ -1,0 +1,33 @@
+# Landmark map written by `localisation simulate` (scenario circle, group se2, seed 1).
+frame_id: map
+landmarks:
+- {id: 0, position: [3.1846, -0.2106]}
+- {id: 1, position: [2.3219, 2.1232]}
+- {id: 2, position: [-6.4502, 10.0013]}
+- {id: 3, position: [-5.584, 10.5097]}
+- {id: 4, position: [-0.4478, 2.4614]}
+- {id: 5, position: [-2.8023, -1.346]}
+- {id: 6, position: [4.2954, -2.5127]}
+- {id: 7, position: [-2.6408, 0.5714]}
+- {id: 8, position: [4.8016, 5.3173]}
+- {id: 9, position: [2.2728, 1.2948]}
+- {id: 10, position: [5.3598, -2.4292]}
+- {id: 11, position: [7.4404, 0.9372]}
+- {id: 12, position: [3.1331, 5.8175]}
+- {id: 13, position: [-1.3607, 7.367]}
+- {id: 14, position: [5.3458, 3.409]}
+- {id: 15, position: [5.9759, -1.0572]}
+- {id: 16, position: [3.2617, 11.0062]}
+- {id: 17, position: [3.3016, 5.6319]}
+- {id: 18, position: [3.3616, 8.7581]}
+- {id: 19, position: [7.9927, 3.9056]}
+- {id: 20, position: [1.0485, 8.4484]}
+- {id: 21, position: [-3.5004, -1.9256]}
+- {id: 22, position: [6.7484, 9.6026]}
+- {id: 23, position: [6.841, 9.9639]}
+- {id: 24, position: [6.6652, 11.7867]}
+- {id: 25, position: [-0.6938, 9.9259]}
+- {id: 26, position: [3.849, 6.3077]}
+- {id: 27, position: [6.2491, 0.2581]}
+- {id: 28, position: [-5.3993, 5.1912]}
+- {id: 29, position: [-6.8244, 3.4662]}

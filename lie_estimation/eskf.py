@@ -1,0 +1,848 @@
+"""The error-state Kalman filter on a Lie group (paper section V-A, eqs. 97-102), written once for every group.
+
+The state is an estimate X̂ ∈ G and the covariance P of the local error δx = X ⊖ X̂ (eqs. 97-98), in the group's
+tangent order. Prediction is X̂ ← X̂ ⊕ u with P ← F P Fᵀ + G W Gᵀ, F = Ad⁻¹_{Exp(u)}, G = Jr(u) (eqs. 99-100);
+correction is the usual Kalman update with ⊕ in place of + (eq. 101) and a Joseph-form covariance update (in place
+of eq. 102, which loses symmetry and positivity under rounding). The same class runs SE2, SE3 and composites such as
+``Bundle(SE2, Rn.of(3))`` (pose plus odometry bias), whose process model is a small pluggable object.
+
+Two implementations of the arithmetic sit behind one interface:
+
+* the generic one, for any group: library operations with ``jacobians=True`` and numpy matrices;
+* a scalar one for a plain SE2 state, which is the common case and the one whose cost is pinned by a benchmark:
+  it calls the same SE2 formulas of the library on Python floats and keeps the 3x3 algebra unrolled, because at
+  this size each numpy call (~0.5-1 µs) costs more than the arithmetic it performs. The two agree to rounding
+  (``test/test_eskf.py`` checks it); ``ESKF(..., fast=False)`` forces the generic one.
+
+scipy (for the χ² gate quantiles) is imported on first use only: ``import lie_estimation`` stays numpy-only.
+How the filter is meant to be used, with the conventions for twist noise, gating and late data: ``docs/eskf.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple, Optional, Protocol, Sequence
+
+import numpy as np
+
+from .base import LieGroup
+from .bundle import Bundle
+from .landmarks import CartesianLandmarkModel
+from .rn import Rn
+from .se2 import SE2
+from .se3 import SE3
+from .so2 import SO2
+from .so3 import SO3
+
+try:  # the library's SE2 formulas on Python floats, for the scalar path (see the module docstring)
+    from . import se2 as _se2
+    from ._math import SCALAR as _M
+
+    _se2_exp, _se2_compose, _se2_inverse = _se2._exp, _se2._compose, _se2._inverse
+    _se2_adjoint, _se2_jr, _se2_act, _se2_act_jacobian = _se2._adjoint, _se2._jr, _se2._act, _se2._act_jacobian
+    SCALAR_SE2_AVAILABLE = True
+except (ImportError, AttributeError):  # pragma: no cover - the generic path still works, only slower
+    SCALAR_SE2_AVAILABLE = False
+
+__all__ = [
+    "ESKF",
+    "Correction",
+    "FilterStats",
+    "FilterState",
+    "Increment",
+    "ProcessModel",
+    "BodyTwistModel",
+    "BiasedTwistModel",
+    "twist_to_tangent",
+    "gate_threshold",
+    "NOISE_MODELS",
+]
+
+NOISE_MODELS = ("density", "sample")
+"""How a twist covariance becomes the covariance W of u = twist·dt (``docs/eskf.md``):
+
+* ``"density"``: the covariance is the power spectral density Σ of white noise on the twist, so u, the integral of
+  the twist over dt, has Var(u) = Σ·dt (paper eq. 93). Splitting an interval into pieces gives the same total.
+* ``"sample"``: the covariance is that of the measured average twist over the odometry interval Δ, one error for the
+  whole interval, so Var(u) = Σ·dt² for dt = Δ. A piece dt of the interval gets Σ·dt·Δ, so that the pieces of one
+  interval add up to Σ·Δ² (the within-interval correlation is not representable by independent noise).
+"""
+
+_EMPTY: tuple = ()
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Result records, counters, saved state
+# ----------------------------------------------------------------------------------------------------------------
+class Correction(NamedTuple):
+    """The outcome of one measurement update.
+
+    ``reason`` is one of ``"accepted"``, ``"gated"`` (rejected by the Mahalanobis gate), ``"invalid"`` (non-finite
+    input, non-PSD noise, singular innovation covariance) or ``"unknown_id"`` (landmark not in the map). ``d2`` is
+    the squared Mahalanobis distance zᵀZ⁻¹z of the innovation (NaN when it could not be computed) and ``dof`` the
+    measurement dimension; the state is changed only when ``accepted``.
+    """
+
+    accepted: bool
+    reason: str
+    d2: float
+    dof: int
+    id: Optional[int] = None
+
+    @property
+    def nis(self) -> float:
+        """Normalised innovation squared: the same number as ``d2``, χ²(dof)-distributed for a consistent filter."""
+        return self.d2
+
+
+class FilterStats:
+    """Counters of what the filter did since construction (``reset`` keeps them unless asked not to)."""
+
+    __slots__ = ("predictions", "invalid_predictions", "accepted", "gated", "unknown_id", "invalid")
+    FIELDS = __slots__
+
+    def __init__(self, values: Sequence[int] = (0, 0, 0, 0, 0, 0)) -> None:
+        self.load(values)
+
+    def load(self, values: Sequence[int]) -> None:
+        """Set every counter, in the order of :attr:`FIELDS`."""
+        for name, v in zip(self.FIELDS, values):
+            setattr(self, name, int(v))
+
+    def as_tuple(self) -> tuple:
+        return tuple(getattr(self, name) for name in self.FIELDS)
+
+    def as_dict(self) -> dict:
+        """The counters by name."""
+        return dict(zip(self.FIELDS, self.as_tuple()))
+
+    def __eq__(self, other: Any) -> bool:
+        return isinstance(other, FilterStats) and self.as_tuple() == other.as_tuple()
+
+    def __repr__(self) -> str:
+        return "FilterStats(" + ", ".join(f"{k}={v}" for k, v in self.as_dict().items()) + ")"
+
+
+class FilterState(NamedTuple):
+    """An opaque, immutable snapshot of a filter (estimate, covariance, counters) for ``ESKF.restore_state``."""
+
+    x: Any
+    p: Any
+    stats: tuple
+
+
+class Increment(NamedTuple):
+    """What a process model supplies for one prediction X̂ ← X̂ ⊕ u.
+
+    ``u`` (DoF,) is the motion in the state's tangent, ``W`` (DoF, DoF) the covariance of its noise, and ``du_dx``
+    (DoF, DoF) or None the Jacobian of u with respect to the local state error, for models whose increment depends
+    on the state (a bias that is subtracted from the measured twist, for instance).
+    """
+
+    u: np.ndarray
+    W: np.ndarray
+    du_dx: Optional[np.ndarray] = None
+
+
+class ProcessModel(Protocol):
+    """A motion model: turns a twist measurement over dt into an :class:`Increment` for the current estimate."""
+
+    def increment(
+        self, X: LieGroup, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
+    ) -> Increment:
+        ...
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Twists
+# ----------------------------------------------------------------------------------------------------------------
+_ROS_TWIST_INDICES = {SE2: (0, 1, 5), SE3: (0, 1, 2, 3, 4, 5), SO2: (5,), SO3: (3, 4, 5)}
+"""Entries of the ROS twist (vx, vy, vz, ωx, ωy, ωz) that make each group's tangent vector; ROS's (linear, angular)
+order is already the paper's (ρ, θ)."""
+
+
+def twist_to_tangent(group: type, twist: Any, cov: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A body twist and its covariance as vectors of ``group``'s tangent: (v (DoF,), Σ (DoF, DoF)).
+
+    ``twist`` is either the group's own tangent vector (DoF,) or the ROS 6-vector (vx, vy, vz, ωx, ωy, ωz), from
+    which SE2 takes (vx, vy, ωz); ``cov`` is (DoF, DoF), or the ROS 6x6 (or its 36 row-major entries).
+    """
+    n = group.DoF
+    v = np.asarray(twist, dtype=np.float64).reshape(-1)
+    S = np.asarray(cov, dtype=np.float64)
+    if S.shape == (36,):
+        S = S.reshape(6, 6)
+    idx = _ROS_TWIST_INDICES.get(group)
+    if v.shape == (6,) and n != 6:
+        if idx is None:
+            raise ValueError(f"no ROS twist mapping for {group.__name__}; pass its tangent vector ({n},)")
+        v = v[list(idx)]
+    if v.shape != (n,):
+        raise ValueError(f"twist for {group.__name__} must have {n} entries (or the 6 of a ROS twist), got {v.shape}")
+    if S.shape == (6, 6) and n != 6:
+        if idx is None:
+            raise ValueError(f"no ROS twist mapping for {group.__name__}; pass a ({n}, {n}) covariance")
+        S = S[np.ix_(idx, idx)]
+    if S.shape != (n, n):
+        raise ValueError(f"twist covariance for {group.__name__} must be ({n}, {n}) or ROS 6x6, got {S.shape}")
+    return v, S
+
+
+def _noise_scale(noise: str, dt: float, interval: Optional[float]) -> float:
+    if noise == "density":
+        return dt
+    if noise == "sample":
+        return dt * (dt if interval is None else interval)
+    raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
+
+
+def _pose_block(X: LieGroup, block: int) -> tuple[type, int]:
+    """The pose's class and its offset in the state's tangent (the state itself unless it is a Bundle)."""
+    if isinstance(X, Bundle):
+        types = type(X).types
+        if not 0 <= block < len(types):
+            raise ValueError(f"pose_block {block} out of range for {type(X).__name__}")
+        return types[block], sum(t.DoF for t in types[:block])
+    return type(X), 0
+
+
+class BodyTwistModel:
+    """The default process model: the pose moves by the body twist, u = twist·dt (paper eqs. 92-94).
+
+    For a Bundle state the pose is block ``pose_block``; every other block stays constant and noise-free.
+    """
+
+    def __init__(self, pose_block: int = 0) -> None:
+        self.pose_block = int(pose_block)
+
+    def increment(
+        self, X: LieGroup, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
+    ) -> Increment:
+        G, off = _pose_block(X, self.pose_block)
+        v, S = twist_to_tangent(G, twist, cov)
+        n, k = X.DoF, G.DoF
+        u = np.zeros(n)
+        u[off:off + k] = v * dt
+        W = np.zeros((n, n))
+        W[off:off + k, off:off + k] = S * _noise_scale(noise, dt, interval)
+        return Increment(u, W)
+
+
+class BiasedTwistModel:
+    """Pose plus an additive twist bias: the state is ``Bundle(pose, Rn.of(pose DoF))``.
+
+    The odometry measures twist_m = twist + b + n; the pose moves by u = (twist_m - b)·dt and the bias follows a
+    random walk of power spectral density ``bias_density`` (scalar, per-axis vector or matrix; units of the twist
+    squared per second). So u_b = 0 with Var = Q_b·dt, and ∂u/∂δb = -dt·I: the one non-zero block of ``du_dx``.
+    """
+
+    def __init__(self, bias_density: Any = 0.0, *, pose_block: int = 0, bias_block: int = 1) -> None:
+        self.bias_density = np.asarray(bias_density, dtype=np.float64)
+        self.pose_block = int(pose_block)
+        self.bias_block = int(bias_block)
+
+    def increment(
+        self, X: LieGroup, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
+    ) -> Increment:
+        if not isinstance(X, Bundle):
+            raise TypeError("BiasedTwistModel needs a Bundle state (pose, bias)")
+        G, po = _pose_block(X, self.pose_block)
+        B, bo = _pose_block(X, self.bias_block)
+        k = G.DoF
+        if not issubclass(B, Rn) or B.DoF != k:
+            raise ValueError(f"the bias block must be Rn.of({k}) for a {G.__name__} pose, got {B.__name__}")
+        v, S = twist_to_tangent(G, twist, cov)
+        b = X.elements[self.bias_block].params
+        n = X.DoF
+        u = np.zeros(n)
+        u[po:po + k] = (v - b) * dt
+        W = np.zeros((n, n))
+        W[po:po + k, po:po + k] = S * _noise_scale(noise, dt, interval)
+        Q = self.bias_density
+        Q = np.diag(np.broadcast_to(Q, (k,))) if Q.ndim < 2 else Q
+        W[bo:bo + k, bo:bo + k] = Q * dt
+        du_dx = np.zeros((n, n))
+        du_dx[po:po + k, bo:bo + k] = -dt * np.eye(k)
+        return Increment(u, W, du_dx)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Gate quantiles
+# ----------------------------------------------------------------------------------------------------------------
+_GATES: dict = {}
+
+
+def gate_threshold(probability: Optional[float], dof: int) -> float:
+    """The χ²(dof) quantile at ``probability`` (cached; ``inf`` when gating is off: probability None or 1)."""
+    key = (probability, dof)
+    t = _GATES.get(key)
+    if t is None:
+        if probability is None or probability >= 1.0:
+            t = math.inf
+        else:
+            from scipy.stats import chi2  # lazily: the package itself must import with numpy alone
+
+            t = float(chi2.ppf(probability, dof))
+        _GATES[key] = t
+    return t
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Small linear algebra helpers (generic path)
+# ----------------------------------------------------------------------------------------------------------------
+def _psd(M: np.ndarray) -> bool:
+    """Finite, symmetric and positive semi-definite, up to rounding relative to the matrix's own scale."""
+    if not np.isfinite(M).all():
+        return False
+    scale = float(np.abs(M).max()) if M.size else 0.0
+    if scale == 0.0:
+        return True
+    if float(np.abs(M - M.T).max()) > 1e-9 * scale:
+        return False
+    return bool(np.linalg.eigvalsh(M)[0] >= -1e-12 * scale)
+
+
+def _inverse_pd(Z: np.ndarray) -> Optional[np.ndarray]:
+    """Z⁻¹ for a symmetric positive-definite Z, or None if it is not (numerically) positive definite."""
+    m = Z.shape[0]
+    if m == 1:
+        z = float(Z[0, 0])
+        return np.array([[1.0 / z]]) if z > 0.0 and math.isfinite(z) else None
+    if m == 2:
+        a, b, c = float(Z[0, 0]), 0.5 * float(Z[0, 1] + Z[1, 0]), float(Z[1, 1])
+        det = a * c - b * b
+        if not (a > 0.0 and det > 0.0 and math.isfinite(det)):
+            return None
+        return np.array([[c / det, -b / det], [-b / det, a / det]])
+    try:
+        L = np.linalg.cholesky(0.5 * (Z + Z.T))
+    except np.linalg.LinAlgError:
+        return None
+    Li = np.linalg.solve(L, np.eye(m))  # triangular, tiny: cheaper than a general inverse and symmetric below
+    return Li.T @ Li
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Scalar SE2 path: the library's SE2 formulas on floats, the Kalman algebra unrolled.
+# P is kept as its upper triangle (p00, p01, p02, p11, p12, p22), so it is symmetric by construction.
+# ----------------------------------------------------------------------------------------------------------------
+def _sym3_from_array(P: np.ndarray) -> tuple:
+    (a, b, c), (d, e, f), (g, h, i) = P.tolist()
+    return (a, 0.5 * (b + d), 0.5 * (c + g), e, 0.5 * (f + h), i)
+
+
+def _sym3(c: Sequence[float]) -> Optional[tuple]:
+    """Upper triangle of a row-major 3x3, or None if it is not symmetric to rounding (the test of :func:`_psd`)."""
+    a, b, c_, d, e, f, g, h, i = c
+    if b != d or c_ != g or f != h:
+        tol = 1e-9 * max(abs(a), abs(b), abs(c_), abs(e), abs(f), abs(i), abs(d), abs(g), abs(h))
+        if not (abs(b - d) <= tol and abs(c_ - g) <= tol and abs(f - h) <= tol):
+            return None
+        return (a, 0.5 * (b + d), 0.5 * (c_ + g), e, 0.5 * (f + h), i)
+    return (a, b, c_, e, f, i)
+
+
+def _sym3_to_array(p: tuple) -> np.ndarray:
+    a, b, c, d, e, f = p
+    return np.array(((a, b, c), (b, d, e), (c, e, f)))
+
+
+def _psd3(p: tuple) -> bool:
+    """Sylvester's criterion for semi-definiteness (all principal minors), with a rounding allowance."""
+    a, b, c, d, e, f = p
+    if not (a >= 0.0 and d >= 0.0 and f >= 0.0):  # also rejects NaN
+        return False
+    tol = 1e-12
+    if a * d - b * b < -tol * a * d or a * f - c * c < -tol * a * f or d * f - e * e < -tol * d * f:
+        return False
+    det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
+    return det >= -tol * a * d * f and math.isfinite(det)
+
+
+def _sandwich3(F: tuple, p: tuple, G: tuple, w: tuple) -> tuple:
+    """Upper triangle of F P Fᵀ + G W Gᵀ for 3x3 F, G (row-major) and symmetric P, W (upper triangles)."""
+    f00, f01, f02, f10, f11, f12, f20, f21, f22 = F
+    p00, p01, p02, p11, p12, p22 = p
+    a00 = f00 * p00 + f01 * p01 + f02 * p02
+    a01 = f00 * p01 + f01 * p11 + f02 * p12
+    a02 = f00 * p02 + f01 * p12 + f02 * p22
+    a10 = f10 * p00 + f11 * p01 + f12 * p02
+    a11 = f10 * p01 + f11 * p11 + f12 * p12
+    a12 = f10 * p02 + f11 * p12 + f12 * p22
+    a20 = f20 * p00 + f21 * p01 + f22 * p02
+    a21 = f20 * p01 + f21 * p11 + f22 * p12
+    a22 = f20 * p02 + f21 * p12 + f22 * p22
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
+    w00, w01, w02, w11, w12, w22 = w
+    b00 = g00 * w00 + g01 * w01 + g02 * w02
+    b01 = g00 * w01 + g01 * w11 + g02 * w12
+    b02 = g00 * w02 + g01 * w12 + g02 * w22
+    b10 = g10 * w00 + g11 * w01 + g12 * w02
+    b11 = g10 * w01 + g11 * w11 + g12 * w12
+    b12 = g10 * w02 + g11 * w12 + g12 * w22
+    b20 = g20 * w00 + g21 * w01 + g22 * w02
+    b21 = g20 * w01 + g21 * w11 + g22 * w12
+    b22 = g20 * w02 + g21 * w12 + g22 * w22
+    return (
+        a00 * f00 + a01 * f01 + a02 * f02 + b00 * g00 + b01 * g01 + b02 * g02,
+        a00 * f10 + a01 * f11 + a02 * f12 + b00 * g10 + b01 * g11 + b02 * g12,
+        a00 * f20 + a01 * f21 + a02 * f22 + b00 * g20 + b01 * g21 + b02 * g22,
+        a10 * f10 + a11 * f11 + a12 * f12 + b10 * g10 + b11 * g11 + b12 * g12,
+        a10 * f20 + a11 * f21 + a12 * f22 + b10 * g20 + b11 * g21 + b12 * g22,
+        a20 * f20 + a21 * f21 + a22 * f22 + b20 * g20 + b21 * g21 + b22 * g22,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The filter
+# ----------------------------------------------------------------------------------------------------------------
+class ESKF:
+    """Error-state Kalman filter on any Lie group of the library (paper eqs. 97-102).
+
+    Parameters
+    ----------
+    X0, P0:
+        Initial estimate (a single group element) and the covariance (DoF, DoF) of its local error.
+    gate_probability:
+        Measurements whose squared Mahalanobis distance exceeds the χ²(dof) quantile at this probability are
+        rejected and counted as ``gated``; None (or 1) disables the gate.
+    process_model:
+        Turns twists into increments for :meth:`predict_twist`; default :class:`BodyTwistModel`.
+    landmark_model:
+        The measurement model of :meth:`correct_landmarks`; default the Cartesian y = X⁻¹·b of
+        :class:`lie_estimation.landmarks.CartesianLandmarkModel`.
+    fast:
+        Allow the scalar implementation for a plain SE2 state (see the module docstring).
+    """
+
+    def __init__(
+        self,
+        X0: LieGroup,
+        P0: Any,
+        *,
+        gate_probability: Optional[float] = 0.999,
+        process_model: Optional[ProcessModel] = None,
+        landmark_model: Any = None,
+        fast: bool = True,
+    ) -> None:
+        if not isinstance(X0, LieGroup) or X0.shape != ():
+            raise TypeError("X0 must be a single Lie group element")
+        if gate_probability is not None and not 0.0 < float(gate_probability) <= 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1] or None, got {gate_probability!r}")
+        self.group: type = type(X0)
+        self.dof: int = X0.DoF
+        self.gate_probability = None if gate_probability is None else float(gate_probability)
+        self.process_model: ProcessModel = process_model if process_model is not None else BodyTwistModel()
+        self.landmark_model = CartesianLandmarkModel() if landmark_model is None else landmark_model
+        self.stats = FilterStats()
+        self._fast = bool(fast) and SCALAR_SE2_AVAILABLE and self.group is SE2
+        self._gates: dict = {}
+        self._eye = np.eye(self.dof)
+        self._initial = (X0, self._check_P(P0))
+        self._put(*self._initial)
+
+    # --- state -------------------------------------------------------------------------------------------------
+    @property
+    def fast(self) -> bool:
+        """Whether the scalar SE2 implementation is in use."""
+        return self._fast
+
+    @property
+    def X(self) -> LieGroup:
+        """The current estimate X̂."""
+        if self._X is None:
+            self._X = SE2._wrap(self._x)
+        return self._X
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance (DoF, DoF) of the local error X ⊖ X̂, read-only."""
+        if self._P is None:
+            self._P = _readonly(_sym3_to_array(self._p))
+        return self._P
+
+    def _check_P(self, P: Any) -> np.ndarray:
+        P = np.array(P, dtype=np.float64)
+        n = self.dof
+        if P.shape != (n, n):
+            raise ValueError(f"P must have shape ({n}, {n}) for {self.group.__name__}, got {P.shape}")
+        if not _psd(P):
+            raise ValueError("P must be finite, symmetric and positive semi-definite")
+        return _readonly(0.5 * (P + P.T))
+
+    def _put(self, X: LieGroup, P: np.ndarray) -> None:
+        """Store a new estimate (X, P from the generic path; P symmetric and read-only)."""
+        self._X, self._P = X, P
+        if self._fast:
+            self._x = tuple(X.params.tolist())
+            self._p = _sym3_from_array(P)
+
+    def reset(self, X0: Optional[LieGroup] = None, P0: Any = None, *, clear_stats: bool = False) -> None:
+        """Back to the initial estimate (or to the given X0, P0, which then become the initial one)."""
+        X = self._initial[0] if X0 is None else X0
+        if type(X) is not self.group or X.shape != ():
+            raise TypeError(f"X0 must be a single {self.group.__name__}")
+        P = self._initial[1] if P0 is None else self._check_P(P0)
+        self._initial = (X, P)
+        self._put(X, P)
+        if clear_stats:
+            self.stats.load((0,) * len(FilterStats.FIELDS))
+
+    def save_state(self) -> FilterState:
+        """A snapshot of estimate, covariance and counters (cheap: the stored values are immutable)."""
+        if self._fast:
+            return FilterState(self._x, self._p, self.stats.as_tuple())
+        return FilterState(self._X, self._P, self.stats.as_tuple())
+
+    def restore_state(self, state: FilterState) -> None:
+        """Return exactly (bit for bit) to a snapshot of this filter."""
+        if self._fast:
+            self._x, self._p = state.x, state.p
+            self._X = self._P = None
+        else:
+            self._X, self._P = state.x, state.p
+        self.stats.load(state.stats)
+
+    # --- prediction ----------------------------------------------------------------------------------------------
+    def predict(self, u: Any, W: Any, *, du_dx: Any = None) -> bool:
+        """X̂ ← X̂ ⊕ u, P ← F P Fᵀ + G W Gᵀ with F = Ad⁻¹_{Exp(u)} (+ Jr(u)·du_dx) and G = Jr(u), eqs. (99-100).
+
+        ``u`` (DoF,) is the increment in the tangent at X̂, ``W`` (DoF, DoF) its noise covariance; ``du_dx`` is
+        the Jacobian of u with respect to the state error when u depends on the state (see :class:`Increment`).
+        Returns False, counting ``invalid_predictions`` and leaving the state alone, for non-finite input or a W
+        that is not symmetric PSD.
+        """
+        n = self.dof
+        u = np.asarray(u, dtype=np.float64)
+        W = np.asarray(W, dtype=np.float64)
+        if u.shape != (n,) or W.shape != (n, n):
+            raise ValueError(f"predict needs u ({n},) and W ({n}, {n}), got {u.shape} and {W.shape}")
+        if du_dx is None and self._fast:
+            u0, u1, u2 = u.tolist()
+            return self._predict_se2(u0, u1, u2, _sym3(W.ravel().tolist()))
+        if not (np.isfinite(u).all() and _psd(W)) or (du_dx is not None and not np.isfinite(du_dx).all()):
+            self.stats.invalid_predictions += 1
+            return False
+        X, P = self.X, self.P
+        Xn, F, G = X.rplus(u, jacobians=True)
+        if du_dx is not None:
+            F = F + G @ np.asarray(du_dx, dtype=np.float64)
+        Pn = F @ P @ F.T + G @ W @ G.T
+        self._put(Xn, _readonly(0.5 * (Pn + Pn.T)))
+        self.stats.predictions += 1
+        return True
+
+    def _predict_se2(self, u0: float, u1: float, u2: float, w: Optional[tuple]) -> bool:
+        if not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2) and w is not None and _psd3(w)):
+            self.stats.invalid_predictions += 1
+            return False
+        # exactly what SE2.rplus(u, jacobians=True) evaluates: X∘Exp(u), Ad of Exp(u)⁻¹, Jr(u)
+        E = _se2_exp(_M, u0, u1, u2)
+        x = _se2_compose(_M, *self._x, *E)
+        F = _se2_adjoint(_M, *_se2_inverse(_M, *E))
+        G = _se2_jr(_M, u0, u1, u2)
+        self._p = _sandwich3(F, self._p, G, w)
+        self._x = x
+        self._X = self._P = None
+        self.stats.predictions += 1
+        return True
+
+    def predict_twist(
+        self, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
+    ) -> bool:
+        """Predict with a body twist held for ``dt`` seconds: u = twist·dt through the process model.
+
+        ``twist`` is the group's tangent vector or the ROS 6-vector (vx, vy, vz, ωx, ωy, ωz) (SE2 uses
+        (vx, vy, ωz)); ``cov`` its covariance ((DoF, DoF), ROS 6x6 or 36 entries). ``noise`` selects how the
+        covariance scales with time (:data:`NOISE_MODELS`): W = Σ·dt for ``"density"``, Σ·dt·interval for
+        ``"sample"`` where ``interval`` (default dt) is the odometry interval that dt is a piece of.
+        """
+        dt = float(dt)
+        if not dt >= 0.0 or not math.isfinite(dt):
+            raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
+        if self._fast and type(self.process_model) is BodyTwistModel:
+            return self._predict_twist_se2(twist, cov, dt, noise, interval)
+        inc = self.process_model.increment(self.X, twist, cov, dt, noise=noise, interval=interval)
+        return self.predict(inc.u, inc.W, du_dx=inc.du_dx)
+
+    def _predict_twist_se2(self, twist: Any, cov: Any, dt: float, noise: str, interval: Optional[float]) -> bool:
+        t = (twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)).ravel().tolist()
+        c = (cov if type(cov) is np.ndarray else np.asarray(cov, dtype=np.float64)).ravel().tolist()
+        if len(t) == 6 and len(c) == 36:  # ROS: (vx, vy, ωz) are entries 0, 1, 5
+            v0, v1, v2 = t[0], t[1], t[5]
+            c = (c[0], c[1], c[5], c[6], c[7], c[11], c[30], c[31], c[35])
+        elif len(t) == 3 and len(c) == 9:
+            v0, v1, v2 = t
+        else:  # let the generic conversion explain what is wrong
+            twist_to_tangent(SE2, twist, cov)
+            raise ValueError("unsupported twist/covariance shapes")  # pragma: no cover
+        w = _sym3(c)
+        if w is None:
+            return self._predict_se2(v0, v1, v2, None)
+        if noise == "density":
+            s = dt
+        elif noise == "sample":
+            s = dt * (dt if interval is None else float(interval))
+        else:
+            raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
+        w = (w[0] * s, w[1] * s, w[2] * s, w[3] * s, w[4] * s, w[5] * s)
+        return self._predict_se2(v0 * dt, v1 * dt, v2 * dt, w)
+
+    # --- correction ----------------------------------------------------------------------------------------------
+    def _gate(self, m: int) -> float:
+        g = self._gates.get(m)
+        if g is None:
+            g = self._gates[m] = gate_threshold(self.gate_probability, m)
+        return g
+
+    def correct(self, y: Any, y_pred: Any, H: Any, R: Any, *, id: Optional[int] = None) -> Correction:
+        """Kalman update with a vector measurement y of prediction ŷ = h(X̂), H = ∂h/∂δx, noise covariance R.
+
+        z = y - ŷ, Z = H P Hᵀ + R, d² = zᵀ Z⁻¹ z (gated against χ²(dim y)), K = P Hᵀ Z⁻¹, X̂ ← X̂ ⊕ K z (eq. 101),
+        P ← (I - KH) P (I - KH)ᵀ + K R Kᵀ (Joseph form), symmetrised. Non-finite input, an R that is not
+        symmetric PSD or a singular Z is rejected as ``invalid``; the state changes only if the result is accepted.
+        """
+        y = np.asarray(y, dtype=np.float64).reshape(-1)
+        m = y.shape[0]
+        y_pred = np.asarray(y_pred, dtype=np.float64).reshape(-1)
+        H = np.asarray(H, dtype=np.float64)
+        R = np.asarray(R, dtype=np.float64)
+        if y_pred.shape != (m,) or H.shape != (m, self.dof) or R.shape != (m, m):
+            raise ValueError(
+                f"correct needs y, ŷ ({m},), H ({m}, {self.dof}) and R ({m}, {m}); got {y_pred.shape}, "
+                f"{H.shape}, {R.shape}"
+            )
+        return self._correct(y - y_pred, H, R, id)
+
+    def _correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, id: Optional[int]) -> Correction:
+        m = z.shape[0]
+        stats = self.stats
+        if not (np.isfinite(z).all() and np.isfinite(H).all() and _psd(R)):
+            stats.invalid += 1
+            return Correction(False, "invalid", math.nan, m, id)
+        P = self.P
+        PHt = P @ H.T
+        Z = H @ PHt + R
+        Zi = _inverse_pd(Z)
+        if Zi is None:
+            stats.invalid += 1
+            return Correction(False, "invalid", math.nan, m, id)
+        Ziz = Zi @ z
+        d2 = float(z @ Ziz)
+        if d2 > self._gate(m):
+            stats.gated += 1
+            return Correction(False, "gated", d2, m, id)
+        K = PHt @ Zi
+        dx = PHt @ Ziz
+        A = self._eye - K @ H
+        Pn = A @ P @ A.T + K @ R @ K.T
+        if not (np.isfinite(dx).all() and np.isfinite(Pn).all()):
+            stats.invalid += 1
+            return Correction(False, "invalid", d2, m, id)
+        self._put(self.X.rplus(dx), _readonly(0.5 * (Pn + Pn.T)))
+        stats.accepted += 1
+        return Correction(True, "accepted", d2, m, id)
+
+    # --- landmarks -----------------------------------------------------------------------------------------------
+    def correct_landmarks(
+        self, ids: Any, points: Any, covs: Any, landmark_map: Any, *, model: Any = None
+    ) -> list[Correction]:
+        """Update with one sensor reading of known landmarks: y_i = X⁻¹·b_i + n_i (eq. 95), one at a time.
+
+        ``ids`` (k,) index ``landmark_map`` (a :class:`~lie_estimation.landmarks.LandmarkMap`); ``points``
+        (k, dim) are the measured positions in the body frame (or the sensor frame of ``model.extrinsic``);
+        ``covs`` is a scalar σ for all, (k,) σ per landmark, one (dim, dim) covariance for all or (k, dim, dim).
+        The landmarks are processed sequentially, each linearised at the estimate the previous one left and gated
+        on its own; unknown ids are counted (``unknown_id``) and skipped. Returns one :class:`Correction` each.
+        """
+        model = self.landmark_model if model is None else model
+        dim = landmark_map.dim
+        fast = self._fast and type(model) is CartesianLandmarkModel and dim == 2
+        ids_l, pts_l, covs_l = _landmark_inputs(ids, points, covs, dim, fast)
+        if fast:
+            return self._landmarks_se2(ids_l, pts_l, covs_l, landmark_map, model)
+        out = []
+        stats = self.stats
+        for lid, y, R in zip(ids_l, pts_l, covs_l):
+            b = landmark_map.get(lid)
+            if b is None:
+                stats.unknown_id += 1
+                out.append(Correction(False, "unknown_id", math.nan, dim, lid))
+                continue
+            if R is None or not all(map(math.isfinite, y)):
+                stats.invalid += 1
+                out.append(Correction(False, "invalid", math.nan, dim, lid))
+                continue
+            y_pred, H = model.predict(self.X, np.array(b))
+            out.append(self._correct(np.array(y) - y_pred, H, R, lid))
+        return out
+
+    def _landmarks_se2(self, ids: list, pts: list, covs: list, landmark_map: Any, model: Any) -> list[Correction]:
+        S = model.extrinsic
+        if S is not None:
+            # y = (X·S)⁻¹·b = S⁻¹·(X⁻¹·b): with a static S the measurement is moved to the body frame once,
+            # (S·y, R_S R R_Sᵀ), which gives the same update as the model with the extrinsic.
+            if type(S) is not SE2:
+                raise TypeError("an SE2 state needs an SE2 extrinsic")
+            sx, sy, sc, ss = S.params.tolist()
+        stats = self.stats
+        gate = self._gate(2)
+        get = landmark_map.get
+        out = []
+        for lid, (y0, y1), r in zip(ids, pts, covs):
+            b = get(lid)
+            if b is None:
+                stats.unknown_id += 1
+                out.append(Correction(False, "unknown_id", math.nan, 2, lid))
+                continue
+            if r is None or not (math.isfinite(y0) and math.isfinite(y1)):
+                stats.invalid += 1
+                out.append(Correction(False, "invalid", math.nan, 2, lid))
+                continue
+            r00, r01, r11 = r
+            if S is not None:
+                y0, y1 = sx + sc * y0 - ss * y1, sy + ss * y0 + sc * y1
+                q00 = sc * r00 - ss * r01
+                q01 = sc * r01 - ss * r11
+                q10 = ss * r00 + sc * r01
+                q11 = ss * r01 + sc * r11
+                r00, r01, r11 = q00 * sc - q01 * ss, q00 * ss + q01 * sc, q10 * ss + q11 * sc
+            out.append(self._update_se2(b[0], b[1], y0, y1, r00, r01, r11, gate, lid))
+        return out
+
+    def _update_se2(
+        self, bx: float, by: float, y0: float, y1: float, r00: float, r01: float, r11: float, gate: float, lid: Any
+    ) -> Correction:
+        x = self._x
+        # H = J^{X⁻¹·b}_{X⁻¹} · J^{X⁻¹}_X, the chain rule of the library's Jacobians (act, inverse = -Ad_X)
+        xi = _se2_inverse(_M, *x)
+        e0, e1 = _se2_act(_M, *xi, bx, by)
+        j00, j01, j02, j10, j11, j12 = _se2_act_jacobian(_M, *xi, bx, by)
+        a00, a01, a02, a10, a11, a12, a20, a21, a22 = _se2_adjoint(_M, *x)
+        h00 = -(j00 * a00 + j01 * a10 + j02 * a20)
+        h01 = -(j00 * a01 + j01 * a11 + j02 * a21)
+        h02 = -(j00 * a02 + j01 * a12 + j02 * a22)
+        h10 = -(j10 * a00 + j11 * a10 + j12 * a20)
+        h11 = -(j10 * a01 + j11 * a11 + j12 * a21)
+        h12 = -(j10 * a02 + j11 * a12 + j12 * a22)
+        p00, p01, p02, p11, p12, p22 = self._p
+        # M = P Hᵀ (3x2), Z = H M + R
+        m00 = p00 * h00 + p01 * h01 + p02 * h02
+        m10 = p01 * h00 + p11 * h01 + p12 * h02
+        m20 = p02 * h00 + p12 * h01 + p22 * h02
+        m01 = p00 * h10 + p01 * h11 + p02 * h12
+        m11 = p01 * h10 + p11 * h11 + p12 * h12
+        m21 = p02 * h10 + p12 * h11 + p22 * h12
+        z00 = h00 * m00 + h01 * m10 + h02 * m20 + r00
+        z01 = h00 * m01 + h01 * m11 + h02 * m21 + r01
+        z11 = h10 * m01 + h11 * m11 + h12 * m21 + r11
+        det = z00 * z11 - z01 * z01
+        if not (z00 > 0.0 and det > 0.0 and math.isfinite(det)):
+            self.stats.invalid += 1
+            return Correction(False, "invalid", math.nan, 2, lid)
+        i00, i01, i11 = z11 / det, -z01 / det, z00 / det
+        v0, v1 = y0 - e0, y1 - e1
+        w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1  # Z⁻¹ z
+        d2 = v0 * w0 + v1 * w1
+        if d2 > gate:
+            self.stats.gated += 1
+            return Correction(False, "gated", d2, 2, lid)
+        # K = M Z⁻¹, δx = K z = M (Z⁻¹ z)
+        k00, k01 = m00 * i00 + m01 * i01, m00 * i01 + m01 * i11
+        k10, k11 = m10 * i00 + m11 * i01, m10 * i01 + m11 * i11
+        k20, k21 = m20 * i00 + m21 * i01, m20 * i01 + m21 * i11
+        d0, d1, d2x = m00 * w0 + m01 * w1, m10 * w0 + m11 * w1, m20 * w0 + m21 * w1
+        # Joseph form: A = I - K H, P ← A P Aᵀ + K R Kᵀ (upper triangle)
+        c00 = 1.0 - (k00 * h00 + k01 * h10)
+        c01 = -(k00 * h01 + k01 * h11)
+        c02 = -(k00 * h02 + k01 * h12)
+        c10 = -(k10 * h00 + k11 * h10)
+        c11 = 1.0 - (k10 * h01 + k11 * h11)
+        c12 = -(k10 * h02 + k11 * h12)
+        c20 = -(k20 * h00 + k21 * h10)
+        c21 = -(k20 * h01 + k21 * h11)
+        c22 = 1.0 - (k20 * h02 + k21 * h12)
+        q00 = c00 * p00 + c01 * p01 + c02 * p02
+        q01 = c00 * p01 + c01 * p11 + c02 * p12
+        q02 = c00 * p02 + c01 * p12 + c02 * p22
+        q10 = c10 * p00 + c11 * p01 + c12 * p02
+        q11 = c10 * p01 + c11 * p11 + c12 * p12
+        q12 = c10 * p02 + c11 * p12 + c12 * p22
+        q20 = c20 * p00 + c21 * p01 + c22 * p02
+        q21 = c20 * p01 + c21 * p11 + c22 * p12
+        q22 = c20 * p02 + c21 * p12 + c22 * p22
+        s00, s01 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11  # K R
+        s10, s11 = k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
+        s20, s21 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11
+        p = (
+            q00 * c00 + q01 * c01 + q02 * c02 + s00 * k00 + s01 * k01,
+            q00 * c10 + q01 * c11 + q02 * c12 + s00 * k10 + s01 * k11,
+            q00 * c20 + q01 * c21 + q02 * c22 + s00 * k20 + s01 * k21,
+            q10 * c10 + q11 * c11 + q12 * c12 + s10 * k10 + s11 * k11,
+            q10 * c20 + q11 * c21 + q12 * c22 + s10 * k20 + s11 * k21,
+            q20 * c20 + q21 * c21 + q22 * c22 + s20 * k20 + s21 * k21,
+        )
+        if not (math.isfinite(d0 + d1 + d2x) and math.isfinite(sum(p))):
+            self.stats.invalid += 1
+            return Correction(False, "invalid", d2, 2, lid)
+        self._x = _se2_compose(_M, *x, *_se2_exp(_M, d0, d1, d2x))
+        self._p = p
+        self._X = self._P = None
+        self.stats.accepted += 1
+        return Correction(True, "accepted", d2, 2, lid)
+
+
+def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, tri: bool) -> tuple[list, list, list]:
+    """A reading as lists: ids, points (as float lists) and one noise covariance each (None if invalid).
+
+    With ``tri`` (the scalar SE2 path) a covariance is its upper triangle (r00, r01, r11) as floats, otherwise a
+    symmetric (dim, dim) array.
+    """
+    ids_l = (ids if type(ids) is np.ndarray else np.asarray(ids)).reshape(-1).tolist()
+    k = len(ids_l)
+    P = points if type(points) is np.ndarray else np.asarray(points, dtype=np.float64)
+    if P.shape != (k, dim):
+        raise ValueError(f"points must have shape ({k}, {dim}) for {k} ids, got {P.shape}")
+    pts = P.tolist()
+    if type(covs) is float or type(covs) is int:  # the common "sigma" case, without numpy
+        sig = [float(covs)] * k
+    else:
+        C = covs if type(covs) is np.ndarray else np.asarray(covs, dtype=np.float64)
+        if C.ndim == 0 or C.shape == (k,):
+            sig = [float(C)] * k if C.ndim == 0 else C.tolist()
+        elif C.shape == (dim, dim):
+            return ids_l, pts, [_cov_entry(C.tolist(), dim, tri)] * k
+        elif C.shape == (k, dim, dim):
+            return ids_l, pts, [_cov_entry(R, dim, tri) for R in C.tolist()]
+        else:
+            raise ValueError(
+                f"covs must be a scalar sigma, ({k},) sigmas, a ({dim}, {dim}) covariance or ({k}, {dim}, {dim}); "
+                f"got {C.shape}"
+            )
+    out: list = []
+    for s in sig:
+        if not (s >= 0.0 and math.isfinite(s)):
+            out.append(None)
+        else:
+            v = s * s
+            out.append((v, 0.0, v) if tri else v * np.eye(dim))
+    return ids_l, pts, out
+
+
+def _cov_entry(R: list, dim: int, tri: bool) -> Any:
+    """One measurement covariance given as nested lists, validated (None if not finite symmetric PSD)."""
+    if tri and dim == 2:
+        (a, b), (c, d) = R
+        if not math.isfinite(a + b + c + d) or not (a >= 0.0 and d >= 0.0):
+            return None
+        if b != c and abs(b - c) > 1e-9 * max(abs(a), abs(d), abs(b), abs(c)):
+            return None
+        b = 0.5 * (b + c)
+        return (a, b, d) if a * d - b * b >= -1e-12 * a * d else None
+    A = np.array(R)
+    return 0.5 * (A + A.T) if _psd(A) else None
