@@ -68,8 +68,6 @@ NOISE_MODELS = ("density", "sample")
   interval add up to Σ·Δ² (the within-interval correlation is not representable by independent noise).
 """
 
-_EMPTY: tuple = ()
-
 
 # ----------------------------------------------------------------------------------------------------------------
 # Result records, counters, saved state
@@ -106,11 +104,12 @@ class FilterStats:
 
     def load(self, values: Sequence[int]) -> None:
         """Set every counter, in the order of :attr:`FIELDS`."""
-        for name, v in zip(self.FIELDS, values):
-            setattr(self, name, int(v))
+        (self.predictions, self.invalid_predictions, self.accepted, self.gated, self.unknown_id,
+         self.invalid) = (int(v) for v in values)
 
     def as_tuple(self) -> tuple:
-        return tuple(getattr(self, name) for name in self.FIELDS)
+        """The counters in the order of :attr:`FIELDS` (written out: this runs once per event in a timeline)."""
+        return (self.predictions, self.invalid_predictions, self.accepted, self.gated, self.unknown_id, self.invalid)
 
     def as_dict(self) -> dict:
         """The counters by name."""
@@ -292,6 +291,14 @@ def gate_threshold(probability: Optional[float], dof: int) -> float:
 # ----------------------------------------------------------------------------------------------------------------
 def _psd(M: np.ndarray) -> bool:
     """Finite, symmetric and positive semi-definite, up to rounding relative to the matrix's own scale."""
+    n = M.shape[0]
+    if n == 3:  # the common measurement size: closed form, no LAPACK call
+        w = _sym3(M.ravel().tolist())
+        return w is not None and _psd3(w)
+    if n == 2:
+        (a, b), (c, d) = M.tolist()
+        w = _sym3((a, b, 0.0, c, d, 0.0, 0.0, 0.0, 0.0))
+        return w is not None and _psd3(w)
     if not np.isfinite(M).all():
         return False
     scale = float(np.abs(M).max()) if M.size else 0.0
@@ -314,6 +321,14 @@ def _inverse_pd(Z: np.ndarray) -> Optional[np.ndarray]:
         if not (a > 0.0 and det > 0.0 and math.isfinite(det)):
             return None
         return np.array([[c / det, -b / det], [-b / det, a / det]])
+    if m == 3:  # adjugate over determinant; leading minors > 0 is Sylvester's test for definiteness
+        (a, b, c), (_, d, e), (_, _, f) = Z.tolist()
+        A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+        det = a * A + b * B + c * C
+        if not (a > 0.0 and a * d - b * b > 0.0 and det > 0.0 and math.isfinite(det)):
+            return None
+        D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+        return np.array(((A, B, C), (B, D, E), (C, E, F))) / det
     try:
         L = np.linalg.cholesky(0.5 * (Z + Z.T))
     except np.linalg.LinAlgError:
@@ -349,7 +364,7 @@ def _sym3(c: Sequence[float]) -> Optional[tuple]:
 
 def _sym3_to_array(p: tuple) -> np.ndarray:
     a, b, c, d, e, f = p
-    return np.array(((a, b, c), (b, d, e), (c, e, f)))
+    return np.array((a, b, c, b, d, e, c, e, f)).reshape(3, 3)  # flat then reshape: half the cost of nested
 
 
 def _psd3(p: tuple) -> bool:
@@ -499,6 +514,12 @@ class ESKF:
             return FilterState(self._x, self._p, self.stats.as_tuple())
         return FilterState(self._X, self._P, self.stats.as_tuple())
 
+    def state_estimate(self, state: FilterState) -> tuple[LieGroup, np.ndarray]:
+        """The estimate X̂ and covariance P (read-only) held by a snapshot of this filter."""
+        if self._fast:
+            return SE2._wrap(state.x), _readonly(_sym3_to_array(state.p))
+        return state.x, state.p
+
     def restore_state(self, state: FilterState) -> None:
         """Return exactly (bit for bit) to a snapshot of this filter."""
         if self._fast:
@@ -578,9 +599,9 @@ class ESKF:
             c = (c[0], c[1], c[5], c[6], c[7], c[11], c[30], c[31], c[35])
         elif len(t) == 3 and len(c) == 9:
             v0, v1, v2 = t
-        else:  # let the generic conversion explain what is wrong
-            twist_to_tangent(SE2, twist, cov)
-            raise ValueError("unsupported twist/covariance shapes")  # pragma: no cover
+        else:  # mixed forms (ROS twist with a 3x3 covariance, ...) or wrong shapes: the general conversion
+            v, S = twist_to_tangent(SE2, twist, cov)
+            (v0, v1, v2), c = v.tolist(), S.ravel().tolist()
         w = _sym3(c)
         if w is None:
             return self._predict_se2(v0, v1, v2, None)
@@ -617,12 +638,12 @@ class ESKF:
                 f"correct needs y, ŷ ({m},), H ({m}, {self.dof}) and R ({m}, {m}); got {y_pred.shape}, "
                 f"{H.shape}, {R.shape}"
             )
-        return self._correct(y - y_pred, H, R, id)
+        return self._correct(y - y_pred, H, R, id, True)
 
-    def _correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, id: Optional[int]) -> Correction:
+    def _correct(self, z: np.ndarray, H: np.ndarray, R: np.ndarray, id: Optional[int], check_R: bool) -> Correction:
         m = z.shape[0]
         stats = self.stats
-        if not (np.isfinite(z).all() and np.isfinite(H).all() and _psd(R)):
+        if not (np.isfinite(z).all() and np.isfinite(H).all() and (not check_R or _psd(R))):
             stats.invalid += 1
             return Correction(False, "invalid", math.nan, m, id)
         P = self.P
@@ -679,7 +700,7 @@ class ESKF:
                 out.append(Correction(False, "invalid", math.nan, dim, lid))
                 continue
             y_pred, H = model.predict(self.X, np.array(b))
-            out.append(self._correct(np.array(y) - y_pred, H, R, lid))
+            out.append(self._correct(np.array(y) - y_pred, H, R, lid, False))  # R checked by _landmark_inputs
         return out
 
     def _landmarks_se2(self, ids: list, pts: list, covs: list, landmark_map: Any, model: Any) -> list[Correction]:

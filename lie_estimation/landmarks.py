@@ -179,7 +179,8 @@ class LandmarkMap:
         try:
             return cls(entries, frame_id=data.get("frame_id", "map"))
         except ValueError as e:
-            raise ValueError(f"{source}: {e}") from None
+            detail = str(e).removeprefix("landmark map: ")
+            raise ValueError(f"{source}: {detail}") from None
 
     @classmethod
     def from_yaml(cls, path: Union[str, Path]) -> "LandmarkMap":

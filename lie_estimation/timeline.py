@@ -66,19 +66,50 @@ class LandmarkEvent(NamedTuple):
 Event = Union[OdometryEvent, LandmarkEvent]
 
 
-class Estimate(NamedTuple):
+class Estimate:
     """The filter's estimate right after processing one event.
 
-    ``kind`` is ``"odometry"`` or ``"landmarks"``; ``revised`` marks an estimate recomputed after a late event
-    (one for the same event was emitted before); ``corrections`` holds the landmark updates' results.
+    ``stamp_ns`` is the event's stamp, ``kind`` ``"odometry"`` or ``"landmarks"``; ``X`` and ``P`` (read-only)
+    are the estimate and its covariance, built on first access from the filter's snapshot (a consumer that never
+    looks at P does not pay for it); ``revised`` marks an estimate recomputed after a late event (one for the
+    same event was emitted before); ``corrections`` holds the landmark updates' results.
     """
 
-    stamp_ns: int
-    kind: str
-    X: LieGroup
-    P: np.ndarray
-    revised: bool
-    corrections: tuple = ()
+    __slots__ = ("stamp_ns", "kind", "revised", "corrections", "_state", "_eskf", "_X", "_P")
+
+    def __init__(
+        self, stamp_ns: int, kind: str, state: Any, eskf: ESKF, revised: bool, corrections: tuple = ()
+    ) -> None:
+        self.stamp_ns = stamp_ns
+        self.kind = kind
+        self.revised = revised
+        self.corrections = corrections
+        self._state = state
+        self._eskf = eskf
+        self._X = self._P = None
+
+    def _load(self) -> None:
+        self._X, self._P = self._eskf.state_estimate(self._state)
+
+    @property
+    def X(self) -> LieGroup:
+        """The estimate X̂ at ``stamp_ns``."""
+        if self._X is None:
+            self._load()
+        return self._X
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance of the local error at ``stamp_ns``."""
+        if self._P is None:
+            self._load()
+        return self._P
+
+    def __repr__(self) -> str:
+        return (
+            f"Estimate(stamp_ns={self.stamp_ns}, kind={self.kind!r}, X={self.X!r}, revised={self.revised}, "
+            f"corrections={len(self.corrections)})"
+        )
 
 
 class TimelineStats:
@@ -222,9 +253,10 @@ class Timeline:
         if not isinstance(event, (OdometryEvent, LandmarkEvent)):
             raise TypeError(f"expected an OdometryEvent or LandmarkEvent, got {type(event).__name__}")
         stamp = event.stamp_ns
-        if isinstance(stamp, (bool, np.bool_)) or not isinstance(stamp, (int, np.integer)):
-            raise TypeError(f"stamp_ns must be an integer (nanoseconds), got {stamp!r}")
-        stamp = int(stamp)
+        if type(stamp) is not int:
+            if isinstance(stamp, (bool, np.bool_)) or not isinstance(stamp, (int, np.integer)):
+                raise TypeError(f"stamp_ns must be an integer (nanoseconds), got {stamp!r}")
+            stamp = int(stamp)
         if isinstance(event, OdometryEvent):
             self.stats.odometry += 1
             if not self._odometry_ok(event):
@@ -285,14 +317,16 @@ class Timeline:
     # --- processing ----------------------------------------------------------------------------------------------
     def _odometry_ok(self, event: OdometryEvent) -> bool:
         """Shapes are checked (ValueError); non-finite values make the message invalid (False)."""
-        t = np.asarray(event.twist, dtype=np.float64).ravel().tolist()
-        c = np.asarray(event.covariance, dtype=np.float64).ravel().tolist()
+        t, c = event.twist, event.covariance
+        t = (t if type(t) is np.ndarray else np.asarray(t, dtype=np.float64)).ravel().tolist()
+        c = (c if type(c) is np.ndarray else np.asarray(c, dtype=np.float64)).ravel().tolist()
         n = self.eskf.dof
-        if (len(t), len(c)) not in ((6, 36), (n, n * n)):
+        if len(t) not in (6, n) or len(c) not in (36, n * n):
             raise ValueError(
                 f"odometry needs a twist of 6 (ROS) or {n} entries and a covariance of 36 or {n * n}, got "
                 f"{len(t)} and {len(c)}"
             )
+        # NaN or Inf anywhere makes the sum non-finite (so would values near 1e308, equally unusable)
         return math.isfinite(sum(t)) and math.isfinite(sum(c))
 
     def _check_landmarks(self, event: LandmarkEvent) -> None:
@@ -357,8 +391,9 @@ class Timeline:
                                            model=self.landmark_model)
                 )
                 kind = "landmarks"
-            entry.state = (eskf.save_state(), self._clock)
-            est = Estimate(self._clock.t, kind, eskf.X, eskf.P, entry.emitted, corrections)
+            state = eskf.save_state()
+            entry.state = (state, self._clock)
+            est = Estimate(stamp, kind, state, eskf, entry.emitted, corrections)
             entry.emitted = True
             self._done += 1
             out.append(est)
@@ -367,12 +402,14 @@ class Timeline:
 
     def _prune(self) -> None:
         """Forget processed entries older than the lag, keeping the last odometry before the window."""
-        if self._newest is None or not self._log:
+        log_ = self._log
+        if len(log_) < 2 or self._newest is None:
             return
         cutoff = self._newest - self.lag_ns
+        if log_[1].key[0] >= cutoff:  # the usual case: at most the kept odometry is old
+            return
         c = 0
         last_odom = -1
-        log_ = self._log
         while c < self._done and log_[c].key[0] < cutoff:
             if log_[c].key[1] == _ODOM:
                 last_odom = c

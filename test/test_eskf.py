@@ -105,9 +105,15 @@ def test_ros_twist_uses_x_y_and_yaw_rate_for_se2() -> None:
         b.predict_twist(v, S, 0.1)
         c = ESKF(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
         c.predict_twist(ros, C6.ravel(), 0.1)  # 36 row-major entries, as in the message
+        d = ESKF(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
+        d.predict_twist(ros, S, 0.1)  # mixed: ROS twist, tangent covariance
         np.testing.assert_array_equal(a.X.params, b.X.params)
-        np.testing.assert_allclose(a.P, b.P, atol=1e-18)
-        np.testing.assert_allclose(a.P, c.P, atol=1e-18)
+        for other in (b, c, d):
+            np.testing.assert_allclose(a.P, other.P, atol=1e-18)
+        with pytest.raises(ValueError, match="twist"):
+            a.predict_twist([1.0, 2.0], S, 0.1)
+        with pytest.raises(ValueError, match="covariance"):
+            a.predict_twist(v, np.eye(2), 0.1)
     # SE3 takes the ROS order (linear, angular) unchanged: it is the paper's (ρ, θ)
     v3, S3 = twist_to_tangent(SE3, ros, C6)
     np.testing.assert_array_equal(v3, ros)

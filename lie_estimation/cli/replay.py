@@ -1,0 +1,84 @@
+"""``localisation replay BAG --map MAP``: run the ESKF over a bag and print how well it did against ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import COMMANDS, CommandError
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "replay",
+        help=COMMANDS["replay"][1],
+        description="Run the error-state Kalman filter over a bag of the localisation schema (docs/bag_schema.md) "
+        "as fast as it can, and evaluate it against /ground_truth: ATE, RPE, final error, NEES/NIS consistency, "
+        "gated/dropped/late counts and throughput.",
+    )
+    p.add_argument("bag", type=Path, help="rosbag2 directory (metadata.yaml + .mcap) or a bare .mcap file")
+    p.add_argument("--map", required=True, type=Path, metavar="MAP", help="landmark map YAML")
+    p.add_argument("--params", type=Path, metavar="YAML",
+                   help="filter/evaluation parameters (keys: see lie_estimation.replay.ReplayParams)")
+    p.add_argument("--output", type=Path, metavar="OUT.mcap",
+                   help="write the input topics plus /localisation/pose (PoseWithCovarianceStamped)")
+    p.add_argument("--plot", type=Path, metavar="FIG.png", help="trajectory, errors with bounds and NEES")
+    p.add_argument("--tum", type=Path, metavar="TRAJ.txt", help="the estimated trajectory in TUM format (evo)")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
+    p.add_argument("--force", action="store_true", help="overwrite --output if it exists")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from lie_estimation.replay import ReplayParams, replay, write_output
+
+    params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
+    if args.output is not None and args.output.exists() and not args.force:
+        raise CommandError(f"{args.output} exists (use --force to overwrite)")
+    for path, what in ((args.bag, "bag"), (args.map, "map")):
+        if not path.exists():
+            raise CommandError(f"{what} not found: {path}")
+    progress = _Progress() if sys.stderr.isatty() and not args.json else None
+    result = replay(args.bag, args.map, params, progress=progress)
+    if progress:
+        progress.done()
+    if args.output is not None:
+        write_output(result, args.bag, args.output)
+    if args.tum is not None:
+        from lie_estimation.trajectory import write_tum
+
+        write_tum(args.tum, result.run.estimates)
+    if args.plot is not None:
+        from lie_estimation.plots import plot_run
+
+        plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
+                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} ESKF")
+    if args.json:
+        print(json.dumps(result.report.to_dict(), indent=2))
+    else:
+        print(result.report.table())
+        for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot")):
+            if path is not None:
+                print(f"wrote {what}: {path}")
+    return 0
+
+
+class _Progress:
+    """A one-line progress bar on stderr (only when it is a terminal)."""
+
+    def __init__(self) -> None:
+        self._last = -1
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        pct = int(100 * min(max(fraction, 0.0), 1.0))
+        if pct != self._last:
+            self._last = pct
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{stage:<8} [{bar:<25}] {pct:3d}%")
+            sys.stderr.flush()
+
+    def done(self) -> None:
+        sys.stderr.write("\r" + " " * 50 + "\r")
+        sys.stderr.flush()

@@ -1,0 +1,417 @@
+"""Offline replay: run the ESKF over a bag in the project's schema and evaluate it against ground truth.
+
+The pipeline has three stages, kept apart so that each can be timed and reused:
+
+1. :func:`read_bag` decodes the odometry, landmark and ground-truth topics into events (the I/O; malformed
+   messages are counted, never fatal);
+2. :func:`run_filter` feeds the events, in log-time order, through a :class:`~lie_estimation.timeline.Timeline`
+   around an :class:`~lie_estimation.eskf.ESKF` — the same objects and the same order as the live node;
+3. :func:`replay` adds the dead reckoning and the metrics (:func:`lie_estimation.metrics.evaluate`).
+
+Parameters (:class:`ReplayParams`) come from a YAML file with the keys documented on the class; the command line
+front end is ``localisation replay`` (``lie_estimation/cli/replay.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterable, Optional, Sequence
+
+import numpy as np
+
+from . import bagio
+from .eskf import ESKF
+from .landmarks import CartesianLandmarkModel, LandmarkMap
+from .messages import MessageError, landmarks_from_cloud, pose_from_message, twist_from_message
+from .se2 import SE2
+from .se3 import SE3
+from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from .trajectory import Trajectory
+
+__all__ = [
+    "ReplayParams", "BagEvents", "FilterRun", "ReplayResult", "read_bag", "run_filter", "replay", "write_output",
+]
+
+Progress = Optional[Callable[[str, float], None]]
+"""Called as progress(stage, fraction done) now and then, for a progress bar."""
+
+GROUPS = {"se2": SE2, "se3": SE3}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayParams:
+    """Filter and evaluation parameters of a replay (YAML keys are the field names).
+
+    mode: ``se2`` or ``se3``; default: from the map's dimension.
+    odom_topic, landmarks_topic, ground_truth_topic: the schema's topics (``docs/bag_schema.md``).
+    noise: how the odometry twist covariance scales with the interval: ``sample`` (the covariance of the
+        averaged twist reported per message, as the simulator writes it) or ``density`` (a white-noise PSD).
+        See ``docs/eskf.md``.
+    twist_covariance: diagonal (6 numbers, ROS order vx vy vz wx wy wz) used when a message has none
+        (TwistStamped, or an all-zero covariance).
+    gate_probability: χ² gate of the landmark updates (``null`` disables it).
+    lag: seconds a message may arrive late and still be applied in order.
+    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when the bag has none), ``identity``,
+        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
+    initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for SE3),
+        or one number for all.
+    sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
+        initial_pose), or ``null`` when the clouds are in the body frame.
+    max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
+    """
+
+    mode: Optional[str] = None
+    odom_topic: str = bagio.ODOM_TOPIC
+    landmarks_topic: str = bagio.LANDMARKS_TOPIC
+    ground_truth_topic: str = bagio.GROUND_TRUTH_TOPIC
+    noise: str = "sample"
+    twist_covariance: Optional[Sequence[float]] = None
+    gate_probability: Optional[float] = 0.999
+    lag: float = 0.5
+    initial_pose: Any = "ground_truth"
+    initial_sigma: Any = (0.05, 0.05, 0.02)
+    sensor_extrinsic: Any = None
+    max_dt: float = 0.2
+    rpe_distance: float = 1.0
+    alignment: str = "none"
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in GROUPS:
+            raise ValueError(f"mode must be 'se2' or 'se3', got {self.mode!r}")
+        if self.noise not in ("sample", "density"):
+            raise ValueError(f"noise must be 'sample' or 'density', got {self.noise!r}")
+        if not (isinstance(self.lag, (int, float)) and math.isfinite(self.lag) and self.lag >= 0):
+            raise ValueError(f"lag must be a number of seconds >= 0, got {self.lag!r}")
+        if self.twist_covariance is not None and len(self.twist_covariance) != 6:
+            raise ValueError("twist_covariance must list 6 variances (vx vy vz wx wy wz)")
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "ReplayParams":
+        """Read parameters from a YAML mapping; unknown keys are an error (naming them and the file)."""
+        import yaml
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"parameter file not found: {path}")
+        data = yaml.safe_load(path.read_text()) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a mapping of parameter names to values")
+        return cls.from_dict(data, source=str(path))
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "parameters") -> "ReplayParams":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        try:
+            return cls(**data)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{source}: {e}") from None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 1: the bag
+# ----------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class BagEvents:
+    """What :func:`read_bag` decoded: filter events in log-time order, ground truth, and counts."""
+
+    events: list
+    ground_truth: Optional[Trajectory]
+    counts: dict
+    messages: int
+    unknown_ids: set
+    read_time: float
+
+
+_POSE = struct.Struct("<7d")
+
+
+def _pose_stamped_cdr(data: Any) -> tuple[int, tuple]:
+    """(stamp_ns, (x, y, z, qx, qy, qz, qw)) of a little-endian CDR geometry_msgs/PoseStamped, without a message.
+
+    Layout: 4-byte encapsulation, stamp (2 x uint32), frame_id (uint32 length + bytes), then 7 doubles aligned to
+    8 relative to the payload start. Big-endian or truncated data raise MessageError (the caller falls back to the
+    full deserialiser for anything unusual).
+    """
+    if len(data) < 16 or data[0] != 0 or data[1] != 1:
+        raise MessageError("bad_cdr", "not little-endian plain CDR")
+    sec, nsec, flen = struct.unpack_from("<IIL", data, 4)
+    pos = ((16 + flen - 4 + 7) & ~7) + 4
+    if pos + 56 > len(data):
+        raise MessageError("bad_cdr", "truncated")
+    return sec * 1_000_000_000 + nsec, _POSE.unpack_from(data, pos)
+
+
+def _element(group: type, value: Any, what: str) -> Any:
+    if value is None:
+        return None
+    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    if group is SE2 and v.shape == (3,):
+        return SE2.from_xytheta(*v)
+    if v.shape == (group._nparams,):
+        return group(v)
+    raise ValueError(f"{what} for {group.__name__} must be {'[x, y, θ]' if group is SE2 else '[x, y, z, qx, qy, qz, qw]'}")
+
+
+def read_bag(
+    path: str | Path, landmark_map: LandmarkMap, params: ReplayParams, group: type, progress: Progress = None
+) -> BagEvents:
+    """Decode the bag's schema topics into timeline events (odometry, landmarks) and the ground truth."""
+    t0 = time.perf_counter()
+    bag = bagio.open_bag(path)
+    with bag:
+        topics = bag.topics
+        missing = [t for t in (params.odom_topic, params.landmarks_topic) if t not in topics]
+        if missing:
+            have = ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
+            raise ValueError(f"{path}: required topic(s) {', '.join(missing)} not in the bag (it has: {have})")
+        odom_type = topics[params.odom_topic].msgtype
+        if odom_type not in (bagio.ODOMETRY, bagio.TWIST_WITH_COVARIANCE_STAMPED, bagio.TWIST_STAMPED):
+            raise ValueError(f"{path}: {params.odom_topic} has type {odom_type}, not an odometry or twist message")
+        default_cov = None if params.twist_covariance is None else np.diag(params.twist_covariance)
+        if odom_type == bagio.TWIST_STAMPED and default_cov is None:
+            raise ValueError(f"{params.odom_topic} is TwistStamped (no covariance): set twist_covariance")
+        decode_twist = bagio.TwistDecoder(odom_type, default_cov)
+        gt_topic = params.ground_truth_topic if params.ground_truth_topic in topics else None
+        gt_type = topics[gt_topic].msgtype if gt_topic else None
+        wanted = [params.odom_topic, params.landmarks_topic] + ([gt_topic] if gt_topic else [])
+        counts = {"odometry": 0, "landmark_messages": 0, "ground_truth": 0, "malformed": 0}
+        events: list = []
+        gt_stamps: list = []
+        gt_params: list = []
+        unknown: set = set()
+        known = set(int(i) for i in landmark_map.ids)
+        messages = 0
+        dim = landmark_map.dim
+        total = max(1, sum(topics[t].count for t in wanted))
+        for raw in bag.raw(wanted):
+            messages += 1
+            if progress is not None and not messages & 1023:
+                progress("reading", messages / total)
+            try:
+                if raw.topic == params.odom_topic:
+                    r = decode_twist(raw.data)
+                    if r.covariance is None:
+                        raise MessageError("no_covariance", "odometry twist without covariance")
+                    events.append(OdometryEvent(r.stamp_ns, r.twist, r.covariance))
+                    counts["odometry"] += 1
+                elif raw.topic == params.landmarks_topic:
+                    msg = bag.deserialize(raw.data, raw.msgtype)
+                    lm = landmarks_from_cloud(msg, dim)
+                    unknown.update(int(i) for i in lm.ids if int(i) not in known)
+                    events.append(LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances))
+                    counts["landmark_messages"] += 1
+                else:
+                    p = None
+                    if gt_type == bagio.POSE_STAMPED:
+                        try:
+                            stamp, p = _pose_stamped_cdr(raw.data)
+                        except MessageError:
+                            pass
+                    if p is None:
+                        r = pose_from_message(bag.deserialize(raw.data, raw.msgtype), SE3)
+                        stamp, p = r.stamp_ns, r.pose.params
+                    gt_stamps.append(stamp)
+                    gt_params.append(p)  # validated below, all at once
+                    counts["ground_truth"] += 1
+            except (MessageError, ValueError):
+                counts["malformed"] += 1
+    ground_truth = None
+    if gt_stamps:
+        stamps = np.asarray(gt_stamps, dtype=np.int64)
+        p = np.asarray(gt_params, dtype=np.float64)
+        q = np.linalg.norm(p[:, 3:], axis=1)
+        good = np.isfinite(p).all(axis=1) & (np.abs(q - 1.0) <= 1e-6)
+        counts["malformed"] += int(np.count_nonzero(~good))
+        counts["ground_truth"] -= int(np.count_nonzero(~good))
+        order = np.argsort(stamps[good], kind="stable")
+        stamps, p = stamps[good][order], p[good][order]
+        keep = np.concatenate([[True], np.diff(stamps) > 0])  # the schema asks for unique stamps; keep the first
+        if keep.any() and len(stamps):
+            traj = Trajectory(stamps[keep], SE3(p[keep]))
+            ground_truth = traj.to_se2() if group is SE2 else traj
+    return BagEvents(events, ground_truth, counts, messages, unknown, time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 2: the filter
+# ----------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class FilterRun:
+    """The estimates of :func:`run_filter` (one per processed event, revisions last) and the counters."""
+
+    estimates: Trajectory
+    nis: tuple
+    counters: dict
+    run_time: float
+    raw: list
+
+
+def initial_state(group: type, params: ReplayParams, ground_truth: Optional[Trajectory]) -> tuple:
+    """X0 and P0 from the parameters (``initial_pose``, ``initial_sigma``)."""
+    if isinstance(params.initial_pose, str):
+        if params.initial_pose == "ground_truth":
+            X0 = ground_truth.poses[0] if ground_truth is not None and len(ground_truth) else group.identity()
+        elif params.initial_pose == "identity":
+            X0 = group.identity()
+        else:
+            raise ValueError(f"initial_pose must be 'ground_truth', 'identity' or a pose, got {params.initial_pose!r}")
+    else:
+        X0 = _element(group, params.initial_pose, "initial_pose")
+    sigma = np.asarray(params.initial_sigma, dtype=np.float64).reshape(-1)
+    if sigma.size == 1:
+        sigma = np.full(group.DoF, sigma[0])
+    elif group is SE3 and sigma.size == 3:  # (position, position, angle) given for SE2 use: spread to SE3
+        sigma = np.array([sigma[0], sigma[1], sigma[0], sigma[2], sigma[2], sigma[2]])
+    if sigma.shape != (group.DoF,) or not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
+        raise ValueError(f"initial_sigma must hold {group.DoF} positive numbers for {group.__name__}")
+    return X0, np.diag(sigma**2)
+
+
+def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
+                callback: Optional[Callable[[Estimate], None]] = None) -> Timeline:
+    """The ESKF inside its Timeline, configured from the parameters; the live node builds the same."""
+    extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
+    model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
+    eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model)
+    return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
+
+
+def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) -> FilterRun:
+    """Feed the events one by one, as a live node receives them, and collect every estimate."""
+    t0 = time.perf_counter()
+    out: list[Estimate] = []
+    add = timeline.add
+    n = max(1, len(events))
+    for i, ev in enumerate(events):
+        out.extend(add(ev))
+        if progress is not None and not i & 1023:
+            progress("filter", i / n)
+    out.extend(timeline.flush())
+    run_time = time.perf_counter() - t0
+    nis_values, nis_dofs = [], []
+    for e in out:
+        if not e.revised:
+            for c in e.corrections:
+                if c.accepted:
+                    nis_values.append(c.d2)
+                    nis_dofs.append(c.dof)
+    stamps = [e.stamp_ns for e in out]
+    group = timeline.eskf.group
+    if out:
+        poses = group(np.stack([e.X.params for e in out]))
+        covs = np.stack([e.P for e in out])
+        est = Trajectory.from_sequence(stamps, poses, covs, duplicates="last")
+    else:
+        est = Trajectory(np.zeros(0, dtype=np.int64), group.identity((0,)), np.zeros((0, group.DoF, group.DoF)))
+    counters = dict(timeline.eskf.stats.as_dict())
+    counters.update({f"timeline_{k}": v for k, v in timeline.stats.as_dict().items()})
+    return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out)
+
+
+def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajectory]:
+    """The odometry twists integrated from X0 with the filter's interval rule (twist at t_k over (t_{k-1}, t_k])."""
+    odo = [e for e in events if isinstance(e, OdometryEvent)]
+    if len(odo) < 2:
+        return None
+    odo.sort(key=lambda e: e.stamp_ns)
+    stamps = np.array([e.stamp_ns for e in odo], dtype=np.int64)
+    tw = np.stack([np.asarray(e.twist, dtype=np.float64) for e in odo])
+    if group is SE2 and tw.shape[1] == 6:
+        tw = tw[:, [0, 1, 5]]
+    dt = np.diff(stamps) * 1e-9
+    # One Exp per step in a batch, then the running product on single elements (tuples: no arrays in the loop).
+    steps = [group._wrap(tuple(r)) for r in group.exp(tw[1:] * dt[:, None]).params.tolist()]
+    X = group._wrap(tuple(X0.params.tolist()))
+    poses = [X]
+    for E in steps:
+        X = X @ E
+        poses.append(X)
+    params = np.array([P._v for P in poses])
+    keep = np.concatenate([[True], np.diff(stamps) > 0])
+    return Trajectory(stamps[keep], group(params[keep]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 3: everything together
+# ----------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class ReplayResult:
+    params: ReplayParams
+    group: type
+    landmark_map: LandmarkMap
+    bag: BagEvents
+    run: FilterRun
+    dead_reckoning: Optional[Trajectory]
+    report: Any
+    total_time: float
+
+
+def replay(
+    bag_path: str | Path,
+    map_path: str | Path | LandmarkMap,
+    params: ReplayParams | None = None,
+    progress: Progress = None,
+) -> ReplayResult:
+    """Read, filter and evaluate one bag; raises FileNotFoundError/ValueError with a clear message on bad input."""
+    from .metrics import evaluate
+
+    t0 = time.perf_counter()
+    params = params or ReplayParams()
+    landmark_map = map_path if isinstance(map_path, LandmarkMap) else LandmarkMap.from_yaml(map_path)
+    group = GROUPS[params.mode] if params.mode else (SE2 if landmark_map.dim == 2 else SE3)
+    if landmark_map.dim != group.dim:
+        raise ValueError(f"the map is {landmark_map.dim}D but mode {params.mode} needs {group.dim}D landmarks")
+    bag = read_bag(bag_path, landmark_map, params, group, progress)
+    if bag.counts["odometry"] == 0:
+        raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
+    if bag.unknown_ids:
+        ids = sorted(bag.unknown_ids)
+        shown = ", ".join(map(str, ids[:10])) + (" ..." if len(ids) > 10 else "")
+        raise ValueError(
+            f"the map {map_path} is missing landmark id(s) seen in the bag: {shown} ({len(ids)} in all); "
+            "use the map the bag was recorded with"
+        )
+    X0, P0 = initial_state(group, params, bag.ground_truth)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0), progress)
+    dr = dead_reckoning(bag.events, X0, group)
+    counters = dict(run.counters)
+    counters["malformed_messages"] = bag.counts["malformed"]
+    total = time.perf_counter() - t0
+    report = evaluate(
+        run.estimates, bag.ground_truth, max_dt=params.max_dt, rpe_distance=params.rpe_distance,
+        alignment=params.alignment, nis=run.nis, dead_reckoning=dr, counters=counters,
+        messages=bag.messages, run_time=total,
+    )
+    return ReplayResult(params, group, landmark_map, bag, run, dr, report, total)
+
+
+def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:
+    """Copy every topic of the input bag and add the estimates on /localisation/pose (PoseWithCovarianceStamped
+    in ``map``), in log-time order; the estimate of each stamp is the final one (after any late data)."""
+    from .messages import MessageTypes, pose_with_covariance_stamped
+
+    est = result.run.estimates
+    types = MessageTypes.rosbags(bagio.typestore())
+    with bagio.open_bag(bag_path) as src, bagio.BagWriter(out_path, overwrite=overwrite) as out:
+        out.add_topic(bagio.POSE_TOPIC, bagio.POSE_WITH_COVARIANCE_STAMPED)
+        k = 0
+
+        def flush_until(t: int) -> None:
+            nonlocal k
+            while k < len(est) and int(est.stamps[k]) <= t:
+                stamp = int(est.stamps[k])
+                msg = pose_with_covariance_stamped(est.poses[k], est.covariances[k], stamp, types=types)
+                out.write(bagio.POSE_TOPIC, stamp, msg)
+                k += 1
+
+        for raw in src.raw():
+            out.write_raw(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
+            flush_until(raw.log_time_ns)
+        flush_until(np.iinfo(np.int64).max)
