@@ -37,6 +37,8 @@ def _guard_scalar(x: float, small: bool, series: Callable, direct: Callable, *ex
 
 
 def _guard_vector(x: np.ndarray, small: np.ndarray, series: Callable, direct: Callable, *extra: Any) -> np.ndarray:
+    if type(x) is not np.ndarray:  # a value shared by the whole batch (e.g. one tangent applied to N poses)
+        return series(x, *extra) if small else direct(x, *extra)
     # The series is evaluated only where needed, and only if needed at all: random batches rarely hold tiny angles.
     if not np.any(small):
         return direct(x, *extra)

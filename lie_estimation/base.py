@@ -319,11 +319,16 @@ class LieGroup:
     def rplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Right plus X ⊕ τ = X∘Exp(τ), eq. (25). Jacobians: Ad_{Exp(τ)}⁻¹ and Jr(τ), eqs. (80-81)."""
         tau = _as_float_array(tau, self.DoF, "tangent vector")
-        E = type(self)._wrap(self._exp(tau))
-        Y = type(self)._wrap(self._compose(E))
         if jacobians:
-            return Y, _broadcast_matrix(E._inverse_adjoint(), Y.shape), _broadcast_matrix(self.jr(tau), Y.shape)
-        return Y
+            raw, F, G = self._rplus_jacobians(tau)
+            Y = type(self)._wrap(raw)
+            return Y, _broadcast_matrix(F, Y.shape), _broadcast_matrix(G, Y.shape)
+        return type(self)._wrap(self._compose(type(self)._wrap(self._exp(tau))))
+
+    def _rplus_jacobians(self, tau: np.ndarray) -> tuple:
+        """Parameters of X ⊕ τ, Ad_{Exp(τ)}⁻¹ and Jr(τ); a group may fuse them into one kernel."""
+        E = type(self)._wrap(self._exp(tau))
+        return self._compose(E), E._inverse_adjoint(), self.jr(tau)
 
     def rminus(self, other: "LieGroup", jacobians: bool = False) -> Any:
         """Right minus X ⊖ Y = Log(Y⁻¹∘X), eq. (26). Jacobians: Jr⁻¹(τ) and -Jl⁻¹(τ), eqs. (82-83)."""

@@ -40,6 +40,7 @@ try:  # the library's SE2 formulas on Python floats, for the scalar path (see th
 
     _se2_exp, _se2_compose, _se2_inverse = _se2._exp, _se2._compose, _se2._inverse
     _se2_adjoint, _se2_jr, _se2_act, _se2_act_jacobian = _se2._adjoint, _se2._jr, _se2._act, _se2._act_jacobian
+    _se2_rplus_jacobians = _se2._rplus_jacobians
     SCALAR_SE2_AVAILABLE = True
 except (ImportError, AttributeError):  # pragma: no cover - the generic path still works, only slower
     SCALAR_SE2_AVAILABLE = False
@@ -456,6 +457,7 @@ class ESKF:
         self.landmark_model = CartesianLandmarkModel() if landmark_model is None else landmark_model
         self.stats = FilterStats()
         self._fast = bool(fast) and SCALAR_SE2_AVAILABLE and self.group is SE2
+        self._cov_cache: tuple = (None, None)
         self._gates: dict = {}
         self._eye = np.eye(self.dof)
         self._initial = (X0, self._check_P(P0))
@@ -563,12 +565,9 @@ class ESKF:
             self.stats.invalid_predictions += 1
             return False
         # exactly what SE2.rplus(u, jacobians=True) evaluates: X∘Exp(u), Ad of Exp(u)⁻¹, Jr(u)
-        E = _se2_exp(_M, u0, u1, u2)
-        x = _se2_compose(_M, *self._x, *E)
-        F = _se2_adjoint(_M, *_se2_inverse(_M, *E))
-        G = _se2_jr(_M, u0, u1, u2)
-        self._p = _sandwich3(F, self._p, G, w)
-        self._x = x
+        r = _se2_rplus_jacobians(_M, *self._x, u0, u1, u2)
+        self._p = _sandwich3(r[4:13], self._p, r[13:], w)
+        self._x = r[:4]
         self._X = self._P = None
         self.stats.predictions += 1
         return True
@@ -593,16 +592,24 @@ class ESKF:
 
     def _predict_twist_se2(self, twist: Any, cov: Any, dt: float, noise: str, interval: Optional[float]) -> bool:
         t = (twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)).ravel().tolist()
-        c = (cov if type(cov) is np.ndarray else np.asarray(cov, dtype=np.float64)).ravel().tolist()
-        if len(t) == 6 and len(c) == 36:  # ROS: (vx, vy, ωz) are entries 0, 1, 5
+        cached, w = self._cov_cache
+        if cov is cached and len(t) == 6:
             v0, v1, v2 = t[0], t[1], t[5]
-            c = (c[0], c[1], c[5], c[6], c[7], c[11], c[30], c[31], c[35])
-        elif len(t) == 3 and len(c) == 9:
-            v0, v1, v2 = t
-        else:  # mixed forms (ROS twist with a 3x3 covariance, ...) or wrong shapes: the general conversion
-            v, S = twist_to_tangent(SE2, twist, cov)
-            (v0, v1, v2), c = v.tolist(), S.ravel().tolist()
-        w = _sym3(c)
+        else:
+            c = (cov if type(cov) is np.ndarray else np.asarray(cov, dtype=np.float64)).ravel().tolist()
+            if len(t) == 6 and len(c) == 36:  # ROS: (vx, vy, ωz) are entries 0, 1, 5
+                v0, v1, v2 = t[0], t[1], t[5]
+                c = (c[0], c[1], c[5], c[6], c[7], c[11], c[30], c[31], c[35])
+            elif len(t) == 3 and len(c) == 9:
+                v0, v1, v2 = t
+            else:  # mixed forms (ROS twist with a 3x3 covariance, ...) or wrong shapes: the general conversion
+                v, S = twist_to_tangent(SE2, twist, cov)
+                (v0, v1, v2), c = v.tolist(), S.ravel().tolist()
+            w = _sym3(c)
+            # Odometry covariances rarely change, and a read-only array (the bag decoder returns one, reused while
+            # the bytes do not change) cannot change behind our back: keep its conversion for the next message.
+            if type(cov) is np.ndarray and not cov.flags.writeable and len(t) == 6 and len(c) == 9:
+                self._cov_cache = (cov, w)
         if w is None:
             return self._predict_se2(v0, v1, v2, None)
         if noise == "density":

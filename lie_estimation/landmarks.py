@@ -18,7 +18,6 @@ H = J^{Y⁻¹·b}_{Y⁻¹} · J^{Y⁻¹}_{Y} · J^{X·S}_{X} with Y = X·S, neve
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Optional, Union
 

@@ -112,6 +112,21 @@ def _jr_inv(m, rx, ry, th):
     return a, -h, -(a * e1 - h * e2), h, a, -(h * e1 + a * e2), 0.0, 0.0, 1.0
 
 
+def _rplus_jacobians(m, x, y, c0, s0, u0, u1, u2):
+    """X ⊕ u with its Jacobians Ad_{Exp(u)}⁻¹ and Jr(u) (eqs. 80-81), sharing one evaluation of the trig terms.
+
+    Returns the 4 parameters of X∘Exp(u), then both 3x3 Jacobians row-major: the same numbers as the separate
+    kernels, which it calls, at about half the cost (the hot path of every ESKF prediction).
+    """
+    c, s, A, D = _trig(m, u2)
+    B = u2 * D
+    t = m.abs(u2)
+    C = u2 * c_sin(m, t, t * A)
+    ex, ey = A * u0 - B * u1, B * u0 + A * u1
+    J = (A, B, u0 * C - u1 * D, -B, A, u0 * D + u1 * C, 0.0, 0.0, 1.0)
+    return _compose(m, x, y, c0, s0, ex, ey, c, s) + _adjoint(m, *_inverse(m, ex, ey, c, s)) + J
+
+
 class SE2(LieGroup):
     """Rigid motions of the plane. Parameters (x, y, cos θ, sin θ); tangent (ρx, ρy, θ)."""
 
@@ -155,6 +170,11 @@ class SE2(LieGroup):
 
     def _inverse(self) -> np.ndarray:
         return evaluate(_inverse, self)
+
+    def _rplus_jacobians(self, tau: np.ndarray) -> tuple:
+        raw = evaluate(_rplus_jacobians, self, tau)
+        return (raw[:4], as_matrix(raw[4:13], 3, 3), as_matrix(raw[13:], 3, 3)) if type(raw) is tuple else (
+            raw[..., :4], as_matrix(raw[..., 4:13], 3, 3), as_matrix(raw[..., 13:], 3, 3))
 
     def _act(self, p: np.ndarray) -> np.ndarray:
         return as_array(evaluate(_act, self, p))

@@ -291,7 +291,12 @@ class Timeline:
         # previous odometry, which were predicted with another twist (a later one, or the held one).
         j = i
         if rank == _ODOM:
-            while j > 0 and self._log[j - 1].key[1] != _ODOM:
+            # Readings stamped at the previous odometry's own stamp needed no prediction: they stay as they are.
+            k = i - 1
+            while k >= 0 and self._log[k].key[1] != _ODOM:
+                k -= 1
+            t_prev = self._log[k].key[0] if k >= 0 else None
+            while j > 0 and self._log[j - 1].key[1] != _ODOM and (t_prev is None or self._log[j - 1].key[0] > t_prev):
                 j -= 1
         if j < self._done:
             self._rewind(j)

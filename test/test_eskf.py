@@ -163,7 +163,7 @@ def test_twist_noise_convention_matches_monte_carlo(G, twist, S, noise: str) -> 
     rng = np.random.default_rng(7 if noise == "density" else 8)
     n_mc, steps, dt, sub = 20000, 20, 0.1, 20
     X0 = G.random(rng)
-    X_true = G.exp(np.zeros((n_mc, G.DoF))).compose(X0) if False else X0.rplus(np.zeros((n_mc, G.DoF)))
+    X_true = X0.rplus(np.zeros((n_mc, G.DoF)))  # n_mc copies of X0
     chol = np.linalg.cholesky(S)
     f = ESKF(X0, np.zeros((G.DoF, G.DoF)))
     other = ESKF(X0, np.zeros((G.DoF, G.DoF)))
@@ -456,7 +456,7 @@ def test_constructor_checks() -> None:
     assert not ESKF(SE3.identity(), np.eye(6)).fast
 
 
-# --- a bias-augmented variant through Bundle, same filter --------------------------------------------------------------
+# --- a bias-augmented variant through Bundle, same filter ----------------------------------------------------------
 @pytest.mark.parametrize("noise", ["sample", "density"])
 def test_bundle_state_recovers_a_constant_odometry_bias(noise: str) -> None:
     rng = np.random.default_rng(17)

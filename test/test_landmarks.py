@@ -41,7 +41,10 @@ def test_map_is_read_only() -> None:
 @pytest.mark.parametrize(
     "entries, message",
     [
-        ([{"id": 1, "position": [0, 0]}, {"id": 1, "position": [1, 1]}], r"entry 1 .*duplicate id 1 \(first at entry 0\)"),
+        (
+            [{"id": 1, "position": [0, 0]}, {"id": 1, "position": [1, 1]}],
+            r"entry 1 .*duplicate id 1 \(first at entry 0\)",
+        ),
         ([{"id": 1, "position": [0, 0]}, {"id": 2, "position": [1, 1, 1]}], r"entry 1 .*3 coordinates, the map has 2"),
         ([{"id": 1, "position": [0, 0, 0, 0]}], r"entry 0 .*2 or 3 coordinates"),
         ([{"id": "a", "position": [0, 0]}], r"entry 0 .*id must be an integer"),

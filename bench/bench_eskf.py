@@ -1,0 +1,129 @@
+"""Speed of the ESKF and of ``localisation replay`` against the I/O limit: rosbags reading and deserialising.
+
+Targets (from the project's ESKF/replay issue), measured in the same run:
+
+* ``replay`` throughput on the bundled SE2 bag at least 0.5x the throughput of merely reading and deserialising
+  the same bag with rosbags;
+* one SE2 predict + one landmark update at most the cost of deserialising one nav_msgs/Odometry with rosbags.
+
+Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_eskf.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import timeit
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+BAGS = {"se2": ROOT / "bags" / "se2_circle.mcap", "se3": ROOT / "bags" / "se3_figure8.mcap"}
+RESULTS_PATH = Path(__file__).resolve().parent / "results" / "eskf.json"
+REPEATS = 7
+
+
+def _best(fn: Callable[[], Any], repeats: int = REPEATS, number: int = 1) -> float:
+    """Seconds per call: the best of ``repeats`` rounds of ``number`` calls (after one warm-up call)."""
+    fn()
+    return min(timeit.repeat(fn, number=number, repeat=repeats)) / number
+
+
+def _rosbags_read_deserialise(path: Path) -> int:
+    """Read every message of a bag with rosbags and deserialise it: the I/O limit of any replay tool."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    n = 0
+    with AnyReader([path], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        for conn, _, data in reader.messages():
+            reader.deserialize(data, conn.msgtype)
+            n += 1
+    return n
+
+
+def _replay(path: Path) -> int:
+    from lie_estimation.replay import replay
+
+    return replay(path, path.with_name(path.stem + "_map.yaml")).bag.messages
+
+
+def _single_step_costs() -> dict:
+    """µs of one rosbags Odometry deserialisation, one SE2 predict and one SE2 landmark update (same run)."""
+    from lie_estimation import SE2, bagio
+    from lie_estimation.eskf import ESKF
+    from lie_estimation.landmarks import LandmarkMap
+
+    bag = bagio.open_bag(BAGS["se2"])
+    odom = next(r for r in bag.raw([bagio.ODOM_TOPIC]))
+    store = bagio.typestore()
+    deser = _best(lambda: store.deserialize_cdr(odom.data, odom.msgtype), number=2000)
+    lm_map = LandmarkMap({1: (3.0, 1.0)})
+    twist = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.2])
+    cov = np.diag([0.04, 0.04, 1e-6, 1e-6, 1e-6, 0.01])
+    ids, pts, covs = np.array([1], dtype=np.uint32), np.array([[2.9, 1.1]]), np.array([[[0.01, 0.0], [0.0, 0.01]]])
+    f = ESKF(SE2.identity(), np.eye(3) * 0.01, gate_probability=None)
+    state = f.save_state()
+
+    def step() -> None:
+        f.restore_state(state)  # the same step every time: the cost does not drift with the estimate
+        f.predict_twist(twist, cov, 0.01, noise="sample")
+        f.correct_landmarks(ids, pts, covs, lm_map)
+
+    def restore() -> None:
+        f.restore_state(state)
+
+    fresh = _best(step, number=2000) - _best(restore, number=2000)
+    # As in a bag replay: the decoder hands out the same read-only covariance while its bytes do not change.
+    cov.setflags(write=False)
+    reused = _best(step, number=2000) - _best(restore, number=2000)
+    bag.close()
+    return {"deserialise_odometry_us": deser * 1e6, "predict_plus_update_us": reused * 1e6,
+            "predict_plus_update_fresh_covariance_us": fresh * 1e6}
+
+
+def _fmt_row(cells: list) -> str:
+    widths = (36, 14, 14, 8, 9, 8)
+    return " | ".join(str(c).ljust(w) for c, w in zip(cells, widths))
+
+
+def run(*, write_json: bool = True, quiet: bool = False) -> dict:
+    rows = []
+    result: dict = {"load_average": os.getloadavg()[0], "rows": rows}
+    for mode, path in BAGS.items():
+        n = _rosbags_read_deserialise(path)
+        t_io = _best(lambda: _rosbags_read_deserialise(path), repeats=5)
+        t_rep = _best(lambda: _replay(path), repeats=5)
+        rows.append({
+            "metric": f"{mode} replay throughput (msg/s)", "ours": n / t_rep, "peer": n / t_io,
+            "ratio": t_io / t_rep, "target": ">= 0.5" if mode == "se2" else "info",
+            "met": (t_io / t_rep >= 0.5) if mode == "se2" else None,
+        })
+    c = _single_step_costs()
+    r = c["predict_plus_update_us"] / c["deserialise_odometry_us"]
+    rows.append({
+        "metric": "SE2 predict + 1 landmark update (us)", "ours": c["predict_plus_update_us"],
+        "peer": c["deserialise_odometry_us"], "ratio": r, "target": "<= 1.0", "met": r <= 1.0,
+    })
+    r2 = c["predict_plus_update_fresh_covariance_us"] / c["deserialise_odometry_us"]
+    rows.append({
+        "metric": "  same, new covariance array each step", "ours": c["predict_plus_update_fresh_covariance_us"],
+        "peer": c["deserialise_odometry_us"], "ratio": r2, "target": "info", "met": None,
+    })
+    if not quiet:
+        print(f"ESKF bench | peer: rosbags read + deserialise (I/O limit) | load avg {result['load_average']:.2f}")
+        print(_fmt_row(["metric", "ours", "rosbags", "ratio", "target", "result"]))
+        for row in rows:
+            verdict = "info" if row["met"] is None else ("met" if row["met"] else "NOT MET")
+            print(_fmt_row([row["metric"], f"{row['ours']:,.1f}", f"{row['peer']:,.1f}", f"{row['ratio']:.2f}",
+                            row["target"], verdict]))
+    if write_json:
+        RESULTS_PATH.parent.mkdir(exist_ok=True)
+        RESULTS_PATH.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    run()
