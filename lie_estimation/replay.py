@@ -126,6 +126,7 @@ class BagEvents:
     counts: dict
     messages: int
     unknown_ids: set
+    landmark_frames: set
     read_time: float
 
 
@@ -186,6 +187,7 @@ def read_bag(
         gt_stamps: list = []
         gt_params: list = []
         unknown: set = set()
+        frames: set = set()
         known = set(int(i) for i in landmark_map.ids)
         messages = 0
         dim = landmark_map.dim
@@ -205,6 +207,7 @@ def read_bag(
                     msg = bag.deserialize(raw.data, raw.msgtype)
                     lm = landmarks_from_cloud(msg, dim)
                     unknown.update(int(i) for i in lm.ids if int(i) not in known)
+                    frames.add(lm.frame_id)
                     events.append(LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances))
                     counts["landmark_messages"] += 1
                 else:
@@ -236,7 +239,7 @@ def read_bag(
         if keep.any() and len(stamps):
             traj = Trajectory(stamps[keep], SE3(p[keep]))
             ground_truth = traj.to_se2() if group is SE2 else traj
-    return BagEvents(events, ground_truth, counts, messages, unknown, time.perf_counter() - t0)
+    return BagEvents(events, ground_truth, counts, messages, unknown, frames, time.perf_counter() - t0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -377,6 +380,12 @@ def replay(
         raise ValueError(
             f"the map {map_path} is missing landmark id(s) seen in the bag: {shown} ({len(ids)} in all); "
             "use the map the bag was recorded with"
+        )
+    sensor_frames = bag.landmark_frames - {bagio.BASE_FRAME, ""}
+    if sensor_frames and params.sensor_extrinsic is None:
+        raise ValueError(
+            f"landmark clouds are in frame(s) {', '.join(sorted(sensor_frames))}, not {bagio.BASE_FRAME}: "
+            "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
     run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0), progress)

@@ -141,3 +141,21 @@ def test_rosbag2_directory_is_accepted(tmp_path):
     assert (d / "metadata.yaml").is_file()
     a = _ate(replay(d, mp).report.to_dict())
     assert a == pytest.approx(PINNED["se2"]["ate"], abs=2e-4)
+
+
+def test_clouds_in_a_sensor_frame_need_the_extrinsic(tmp_path):
+    import dataclasses
+
+    bag, mp = BUNDLED["se2"]
+    moved = tmp_path / "laser.mcap"
+    with bagio.open_bag(bag) as src, bagio.BagWriter(moved) as w:
+        for m in src.messages():
+            msg = m.msg
+            if m.topic == bagio.LANDMARKS_TOPIC:
+                msg = dataclasses.replace(msg, header=dataclasses.replace(msg.header, frame_id="laser"))
+            w.write(m.topic, m.log_time_ns, msg, m.msgtype)
+    with pytest.raises(ValueError, match="laser.*sensor_extrinsic"):
+        replay(moved, mp)
+    # the identity extrinsic gives back the body-frame result exactly
+    r = replay(moved, mp, ReplayParams(sensor_extrinsic=[0.0, 0.0, 0.0]))
+    assert _ate(r.report.to_dict()) == pytest.approx(PINNED["se2"]["ate"], abs=2e-4)
