@@ -18,6 +18,8 @@ from typing import Any, ClassVar, Sequence, TypeVar, Union
 
 import numpy as np
 
+from ._math import as_matrix, evaluate
+
 __all__ = ["LieGroup", "ArrayLike"]
 
 ArrayLike = Union[np.ndarray, Sequence[float], float]
@@ -180,15 +182,24 @@ class LieGroup:
         """Lie algebra matrix -> tangent vector (..., DoF), eq. (11)."""
         raise NotImplementedError
 
+    # Component kernels of Jr and Jr⁻¹ (row-major DoF x DoF), for the groups that compute them in closed form.
+    _jr_kernel: ClassVar[Any] = None
+    _jr_inv_kernel: ClassVar[Any] = None
+
     @classmethod
     def jr(cls, tau: ArrayLike) -> np.ndarray:
         """Right Jacobian Jr(τ) of Exp, eq. (67), shape (..., DoF, DoF)."""
-        raise NotImplementedError
+        if cls._jr_kernel is None:
+            raise NotImplementedError
+        return as_matrix(evaluate(cls._jr_kernel, _as_float_array(tau, cls.DoF, "tangent vector")), cls.DoF, cls.DoF)
 
     @classmethod
     def jr_inv(cls, tau: ArrayLike) -> np.ndarray:
         """Inverse right Jacobian Jr⁻¹(τ), shape (..., DoF, DoF)."""
-        raise NotImplementedError
+        if cls._jr_inv_kernel is None:
+            raise NotImplementedError
+        tau = _as_float_array(tau, cls.DoF, "tangent vector")
+        return as_matrix(evaluate(cls._jr_inv_kernel, tau), cls.DoF, cls.DoF)
 
     # ----------------------------------------------------------------------------------------------------------
     # Derived class methods

@@ -478,7 +478,7 @@ class Report:
         rows: list[tuple[str, str, str]] = [
             ("estimates / ground truth / associated",
              f"{self.n_estimates} / {self.n_ground_truth} / {self.n_associated}", f"max dt {self.max_dt:g} s"),
-            (f"ATE position RMSE", _fmt(self.ate_position), f"m, {align_note}"),
+            ("ATE position RMSE", _fmt(self.ate_position), f"m, {align_note}"),
             (f"ATE {rot} RMSE", _fmt(self.ate_rotation), angle(self.ate_rotation)),
             (f"RPE translation RMSE over {self.rpe_distance:g} m", _fmt(self.rpe_translation),
              f"m, {self.rpe_pairs} pairs"),

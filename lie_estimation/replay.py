@@ -19,14 +19,14 @@ import math
 import struct
 import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
 from . import bagio
 from .eskf import ESKF
 from .landmarks import CartesianLandmarkModel, LandmarkMap
-from .messages import MessageError, landmarks_from_cloud, pose_from_message, twist_from_message
+from .messages import MessageError, landmarks_from_cloud, pose_from_message
 from .se2 import SE2
 from .se3 import SE3
 from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline

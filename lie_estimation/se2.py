@@ -212,13 +212,8 @@ class SE2(LieGroup):
         m = np.asarray(m, dtype=np.float64)
         return np.stack([m[..., 0, 2], m[..., 1, 2], m[..., 1, 0]], axis=-1)
 
-    @classmethod
-    def jr(cls, tau: ArrayLike) -> np.ndarray:
-        return as_matrix(evaluate(_jr, _as_float_array(tau, 3, "tangent vector")), 3, 3)
-
-    @classmethod
-    def jr_inv(cls, tau: ArrayLike) -> np.ndarray:
-        return as_matrix(evaluate(_jr_inv, _as_float_array(tau, 3, "tangent vector")), 3, 3)
+    _jr_kernel = staticmethod(_jr)  # eq. (163) / (143)
+    _jr_inv_kernel = staticmethod(_jr_inv)
 
     @classmethod
     def from_xytheta(cls, x: ArrayLike, y: ArrayLike, theta: ArrayLike) -> "SE2":

@@ -222,9 +222,7 @@ class SE3(LieGroup):
         m = np.asarray(m, dtype=np.float64)
         return np.concatenate([m[..., :3, 3], SO3.vee(m[..., :3, :3])], axis=-1)
 
-    @classmethod
-    def jr(cls, tau: ArrayLike) -> np.ndarray:
-        return as_matrix(evaluate(_jr, _as_float_array(tau, 6, "tangent vector")), 6, 6)
+    _jr_kernel = staticmethod(_jr)  # eq. (179a)
 
     @classmethod
     def jr_inv(cls, tau: ArrayLike) -> np.ndarray:

@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import as_array, as_matrix, evaluate
+from ._math import as_array, evaluate
 from .base import ArrayLike, LieGroup, _as_float_array, _first_bad_index
 
 __all__ = ["SO2"]
