@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     # Registered here by their owners; listed only once their module exists.
     "replay": ("lie_estimation.cli.replay", "run the filter over a bag and evaluate it against ground truth"),
     "smooth": ("lie_estimation.cli.smooth", "smooth a bag's trajectory offline"),
+    "optimize": ("lie_estimation.cli.optimize", "optimise a g2o pose graph (SE2/SE3) by Gauss-Newton or Levenberg-Marquardt"),
     "import": ("lie_estimation.cli.import_", "convert a public dataset into a bag of the localisation schema"),
     "node": ("lie_estimation.cli.node", "run the live ROS 2 localisation node"),
 }

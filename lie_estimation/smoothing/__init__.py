@@ -1,0 +1,22 @@
+"""Factor-graph smoothing on the library's groups (paper sections V-B to V-D).
+
+* :mod:`.graph`: the :class:`Graph` of variables (any library group; some may be held fixed) and factor batches;
+* :mod:`.factors`: factor types (prior, motion, self-calibrated motion, relative pose, landmark observation),
+  each evaluated for all its factors at once with the library's batched Jacobians;
+* :mod:`.losses`: robust losses (Huber, Cauchy);
+* :mod:`.solver`: Gauss-Newton and Levenberg-Marquardt over the sparse normal equations, marginal covariances;
+* :mod:`.g2o`: g2o pose-graph files; :mod:`.init`: odometry and LAGO initialisation; :mod:`.bag`: smoothing a bag.
+"""
+
+from .factors import (
+    BetweenFactors, BiasedMotionFactors, FactorBatch, LandmarkFactors, MotionFactors, PriorFactors, sqrt_information,
+)
+from .graph import Graph
+from .losses import Cauchy, Huber, Loss
+from .solver import IterationRecord, SolverOptions, SolverResult, marginal_covariances, optimize
+
+__all__ = [
+    "Graph", "FactorBatch", "PriorFactors", "MotionFactors", "BiasedMotionFactors", "BetweenFactors",
+    "LandmarkFactors", "sqrt_information", "Loss", "Huber", "Cauchy", "optimize", "SolverOptions",
+    "SolverResult", "IterationRecord", "marginal_covariances",
+]
