@@ -696,6 +696,7 @@ class ESKF:
             return self._landmarks_se2(ids_l, pts_l, covs_l, landmark_map, model)
         out = []
         stats = self.stats
+        innovation = getattr(model, "innovation", None)
         for lid, y, R in zip(ids_l, pts_l, covs_l):
             b = landmark_map.get(lid)
             if b is None:
@@ -707,7 +708,9 @@ class ESKF:
                 out.append(Correction(False, "invalid", math.nan, dim, lid))
                 continue
             y_pred, H = model.predict(self.X, np.array(b))
-            out.append(self._correct(np.array(y) - y_pred, H, R, lid, False))  # R checked by _landmark_inputs
+            # a model with angles in its measurement (bearings) supplies the difference with the angles wrapped
+            z = innovation(np.array(y), y_pred) if innovation is not None else np.array(y) - y_pred
+            out.append(self._correct(z, H, R, lid, False))  # R checked by _landmark_inputs
         return out
 
     def _landmarks_se2(self, ids: list, pts: list, covs: list, landmark_map: Any, model: Any) -> list[Correction]:

@@ -26,6 +26,7 @@ import numpy as np
 from . import bagio
 from .eskf import ESKF
 from .landmarks import CartesianLandmarkModel, LandmarkMap
+from .datasets.cloud import is_polar_cloud, polar_landmarks_from_cloud
 from .messages import MessageError, landmarks_from_cloud, pose_from_message
 from .se2 import SE2
 from .se3 import SE3
@@ -53,6 +54,9 @@ class ReplayParams:
         See ``docs/eskf.md``.
     twist_covariance: diagonal (6 numbers, ROS order vx vy vz wx wy wz) used when a message has none
         (TwistStamped, or an all-zero covariance).
+    twist_variance_floor: lower bounds (6 numbers, ROS order) for the diagonal of every odometry twist covariance:
+        motion the odometry cannot see but the robot makes (wheel slip sideways, a drive axis a few degrees off)
+        is modelled as noise on those axes instead of being declared impossible by a zero variance.
     gate_probability: χ² gate of the landmark updates (``null`` disables it).
     lag: seconds a message may arrive late and still be applied in order.
     initial_pose: ``ground_truth`` (the first ground-truth pose; identity when the bag has none), ``identity``,
@@ -70,6 +74,7 @@ class ReplayParams:
     ground_truth_topic: str = bagio.GROUND_TRUTH_TOPIC
     noise: str = "sample"
     twist_covariance: Optional[Sequence[float]] = None
+    twist_variance_floor: Optional[Sequence[float]] = None
     gate_probability: Optional[float] = 0.999
     lag: float = 0.5
     initial_pose: Any = "ground_truth"
@@ -86,8 +91,10 @@ class ReplayParams:
             raise ValueError(f"noise must be 'sample' or 'density', got {self.noise!r}")
         if not (isinstance(self.lag, (int, float)) and math.isfinite(self.lag) and self.lag >= 0):
             raise ValueError(f"lag must be a number of seconds >= 0, got {self.lag!r}")
-        if self.twist_covariance is not None and len(self.twist_covariance) != 6:
-            raise ValueError("twist_covariance must list 6 variances (vx vy vz wx wy wz)")
+        for name in ("twist_covariance", "twist_variance_floor"):
+            v = getattr(self, name)
+            if v is not None and (len(v) != 6 or not all(math.isfinite(x) and x >= 0 for x in v)):
+                raise ValueError(f"{name} must list 6 variances >= 0 (vx vy vz wx wy wz)")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "ReplayParams":
@@ -127,6 +134,7 @@ class BagEvents:
     messages: int
     unknown_ids: set
     landmark_frames: set
+    polar: bool
     read_time: float
 
 
@@ -188,6 +196,9 @@ def read_bag(
         gt_params: list = []
         unknown: set = set()
         frames: set = set()
+        polar = cartesian = False
+        floor = None if params.twist_variance_floor is None else np.asarray(params.twist_variance_floor, float)
+        floored: tuple = (None, None)
         known = set(int(i) for i in landmark_map.ids)
         messages = 0
         dim = landmark_map.dim
@@ -201,11 +212,25 @@ def read_bag(
                     r = decode_twist(raw.data)
                     if r.covariance is None:
                         raise MessageError("no_covariance", "odometry twist without covariance")
-                    events.append(OdometryEvent(r.stamp_ns, r.twist, r.covariance))
+                    cov = r.covariance
+                    if floor is not None:
+                        # the decoder reuses one read-only array while the bytes repeat: floor each array once
+                        if cov is not floored[0]:
+                            c = np.array(cov)
+                            c[np.diag_indices(6)] = np.maximum(np.diag(c), floor)
+                            c.setflags(write=False)
+                            floored = (cov, c)
+                        cov = floored[1]
+                    events.append(OdometryEvent(r.stamp_ns, r.twist, cov))
                     counts["odometry"] += 1
                 elif raw.topic == params.landmarks_topic:
                     msg = bag.deserialize(raw.data, raw.msgtype)
-                    lm = landmarks_from_cloud(msg, dim)
+                    if is_polar_cloud(msg):  # range, bearing(, elevation) field set: docs/bag_schema.md
+                        lm = polar_landmarks_from_cloud(msg, dim)
+                        polar = True
+                    else:
+                        lm = landmarks_from_cloud(msg, dim)
+                        cartesian = True
                     unknown.update(int(i) for i in lm.ids if int(i) not in known)
                     frames.add(lm.frame_id)
                     events.append(LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances))
@@ -239,7 +264,9 @@ def read_bag(
         if keep.any() and len(stamps):
             traj = Trajectory(stamps[keep], SE3(p[keep]))
             ground_truth = traj.to_se2() if group is SE2 else traj
-    return BagEvents(events, ground_truth, counts, messages, unknown, frames, time.perf_counter() - t0)
+    if polar and cartesian:
+        raise ValueError(f"{path}: {params.landmarks_topic} mixes Cartesian and polar landmark clouds")
+    return BagEvents(events, ground_truth, counts, messages, unknown, frames, polar, time.perf_counter() - t0)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -278,10 +305,18 @@ def initial_state(group: type, params: ReplayParams, ground_truth: Optional[Traj
 
 
 def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
-                callback: Optional[Callable[[Estimate], None]] = None) -> Timeline:
-    """The ESKF inside its Timeline, configured from the parameters; the live node builds the same."""
+                callback: Optional[Callable[[Estimate], None]] = None, *, polar: bool = False) -> Timeline:
+    """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
+
+    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds.
+    """
     extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
-    model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
+    if polar:
+        from .datasets.polar import PolarLandmarkModel
+
+        model: Any = PolarLandmarkModel(extrinsic)
+    else:
+        model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
     eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model)
     return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
 
@@ -388,7 +423,7 @@ def replay(
             "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0), progress)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, polar=bag.polar), progress)
     dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]

@@ -1,0 +1,62 @@
+"""``localisation import DATASET FILE OUTDIR``: convert a public dataset into a bag of the localisation schema.
+
+Datasets: ``utias-2d`` (UTIAS Lost in the Woods, ``dataset2.mat``) and ``utias-stereo`` (UTIAS stereo
+``dataset3.mat``). OUTDIR receives the MCAP bag, ``map.yaml`` and ``params.yaml`` (for replay). See
+``docs/datasets.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from . import COMMANDS, CommandError
+
+DATASETS = ("utias-2d", "utias-stereo")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "import",
+        help=COMMANDS["import"][1],
+        description="Convert a public robot dataset into an MCAP bag of the localisation schema "
+        "(docs/bag_schema.md, docs/datasets.md), with a landmark map and a replay parameter file.",
+    )
+    p.add_argument("dataset", choices=DATASETS, help="which dataset FILE is")
+    p.add_argument("file", type=Path, help="the dataset file (dataset2.mat / dataset3.mat)")
+    p.add_argument("outdir", type=Path, help="output directory (created if needed)")
+    p.add_argument("--max-range", type=float, metavar="R", help="utias-2d: keep only readings with range < R [m]")
+    p.add_argument("--cartesian", action="store_true",
+                   help="utias-2d: write the landmarks as Cartesian points with first-order covariance instead of "
+                   "the native polar field set")
+    p.add_argument("--force", action="store_true", help="overwrite an existing bag in OUTDIR")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    if not args.file.is_file():
+        raise CommandError(f"dataset file not found: {args.file}")
+    if args.dataset == "utias-2d":
+        from lie_estimation.datasets import utias2d
+
+        if args.max_range is not None and not args.max_range > 0:
+            raise CommandError("--max-range must be > 0", 2)
+        bag = args.outdir / utias2d.BAG_NAME
+        if bag.exists() and not args.force:
+            raise CommandError(f"{bag} exists (use --force to overwrite)")
+        info = utias2d.import_bag(args.file, args.outdir, max_range=args.max_range, cartesian=args.cartesian,
+                                  overwrite=True)
+    else:
+        from lie_estimation.datasets import utias_stereo
+
+        if args.max_range is not None or args.cartesian:
+            raise CommandError("--max-range and --cartesian apply to utias-2d only", 2)
+        bag = args.outdir / utias_stereo.BAG_NAME
+        if bag.exists() and not args.force:
+            raise CommandError(f"{bag} exists (use --force to overwrite)")
+        info = utias_stereo.import_bag(args.file, args.outdir, overwrite=True)
+    print(f"wrote bag: {info['bag']} ({info['steps']} steps, {info['points']} landmark readings) "
+          f"in {info['time']:.1f} s")
+    print(f"wrote map: {info['map']}")
+    print(f"wrote params: {info['params']}")
+    return 0

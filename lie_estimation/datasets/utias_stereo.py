@@ -1,0 +1,196 @@
+"""Importer of the UTIAS stereo dataset (Barfoot, AER1513 assignment 3, ``dataset3.mat``) into the bag schema.
+
+The file holds K irregular steps of body-frame linear and angular velocity, stereo pixel coordinates
+[ul, vl, ur, vr] of 20 known landmarks (-1: not seen), the camera intrinsics (fu, fv, cu, cv, baseline b) and
+extrinsics (C_c_v, rho_v_c_v), and Vicon ground truth (theta_vk_i with C_vk_i = Exp(-theta^), r_i_vk_i).
+
+Conventions turned into the library's: the vehicle pose in the map is X = (R, t) with R = C_vk_iᵀ = Exp(θ) and
+t = r_i_vk_i; the camera pose in the body frame is S = (C_c_vᵀ, rho_v_c_v), so that a landmark b is seen at
+p_c = S⁻¹·X⁻¹·b = C_c_v (C_vk_i (b - r) - rho_v_c_v), the dataset's own formula.
+
+Each pixel quadruple is triangulated into a point of the (optical, z forward) camera frame:
+z = fu·b/(ul - ur), x = (ul - cu)·z/fu, y = (v̄ - cv)·z/fv with v̄ = (vl + vr)/2, and its covariance is
+J·diag(y_var)·Jᵀ, J = ∂(x, y, z)/∂(ul, vl, ur, vr) (first order). A disparity below ``min_disparity`` pixels
+(a point too far to triangulate) is dropped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Optional, Union
+
+import numpy as np
+
+from .. import bagio, messages
+from ..landmarks import LandmarkMap
+from ..se3 import SE3
+from ..so3 import SO3
+from .common import TF_MESSAGE, TF_STATIC_TOPIC, check_mat, stamps_ns, tf_static_message, write_params
+
+__all__ = ["Stereo", "load", "triangulate", "import_bag", "SENSOR_FRAME", "BAG_NAME"]
+
+SENSOR_FRAME = "camera"
+BAG_NAME = "utias_stereo_dataset3.mcap"
+_REQUIRED = ("t", "theta_vk_i", "r_i_vk_i", "v_vk_vk_i", "w_vk_vk_i", "rho_i_pj_i", "y_k_j", "C_c_v", "rho_v_c_v",
+             "fu", "fv", "cu", "cv", "b", "y_var", "v_var", "w_var")
+
+
+@dataclasses.dataclass(frozen=True)
+class Stereo:
+    """The dataset's arrays, time first: K steps, m landmarks."""
+
+    t: np.ndarray  # (K,)
+    theta: np.ndarray  # (K, 3) axis-angle of C_vk_i = Exp(-theta^)
+    r: np.ndarray  # (K, 3)
+    v: np.ndarray  # (K, 3) body linear velocity
+    w: np.ndarray  # (K, 3) body angular velocity
+    landmarks: np.ndarray  # (m, 3)
+    pixels: np.ndarray  # (K, m, 4) ul, vl, ur, vr; -1 = not seen
+    C_c_v: np.ndarray
+    rho_v_c_v: np.ndarray
+    fu: float
+    fv: float
+    cu: float
+    cv: float
+    baseline: float
+    y_var: np.ndarray  # (4,)
+    v_var: np.ndarray  # (3,)
+    w_var: np.ndarray  # (3,)
+
+    @property
+    def ids(self) -> np.ndarray:
+        """Landmark ids: landmark j is id j + 1."""
+        return np.arange(1, self.landmarks.shape[0] + 1)
+
+    @property
+    def extrinsic(self) -> SE3:
+        """base_link -> camera (optical frame: z forward, x right, y down)."""
+        return SE3.from_rotation_translation(SO3.from_matrix(self.C_c_v.T), self.rho_v_c_v)
+
+    def truth(self) -> SE3:
+        """The Vicon poses (K,) of the vehicle in the map."""
+        return SE3.from_rotation_translation(SO3.exp(self.theta), self.r)
+
+    def landmark_map(self) -> LandmarkMap:
+        return LandmarkMap({int(i): p for i, p in zip(self.ids, self.landmarks.tolist())})
+
+
+def load(path: Union[str, Path]) -> Stereo:
+    """Read ``dataset3.mat`` (raises FileNotFoundError/ValueError with a clear message for a wrong file)."""
+    m = check_mat(path, _REQUIRED)
+    a = lambda k: np.asarray(m[k], dtype=np.float64)  # noqa: E731
+    s = lambda k: float(a(k).reshape(-1)[0])  # noqa: E731
+    y = a("y_k_j")
+    if y.ndim != 3 or y.shape[0] != 4:
+        raise ValueError(f"{path}: y_k_j must be (4, K, m), got {y.shape}")
+    return Stereo(
+        t=a("t").reshape(-1), theta=a("theta_vk_i").T, r=a("r_i_vk_i").T, v=a("v_vk_vk_i").T, w=a("w_vk_vk_i").T,
+        landmarks=a("rho_i_pj_i").T, pixels=np.transpose(y, (1, 2, 0)), C_c_v=a("C_c_v"),
+        rho_v_c_v=a("rho_v_c_v").reshape(3), fu=s("fu"), fv=s("fv"), cu=s("cu"), cv=s("cv"), baseline=s("b"),
+        y_var=a("y_var").reshape(4), v_var=a("v_var").reshape(3), w_var=a("w_var").reshape(3),
+    )
+
+
+def triangulate(
+    pixels: np.ndarray, fu: float, fv: float, cu: float, cv: float, baseline: float, pixel_var: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (n, 3) in the left camera's optical frame and their first-order covariances (n, 3, 3).
+
+    ``pixels`` (n, 4) are [ul, vl, ur, vr] of a rectified pair, ``pixel_var`` (4,) their independent variances.
+    """
+    q = np.asarray(pixels, dtype=np.float64).reshape(-1, 4)
+    ul, vl, ur, vr = q.T
+    d = ul - ur
+    vm = 0.5 * (vl + vr)
+    z = fu * baseline / d
+    x = (ul - cu) * baseline / d
+    y = (vm - cv) * fu * baseline / (fv * d)
+    p = np.stack([x, y, z], axis=1)
+    J = np.zeros((len(q), 3, 4))
+    d2 = d * d
+    J[:, 0, 0] = baseline / d - (ul - cu) * baseline / d2
+    J[:, 0, 2] = (ul - cu) * baseline / d2
+    k = fu * baseline / fv
+    J[:, 1, 0] = -(vm - cv) * k / d2
+    J[:, 1, 2] = (vm - cv) * k / d2
+    J[:, 1, 1] = J[:, 1, 3] = 0.5 * k / d
+    J[:, 2, 0] = -fu * baseline / d2
+    J[:, 2, 2] = fu * baseline / d2
+    C = J @ (np.asarray(pixel_var, dtype=np.float64)[:, None] * np.swapaxes(J, 1, 2))
+    return p, C
+
+
+def import_bag(
+    data: Union[Stereo, str, Path],
+    outdir: Union[str, Path],
+    *,
+    min_disparity: float = 1.0,
+    angular_sign: float = -1.0,
+    overwrite: bool = False,
+    steps: Optional[int] = None,
+) -> dict:
+    """Write OUTDIR/utias_stereo_dataset3.mcap, map.yaml and params.yaml; returns paths, counts and the time.
+
+    ``angular_sign`` multiplies w_vk_vk_i. Measured against the (pixel-verified) ground truth, the body angular
+    velocity is -w: a fit of Log(R_kᵀR_{k+1})/dt on w has slopes (-0.88, -0.84, -0.48) and the residual std is
+    (0.095, 0.13, 0.42) rad/s with -w against (0.35, 0.28, 0.53) with +w (``docs/datasets.md``). The stated
+    w_var equals the latter, so it is kept as a conservative variance.
+    """
+    t0 = time.perf_counter()
+    if not isinstance(data, Stereo):
+        data = load(data)
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    K = data.t.shape[0] if steps is None else min(int(steps), data.t.shape[0])
+    stamps = stamps_ns(data.t[:K])
+    types = messages.MessageTypes.rosbags(bagio.typestore())
+    cov = np.diag(np.concatenate([data.v_var, data.w_var]))
+    truth = data.truth()
+    ids_all = data.ids
+    n_points = dropped = 0
+    bag_path = out / BAG_NAME
+    with bagio.BagWriter(bag_path, overwrite=overwrite) as w:
+        w.add_topic(bagio.ODOM_TOPIC, bagio.ODOMETRY)
+        w.add_topic(bagio.LANDMARKS_TOPIC, bagio.POINT_CLOUD2)
+        w.add_topic(bagio.GROUND_TRUTH_TOPIC, bagio.POSE_STAMPED)
+        w.add_topic(TF_STATIC_TOPIC, TF_MESSAGE)
+        w.write(TF_STATIC_TOPIC, int(stamps[0]),
+                tf_static_message(data.extrinsic, int(stamps[0]), messages.BASE_FRAME, SENSOR_FRAME, types))
+        for k in range(K):
+            stamp = int(stamps[k])
+            j = max(k - 1, 0)
+            tw = np.concatenate([data.v[j], angular_sign * data.w[j]])
+            w.write(bagio.ODOM_TOPIC, stamp, messages.odometry_message(stamp, tw, cov, types=types))
+            px = data.pixels[k]
+            seen = (px != -1.0).all(axis=1)
+            good = seen & (px[:, 0] - px[:, 2] >= min_disparity)
+            dropped += int(np.count_nonzero(seen & ~good))
+            idx = np.flatnonzero(good)
+            p, C = triangulate(px[idx], data.fu, data.fv, data.cu, data.cv, data.baseline, data.y_var)
+            n_points += len(idx)
+            w.write(bagio.LANDMARKS_TOPIC, stamp,
+                    messages.landmark_cloud(ids_all[idx], p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME, types=types))
+            w.write(bagio.GROUND_TRUTH_TOPIC, stamp, messages.pose_stamped(truth[k], stamp, messages.MAP_FRAME, types))
+    map_path = out / "map.yaml"
+    data.landmark_map().to_yaml(map_path)
+    params_path = out / "params.yaml"
+    write_params(params_path, {
+        "mode": "se3",
+        "noise": "sample",
+        "gate_probability": 0.999,
+        "initial_pose": "ground_truth",
+        "initial_sigma": [0.01, 0.01, 0.01, 0.01, 0.01, 0.01],
+        "sensor_extrinsic": data.extrinsic.params.tolist(),
+        "max_dt": 0.05,
+    }, header=(
+        "UTIAS stereo dataset3.mat, imported by `localisation import utias-stereo`.\n"
+        f"Odometry noise per sample: v_var {data.v_var.tolist()} (m/s)^2, w_var {data.w_var.tolist()} (rad/s)^2.\n"
+        f"Landmarks: stereo pixels (y_var {data.y_var.tolist()} px^2) triangulated, first-order covariance.\n"
+        "sensor_extrinsic: base_link -> camera (optical frame) [x, y, z, qx, qy, qz, qw] (also on /tf_static).\n"
+    ))
+    return {
+        "bag": bag_path, "map": map_path, "params": params_path, "steps": K, "points": n_points,
+        "dropped_low_disparity": dropped, "time": time.perf_counter() - t0,
+    }
