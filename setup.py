@@ -33,6 +33,8 @@ setup(
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', sorted(glob('config/*.yaml'))),
         (f'share/{PACKAGE}/launch', sorted(glob('launch/*.py'))),
+        # `ros2 run localisation node` looks for lib/localisation/node (a plain file: see scripts/node).
+        (f'lib/{PACKAGE}', ['scripts/node']),
     ],
     install_requires=['numpy', 'pyyaml'],
     entry_points={
