@@ -19,12 +19,17 @@ export AMENT_PREFIX_PATH := $(abspath $(VENV))
 # 239.255.0.1 on every interface, and tests must not send beyond this machine.
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
-.PHONY: test bench lock clean
+.PHONY: test bench demo lock clean
 
 # Run the test suite (installs or refreshes the venv first);
 # e.g. make test PYTEST_ARGS='-x -k colcon'.
 test: $(VENV)/.stamp-package
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The live node on a bundled bag replayed in real time x4, with its accuracy as it runs (make demo SPEED=10).
+SPEED ?= 4
+demo: $(VENV)/.stamp-package
+	$(PY) scripts/demo.py --speed $(SPEED)
 
 # Run the benchmarks against jax/jaxlie/gtsam, on the CPU.
 bench: $(VENV)/.stamp-package $(VENV)/.stamp-bench
