@@ -20,6 +20,9 @@
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <!-- optional at run time: TF map->odom is broadcast only when tf2_ros is importable -->
+  <exec_depend>tf2_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <!-- The offline tools (replay, simulate, metrics, plots); rosbags and mcap come from pip (see README). -->

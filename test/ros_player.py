@@ -2,11 +2,16 @@
 
 * :class:`BagPlayer` publishes a bag's raw CDR bytes on its recorded topics (``Publisher.publish(bytes)``: nothing
   is deserialised, so the node receives exactly what was recorded) and ``/clock`` from the log times, paced at
-  real time × ``rate`` or as fast as the subscribers acknowledge. It runs in-process (``play()`` blocks the
-  calling thread; publishing needs no executor) or as its own process: ``python test/ros_player.py BAG ...``
-  (``--help``), which prints a JSON summary on stdout.
+  real time × ``rate``, or as fast as the receiver answers (``follow``: at most ``window`` messages ahead of the
+  poses it publishes; with one in flight the receiver sees the bag's order across topics, which separate
+  topics otherwise do not guarantee). It runs in-process (``play()`` blocks the calling thread; publishing
+  needs no executor) or as its own process: ``python test/ros_player.py BAG ...`` (``--help``), which prints a
+  JSON summary on stdout. (Pacing by DDS acknowledgements, ``ack_every``, exists but is slow across processes:
+  Fast DDS acknowledges on its heartbeat period, up to seconds.)
 * :class:`PoseCollector` and :class:`DiagnosticsCollector` subscribe in the test process; they store raw bytes
   in the callback and decode later, so a burst of output does not back up the DDS reader while Python works.
+* Helpers for the node under test: :func:`node_command`, :func:`write_params`, :func:`bag_initial_pose`,
+  :func:`poses_to_trajectory`, :func:`fresh_diagnostics`.
 * :class:`RosSession` owns one rclpy context, node and executor thread on a chosen domain; :func:`ros_env`
   builds the environment of child processes (loopback discovery, domain id, ament prefix); :func:`domain_id_for`
   picks a domain id per test session; :func:`start_process` / :func:`stop_process` run a child with bounded
@@ -51,6 +56,16 @@ __all__ = [
     "Poses",
     "DiagnosticsCollector",
     "wait_until",
+    "read_log",
+    "NODE_NAME",
+    "POSE_TOPIC",
+    "node_command",
+    "write_params",
+    "bag_initial_pose",
+    "poses_to_trajectory",
+    "publish_clock",
+    "fresh_diagnostics",
+    "as_int",
 ]
 
 
@@ -174,12 +189,12 @@ def reliable_qos(depth: int = 1000, keep_all: bool = False) -> Any:
 
 
 class RosSession:
-    """One rclpy context + node + executor thread on ``domain_id``; a context manager.
+    """One rclpy context + node + executor thread on ``domain_id`` (None: ``ROS_DOMAIN_ID``); a context manager.
 
     Its own context (not rclpy's default one) keeps it independent of anything else the test process does.
     """
 
-    def __init__(self, domain_id: int, name: str = "test_harness") -> None:
+    def __init__(self, domain_id: Optional[int], name: str = "test_harness") -> None:
         import rclpy
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
@@ -229,17 +244,19 @@ class RosSession:
 # ------------------------------------------------------------------------------------------------------------------
 @dataclass
 class PlayStats:
-    """What :meth:`BagPlayer.play` sent: messages per topic, /clock messages, wall time, ack timeouts."""
+    """What :meth:`BagPlayer.play` sent: messages per topic, /clock messages, wall time, ack timeouts, and
+    stalls (waits for answers that timed out)."""
 
     sent: dict = field(default_factory=dict)
     clock: int = 0
     wall_time: float = 0.0
     loops: int = 0
     ack_timeouts: int = 0
+    stalls: int = 0
 
     def to_dict(self) -> dict:
         return {"sent": dict(self.sent), "clock": self.clock, "wall_time": self.wall_time, "loops": self.loops,
-                "ack_timeouts": self.ack_timeouts}
+                "ack_timeouts": self.ack_timeouts, "stalls": self.stalls}
 
 
 class BagPlayer:
@@ -319,11 +336,7 @@ class BagPlayer:
                    what=f"subscribers on {[p.topic_name for p in pubs]}", alive=alive)
 
     def _publish_clock(self, t_ns: int) -> None:
-        from builtin_interfaces.msg import Time
-        from rosgraph_msgs.msg import Clock
-
-        sec, nanosec = divmod(t_ns, 1_000_000_000)
-        self._clock_pub.publish(Clock(clock=Time(sec=sec, nanosec=nanosec)))
+        publish_clock(self._clock_pub, t_ns)
 
     def play(
         self,
@@ -333,15 +346,26 @@ class BagPlayer:
         ack_timeout: float = 5.0,
         after_each: Optional[Callable[[int, str, int], None]] = None,
         stop: Optional[threading.Event] = None,
+        follow: Optional[Callable[[], int]] = None,
+        follow_topics: Optional[Iterable[str]] = None,
+        window: int = 20,
+        follow_timeout: float = 2.0,
     ) -> PlayStats:
         """Publish every message ``loops`` times (each loop starts again at the first log time: a backwards jump).
 
         ``rate`` > 0 paces at real time × rate (log time differences divided by ``rate``); ``rate`` 0 sends as
         fast as possible. ``ack_every`` = k > 0 waits after every k-th message until every subscriber has
-        acknowledged all sent so far (reliable QoS only; a timeout is counted, not raised). Fast DDS takes
-        ~10 ms to acknowledge, so k = 1 caps the rate near 100 msg/s; an acknowledged message has reached the
-        reader's history, which is not the same as processed. ``after_each(index, topic, log_time_ns)`` runs after each
-        message (e.g. to wait for the node's answer). ``stop`` ends the play early.
+        acknowledged all sent so far (reliable QoS only; a timeout is counted, not raised). Across processes
+        Fast DDS acknowledges on its heartbeat period (measured: 10 ms to 3 s per wait), and an acknowledged
+        message has only reached the reader's history, not been processed: prefer ``follow``. ``after_each(index, topic, log_time_ns)`` runs after each
+        message. ``stop`` ends the play early.
+
+        Pacing by acknowledgement: with ``follow`` (a callable returning how many answers the receiver has sent so
+        far, e.g. ``len(pose_collector)``), the player never runs more than ``window`` messages of
+        ``follow_topics`` (default all) ahead of the answers, so a slow receiver gets the messages as fast as it
+        takes them and its input queue never overflows. It expects one answer per message (the node publishes a
+        pose per odometry and per landmark message); when no answer comes for ``follow_timeout`` s it carries on
+        and counts a stall.
         """
         from rclpy.duration import Duration
 
@@ -353,6 +377,8 @@ class BagPlayer:
         log0 = self.messages[0][1]
         elapsed_log = 0  # log time (ns) already played by earlier loops: the wall clock keeps advancing
         span = self.messages[-1][1] - log0
+        counted = set(self.types if follow_topics is None else follow_topics)
+        expected = follow() if follow is not None else 0  # answers once everything sent so far is answered
         i = 0
         for loop in range(loops):
             last_clock = None
@@ -365,6 +391,11 @@ class BagPlayer:
                     delay = target - time.monotonic()
                     if delay > 0:
                         time.sleep(delay)
+                if follow is not None and topic in counted:
+                    if not self._wait_for_answers(follow, expected - window + 1, follow_timeout, stats):
+                        expected = follow() + window - 1  # an answer that never came: do not wait for it again
+                    expected += 1
+                # After the wait: a clock that jumps back (next loop) must not overtake messages still in flight.
                 if self._clock_pub is not None and t_ns != last_clock:
                     self._publish_clock(t_ns)
                     stats.clock += 1
@@ -382,8 +413,30 @@ class BagPlayer:
             stats.loops = loop + 1
             # The next loop restarts the log time; one recorded period (10 ms-ish) of pause keeps the pacing.
             elapsed_log += span + 10_000_000
+        if follow is not None:
+            self._wait_for_answers(follow, expected, follow_timeout, stats)
         stats.wall_time = time.monotonic() - t0
         return stats
+
+    @staticmethod
+    def _wait_for_answers(follow: Callable[[], int], target: int, timeout: float, stats: PlayStats) -> bool:
+        """Wait until ``follow()`` reaches ``target``; False (a stall, counted) after ``timeout`` s without any
+        new answer."""
+        have = follow()
+        if have >= target:
+            return True
+        deadline = time.monotonic() + timeout
+        while True:
+            time.sleep(0.0002)
+            now_have = follow()
+            if now_have >= target:
+                return True
+            if now_have != have:  # progress: the receiver is alive, keep waiting
+                have = now_have
+                deadline = time.monotonic() + timeout
+            elif time.monotonic() > deadline:
+                stats.stalls += 1
+                return False
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -401,6 +454,12 @@ class Poses:
 
     def __len__(self) -> int:
         return len(self.stamps)
+
+    def select(self, index: Any) -> "Poses":
+        """The poses at ``index`` (a slice or an index array) of the arrival order."""
+        idx = np.arange(len(self))[index]
+        return Poses(self.stamps[idx], self.params[idx], self.covariances[idx], [self.frames[i] for i in idx],
+                     self.received[idx])
 
     def last_per_stamp(self) -> "Poses":
         """One pose per stamp, the last one received (a revised estimate replaces the earlier one), by stamp."""
@@ -509,6 +568,105 @@ class DiagnosticsCollector:
 
 
 # ------------------------------------------------------------------------------------------------------------------
+# The node under test
+# ------------------------------------------------------------------------------------------------------------------
+NODE_NAME = "localisation"
+POSE_TOPIC = f"/{NODE_NAME}/pose"
+ODOMETRY_TOPIC = f"/{NODE_NAME}/odometry"
+
+
+def node_command(params_file: str | os.PathLike, *extra: str) -> list[str]:
+    """The command line starting the live node (``python -m localisation.node``) with a parameter file."""
+    return [sys.executable, "-m", "localisation.node", "--ros-args", "--params-file", str(params_file), *extra]
+
+
+def write_params(path: str | os.PathLike, **params: Any) -> Path:
+    """A ROS 2 parameter file for the node: ``{localisation: {ros__parameters: params}}``."""
+    import yaml
+
+    path = Path(path)
+    clean = {k: (list(map(float, v)) if isinstance(v, (list, tuple, np.ndarray)) else v) for k, v in params.items()}
+    path.write_text(yaml.safe_dump({NODE_NAME: {"ros__parameters": clean}}, sort_keys=True))
+    return path
+
+
+def bag_initial_pose(bag_path: str | os.PathLike, mode: str) -> list[float]:
+    """The first ground-truth pose of a bag in the node's ``initial_pose`` form ([x, y, θ] or 7 numbers).
+
+    The offline replay's default starts there too; passing the same list to both keeps them on the same X0.
+    """
+    import math
+
+    from lie_estimation import bagio
+
+    with bagio.open_bag(bag_path) as bag:
+        msg = next(bag.messages([bagio.GROUND_TRUTH_TOPIC])).msg
+    p, q = msg.pose.position, msg.pose.orientation
+    if mode == "se2":
+        yaw = math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+        return [float(p.x), float(p.y), yaw]
+    return [float(v) for v in (p.x, p.y, p.z, q.x, q.y, q.z, q.w)]
+
+
+def poses_to_trajectory(poses: Poses, mode: str) -> Any:
+    """Live poses (one per stamp, sorted) -> a ``lie_estimation`` Trajectory in the filter's group, covariances
+    converted back from the ROS convention to the local tangent one."""
+    from lie_estimation import SE2, SE3
+    from lie_estimation.covariance import from_ros_covariance
+    from lie_estimation.trajectory import Trajectory
+
+    X3 = SE3(poses.params)
+    if mode == "se2":
+        yaw = 2.0 * np.arctan2(poses.params[:, 5], poses.params[:, 6])
+        X = SE2.from_xytheta(poses.params[:, 0], poses.params[:, 1], yaw)
+    else:
+        X = X3
+    P = from_ros_covariance(X, poses.covariances)
+    return Trajectory(poses.stamps.copy(), X, P)
+
+
+def publish_clock(publisher: Any, t_ns: int) -> None:
+    """One rosgraph_msgs/Clock message at ``t_ns``."""
+    from builtin_interfaces.msg import Time
+    from rosgraph_msgs.msg import Clock
+
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    publisher.publish(Clock(clock=Time(sec=sec, nanosec=nanosec)))
+
+
+def fresh_diagnostics(
+    diagnostics: "DiagnosticsCollector", predicate: Callable[[dict], bool], timeout: float,
+    clock: Any = None, clock_from_ns: int = 0, alive: Optional[subprocess.Popen] = None,
+) -> dict:
+    """Wait for a /diagnostics status of the node whose values satisfy ``predicate``; returns the values.
+
+    With ``clock`` (a /clock publisher) the simulated time is advanced from ``clock_from_ns`` in steps of 1.1 s
+    while waiting: a node on ``use_sim_time`` runs its diagnostics timer on that clock, which stops with the bag.
+    """
+    state = {"t": int(clock_from_ns), "last": None}
+
+    def check() -> Any:
+        if clock is not None:
+            state["t"] += 1_100_000_000
+            publish_clock(clock, state["t"])
+        latest = diagnostics.latest(f"{NODE_NAME}:")
+        if latest is None:
+            return None
+        state["last"] = latest[3]
+        return latest[3] if predicate(latest[3]) else None
+
+    try:
+        return wait_until(check, timeout, interval=0.1, what="matching /diagnostics", alive=alive)
+    except TimeoutError as err:
+        raise TimeoutError(f"{err}; last values: {state['last']}") from None
+
+
+def as_int(values: Mapping[str, str], key: str) -> int:
+    """An integer diagnostics value (0 when the key is absent: counters by reason appear on first use)."""
+    return int(values.get(key, "0"))
+
+
+# ------------------------------------------------------------------------------------------------------------------
 # Command line: the player as its own process
 # ------------------------------------------------------------------------------------------------------------------
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -516,10 +674,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("bag")
     parser.add_argument("--topics", nargs="*", default=None, help="recorded topics to play (default all)")
     parser.add_argument("--remap", nargs="*", default=(), metavar="FROM:=TO")
-    parser.add_argument("--rate", type=float, default=10.0, help="real time x RATE; 0 = as fast as acknowledged")
+    parser.add_argument("--rate", type=float, default=10.0, help="real time x RATE; 0 = as fast as possible")
     parser.add_argument("--loops", type=int, default=1)
     parser.add_argument("--ack-every", type=int, default=0, metavar="K",
                         help="every K messages, wait until every subscriber acknowledged them")
+    parser.add_argument("--follow", default=None, metavar="TOPIC",
+                        help="pace by the answers on TOPIC (a PoseWithCovarianceStamped per message sent)")
+    parser.add_argument("--follow-topics", nargs="*", default=None, metavar="TOPIC",
+                        help="recorded topics whose messages are each answered on --follow (default all)")
+    parser.add_argument("--window", type=int, default=20, help="messages in flight with --follow")
     parser.add_argument("--no-clock", action="store_true")
     parser.add_argument("--wait-subscribers", nargs="*", default=None, metavar="TOPIC",
                         help="recorded topics that must have a subscriber before playing (default: none)")
@@ -529,26 +692,24 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--domain-id", type=int, default=None)
     args = parser.parse_args(argv)
 
-    import rclpy
-    from rclpy.context import Context
     from rclpy.duration import Duration
 
-    context = Context()
-    rclpy.init(context=context, domain_id=args.domain_id)
-    node = rclpy.create_node("bag_player", context=context)
-    try:
+    with RosSession(args.domain_id, "bag_player") as session:
         remap = dict(r.split(":=", 1) for r in args.remap)
-        player = BagPlayer(node, args.bag, topics=args.topics, remap=remap, clock=not args.no_clock)
+        player = BagPlayer(session.node, args.bag, topics=args.topics, remap=remap, clock=not args.no_clock)
+        follow = None
+        if args.follow:
+            answers = PoseCollector(session.node, args.follow)
+            follow = answers.__len__
+            wait_until(lambda: answers.publisher_count() > 0, args.wait_timeout, what=f"a publisher on {args.follow}")
         if args.wait_subscribers is not None:
             player.wait_for_subscribers(args.wait_subscribers or None, timeout=args.wait_timeout)
-        stats = player.play(rate=args.rate, loops=args.loops, ack_every=args.ack_every)
+        stats = player.play(rate=args.rate, loops=args.loops, ack_every=args.ack_every, follow=follow,
+                            follow_topics=args.follow_topics, window=args.window)
         for p in player.publishers.values():
             p.wait_for_all_acked(Duration(seconds=args.linger))
         print(json.dumps(stats.to_dict()), flush=True)
-        return 0
-    finally:
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+    return 0
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import json
+import importlib.util
 import os
 import re
 import shutil
@@ -81,6 +82,20 @@ def test_colcon_build_installs_marker_manifest_and_library(tmp_path: Path) -> No
     assert lib_file.is_relative_to(site), lib_file
     assert nodes_file.is_relative_to(site), nodes_file
     assert nodes_file.read_bytes() == (REPO / 'nodes' / '__init__.py').read_bytes()
+
+    # `ros2 run localisation node` runs lib/localisation/node: it must be there, executable, and start the node
+    # from the install tree (a bad parameter makes it stop at validation, before any spinning).
+    exe = prefix / 'lib' / PACKAGE / 'node'
+    assert exe.is_file() and os.access(exe, os.X_OK), sorted(p.name for p in (prefix / 'lib' / PACKAGE).iterdir())
+    if importlib.util.find_spec('rclpy') is None:
+        pytest.skip('rclpy is not installed: the executable was not started')
+    env = dict(os.environ, PYTHONPATH=str(site), ROS_DOMAIN_ID=str(100 + os.getpid() % 100),
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    run = subprocess.run([sys.executable, str(exe), '--ros-args', '-p', 'mode:=se4'], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert 'mode' in run.stderr + run.stdout and 'se4' in run.stderr + run.stdout, run.stdout + run.stderr
 
 
 def test_ament_index_of_the_dev_venv_finds_the_package() -> None:

@@ -1,0 +1,511 @@
+"""Speed of the live node against bare rclpy peers on the same machine, measured in the same run.
+
+Targets (from the project's issue):
+
+1. Sustained input rate: the node takes at least 0.8x the odometry rate that a bare rclpy subscriber doing
+   nothing takes without loss (same message type nav_msgs/Odometry, same QoS: the node's default input QoS,
+   best effort, keep-last 100). Each is fed for 2 s at a fixed rate by a publisher in this process;
+   a rate passes when every message sent was received (node: ``odometry_received`` in /diagnostics; peer: its
+   own count). The rate is ramped up until a step loses messages (one retry), then bisected.
+   Also: no loss at 200 Hz odometry + 20 Hz landmarks for 10 s (sent vs the node's diagnostics counters).
+2. Latency from a landmark message to the corrected pose, end to end from this process (send, then the pose
+   with the landmark's stamp arrives), p50 and p99, against a bare rclpy node that republishes every
+   PointCloud2 it receives (same input QoS, reliable output like the node's): node p99 <= 2x peer p99.
+   Samples of the two alternate, so load from elsewhere hits both alike.
+
+The node runs with its defaults (``python -m localisation.node``, wall clock) plus the SE(2) bag's map and a
+0.1 s diagnostics period; the peers are this file run as ``--peer subscriber`` / ``--peer republisher``.
+Called by ``bench/run.py`` through :func:`run`; ``python bench/bench_node.py`` runs it alone.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import struct
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+BENCH_DIR = Path(__file__).resolve().parent
+REPO = BENCH_DIR.parent
+RESULTS_PATH = BENCH_DIR / "results" / "node.json"
+MAP = REPO / "bags" / "se2_circle_map.yaml"
+
+TARGET_RATE_RATIO = 0.8
+TARGET_P99_RATIO = 2.0
+RAMP = (250, 500, 1000, 1500, 2000, 3000, 4000, 6000, 8000, 12000, 16000, 24000)
+BISECT_STEPS = 3
+STEP_SECONDS = 2.0
+STEP_MIN_MESSAGES = 1000
+MIXED_SECONDS = 10.0
+LATENCY_SAMPLES = 400
+LATENCY_WARMUP = 20
+NS = 1_000_000_000
+
+for _p in (str(REPO), str(REPO / "test")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# The bare peers (run as their own processes)
+# ------------------------------------------------------------------------------------------------------------------
+def _input_qos() -> Any:
+    """The node's default input QoS (``input_qos: sensor_data``, ``input_queue_depth: 100``)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def _output_qos() -> Any:
+    """The node's output QoS (reliable, ``output_queue_depth: 100``)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+def peer_main(kind: str) -> int:
+    """``subscriber``: counts /bare/odom messages (and does nothing else), publishing the count on /bare/count
+    every 50 ms. ``republisher``: republishes every /bare/landmarks PointCloud2 on /bare/echo."""
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import UInt64
+
+    rclpy.init()
+    node = rclpy.create_node(f"bare_{kind}")
+    if kind == "subscriber":
+        count = [0]
+
+        def on_odom(msg: Any) -> None:
+            count[0] += 1
+
+        node.create_subscription(Odometry, "/bare/odom", on_odom, _input_qos())
+        pub = node.create_publisher(UInt64, "/bare/count", 10)
+        node.create_timer(0.05, lambda: pub.publish(UInt64(data=count[0])))
+    elif kind == "republisher":
+        echo = node.create_publisher(PointCloud2, "/bare/echo", _output_qos())
+        node.create_subscription(PointCloud2, "/bare/landmarks", echo.publish, _input_qos())
+    else:
+        raise SystemExit(f"unknown peer {kind!r}")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Messages
+# ------------------------------------------------------------------------------------------------------------------
+class StampedTemplate:
+    """A serialised message whose header stamp is rewritten in place (plain little-endian CDR: the stamp is the
+    first field, bytes 4-12), so that messages can be sent at tens of kHz from Python."""
+
+    def __init__(self, msg: Any) -> None:
+        from rclpy.serialization import serialize_message
+
+        self.buf = bytearray(serialize_message(msg))
+        assert self.buf[:2] == b"\x00\x01", "expected little-endian plain CDR"
+
+    def at(self, stamp_ns: int) -> bytes:
+        sec, nanosec = divmod(stamp_ns, NS)
+        struct.pack_into("<iI", self.buf, 4, sec, nanosec)
+        return bytes(self.buf)
+
+
+def _odometry_template() -> StampedTemplate:
+    from lie_estimation.messages import MessageTypes, odometry_message
+
+    cov = np.diag([0.01, 0.01, 0.01, 0.001, 0.001, 0.001])
+    return StampedTemplate(odometry_message(1, np.zeros(6), cov, types=MessageTypes.rclpy()))
+
+
+def _landmark_template(k: int = 5) -> StampedTemplate:
+    """A reading of the k map landmarks nearest the origin, where the node's estimate stays (identity initial
+    pose, zero twist): every point is accepted, so each message is a full correction."""
+    from lie_estimation.landmarks import LandmarkMap
+    from lie_estimation.messages import MessageTypes, landmark_cloud
+
+    m = LandmarkMap.from_yaml(MAP)
+    ids, pos = np.asarray(m.ids), np.asarray(m.positions)
+    near = np.argsort(np.linalg.norm(pos, axis=1))[:k]
+    return StampedTemplate(landmark_cloud(ids[near], pos[near], sigma=0.05, stamp_ns=1, types=MessageTypes.rclpy()))
+
+
+def _stamp_of(data: bytes) -> int:
+    sec, nanosec = struct.unpack_from("<iI", data, 4)
+    return sec * NS + nanosec
+
+
+class Stamps:
+    """Monotonic wall-clock stamps (ns), strictly increasing."""
+
+    def __init__(self) -> None:
+        self.last = 0
+
+    def __call__(self) -> int:
+        self.last = max(time.time_ns(), self.last + 1)
+        return self.last
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Measurements
+# ------------------------------------------------------------------------------------------------------------------
+def _send_at_rate(publish: Callable[[int], None], rate: float, n: int) -> float:
+    """Publish n messages paced at ``rate`` per second (catching up in bursts); returns the achieved rate."""
+    t0 = time.perf_counter()
+    sent = 0
+    while sent < n:
+        due = min(n, int((time.perf_counter() - t0) * rate) + 1)
+        while sent < due:
+            publish(sent)
+            sent += 1
+        if sent < n:
+            wait = t0 + sent / rate - time.perf_counter()
+            if wait > 0.0005:
+                time.sleep(wait - 0.0003)
+    elapsed = time.perf_counter() - t0
+    return n / elapsed if elapsed > 0 else float("inf")
+
+
+class Harness:
+    """This process's side: publishers to the node and the peers, and the counters it reads back."""
+
+    def __init__(self, session: Any, node_proc: Any) -> None:
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+        from nav_msgs.msg import Odometry
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import UInt64
+
+        from ros_player import DiagnosticsCollector, reliable_qos
+
+        n = session.node
+        self.session = session
+        self.node_proc = node_proc
+        self.odom = n.create_publisher(Odometry, "/odom", _input_qos())
+        self.landmarks = n.create_publisher(PointCloud2, "/landmarks", _input_qos())
+        self.bare_odom = n.create_publisher(Odometry, "/bare/odom", _input_qos())
+        self.bare_landmarks = n.create_publisher(PointCloud2, "/bare/landmarks", _input_qos())
+        self.diags = DiagnosticsCollector(n)
+        self.bare_count = [0, 0.0]  # count, receipt time
+        n.create_subscription(UInt64, "/bare/count", self._on_count, reliable_qos(10))
+        self.arrivals: list[tuple[str, float, int]] = []  # (source, receipt time, stamp)
+        self._lock = threading.Lock()
+        n.create_subscription(PoseWithCovarianceStamped, "/localisation/pose", lambda d: self._arrive("node", d), _output_qos(),
+                              raw=True)
+        n.create_subscription(PointCloud2, "/bare/echo", lambda d: self._arrive("bare", d), _output_qos(), raw=True)
+        self.stamps = Stamps()
+        self.odom_msg = _odometry_template()
+        self.landmark_msg = _landmark_template()
+
+    def _on_count(self, msg: Any) -> None:
+        self.bare_count = [int(msg.data), time.monotonic()]
+
+    def _arrive(self, source: str, data: bytes) -> None:
+        t = time.perf_counter()
+        with self._lock:
+            self.arrivals.append((source, t, _stamp_of(data)))
+
+    # --- counters ------------------------------------------------------------------------------------------
+    def node_counts(self, after: float, timeout: float = 10.0) -> dict:
+        """The node's diagnostics values from a status received after monotonic time ``after``."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.diags._lock:
+                hist = list(self.diags.history[-5:])
+            for t, name, _, _, values in reversed(hist):
+                if t > after and name.startswith("localisation"):
+                    return values
+            time.sleep(0.02)
+        raise TimeoutError("no /diagnostics from the node")
+
+    def node_received(self, settle: float = 0.3) -> int:
+        """odometry_received once it has stopped changing (the node has drained its queue)."""
+        last = None
+        while True:
+            v = int(self.node_counts(time.monotonic() + settle)["odometry_received"])
+            if v == last:
+                return v
+            last = v
+
+    def bare_received(self, settle: float = 0.3) -> int:
+        last = None
+        while True:
+            time.sleep(settle)
+            deadline = time.monotonic() + 5
+            while self.bare_count[1] < time.monotonic() - 0.2:
+                if time.monotonic() > deadline:
+                    raise TimeoutError("no count from the bare subscriber")
+                time.sleep(0.01)
+            v = self.bare_count[0]
+            if v == last:
+                return v
+            last = v
+
+    # --- (1) sustained rate --------------------------------------------------------------------------------
+    def step(self, target: str, rate: float) -> tuple[bool, float, int, int]:
+        """Feed ``target`` ('node' or 'bare') odometry at ``rate``; (lossless, achieved rate, sent, lost)."""
+        pub = self.odom if target == "node" else self.bare_odom
+        count = self.node_received if target == "node" else self.bare_received
+        n = max(STEP_MIN_MESSAGES, int(rate * STEP_SECONDS))
+        before = count()
+        msg, stamps = self.odom_msg, self.stamps
+        achieved = _send_at_rate(lambda i: pub.publish(msg.at(stamps())), rate, n)
+        got = count() - before
+        return got == n, achieved, n, n - got
+
+    def max_rate(self, target: str, log: list) -> tuple[float, bool]:
+        """Highest lossless rate of the ramp, refined by bisection; (rate, limited by the publisher)."""
+        best, fail = 0.0, None
+        for rate in RAMP:
+            ok, achieved, n, lost = self.step(target, rate)
+            if not ok:  # one retry: a single scheduling hiccup should not decide the result
+                ok, achieved, n, lost = self.step(target, rate)
+            log.append({"target": target, "rate": rate, "achieved": achieved, "sent": n, "lost": lost, "ok": ok})
+            if not ok:
+                fail = rate
+                break
+            best = rate
+            if achieved < 0.9 * rate:  # the publisher cannot go faster: the receiver was never saturated
+                return achieved, True
+        if fail is None:
+            return best, True
+        lo, hi = best, fail
+        for _ in range(BISECT_STEPS):
+            mid = 0.5 * (lo + hi)
+            ok, achieved, n, lost = self.step(target, mid)
+            log.append({"target": target, "rate": mid, "achieved": achieved, "sent": n, "lost": lost, "ok": ok})
+            lo, hi = (mid, hi) if ok else (lo, mid)
+        return lo, False
+
+    def mixed(self, seconds: float = MIXED_SECONDS) -> dict:
+        """200 Hz odometry + 20 Hz landmarks (each landmark at the latest odometry stamp) into the node."""
+        before = self.node_counts(time.monotonic() + 0.2)
+        sent = {"odometry": 0, "landmarks": 0}
+        n = int(seconds * 200)
+        last = [0]
+
+        def publish(i: int) -> None:
+            stamp = self.stamps()
+            self.odom.publish(self.odom_msg.at(stamp))
+            sent["odometry"] += 1
+            last[0] = stamp
+            if i % 10 == 9:
+                self.landmarks.publish(self.landmark_msg.at(stamp))
+                sent["landmarks"] += 1
+
+        _send_at_rate(publish, 200.0, n)
+        self.node_received()
+        after = self.node_counts(time.monotonic() + 0.2)
+
+        def delta(key: str) -> int:
+            return int(after.get(key, 0)) - int(before.get(key, 0))
+
+        return {
+            "sent_odometry": sent["odometry"], "sent_landmarks": sent["landmarks"],
+            "received_odometry": delta("odometry_received"), "received_landmarks": delta("landmark_messages_received"),
+            "rejected": delta("rejected_total"), "dropped_too_late": delta("dropped_too_late"),
+            "accepted_points": delta("landmarks_accepted"), "gated_points": delta("landmarks_gated"),
+        }
+
+    # --- (2) latency -------------------------------------------------------------------------------------------
+    def _wait_arrival(self, source: str, stamp: int, after: float, timeout: float = 2.0) -> Optional[float]:
+        deadline = time.perf_counter() + timeout
+        while time.perf_counter() < deadline:
+            with self._lock:
+                for s, t, st in reversed(self.arrivals[-8:]):
+                    if s == source and st == stamp and t > after:
+                        return t
+            time.sleep(0.00005)
+        return None
+
+    def latency(self, samples: int = LATENCY_SAMPLES) -> dict:
+        """Alternate node and bare samples; returns latencies in seconds per side and the lost samples."""
+        out: dict = {"node": [], "bare": [], "node_lost": 0, "bare_lost": 0}
+        for i in range(samples + LATENCY_WARMUP):
+            # node: odometry at S first (the landmark must not wait for covering odometry), then the landmark
+            stamp = self.stamps()
+            t_odom = time.perf_counter()
+            self.odom.publish(self.odom_msg.at(stamp))
+            self._wait_arrival("node", stamp, t_odom)
+            data = self.landmark_msg.at(stamp)
+            t0 = time.perf_counter()
+            self.landmarks.publish(data)
+            t1 = self._wait_arrival("node", stamp, t0)
+            if i >= LATENCY_WARMUP:
+                if t1 is None:
+                    out["node_lost"] += 1
+                else:
+                    out["node"].append(t1 - t0)
+            # bare republisher: the same bytes, the same path length
+            stamp = self.stamps()
+            data = self.landmark_msg.at(stamp)
+            t0 = time.perf_counter()
+            self.bare_landmarks.publish(data)
+            t1 = self._wait_arrival("bare", stamp, t0)
+            if i >= LATENCY_WARMUP:
+                if t1 is None:
+                    out["bare_lost"] += 1
+                else:
+                    out["bare"].append(t1 - t0)
+            time.sleep(0.005)
+            with self._lock:
+                del self.arrivals[:-16]
+        return out
+
+
+# ------------------------------------------------------------------------------------------------------------------
+# Report
+# ------------------------------------------------------------------------------------------------------------------
+def _pct(values: list, q: float) -> float:
+    return float(np.percentile(np.asarray(values), q)) if values else float("nan")
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _table(rows: list[tuple]) -> str:
+    header = ("metric", "node", "bare rclpy peer", "ratio", "target", "result")
+    cells = [header] + [tuple(str(c) for c in r) for r in rows]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cells[0], widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in cells[1:]]
+    return "\n".join(lines)
+
+
+def run(*, write_json: bool = True) -> dict:
+    """Run every measurement, print the table, write ``bench/results/node.json``; returns the results."""
+    from ros_player import RosSession, domain_id_for, node_command, read_log, start_process, stop_process
+    from ros_player import wait_until, write_params
+
+    domain = domain_id_for("bench_node")
+    logs = Path(tempfile.mkdtemp(prefix="bench_node."))
+    params = write_params(logs / "params.yaml", mode="se2", landmark_map_file=str(MAP), diagnostics_period=0.1)
+    me = [sys.executable, str(Path(__file__).resolve()), "--peer"]
+    procs: dict = {}
+    results: dict = {
+        "python": platform.python_version(), "cpu": _cpu_model(), "cores": os.cpu_count(),
+        "load_avg_1min_start": os.getloadavg()[0], "domain_id": domain,
+        "node_parameters": {"mode": "se2", "landmark_map_file": str(MAP.relative_to(REPO)),
+                            "diagnostics_period": 0.1, "rest": "defaults (docs/node.md)"},
+    }
+    try:
+        procs["node"] = start_process(node_command(params), domain, logs, "node")
+        procs["subscriber"] = start_process(me + ["subscriber"], domain, logs, "bare_subscriber")
+        procs["republisher"] = start_process(me + ["republisher"], domain, logs, "bare_republisher")
+        with RosSession(domain, "bench_node") as session:
+            h = Harness(session, procs["node"])
+            wait_until(lambda: all(p.get_subscription_count() > 0 for p in
+                                   (h.odom, h.landmarks, h.bare_odom, h.bare_landmarks)), 30,
+                       what="the node and the peers", alive=procs["node"])
+            wait_until(lambda: h.bare_count[1] > 0 and h.diags.count() > 0, 30, what="first counters")
+            time.sleep(0.5)  # the reliable outputs' matching, both ways
+
+            print("bench_node: (2) latency landmark -> corrected pose ...", flush=True)
+            lat = h.latency()
+            print("bench_node: (1) sustained odometry rate, ramp ...", flush=True)
+            ramp: list = []
+            bare_rate, bare_limited = h.max_rate("bare", ramp)
+            node_rate, node_limited = h.max_rate("node", ramp)
+            print("bench_node: (1b) 200 Hz odometry + 20 Hz landmarks ...", flush=True)
+            mixed = h.mixed()
+            alive = procs["node"].poll() is None
+    finally:
+        codes = {k: stop_process(p) for k, p in procs.items()}
+        node_err = read_log(procs["node"])[1] if "node" in procs else ""
+
+    node_p50, node_p99 = _pct(lat["node"], 50), _pct(lat["node"], 99)
+    bare_p50, bare_p99 = _pct(lat["bare"], 50), _pct(lat["bare"], 99)
+    rate_ratio = node_rate / bare_rate if bare_rate else float("nan")
+    p99_ratio = node_p99 / bare_p99 if bare_p99 else float("nan")
+    lossless = (mixed["received_odometry"] == mixed["sent_odometry"]
+                and mixed["received_landmarks"] == mixed["sent_landmarks"])
+
+    def verdict(ok: bool) -> str:
+        return "met" if ok else "NOT MET"
+
+    def rate_cell(rate: float, limited: bool) -> str:
+        return f"{rate:.0f} msg/s" + (" (>=, publisher-bound)" if limited else "")
+
+    rows = [
+        ("max odometry rate without loss", rate_cell(node_rate, node_limited), rate_cell(bare_rate, bare_limited),
+         f"{rate_ratio:.2f}", f">= {TARGET_RATE_RATIO}", verdict(rate_ratio >= TARGET_RATE_RATIO)),
+        ("200 Hz odom + 20 Hz landmarks, 10 s: received/sent",
+         f"{mixed['received_odometry']}/{mixed['sent_odometry']} odom, "
+         f"{mixed['received_landmarks']}/{mixed['sent_landmarks']} landmarks", "-", "-", "no loss",
+         verdict(lossless)),
+        ("landmark -> pose latency p50", f"{node_p50 * 1e3:.3f} ms", f"{bare_p50 * 1e3:.3f} ms",
+         f"{node_p50 / bare_p50:.2f}" if bare_p50 else "nan", "-", "info"),
+        ("landmark -> pose latency p99", f"{node_p99 * 1e3:.3f} ms", f"{bare_p99 * 1e3:.3f} ms",
+         f"{p99_ratio:.2f}", f"<= {TARGET_P99_RATIO}", verdict(p99_ratio <= TARGET_P99_RATIO)),
+    ]
+    header = (f"bench_node: Python {results['python']}, {results['cpu']} ({results['cores']} cores), "
+              f"load avg {os.getloadavg()[0]:.2f}; {len(lat['node'])} latency samples each "
+              f"(lost: node {lat['node_lost']}, peer {lat['bare_lost']})")
+    print(header)
+    print(_table(rows))
+    if not alive or codes.get("node") not in (0, None):
+        print(f"WARNING: the node exited ({codes.get('node')}); its stderr ends:\n{node_err[-1500:]}")
+    if mixed["rejected"] or mixed["dropped_too_late"]:
+        print(f"note: in the mixed run the node rejected {mixed['rejected']} and dropped "
+              f"{mixed['dropped_too_late']} messages as too late")
+    met = sum(r[-1] == "met" for r in rows)
+    missed = [r[0] for r in rows if r[-1] == "NOT MET"]
+    print(f"targets met: {met} of {met + len(missed)}" + (f"; missed: {', '.join(missed)}" if missed else ""))
+
+    results.update({
+        "rate": {"node_max": node_rate, "node_publisher_bound": node_limited, "bare_max": bare_rate,
+                 "bare_publisher_bound": bare_limited, "ratio": rate_ratio, "target": TARGET_RATE_RATIO,
+                 "met": rate_ratio >= TARGET_RATE_RATIO, "steps": ramp},
+        "mixed_200hz_20hz": dict(mixed, seconds=MIXED_SECONDS, lossless=lossless),
+        "latency_s": {"node_p50": node_p50, "node_p99": node_p99, "bare_p50": bare_p50, "bare_p99": bare_p99,
+                      "p99_ratio": p99_ratio, "target": TARGET_P99_RATIO, "met": p99_ratio <= TARGET_P99_RATIO,
+                      "node_mean": statistics.fmean(lat["node"]) if lat["node"] else None,
+                      "bare_mean": statistics.fmean(lat["bare"]) if lat["bare"] else None,
+                      "samples": len(lat["node"]), "lost": {"node": lat["node_lost"], "bare": lat["bare_lost"]}},
+        "node_exit": codes.get("node"), "load_avg_1min_end": os.getloadavg()[0], "logs": str(logs),
+    })
+    if write_json:
+        RESULTS_PATH.parent.mkdir(parents=True, exist_ok=True)
+        RESULTS_PATH.write_text(json.dumps(results, indent=2, default=float) + "\n")
+        print(f"wrote {RESULTS_PATH.relative_to(REPO)}")
+    return results
+
+
+def main(argv: Optional[list] = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--peer", choices=("subscriber", "republisher"), help="run a bare peer (internal)")
+    args = parser.parse_args(argv)
+    if args.peer:
+        return peer_main(args.peer)
+    run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,81 @@
+# Parameters of the `localisation` node (docs/node.md explains each one, with the topics, services and frames).
+#
+#   localisation node --ros-args --params-file config/localisation.yaml         # pip install
+#   ros2 run localisation node --ros-args --params-file config/localisation.yaml  # colcon build
+#
+# Every value below is the default, except landmark_map_file, which points at the bundled SE(2) bag's map
+# (relative paths are resolved against the working directory: run from the repository root, or give an absolute
+# path). Parameters are read once at start-up; a bad value stops the node with a message naming it.
+#
+# Coming from robot_localization (ekf_node)?
+#   frequency: 30.0               -> publish_rate: 30.0 (0, the default here, publishes on every update)
+#   two_d_mode: true              -> mode: se2 (a true SE(2) filter, no pseudo-measurements of z/roll/pitch)
+#   two_d_mode: false             -> mode: se3
+#   map_frame / odom_frame / base_link_frame -> the same names
+#   world_frame: map              -> world_frame (must be map_frame: the estimate lives in the landmark map)
+#   odom0: /wheel/odometry        -> odom_topic: /wheel/odometry (its twist is fused; the pose is only used for TF)
+#   odom0_config: [...]           -> not needed: the whole body twist is used (se2 takes vx, vy, wz)
+#   odom0_queue_size: 10          -> input_queue_depth
+#   odom0_rejection thresholds    -> gate_probability (a chi-square probability, not a raw Mahalanobis distance)
+#   history_length / smooth_lagged_data -> lag (late data within it is always re-applied in stamp order)
+#   reset_on_time_jump: true      -> always on: a backwards time jump resets the filter (counted in /diagnostics)
+#   predict_to_current_time: true -> publish_rate > 0 (predicts to the current ROS time when publishing)
+#   initial_state: [x, y, z, r, p, yaw, ...]    -> initial_pose: [x, y, theta] or [x, y, z, qx, qy, qz, qw]
+#   initial_estimate_covariance: [...]          -> initial_sigma (standard deviations, tangent order)
+#   process_noise_covariance      -> none: the odometry messages' twist covariance drives the prediction
+#                                    (twist_covariance fills in when a message has none)
+#   publish_tf: true              -> publish_tf (map->odom, computed at the estimate's own stamp)
+#   print_diagnostics: true       -> diagnostics_period (seconds; 0 switches /diagnostics off)
+#   set_pose service / topic      -> ~/set_pose topic (PoseWithCovarianceStamped) and /initialpose
+#   enable / toggle services      -> ~/enable (std_srvs/SetBool); ~/reset (std_srvs/Trigger)
+localisation:
+  ros__parameters:
+    # --- filter ---------------------------------------------------------------------------------------------
+    mode: se2                       # se2 (planar x, y, theta) or se3 (6-DoF); must match the map's dimension
+    noise: sample                   # odometry covariance convention: sample (per message) or density (PSD)
+    twist_covariance: []            # 6 variances (vx vy vz wx wy wz) for messages without one; TwistStamped needs it
+    twist_variance_floor: []        # 6 lower bounds for every twist covariance's diagonal (unmodelled slip)
+    landmark_model: cartesian       # cartesian (x y z fields) or polar (range bearing elevation fields)
+    gate_probability: 0.999         # chi-square gate of landmark updates, in (0, 1]; 1 disables the gate
+    lag: 0.5                        # s: a message this late is still applied in stamp order; older ones are dropped
+    sensor_extrinsic: []            # base_link->sensor pose of the landmark clouds (same form as initial_pose)
+    initial_pose: []                # [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); [] = identity
+    initial_sigma: [0.05, 0.05, 0.02]  # std devs of the initial error: 1, 3 (se2; se3 spreads rho, rho, theta) or 6
+
+    # --- landmark map: a YAML file, or inline ids + flat positions (2 or 3 numbers per id) ---------------------
+    landmark_map_file: bags/se2_circle_map.yaml
+    landmarks:
+      ids: []
+      positions: []
+
+    # --- frames (REP-105) ---------------------------------------------------------------------------------------
+    map_frame: map                  # the map's, the estimate's and every output's frame
+    odom_frame: odom                # TF map->odom goes from map_frame to this frame
+    base_link_frame: base_link      # child_frame_id of ~/odometry
+    world_frame: ""                 # robot_localization compatibility: empty or equal to map_frame
+
+    # --- inputs ---------------------------------------------------------------------------------------------
+    odom_topic: /odom
+    odom_type: nav_msgs/msg/Odometry   # or geometry_msgs/msg/TwistWithCovarianceStamped, geometry_msgs/msg/TwistStamped
+    landmarks_topic: /landmarks        # sensor_msgs/PointCloud2 with x y (z) id and cov_* or sigma fields
+    initialpose_topic: /initialpose    # PoseWithCovarianceStamped re-initialising the filter (RViz); "" = none
+    initial_pose_from_topic: ""        # PoseStamped topic whose first message is the initial pose; inputs wait for it
+    input_qos: sensor_data             # sensor_data (best effort) or reliable
+    input_queue_depth: 100
+    max_future_stamp: 1.0              # s: inputs stamped further ahead of the node's clock are rejected; 0 = no check
+
+    # --- outputs --------------------------------------------------------------------------------------------
+    publish_rate: 0.0                  # Hz; 0 = publish on every update, > 0 = timer, predicted to the current time
+    max_extrapolation: 1.0             # s: with publish_rate > 0, never predict further than this
+    publish_revisions: false           # also publish estimates recomputed after late data
+    publish_tf: true                   # map->odom through tf2_ros (when importable; needs Odometry input)
+    planar_variance: 0.0               # se2: variance written for z, rot_x, rot_y in the ROS covariances
+    output_queue_depth: 100
+    diagnostics_period: 1.0            # s between /diagnostics messages; 0 = none
+    marker_scale: 0.3                  # m: landmark sphere diameter in ~/landmark_markers
+
+    # --- node -----------------------------------------------------------------------------------------------
+    lifecycle: false                   # true: a managed node that starts unconfigured
+    enabled: true                      # false: start disabled (see ~/enable)
+    log_throttle_period: 5.0           # s between repeated warnings of one kind
+    use_sim_time: false                # true: take the time from /clock (bag replay)

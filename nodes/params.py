@@ -1,0 +1,403 @@
+"""Every parameter of the ``localisation`` node, in one place: declaration (with descriptors) and validation.
+
+:data:`PARAMETERS` lists each parameter once, with its default, type, range and description; :func:`declare`
+declares them all on a node and :func:`read` turns the values into a validated :class:`NodeConfig` or raises
+:class:`ParameterError` naming the parameter and what is wrong with it. ``docs/node.md`` and
+``config/localisation.yaml`` document the same list (a test keeps them in step).
+
+Parameters are declared with ``dynamic_typing`` so that a YAML ``lag: 1`` (an integer) is accepted for a double
+instead of failing with rclpy's type error; the types are checked here instead, with a message a user can act on.
+All parameters are read-only: the filter is built once from them (use the services to reset or re-enable it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from lie_estimation.landmarks import LandmarkMap
+from lie_estimation.replay import GROUPS, ReplayParams, initial_state
+from lie_estimation.se2 import SE2
+from lie_estimation.se3 import SE3
+
+__all__ = ["Spec", "PARAMETERS", "ODOM_TYPES", "ParameterError", "NodeConfig", "declare", "read", "defaults"]
+
+ODOM_TYPES = {
+    "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
+    "Odometry": "nav_msgs/msg/Odometry",
+    "geometry_msgs/msg/TwistWithCovarianceStamped": "geometry_msgs/msg/TwistWithCovarianceStamped",
+    "TwistWithCovarianceStamped": "geometry_msgs/msg/TwistWithCovarianceStamped",
+    "geometry_msgs/msg/TwistStamped": "geometry_msgs/msg/TwistStamped",
+    "TwistStamped": "geometry_msgs/msg/TwistStamped",
+}
+"""Accepted values of ``odom_type`` (full ROS names and short ones) -> the full message type name."""
+
+
+class ParameterError(ValueError):
+    """A parameter with a bad value; ``name`` is the parameter, the message says what is wrong."""
+
+    def __init__(self, name: str, problem: str) -> None:
+        self.name = name
+        self.problem = problem
+        super().__init__(f"parameter '{name}': {problem}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Spec:
+    """One parameter: ``kind`` is string, bool, int, double, int_array or double_array; ``low``/``high`` give
+    the advertised range of a number (checked here too), ``choices`` the accepted strings."""
+
+    name: str
+    default: Any
+    kind: str
+    description: str
+    low: Optional[float] = None
+    high: Optional[float] = None
+    choices: tuple = ()
+
+
+PARAMETERS: tuple[Spec, ...] = (
+    Spec("mode", "se2", "string", "filter group: se2 (planar x, y, theta) or se3 (6-DoF); must match the map",
+         choices=("se2", "se3")),
+    Spec("lifecycle", False, "bool", "run as a managed (lifecycle) node, starting unconfigured"),
+    Spec("enabled", True, "bool", "process inputs from the start (otherwise wait for ~/enable)"),
+    Spec("map_frame", "map", "string", "frame of the landmark map, of the estimate and of every output"),
+    Spec("odom_frame", "odom", "string", "odometry frame: TF map->odom is broadcast from map_frame to it"),
+    Spec("base_link_frame", "base_link", "string", "body frame: child_frame_id of ~/odometry"),
+    Spec("world_frame", "", "string", "robot_localization compatibility: empty or equal to map_frame"),
+    Spec("odom_topic", "/odom", "string", "odometry input topic"),
+    Spec("odom_type", "nav_msgs/msg/Odometry", "string",
+         "odometry message type: nav_msgs/msg/Odometry, geometry_msgs/msg/TwistWithCovarianceStamped or "
+         "geometry_msgs/msg/TwistStamped", choices=tuple(ODOM_TYPES)),
+    Spec("landmarks_topic", "/landmarks", "string", "landmark readings (sensor_msgs/PointCloud2, docs/bag_schema.md)"),
+    Spec("initialpose_topic", "/initialpose", "string",
+         "geometry_msgs/PoseWithCovarianceStamped that re-initialises the filter (RViz 2D Pose Estimate); "
+         "empty for none"),
+    Spec("initial_pose_from_topic", "", "string",
+         "geometry_msgs/PoseStamped topic whose first message is the initial pose (inputs are held until it "
+         "arrives); empty for none"),
+    Spec("landmark_map_file", "", "string", "landmark map YAML; empty to use landmarks.ids/landmarks.positions"),
+    Spec("landmarks.ids", [], "int_array", "inline landmark map: the ids"),
+    Spec("landmarks.positions", [], "double_array",
+         "inline landmark map: positions, flat, 2 (se2) or 3 (se3) numbers per id"),
+    Spec("initial_pose", [], "double_array",
+         "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity"),
+    Spec("initial_sigma", [0.05, 0.05, 0.02], "double_array",
+         "standard deviations of the initial error in tangent order: 1 number, 3 (se2; for se3 spread as "
+         "rho, rho, theta) or 6 (se3)"),
+    Spec("noise", "sample", "string", "odometry covariance convention: sample (per message) or density (PSD)",
+         choices=("sample", "density")),
+    Spec("twist_covariance", [], "double_array",
+         "6 variances (vx vy vz wx wy wz) used when a message has no covariance; required for TwistStamped"),
+    Spec("twist_variance_floor", [], "double_array",
+         "6 lower bounds (vx vy vz wx wy wz) for the diagonal of every odometry twist covariance; empty for none"),
+    Spec("landmark_model", "cartesian", "string",
+         "landmark clouds: cartesian (x, y, z fields) or polar (range, bearing, elevation fields)",
+         choices=("cartesian", "polar")),
+    Spec("gate_probability", 0.999, "double", "chi-square gate of the landmark updates; 1 disables it",
+         low=0.0, high=1.0),
+    Spec("lag", 0.5, "double", "seconds a message may arrive late and still be applied in order",
+         low=0.0, high=3600.0),
+    Spec("sensor_extrinsic", [], "double_array",
+         "base_link->sensor pose of the landmark clouds, same form as initial_pose; empty when they are in "
+         "base_link"),
+    Spec("publish_rate", 0.0, "double",
+         "0: publish every update; > 0: publish at this rate (Hz), predicted to the current ROS time",
+         low=0.0, high=1000.0),
+    Spec("max_extrapolation", 1.0, "double",
+         "publish_rate > 0: longest prediction (s) past the last estimate; staler estimates are not published",
+         low=0.0, high=3600.0),
+    Spec("publish_revisions", False, "bool",
+         "also publish estimates recomputed after a late message (stamps may then repeat or go back)"),
+    Spec("publish_tf", True, "bool", "broadcast TF map->odom (needs tf2_ros and nav_msgs/Odometry input)"),
+    Spec("planar_variance", 0.0, "double", "se2: variance of z, rot_x, rot_y in the published ROS covariances",
+         low=0.0, high=1e12),
+    Spec("input_qos", "sensor_data", "string", "QoS of the inputs: sensor_data (best effort) or reliable",
+         choices=("sensor_data", "reliable")),
+    Spec("input_queue_depth", 100, "int", "keep-last depth of the input subscriptions", low=1, high=100000),
+    Spec("output_queue_depth", 100, "int", "keep-last depth of the outputs (reliable)", low=1, high=100000),
+    Spec("diagnostics_period", 1.0, "double", "seconds between /diagnostics messages; 0 for none",
+         low=0.0, high=3600.0),
+    Spec("max_future_stamp", 1.0, "double",
+         "reject inputs stamped more than this many seconds after the node's clock; 0 disables the check",
+         low=0.0, high=1e9),
+    Spec("marker_scale", 0.3, "double", "diameter (m) of the landmark spheres in ~/landmark_markers",
+         low=0.0, high=1000.0),
+    Spec("log_throttle_period", 5.0, "double", "seconds between repeated warnings of one kind",
+         low=0.0, high=3600.0),
+)
+
+SPECS = {s.name: s for s in PARAMETERS}
+
+
+def defaults() -> dict:
+    """The default value of every parameter, by name."""
+    return {s.name: s.default for s in PARAMETERS}
+
+
+def _descriptor(spec: Spec) -> Any:
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
+
+    types = {
+        "string": ParameterType.PARAMETER_STRING,
+        "bool": ParameterType.PARAMETER_BOOL,
+        "int": ParameterType.PARAMETER_INTEGER,
+        "double": ParameterType.PARAMETER_DOUBLE,
+        "int_array": ParameterType.PARAMETER_INTEGER_ARRAY,
+        "double_array": ParameterType.PARAMETER_DOUBLE_ARRAY,
+    }
+    constraints = f"type {spec.kind}"
+    if spec.choices:
+        constraints += "; one of " + ", ".join(spec.choices)
+    if spec.low is not None:
+        constraints += f"; range [{spec.low:g}, {spec.high:g}]"
+    d = ParameterDescriptor(
+        name=spec.name,
+        type=types[spec.kind],
+        description=spec.description,
+        additional_constraints=constraints,
+        read_only=True,
+        # an integer in a YAML file for a double parameter is accepted (and converted) rather than refused
+        dynamic_typing=True,
+    )
+    # rclpy applies a range to values of the range's own type only; ints given for doubles are checked in read()
+    if spec.kind == "double" and spec.low is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=float(spec.low), to_value=float(spec.high))]
+    elif spec.kind == "int" and spec.low is not None:
+        d.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high), step=1)]
+    return d
+
+
+def declare(node: Any) -> None:
+    """Declare every parameter of :data:`PARAMETERS` on ``node`` (taking the overrides of its params file)."""
+    from rclpy.exceptions import InvalidParameterValueException, ParameterAlreadyDeclaredException
+
+    for spec in PARAMETERS:
+        if node.has_parameter(spec.name):
+            continue
+        try:
+            node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        except InvalidParameterValueException as err:  # outside the advertised range
+            raise ParameterError(spec.name, f"out of range [{spec.low:g}, {spec.high:g}] ({err})") from None
+        except ParameterAlreadyDeclaredException:  # pragma: no cover - has_parameter above
+            pass
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Values
+# ----------------------------------------------------------------------------------------------------------------
+def _number(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ParameterError(name, f"must be a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v):
+        raise ParameterError(name, f"must be finite, got {v!r}")
+    return v
+
+
+def _coerce(spec: Spec, v: Any) -> Any:
+    name, kind = spec.name, spec.kind
+    if kind == "string":
+        if not isinstance(v, str):
+            raise ParameterError(name, f"must be a string, got {v!r}")
+        return v
+    if kind == "bool":
+        if not isinstance(v, bool):
+            raise ParameterError(name, f"must be true or false, got {v!r}")
+        return v
+    if kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ParameterError(name, f"must be an integer, got {v!r}")
+        return v
+    if kind == "double":
+        return _number(name, v)
+    # arrays: rclpy gives lists, array.array or, for an empty default, bytes; an empty override is None
+    if v is None or (isinstance(v, (bytes, bytearray)) and len(v) == 0):
+        return []
+    if isinstance(v, (str, bytes, bool, int, float)):
+        raise ParameterError(name, f"must be a list, got {v!r}")
+    items = list(v)
+    if kind == "int_array":
+        for x in items:
+            if isinstance(x, bool) or not isinstance(x, int):
+                raise ParameterError(name, f"must be a list of integers, got {items!r}")
+        return [int(x) for x in items]
+    return [_number(name, x) for x in items]
+
+
+def _get(node: Any, spec: Spec) -> Any:
+    value = node.get_parameter(spec.name).value
+    v = _coerce(spec, spec.default if value is None and spec.kind != "string" else value)
+    if spec.choices and v not in spec.choices:
+        raise ParameterError(spec.name, f"must be one of {', '.join(spec.choices)}; got {v!r}")
+    if spec.low is not None and spec.kind in ("int", "double") and not spec.low <= v <= spec.high:
+        raise ParameterError(spec.name, f"must be in [{spec.low:g}, {spec.high:g}], got {v!r}")
+    return v
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeConfig:
+    """The validated parameters: ``values`` by name, plus what the filter is built from."""
+
+    values: dict
+    group: type
+    replay_params: ReplayParams
+    landmark_map: LandmarkMap
+    X0: Any
+    P0: np.ndarray
+    odom_type: str
+    default_twist_covariance: Optional[np.ndarray]
+
+    def __getattr__(self, name: str) -> Any:
+        try:
+            return self.__dict__["values"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+
+def _frame(values: dict, name: str) -> None:
+    v = values[name]
+    if not v or v.strip() != v or v.startswith("/"):
+        raise ParameterError(name, f"must be a non-empty frame id without spaces or a leading '/', got {v!r}")
+
+
+def _topic(values: dict, name: str, required: bool) -> None:
+    v = values[name]
+    if not v:
+        if required:
+            raise ParameterError(name, "must name a topic")
+        return
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_topic_name import validate_topic_name
+
+    try:
+        validate_topic_name(v)
+    except InvalidTopicNameException as err:
+        raise ParameterError(name, f"{v!r} is not a valid topic name ({' '.join(str(err).split())})") from None
+
+
+def _landmark_map(values: dict, group: type) -> LandmarkMap:
+    path, ids, positions = values["landmark_map_file"], values["landmarks.ids"], values["landmarks.positions"]
+    if path and (ids or positions):
+        raise ParameterError("landmark_map_file", "give either a map file or landmarks.ids/positions, not both")
+    if path:
+        p = Path(path).expanduser()
+        if not p.is_file():
+            raise ParameterError("landmark_map_file", f"no such file: {path}")
+        try:
+            m = LandmarkMap.from_yaml(p)
+        except (OSError, ValueError) as err:
+            raise ParameterError("landmark_map_file", " ".join(str(err).split())) from None
+        where = "landmark_map_file"
+    else:
+        if not ids:
+            raise ParameterError(
+                "landmark_map_file", "no landmark map: set it, or landmarks.ids and landmarks.positions"
+            )
+        dim = group.dim
+        if len(positions) != dim * len(ids):
+            raise ParameterError(
+                "landmarks.positions",
+                f"must hold {dim} numbers per id ({dim * len(ids)} for {len(ids)} ids in mode "
+                f"{values['mode']}), got {len(positions)}",
+            )
+        try:
+            m = LandmarkMap(zip(ids, np.reshape(positions, (len(ids), dim))), frame_id=values["map_frame"], dim=dim)
+        except ValueError as err:
+            raise ParameterError("landmarks.ids", str(err).removeprefix("landmark map: ")) from None
+        where = "landmarks.positions"
+    if m.dim != group.dim:
+        raise ParameterError(where, f"the map is {m.dim}D but mode {values['mode']} needs {group.dim}D landmarks")
+    if m.frame_id != values["map_frame"]:
+        raise ParameterError(
+            where, f"the map is in frame {m.frame_id!r} but map_frame is {values['map_frame']!r}"
+        )
+    return m
+
+
+def _pose(name: str, v: Sequence[float], group: type) -> Optional[list]:
+    if not v:
+        return None
+    want = 3 if group is SE2 else 7
+    if len(v) != want:
+        form = "[x, y, theta]" if group is SE2 else "[x, y, z, qx, qy, qz, qw]"
+        raise ParameterError(name, f"must be {form} ({want} numbers) in mode {'se2' if group is SE2 else 'se3'}, "
+                                   f"got {len(v)} numbers")
+    if group is SE3:
+        try:
+            SE3(np.asarray(v, dtype=np.float64))
+        except ValueError as err:
+            raise ParameterError(name, f"not a valid pose ({err})") from None
+    return list(v)
+
+
+def read(node: Any) -> NodeConfig:
+    """The node's parameters, validated; raises :class:`ParameterError` for the first bad one."""
+    values = {spec.name: _get(node, spec) for spec in PARAMETERS}
+    return validate(values)
+
+
+def validate(values: dict) -> NodeConfig:
+    """Validate a full set of parameter values (see :func:`read`); also usable without a node."""
+    values = dict(values)
+    group = GROUPS[values["mode"]]
+    for name in ("map_frame", "odom_frame", "base_link_frame"):
+        _frame(values, name)
+    if values["world_frame"] and values["world_frame"] != values["map_frame"]:
+        raise ParameterError(
+            "world_frame",
+            f"must be empty or equal to map_frame ({values['map_frame']!r}), got {values['world_frame']!r}: this "
+            "node estimates the pose in the landmark map's frame and broadcasts map->odom",
+        )
+    if values["odom_frame"] == values["map_frame"] or values["odom_frame"] == values["base_link_frame"]:
+        raise ParameterError("odom_frame", "must differ from map_frame and base_link_frame")
+    for name, required in (("odom_topic", True), ("landmarks_topic", True), ("initialpose_topic", False),
+                           ("initial_pose_from_topic", False)):
+        _topic(values, name, required)
+    odom_type = ODOM_TYPES[values["odom_type"]]
+    tc = values["twist_covariance"]
+    if tc and (len(tc) != 6 or min(tc) < 0):
+        raise ParameterError("twist_covariance", f"must be 6 variances >= 0 (vx vy vz wx wy wz), got {tc!r}")
+    floor = values["twist_variance_floor"]
+    if floor and (len(floor) != 6 or min(floor) < 0):
+        raise ParameterError("twist_variance_floor", f"must be 6 variances >= 0 (vx vy vz wx wy wz), got {floor!r}")
+    if odom_type == "geometry_msgs/msg/TwistStamped" and not tc:
+        raise ParameterError("twist_covariance", "odom_type TwistStamped carries no covariance: set 6 variances")
+    gate = values["gate_probability"]
+    if not 0.0 < gate <= 1.0:
+        raise ParameterError("gate_probability", f"must be in (0, 1] (1 disables the gate), got {gate!r}")
+    if values["marker_scale"] <= 0.0:
+        raise ParameterError("marker_scale", f"must be > 0, got {values['marker_scale']!r}")
+    landmark_map = _landmark_map(values, group)
+    initial_pose = _pose("initial_pose", values["initial_pose"], group)
+    extrinsic = _pose("sensor_extrinsic", values["sensor_extrinsic"], group)
+    sigma = values["initial_sigma"]
+    if not sigma:
+        raise ParameterError("initial_sigma", "must list 1, 3 or 6 standard deviations")
+    try:
+        rp = ReplayParams(
+            mode=values["mode"],
+            odom_topic=values["odom_topic"],
+            landmarks_topic=values["landmarks_topic"],
+            noise=values["noise"],
+            twist_covariance=tuple(tc) if tc else None,
+            twist_variance_floor=tuple(floor) if floor else None,
+            gate_probability=gate,
+            lag=values["lag"],
+            initial_pose=initial_pose if initial_pose is not None else "identity",
+            initial_sigma=tuple(sigma),
+            sensor_extrinsic=extrinsic,
+        )
+    except ValueError as err:  # pragma: no cover - each field is checked above
+        raise ParameterError("mode", str(err)) from None
+    try:
+        X0, P0 = initial_state(group, rp, None)
+    except ValueError as err:
+        name = "initial_sigma" if "initial_sigma" in str(err) else "initial_pose"
+        raise ParameterError(name, str(err).removeprefix(f"{name} ")) from None
+    default_cov = np.diag(tc) if tc else None
+    return NodeConfig(values, group, rp, landmark_map, X0, P0, odom_type, default_cov)
