@@ -597,7 +597,13 @@ def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
     return _Layout(dtype, full)
 
 
-def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
+def cloud_records(msg: Any, dim: int, max_points: int, layout_of: Callable, cache: dict) -> tuple:
+    """The checks every landmark field set shares: endianness, counts, row_step, data length.
+
+    ``layout_of(dim, point_step, fields)`` builds the numpy record layout of a field set (raising MessageError for
+    missing or mistyped fields); layouts are kept in ``cache`` by (dim, point_step, fields). Returns (stamp_ns,
+    frame_id, records, layout).
+    """
     stamp = stamp_to_ns(msg.header.stamp)
     frame = str(msg.header.frame_id)
     if msg.is_bigendian:
@@ -607,21 +613,23 @@ def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
     k = height * width
     if k > max_points:
         raise MessageError("too_many_points", f"{width}x{height} > {max_points}")
-
     key = (dim, point_step, tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields))
-    layout = _LAYOUTS.get(key)
+    layout = cache.get(key)
     if layout is None:
-        layout = _layout(dim, point_step, key[2])
-        if len(_LAYOUTS) < 256:
-            _LAYOUTS[key] = layout
-
+        layout = layout_of(dim, point_step, key[2])
+        if len(cache) < 256:
+            cache[key] = layout
     if row_step != width * point_step:
         raise MessageError("row_step", f"row_step {row_step} != width {width} * point_step {point_step}")
     buf = _buffer(msg.data)
     if buf.nbytes != height * row_step:
         raise MessageError("data_length", f"{buf.nbytes} bytes, expected {height} * {row_step}")
+    return stamp, frame, np.frombuffer(buf, dtype=layout.dtype, count=k), layout
 
-    rec = np.frombuffer(buf, dtype=layout.dtype, count=k)
+
+def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
+    stamp, frame, rec, layout = cloud_records(msg, dim, max_points, _layout, _LAYOUTS)
+    k = len(rec)
     points = np.empty((k, dim))
     for i, axis in enumerate(_AXES[:dim]):
         points[:, i] = rec[axis]

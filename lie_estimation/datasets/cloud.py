@@ -32,9 +32,8 @@ from ..messages import (
     LandmarkReading,
     MessageError,
     _as_types,
-    _buffer,
+    cloud_records,
     header_message,
-    stamp_to_ns,
 )
 
 __all__ = ["POLAR_FIELDS", "VARIANCE_FIELDS", "is_polar_cloud", "polar_landmarks_from_cloud", "polar_landmark_cloud"]
@@ -112,27 +111,8 @@ def polar_landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_P
 
 
 def _decode(msg: Any, dim: int, max_points: int) -> LandmarkReading:
-    stamp = stamp_to_ns(msg.header.stamp)
-    frame = str(msg.header.frame_id)
-    if msg.is_bigendian:
-        raise MessageError("big_endian")
-    height, width = int(msg.height), int(msg.width)
-    point_step, row_step = int(msg.point_step), int(msg.row_step)
-    k = height * width
-    if k > max_points:
-        raise MessageError("too_many_points", f"{width}x{height} > {max_points}")
-    key = (dim, point_step, tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields))
-    layout = _LAYOUTS.get(key)
-    if layout is None:
-        layout = _layout(dim, point_step, key[2])
-        if len(_LAYOUTS) < 256:
-            _LAYOUTS[key] = layout
-    if row_step != width * point_step:
-        raise MessageError("row_step", f"row_step {row_step} != width {width} * point_step {point_step}")
-    buf = _buffer(msg.data)
-    if buf.nbytes != height * row_step:
-        raise MessageError("data_length", f"{buf.nbytes} bytes, expected {height} * {row_step}")
-    rec = np.frombuffer(buf, dtype=layout.dtype, count=k)
+    stamp, frame, rec, layout = cloud_records(msg, dim, max_points, _layout, _LAYOUTS)
+    k = len(rec)
     points = np.empty((k, dim))
     for i, name in enumerate(POLAR_FIELDS[dim]):
         points[:, i] = rec[name]
