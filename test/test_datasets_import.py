@@ -1,4 +1,4 @@
-"""Importers on small synthetic .mat files (always) and on the real datasets (when /work/shared/data exists)."""
+"""Importers on small synthetic .mat files (always) and on the real datasets (when ../shared/data exists)."""
 
 import math
 import os
@@ -17,9 +17,8 @@ from lie_estimation.datasets.polar import PolarLandmarkModel
 
 scipy_io = pytest.importorskip("scipy.io")
 
+# ../shared/data beside the repository (as CI lays it out), or $LOCALISATION_DATA
 DATA = Path(os.environ.get("LOCALISATION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
-if not DATA.is_dir():
-    DATA = Path("/work/shared/data")
 LITW = DATA / "lost_in_the_woods" / "dataset2.mat"
 STEREO = DATA / "utias_dataset3_stereo" / "dataset3.mat"
 

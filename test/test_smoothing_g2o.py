@@ -1,4 +1,4 @@
-"""g2o import/export, initialisation, and the reference χ² of the shared benchmarks (skipped without /work/shared)."""
+"""g2o import/export, initialisation, and the reference χ² of the shared benchmarks (skipped without ../shared)."""
 
 from __future__ import annotations
 
