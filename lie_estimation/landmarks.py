@@ -224,7 +224,8 @@ class LandmarkMap:
 # ----------------------------------------------------------------------------------------------------------------
 # Measurement model
 # ----------------------------------------------------------------------------------------------------------------
-def _pose_of(X: LieGroup, block: int) -> tuple[LieGroup, int]:
+def pose_of(X: LieGroup, block: int) -> tuple[LieGroup, int]:
+    """The pose block of a state (a Bundle's element ``block``, or X itself) and its tangent offset."""
     if isinstance(X, Bundle):
         elements = X.elements
         if not 0 <= block < len(elements):
@@ -262,7 +263,7 @@ class CartesianLandmarkModel:
 
     def predict(self, X: LieGroup, b: Any) -> tuple[np.ndarray, np.ndarray]:
         """(ŷ, H): the expected measurement of the landmark at ``b`` and its Jacobian (dim, X.DoF)."""
-        pose, offset = _pose_of(X, self.pose_block)
+        pose, offset = pose_of(X, self.pose_block)
         if self.extrinsic is not None and type(self.extrinsic) is not type(pose):
             raise TypeError(f"extrinsic is a {type(self.extrinsic).__name__}, the pose a {type(pose).__name__}")
         y, Hp = observe(pose, b, self.extrinsic)

@@ -725,6 +725,15 @@ def landmark_cloud(
             rec[name] = C[:, r, c]
     else:
         rec["sigma"] = s
+    return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
+
+
+def cloud_message(rec: np.ndarray, names: list, offsets: list, codes: list, stamp_ns: int, frame_id: str,
+                  t: "MessageTypes") -> Any:
+    """A one-row, little-endian, dense PointCloud2 holding the records ``rec`` (fields named, placed and typed by
+    ``names``, ``offsets``, ``codes``), for every landmark field set."""
+    k = len(rec)
+    point_step = rec.dtype.itemsize
     PF = t["sensor_msgs/msg/PointField"]
     fields = [PF(name=n, offset=o, datatype=c, count=1) for n, o, c in zip(names, offsets, codes)]
     return t["sensor_msgs/msg/PointCloud2"](

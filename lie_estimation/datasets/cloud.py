@@ -32,8 +32,8 @@ from ..messages import (
     LandmarkReading,
     MessageError,
     _as_types,
+    cloud_message,
     cloud_records,
-    header_message,
 )
 
 __all__ = ["POLAR_FIELDS", "VARIANCE_FIELDS", "is_polar_cloud", "polar_landmarks_from_cloud", "polar_landmark_cloud"]
@@ -179,16 +179,4 @@ def polar_landmark_cloud(
     for i, name in enumerate(VARIANCE_FIELDS[dim]):
         rec[name] = var[:, i]
     rec["id"] = ids
-    PF = t["sensor_msgs/msg/PointField"]
-    fields = [PF(name=n, offset=o, datatype=c, count=1) for n, o, c in zip(names, offsets, codes)]
-    return t["sensor_msgs/msg/PointCloud2"](
-        header=header_message(stamp_ns, frame_id, t),
-        height=1,
-        width=k,
-        fields=fields,
-        is_bigendian=False,
-        point_step=point_step,
-        row_step=point_step * k,
-        data=t.uint8_sequence(rec.view(np.uint8).reshape(-1) if k else np.zeros(0, np.uint8)),
-        is_dense=True,
-    )
+    return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..base import LieGroup
 from ..bundle import Bundle
-from ..landmarks import observe
+from ..landmarks import observe, pose_of
 
 __all__ = [
     "PolarLandmarkModel",
@@ -113,15 +113,6 @@ def polar_to_cartesian(polar: Any) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"polar coordinates must have 2 or 3 entries, got {q.shape}")
 
 
-def _pose_of(X: LieGroup, block: int) -> tuple[LieGroup, int]:
-    if isinstance(X, Bundle):
-        elements = X.elements
-        if not 0 <= block < len(elements):
-            raise ValueError(f"pose_block {block} out of range for {type(X).__name__}")
-        return elements[block], sum(t.DoF for t in type(X).types[:block])
-    return X, 0
-
-
 class PolarLandmarkModel:
     """y = polar((X·S)⁻¹·b) + n, with H = J_polar · ∂p/∂δx (``predict`` is the ESKF's landmark-model interface).
 
@@ -142,7 +133,7 @@ class PolarLandmarkModel:
         self.bearing_centre = float(bearing_centre)
 
     def _cartesian(self, X: LieGroup, b: Any) -> tuple[np.ndarray, np.ndarray, int]:
-        pose, offset = _pose_of(X, self.pose_block)
+        pose, offset = pose_of(X, self.pose_block)
         if self.extrinsic is not None and type(self.extrinsic) is not type(pose):
             raise TypeError(f"extrinsic is a {type(self.extrinsic).__name__}, the pose a {type(pose).__name__}")
         p, Hp = observe(pose, np.asarray(b, dtype=np.float64), self.extrinsic)
