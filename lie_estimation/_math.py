@@ -113,12 +113,17 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
         stop = min(start + CHUNK, n)
         for i in written:
             out[i, start:stop] = values[i]
+        if zeros:
+            out[zeros, start:stop] = 0.0
 
     starts = range(0, max(n, 1), CHUNK)
     values = chunk(0)
-    # Structural zeros (of Jacobians and adjoints) are left to np.zeros, whose untouched pages cost nothing.
+    # Structural zeros (of Jacobians and adjoints) are written chunk by chunk with the rest, into np.empty: a
+    # result this size usually reuses the heap block the previous one freed (glibc raises its mmap threshold after
+    # the first free), so np.zeros would memset the whole block first instead of getting lazy zero pages.
     written = [i for i, v in enumerate(values) if not (type(v) is float and v == 0.0)]
-    out = np.zeros((len(values), n)) if len(written) < len(values) else np.empty((len(values), n))
+    zeros = [i for i in range(len(values)) if i not in written]
+    out = np.empty((len(values), n))
     store(0, values)
     for start in starts[1:]:
         store(start, chunk(start))

@@ -73,14 +73,19 @@ def rotate(m, x, y, z, w, px, py, pz):
 
 
 def rotation_matrix(m, x, y, z, w):
-    """R(q), eq. (138), row-major, written with the unit-norm identity so that R is orthonormal to rounding."""
-    xx, yy, zz = x * x, y * y, z * z
-    xy, xz, yz = x * y, x * z, y * z
-    wx, wy, wz = w * x, w * y, w * z
+    """R(q), eq. (138), row-major, written with the unit-norm identity so that R is orthonormal to rounding.
+
+    The factor 2 goes into one operand of each product (scaling by 2 is exact, so the result is bit for bit that
+    of 2·(products)), which saves a third of the array operations in a batch.
+    """
+    x2, y2, z2 = x + x, y + y, z + z
+    xx, yy, zz = x * x2, y * y2, z * z2
+    xy, xz, yz = x * y2, x * z2, y * z2
+    wx, wy, wz = w * x2, w * y2, w * z2
     return (
-        1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy),
-        2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx),
-        2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy),
+        1.0 - (yy + zz), xy - wz, xz + wy,
+        xy + wz, 1.0 - (xx + zz), yz - wx,
+        xz - wy, yz + wx, 1.0 - (xx + yy),
     )
 
 
