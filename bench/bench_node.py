@@ -6,7 +6,10 @@ Targets (from the project's issue):
    nothing takes without loss (same message type nav_msgs/Odometry, same QoS: the node's default input QoS,
    best effort, keep-last 100). Each is fed for 2 s at a fixed rate by a publisher in this process;
    a rate passes when every message sent was received (node: ``odometry_received`` in /diagnostics; peer: its
-   own count). The rate is ramped up until a step loses messages (one retry), then bisected.
+   own count). The rate is ramped up until a step loses messages (one retry), then bisected (one retry too).
+   The target's peer is spun by rclpy's default SingleThreadedExecutor (what ``rclpy.spin`` does); the node spins
+   its default ``executor: events`` (rclpy's C++ EventsExecutor), so an info row also gives a bare subscriber on
+   the EventsExecutor, to show how much of the margin is the executor.
    Also: no loss at 200 Hz odometry + 20 Hz landmarks for 10 s (sent vs the node's diagnostics counters).
 2. Latency from a landmark message to the corrected pose, end to end from this process (send, then the pose
    with the landmark's stamp arrives), p50 and p99, against a bare rclpy node that republishes every
@@ -14,7 +17,7 @@ Targets (from the project's issue):
    Samples of the two alternate, so load from elsewhere hits both alike.
 
 The node runs with its defaults (``python -m localisation.node``, wall clock) plus the SE(2) bag's map and a
-0.1 s diagnostics period; the peers are this file run as ``--peer subscriber`` / ``--peer republisher``.
+0.1 s diagnostics period; the peers are this file run as ``--peer subscriber`` / ``subscriber-events`` / ``republisher``.
 Called by ``bench/run.py`` through :func:`run`; ``python bench/bench_node.py`` runs it alone.
 """
 
@@ -77,7 +80,9 @@ def _output_qos() -> Any:
 
 def peer_main(kind: str) -> int:
     """``subscriber``: counts /bare/odom messages (and does nothing else), publishing the count on /bare/count
-    every 50 ms. ``republisher``: republishes every /bare/landmarks PointCloud2 on /bare/echo."""
+    every 50 ms, spun by rclpy's default SingleThreadedExecutor (what ``rclpy.spin`` uses): the target's peer.
+    ``subscriber-events``: the same on /bare_events/*, spun by rclpy's EventsExecutor (the node's default
+    executor), for information. ``republisher``: republishes every /bare/landmarks PointCloud2 on /bare/echo."""
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -85,25 +90,32 @@ def peer_main(kind: str) -> int:
     from std_msgs.msg import UInt64
 
     rclpy.init()
-    node = rclpy.create_node(f"bare_{kind}")
-    if kind == "subscriber":
+    node = rclpy.create_node("bare_" + kind.replace("-", "_"))
+    if kind in ("subscriber", "subscriber-events"):
         count = [0]
+        prefix = "/bare" if kind == "subscriber" else "/bare_events"
 
         def on_odom(msg: Any) -> None:
             count[0] += 1
 
-        node.create_subscription(Odometry, "/bare/odom", on_odom, _input_qos())
-        pub = node.create_publisher(UInt64, "/bare/count", 10)
+        node.create_subscription(Odometry, f"{prefix}/odom", on_odom, _input_qos())
+        pub = node.create_publisher(UInt64, f"{prefix}/count", 10)
         node.create_timer(0.05, lambda: pub.publish(UInt64(data=count[0])))
     elif kind == "republisher":
         echo = node.create_publisher(PointCloud2, "/bare/echo", _output_qos())
         node.create_subscription(PointCloud2, "/bare/landmarks", echo.publish, _input_qos())
     else:
         raise SystemExit(f"unknown peer {kind!r}")
-    executor = SingleThreadedExecutor()
+    if kind == "subscriber-events":
+        from rclpy.experimental import EventsExecutor
+
+        executor = EventsExecutor()
+    else:
+        executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
-        executor.spin()
+        while rclpy.ok():  # as the node's main loop (EventsExecutor.spin() never returns to Python in Jazzy)
+            executor.spin_once(timeout_sec=0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -203,10 +215,13 @@ class Harness:
         self.odom = n.create_publisher(Odometry, "/odom", _input_qos())
         self.landmarks = n.create_publisher(PointCloud2, "/landmarks", _input_qos())
         self.bare_odom = n.create_publisher(Odometry, "/bare/odom", _input_qos())
+        self.events_odom = n.create_publisher(Odometry, "/bare_events/odom", _input_qos())
         self.bare_landmarks = n.create_publisher(PointCloud2, "/bare/landmarks", _input_qos())
         self.diags = DiagnosticsCollector(n)
         self.bare_count = [0, 0.0]  # count, receipt time
+        self.events_count = [0, 0.0]
         n.create_subscription(UInt64, "/bare/count", self._on_count, reliable_qos(10))
+        n.create_subscription(UInt64, "/bare_events/count", self._on_events_count, reliable_qos(10))
         self.arrivals: list[tuple[str, float, int]] = []  # (source, receipt time, stamp)
         self._lock = threading.Lock()
         n.create_subscription(PoseWithCovarianceStamped, "/localisation/pose", lambda d: self._arrive("node", d), _output_qos(),
@@ -218,6 +233,9 @@ class Harness:
 
     def _on_count(self, msg: Any) -> None:
         self.bare_count = [int(msg.data), time.monotonic()]
+
+    def _on_events_count(self, msg: Any) -> None:
+        self.events_count = [int(msg.data), time.monotonic()]
 
     def _arrive(self, source: str, data: bytes) -> None:
         t = time.perf_counter()
@@ -246,25 +264,27 @@ class Harness:
                 return v
             last = v
 
-    def bare_received(self, settle: float = 0.3) -> int:
+    def bare_received(self, settle: float = 0.3, counter: str = "bare_count") -> int:
         last = None
         while True:
             time.sleep(settle)
             deadline = time.monotonic() + 5
-            while self.bare_count[1] < time.monotonic() - 0.2:
+            while getattr(self, counter)[1] < time.monotonic() - 0.2:
                 if time.monotonic() > deadline:
-                    raise TimeoutError("no count from the bare subscriber")
+                    raise TimeoutError(f"no count from the bare subscriber ({counter})")
                 time.sleep(0.01)
-            v = self.bare_count[0]
+            v = getattr(self, counter)[0]
             if v == last:
                 return v
             last = v
 
     # --- (1) sustained rate --------------------------------------------------------------------------------
     def step(self, target: str, rate: float) -> tuple[bool, float, int, int]:
-        """Feed ``target`` ('node' or 'bare') odometry at ``rate``; (lossless, achieved rate, sent, lost)."""
-        pub = self.odom if target == "node" else self.bare_odom
-        count = self.node_received if target == "node" else self.bare_received
+        """Feed ``target`` ('node', 'bare' or 'bare_events') odometry at ``rate``; (lossless, achieved rate, sent,
+        lost)."""
+        pub = {"node": self.odom, "bare": self.bare_odom, "bare_events": self.events_odom}[target]
+        count = {"node": self.node_received, "bare": self.bare_received,
+                 "bare_events": lambda: self.bare_received(counter="events_count")}[target]
         n = max(STEP_MIN_MESSAGES, int(rate * STEP_SECONDS))
         before = count()
         msg, stamps = self.odom_msg, self.stamps
@@ -292,6 +312,8 @@ class Harness:
         for _ in range(BISECT_STEPS):
             mid = 0.5 * (lo + hi)
             ok, achieved, n, lost = self.step(target, mid)
+            if not ok:  # the same one retry as on the ramp
+                ok, achieved, n, lost = self.step(target, mid)
             log.append({"target": target, "rate": mid, "achieved": achieved, "sent": n, "lost": lost, "ok": ok})
             lo, hi = (mid, hi) if ok else (lo, mid)
         return lo, False
@@ -417,13 +439,15 @@ def run(*, write_json: bool = True) -> dict:
     try:
         procs["node"] = start_process(node_command(params), domain, logs, "node")
         procs["subscriber"] = start_process(me + ["subscriber"], domain, logs, "bare_subscriber")
+        procs["subscriber_events"] = start_process(me + ["subscriber-events"], domain, logs, "bare_events")
         procs["republisher"] = start_process(me + ["republisher"], domain, logs, "bare_republisher")
         with RosSession(domain, "bench_node") as session:
             h = Harness(session, procs["node"])
             wait_until(lambda: all(p.get_subscription_count() > 0 for p in
-                                   (h.odom, h.landmarks, h.bare_odom, h.bare_landmarks)), 30,
+                                   (h.odom, h.landmarks, h.bare_odom, h.bare_landmarks, h.events_odom)), 30,
                        what="the node and the peers", alive=procs["node"])
-            wait_until(lambda: h.bare_count[1] > 0 and h.diags.count() > 0, 30, what="first counters")
+            wait_until(lambda: h.bare_count[1] > 0 and h.events_count[1] > 0 and h.diags.count() > 0, 30,
+                       what="first counters")
             time.sleep(0.5)  # the reliable outputs' matching, both ways
 
             print("bench_node: (2) latency landmark -> corrected pose ...", flush=True)
@@ -432,6 +456,7 @@ def run(*, write_json: bool = True) -> dict:
             ramp: list = []
             bare_rate, bare_limited = h.max_rate("bare", ramp)
             node_rate, node_limited = h.max_rate("node", ramp)
+            events_rate, events_limited = h.max_rate("bare_events", ramp)
             print("bench_node: (1b) 200 Hz odometry + 20 Hz landmarks ...", flush=True)
             mixed = h.mixed()
             alive = procs["node"].poll() is None
@@ -455,6 +480,9 @@ def run(*, write_json: bool = True) -> dict:
     rows = [
         ("max odometry rate without loss", rate_cell(node_rate, node_limited), rate_cell(bare_rate, bare_limited),
          f"{rate_ratio:.2f}", f">= {TARGET_RATE_RATIO}", verdict(rate_ratio >= TARGET_RATE_RATIO)),
+        ("  bare peer on rclpy's EventsExecutor (info)", rate_cell(node_rate, node_limited),
+         rate_cell(events_rate, events_limited), f"{node_rate / events_rate:.2f}" if events_rate else "nan", "-",
+         "info"),
         ("200 Hz odom + 20 Hz landmarks, 10 s: received/sent",
          f"{mixed['received_odometry']}/{mixed['sent_odometry']} odom, "
          f"{mixed['received_landmarks']}/{mixed['sent_landmarks']} landmarks", "-", "-", "no loss",
@@ -480,7 +508,8 @@ def run(*, write_json: bool = True) -> dict:
 
     results.update({
         "rate": {"node_max": node_rate, "node_publisher_bound": node_limited, "bare_max": bare_rate,
-                 "bare_publisher_bound": bare_limited, "ratio": rate_ratio, "target": TARGET_RATE_RATIO,
+                 "bare_publisher_bound": bare_limited, "bare_events_max": events_rate,
+                 "bare_events_publisher_bound": events_limited, "ratio": rate_ratio, "target": TARGET_RATE_RATIO,
                  "met": rate_ratio >= TARGET_RATE_RATIO, "steps": ramp},
         "mixed_200hz_20hz": dict(mixed, seconds=MIXED_SECONDS, lossless=lossless),
         "latency_s": {"node_p50": node_p50, "node_p99": node_p99, "bare_p50": bare_p50, "bare_p99": bare_p99,
@@ -499,7 +528,7 @@ def run(*, write_json: bool = True) -> dict:
 
 def main(argv: Optional[list] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--peer", choices=("subscriber", "republisher"), help="run a bare peer (internal)")
+    parser.add_argument("--peer", choices=("subscriber", "subscriber-events", "republisher"), help="run a bare peer (internal)")
     args = parser.parse_args(argv)
     if args.peer:
         return peer_main(args.peer)

@@ -76,6 +76,7 @@ localisation:
 
     # --- node -----------------------------------------------------------------------------------------------
     lifecycle: false                   # true: a managed node that starts unconfigured
+    executor: events                   # events (rclpy's C++ EventsExecutor) or single_threaded
     enabled: true                      # false: start disabled (see ~/enable)
     log_throttle_period: 5.0           # s between repeated warnings of one kind
     use_sim_time: false                # true: take the time from /clock (bag replay)

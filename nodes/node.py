@@ -1054,9 +1054,28 @@ def create_node(lifecycle: Optional[bool] = None, **kwargs: Any) -> Node:
     return LocalisationLifecycleNode(**kwargs) if lifecycle else LocalisationNode(**kwargs)
 
 
+def _make_executor(node: Node) -> Any:
+    """The executor the ``executor`` parameter names. rclpy's EventsExecutor (C++, experimental in Jazzy) dispatches
+    each message without rebuilding a Python wait set, which roughly doubles the rate the node keeps up with; it is
+    the default, with the SingleThreadedExecutor as the fallback when an rclpy lacks it."""
+    from rclpy.executors import SingleThreadedExecutor
+
+    kind = node.get_parameter("executor").value
+    if kind not in params_module.SPECS["executor"].choices:
+        raise ParameterError("executor", f"must be one of events, single_threaded, got {kind!r}")
+    if kind == "events":
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:
+            node.get_logger().warning("executor: rclpy has no EventsExecutor here; using single_threaded")
+        else:
+            return EventsExecutor(context=node.context)
+    return SingleThreadedExecutor(context=node.context)
+
+
 def main(args: Optional[Sequence[str]] = None) -> int:
     """Run the node until shutdown (Ctrl-C, SIGTERM); exit status 2 for an invalid parameter."""
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
     from rclpy.utilities import remove_ros_args
 
     argv = list(sys.argv if args is None else args)
@@ -1070,10 +1089,10 @@ def main(args: Optional[Sequence[str]] = None) -> int:
     try:
         try:
             node = create_node()
+            executor = _make_executor(node)
         except ParameterError as err:
             print(f"localisation node: error: {err}", file=sys.stderr)
             return 2
-        executor = SingleThreadedExecutor()
         executor.add_node(node)
         log = node.get_logger()
         while rclpy.ok():

@@ -64,6 +64,9 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("mode", "se2", "string", "filter group: se2 (planar x, y, theta) or se3 (6-DoF); must match the map",
          choices=("se2", "se3")),
     Spec("lifecycle", False, "bool", "run as a managed (lifecycle) node, starting unconfigured"),
+    Spec("executor", "events", "string",
+         "executor of `localisation node`: events (rclpy's C++ EventsExecutor, ~2x the message rate) or "
+         "single_threaded (rclpy's SingleThreadedExecutor)", choices=("events", "single_threaded")),
     Spec("enabled", True, "bool", "process inputs from the start (otherwise wait for ~/enable)"),
     Spec("map_frame", "map", "string", "frame of the landmark map, of the estimate and of every output"),
     Spec("odom_frame", "odom", "string", "odometry frame: TF map->odom is broadcast from map_frame to it"),

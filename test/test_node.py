@@ -264,6 +264,7 @@ BAD_PARAMETERS = [
     (dict(gate_probability=0.0), "gate_probability", "(0, 1]"),
     (dict(world_frame="odom"), "world_frame", "map_frame"),
     (dict(input_qos="fast"), "input_qos", "sensor_data, reliable"),
+    (dict(executor="multi"), "executor", "events, single_threaded"),
     (dict(odom_topic="not a topic"), "odom_topic", "not a valid topic name"),
     (dict(landmark_map_file="", **{"landmarks.ids": [1, 2], "landmarks.positions": [1.0, 2.0, 3.0]}),
      "landmarks.positions", "2 numbers per id"),
@@ -281,6 +282,17 @@ def test_invalid_parameters_are_refused_with_the_parameter_named(context, overri
     assert info.value.name == name
     assert str(info.value).startswith(f"parameter '{name}': ")
     assert fragment in str(info.value)
+
+
+@pytest.mark.parametrize("kind, expected", [("events", "EventsExecutor"), ("single_threaded", "SingleThreadedExecutor")])
+def test_the_executor_parameter_picks_the_executor_main_spins(harness, kind, expected):
+    from localisation.node import _make_executor
+
+    executor = _make_executor(harness(executor=kind).node)
+    try:
+        assert type(executor).__name__ == expected
+    finally:
+        executor.shutdown()
 
 
 def test_inline_map_and_integer_values_for_doubles_are_accepted(harness):
