@@ -1056,7 +1056,7 @@ def create_node(lifecycle: Optional[bool] = None, **kwargs: Any) -> Node:
 
 def _make_executor(node: Node) -> Any:
     """The executor the ``executor`` parameter names. rclpy's EventsExecutor (C++, experimental in Jazzy) dispatches
-    each message without rebuilding a Python wait set, which roughly doubles the rate the node keeps up with; it is
+    each message without rebuilding a Python wait set, which raises the message rate the node keeps up with; it is
     the default, with the SingleThreadedExecutor as the fallback when an rclpy lacks it."""
     from rclpy.executors import SingleThreadedExecutor
 
@@ -1093,6 +1093,10 @@ def main(args: Optional[Sequence[str]] = None) -> int:
         except ParameterError as err:
             print(f"localisation node: error: {err}", file=sys.stderr)
             return 2
+        except Exception:
+            if not rclpy.ok():  # Ctrl-C or SIGTERM while starting up invalidates the context: a plain exit
+                return 0
+            raise
         executor.add_node(node)
         log = node.get_logger()
         while rclpy.ok():
