@@ -65,7 +65,7 @@ PARAMETERS: tuple[Spec, ...] = (
          choices=("se2", "se3")),
     Spec("lifecycle", False, "bool", "run as a managed (lifecycle) node, starting unconfigured"),
     Spec("executor", "events", "string",
-         "executor of `localisation node`: events (rclpy's C++ EventsExecutor, ~2x the message rate) or "
+         "executor of `localisation node`: events (rclpy's C++ EventsExecutor: less Python per message) or "
          "single_threaded (rclpy's SingleThreadedExecutor)", choices=("events", "single_threaded")),
     Spec("enabled", True, "bool", "process inputs from the start (otherwise wait for ~/enable)"),
     Spec("map_frame", "map", "string", "frame of the landmark map, of the estimate and of every output"),
