@@ -7,8 +7,8 @@ import pytest
 
 from lie_estimation import SE2, SE3, Rn
 from lie_estimation.smoothing import (
-    BetweenFactors, BiasedMotionFactors, Cauchy, Graph, Huber, LandmarkFactors, MotionFactors, PriorFactors,
-    sqrt_information,
+    BetweenFactors, BiasedMotionFactors, Cauchy, Graph, Huber, LandmarkFactors, MotionFactors, PolarLandmarkFactors,
+    PriorFactors, sqrt_information,
 )
 
 GROUPS = [SE2, SE3]
@@ -47,7 +47,22 @@ def _batches(G, rng):
         (BiasedMotionFactors(G, keys, keys, keys, u, B, sigma=0.1),
          [G.random(rng, (F,)), G.random(rng, (F,)), C(rng.standard_normal((F, 2)))]),
         (LandmarkFactors(G, keys, keys, y, sigma=0.1), [G.random(rng, (F,)), L(3 * rng.standard_normal((F, G.dim)))]),
+        (LandmarkFactors(G, keys, keys, y, sigma=0.1, extrinsic=G.random(rng)),
+         [G.random(rng, (F,)), L(3 * rng.standard_normal((F, G.dim)))]),
+        _polar(G, rng, None),
+        _polar(G, rng, G.random(rng)),
     ]
+
+
+def _polar(G, rng, S):
+    """A polar batch whose readings are near the prediction (so that no bearing residual sits at the ±π cut)."""
+    from lie_estimation.datasets.polar import cartesian_to_polar
+
+    keys = list(range(F))
+    X, b = G.random(rng, (F,)), Rn.of(G.dim)(3 * rng.standard_normal((F, G.dim)))
+    p = X.inverse().act(b.params) if S is None else S.inverse().act(X.inverse().act(b.params))
+    y = cartesian_to_polar(p)[0] + 0.05 * rng.standard_normal((F, G.dim))
+    return PolarLandmarkFactors(G, keys, keys, y, sigma=0.1, extrinsic=S), [X, b]
 
 
 @pytest.mark.parametrize("G", GROUPS, ids=lambda g: g.__name__)
@@ -129,3 +144,38 @@ def test_graph_checks_keys_and_groups():
         g.add(MotionFactors(SE3, [0], [1], np.zeros((1, 6)), sigma=1))
     with pytest.raises(TypeError):
         g.add(MotionFactors(SE2, [0], ["b"], np.zeros((1, 3)), sigma=1))
+
+
+@pytest.mark.parametrize("G", GROUPS, ids=lambda g: g.__name__)
+def test_polar_factor_predicts_like_the_filter_model(G):
+    # the smoother's polar residual and the ESKF's polar model (written separately, on landmarks.observe) must
+    # predict the same (range, bearing[, elevation]) for a sensor offset from the body
+    from lie_estimation.datasets.polar import PolarLandmarkModel
+
+    rng = np.random.default_rng(9)
+    S = G.random(rng)
+    X = G.random(rng, (F,))
+    b = 3 * rng.standard_normal((F, G.dim))
+    y = np.tile([1.0] + [0.0] * (G.dim - 1), (F, 1))
+    r = PolarLandmarkFactors(G, list(range(F)), list(range(F)), y, sigma=0.1, extrinsic=S).evaluate(
+        [X, Rn.of(G.dim)(b)])
+    model = PolarLandmarkModel(S)
+    for f in range(F):
+        pred, _ = model.predict(X[f], b[f])
+        d = r[f] + y[f] - pred
+        d[1] = (d[1] + np.pi) % (2 * np.pi) - np.pi  # bearings agree modulo 2π (each wraps to its own interval)
+        np.testing.assert_allclose(d, 0.0, atol=1e-12)
+
+
+def test_polar_bearing_residual_is_wrapped_and_bad_input_rejected():
+    X = SE2.identity((1,))
+    b = Rn.of(2)([[-2.0, 1e-3]])  # just left of straight behind: bearing ≈ +π
+    y = [[2.0, -np.pi + 1e-3]]  # read just right of straight behind: −π + 0.001
+    r = PolarLandmarkFactors(SE2, [0], [0], y, sigma=0.1).evaluate([X, b])
+    assert abs(r[0, 1]) < 1e-2  # not 2π
+    with pytest.raises(ValueError, match="range"):
+        PolarLandmarkFactors(SE2, [0], [0], [[0.0, 0.1]], sigma=0.1)
+    with pytest.raises(TypeError, match="extrinsic"):
+        PolarLandmarkFactors(SE2, [0], [0], [[1.0, 0.1]], sigma=0.1, extrinsic=SE3.identity())
+    with pytest.raises(TypeError, match="extrinsic"):
+        LandmarkFactors(SE2, [0], [0], [[1.0, 0.1]], sigma=0.1, extrinsic=[0.2, 0.0, 0.0])

@@ -141,3 +141,46 @@ def test_fixed_variables_do_not_move_and_robust_loss_rejects_outlier():
             assert x == pytest.approx(100.0 / 11, rel=1e-6)
         else:
             assert abs(x - expect) < 0.2
+
+
+def test_linear_solvers_agree_and_fallback_is_selectable():
+    # QDLDL (the default when importable) and the SuperLU fallback solve the same normal equations: same optimum
+    g1, _, _ = _scenario(SE3, np.random.default_rng(21))
+    g2, _, _ = _scenario(SE3, np.random.default_rng(21))
+    r1 = optimize(g1, linear_solver="superlu")
+    r2 = optimize(g2)
+    assert r1.linear_solver == "superlu"
+    try:
+        import qdldl  # noqa: F401 - only whether it is importable matters
+    except ImportError:
+        assert r2.linear_solver == "superlu"
+    else:
+        assert r2.linear_solver == "qdldl"
+    assert r2.chi2 == pytest.approx(r1.chi2, rel=1e-9)
+    for i in range(3):
+        np.testing.assert_allclose(g1.value(("x", i)).params, g2.value(("x", i)).params, atol=1e-9)
+    S1 = marginal_covariances(g1, [("x", 2)], linear_solver="superlu")[("x", 2)]
+    S2 = marginal_covariances(g2, [("x", 2)])[("x", 2)]
+    np.testing.assert_allclose(S2, S1, rtol=1e-8, atol=1e-14)
+    with pytest.raises(ValueError, match="linear_solver"):
+        optimize(g1, linear_solver="cholesky")
+
+
+def test_qdldl_refactorisation_reuses_the_pattern():
+    # the ordering is computed by the first factorisation; later ones (new values, same pattern, some of them
+    # zero) must still solve exactly: compare with a dense solve each time
+    pytest.importorskip("qdldl")
+    from lie_estimation.smoothing.solver import Linearization, _QDLDL
+
+    g, _, _ = _scenario(SE2, np.random.default_rng(4))
+    lin = Linearization(g)
+    solver = _QDLDL(lin)
+    rng = np.random.default_rng(0)
+    data, grad, _, _ = lin.linearize({G: np.array(g.params(G)) for G in g.groups})
+    for damping in (1e-5, 1.0, 1e3):
+        d = data * rng.uniform(0.5, 1.5)
+        d[lin.diag_slots] += damping
+        x = solver.factor(d)(grad)
+        np.testing.assert_allclose(x, np.linalg.solve(lin.matrix(d).toarray(), grad), rtol=1e-8, atol=1e-12)
+        X = solver.factor(d)(np.stack([grad, 2 * grad], axis=1))
+        np.testing.assert_allclose(X[:, 1], 2 * x, rtol=1e-12, atol=1e-15)

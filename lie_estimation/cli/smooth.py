@@ -15,13 +15,16 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help=COMMANDS["smooth"][1] if "smooth" in COMMANDS else "smooth a bag's trajectory offline",
         description="Estimate the whole trajectory of a bag of the localisation schema (docs/bag_schema.md) by "
         "iterated least squares over every odometry and landmark reading (a factor graph, docs/smoothing.md), "
-        "and evaluate it against /ground_truth like 'replay'. Without --map the landmarks are estimated too.",
+        "and evaluate it against /ground_truth like 'replay'. Without --map the landmarks are estimated too. "
+        "Cartesian or polar (range, bearing[, elevation]) landmark clouds; clouds in a sensor frame need "
+        "sensor_extrinsic in --params, as for 'replay'.",
     )
     p.add_argument("bag", type=Path, help="rosbag2 directory (metadata.yaml + .mcap) or a bare .mcap file")
     p.add_argument("--map", type=Path, metavar="MAP", help="landmark map YAML (omit to estimate the landmarks)")
     p.add_argument("--mode", choices=("se2", "se3"), help="group when there is no map (default: the map's dimension)")
     p.add_argument("--params", type=Path, metavar="YAML",
-                   help="parameters (keys: see lie_estimation.replay.ReplayParams; the filter-only ones are ignored)")
+                   help="parameters, the file 'replay' takes (keys: lie_estimation.replay.ReplayParams; the "
+                   "filter-only ones are ignored)")
     p.add_argument("--calibrate", action="store_true", help="estimate a constant odometry twist bias as well")
     p.add_argument("--solver", choices=("gn", "lm"), default="lm", help="Gauss-Newton or Levenberg-Marquardt (default)")
     p.add_argument("--max-iterations", type=int, default=100, metavar="N")

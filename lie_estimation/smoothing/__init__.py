@@ -9,7 +9,8 @@
 """
 
 from .factors import (
-    BetweenFactors, BiasedMotionFactors, FactorBatch, LandmarkFactors, MotionFactors, PriorFactors, sqrt_information,
+    BetweenFactors, BiasedMotionFactors, FactorBatch, LandmarkFactors, MotionFactors, PolarLandmarkFactors,
+    PriorFactors, sqrt_information,
 )
 from .graph import Graph
 from .losses import Cauchy, Huber, Loss
@@ -17,6 +18,6 @@ from .solver import IterationRecord, SolverOptions, SolverResult, marginal_covar
 
 __all__ = [
     "Graph", "FactorBatch", "PriorFactors", "MotionFactors", "BiasedMotionFactors", "BetweenFactors",
-    "LandmarkFactors", "sqrt_information", "Loss", "Huber", "Cauchy", "optimize", "SolverOptions",
-    "SolverResult", "IterationRecord", "marginal_covariances",
+    "LandmarkFactors", "PolarLandmarkFactors", "sqrt_information", "Loss", "Huber", "Cauchy", "optimize",
+    "SolverOptions", "SolverResult", "IterationRecord", "marginal_covariances",
 ]

@@ -5,14 +5,17 @@ Nodes are the odometry stamps plus any landmark stamp that falls between two of 
 t_a < t_b a motion factor carries u = v·(t_b − t_a), v the twist of the odometry message that covers (t_{k−1}, t_k]
 ∋ t_b, with the same noise rule as the filter (``noise``: ``sample`` W = Σ·Δt·(t_k − t_{k−1}), ``density`` W = Σ·Δt).
 The first node has the filter's prior (``initial_pose``, ``initial_sigma``). With a map the initial guess is the
-ESKF's estimate (:func:`lie_estimation.replay.run_filter`), without one the composed odometry. Each landmark reading adds
-y = X_i⁻¹·b_k + n; known landmarks (a map) are fixed variables, unknown ones are estimated from the first
-observation. With ``calibrate`` a constant twist bias c ∈ R^DoF enters every motion factor as u = (ṽ − c)·Δt
-(eq. 111 with B = Δt·I); it has a weak zero prior (σ = 10 in twist units) so that unobservable axes stay finite.
+poses registered on the landmarks of each reading (:func:`register_poses`), the odometry composed between them;
+without one the composed odometry. Each landmark reading adds y = S⁻¹·X_i⁻¹·b_k + n (S the sensor extrinsic), or
+y = polar(S⁻¹·X_i⁻¹·b_k) + n for range-bearing clouds; known landmarks (a map) are fixed variables, unknown ones
+are estimated from the first observation. With ``calibrate`` a constant twist bias c ∈ R^DoF enters every motion
+factor as u = (ṽ − c)·Δt (eq. 111 with B = Δt·I); it has a weak zero prior (σ = 10 in twist units) so that
+unobservable axes stay finite.
 
 Pose covariances for NEES are the marginals at the optimum (:func:`pose_marginals`): the pose-only information
 matrix is block tridiagonal, inverted blockwise by a forward-backward recursion, and estimated landmarks and the
-bias enter through a low-rank (Woodbury) correction.
+bias enter through a low-rank (Woodbury) correction. Without a map they are relative to the first pose (the gauge:
+:func:`_anchored_marginals`).
 """
 
 from __future__ import annotations
@@ -24,18 +27,19 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ..base import LieGroup
 from ..eskf import twist_to_tangent
 from ..landmarks import LandmarkMap
-from ..replay import GROUPS, ReplayParams, initial_state, read_bag
+from ..replay import GROUPS, ReplayParams, _element, initial_state, read_bag
 from ..rn import Rn
 from ..se2 import SE2
 from ..timeline import LandmarkEvent, OdometryEvent
 from ..trajectory import Trajectory
-from .factors import BiasedMotionFactors, LandmarkFactors, MotionFactors, PriorFactors
+from .factors import BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors
 from .graph import Graph
 from .solver import Linearization, SolverOptions, SolverResult, optimize
 
-__all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals"]
+__all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "register_poses"]
 
 BIAS_PRIOR_SIGMA = 10.0
 
@@ -72,10 +76,16 @@ def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
 
 def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], X0: Any, P0: np.ndarray,
                 noise: str = "sample", calibrate: bool = False,
-                initial: Optional[Trajectory] = None) -> tuple[Graph, np.ndarray, dict]:
+                initial: Optional[Trajectory] = None, *, extrinsic: Any = None, polar: bool = False,
+                anchors: Optional[Trajectory] = None) -> tuple[Graph, np.ndarray, dict]:
     """The smoothing graph of a bag's events; returns (graph, node stamps, info) with the poses keyed ("x", i),
-    landmarks ("b", id), the bias "c". Initial poses: ``initial`` (e.g. the filter's estimates; each node takes the
-    latest estimate at or before its stamp), else the odometry composed from X0."""
+    landmarks ("b", id), the bias "c".
+
+    Initial poses: ``initial`` (e.g. the filter's estimates; each node takes the latest estimate at or before its
+    stamp); else the odometry composed from X0, restarted at every pose of ``anchors`` (poses at landmark stamps,
+    e.g. from :func:`register_poses`). ``extrinsic`` is the sensor pose in the body frame (None: the readings are
+    in base_link); ``polar`` says that the readings are (range, bearing[, elevation]) (:class:`PolarLandmarkFactors`).
+    """
     odo = sorted((e for e in events if isinstance(e, OdometryEvent)), key=lambda e: e.stamp_ns)
     if len(odo) < 2:
         raise ValueError("smoothing needs at least two odometry messages")
@@ -102,8 +112,12 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     P = np.empty((n, group._nparams))
     X = group._wrap(tuple(X0.params.tolist()))
     P[0] = X0.params
+    restart = {}
+    if anchors is not None and len(anchors):
+        restart = {int(t): tuple(a) for t, a in zip(anchors.stamps, np.asarray(anchors.poses.params).tolist())}
     for i, E in enumerate(steps.params.tolist()):
-        X = X @ group._wrap(tuple(E))
+        a = restart.get(int(stamps[i + 1]))
+        X = group._wrap(a) if a is not None else X @ group._wrap(tuple(E))
         P[i + 1] = X._v
     if initial is not None and len(initial):
         j = np.searchsorted(initial.stamps, stamps, side="right") - 1
@@ -145,18 +159,97 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
                 raise ValueError(f"the map is missing landmark id(s) seen in the bag: {missing[:10]}")
             g.add_variables([("b", j) for j in seen], L(np.array([landmark_map[j] for j in seen])), fixed=True)
         else:
-            # first observation through the dead-reckoned pose as the initial guess
+            # first observation through the initial pose as the landmark's initial guess
+            body = _body_points(group, ys, extrinsic, polar)
             first = {}
-            for p, b, y, good in zip(pi, bk, ys, ok):
+            for p, b, y, good in zip(pi, bk, body, ok):
                 if good and b not in first:
                     first[b] = group(P[p[1]]).act(y)
             keys = sorted(first, key=lambda b: b[1])
             g.add_variables(keys, L(np.array([first[b] for b in keys])))
             info["estimated_landmarks"] = len(keys)
         sel = np.flatnonzero(ok)
-        g.add(LandmarkFactors(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], covariance=Rs[sel]))
+        S = _sensor_pose(group, extrinsic)
+        kind = PolarLandmarkFactors if polar else LandmarkFactors
+        g.add(kind(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], covariance=Rs[sel], extrinsic=S))
         info["observations"] = int(len(sel))
     return g, stamps, info
+
+
+def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
+    """The extrinsic as a group element: given as one, or as ReplayParams' list form ([x, y, θ] / [x, y, z, q]); None
+    stays None (the readings are in base_link)."""
+    if extrinsic is None or isinstance(extrinsic, LieGroup):
+        return extrinsic
+    return _element(group, extrinsic, "extrinsic")
+
+
+def _body_points(group: type, ys: np.ndarray, extrinsic: Any, polar: bool) -> np.ndarray:
+    """Readings (k, dim) as Cartesian points in base_link: polar → sensor-frame points, then through the extrinsic."""
+    from ..datasets.polar import polar_to_cartesian
+
+    q = polar_to_cartesian(ys)[0] if polar else np.asarray(ys, dtype=np.float64)
+    if extrinsic is None:
+        return q
+    return _sensor_pose(group, extrinsic).act(q)
+
+
+def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrinsic: Any = None,
+                   polar: bool = False, min_spread: float = 0.1) -> Trajectory:
+    """Absolute poses from the landmark readings alone: for each reading of ≥ 2 (SE2) / ≥ 3 (SE3) mapped landmarks
+    whose body-frame points spread over at least ``min_spread`` (m, RMS about their centroid along the principal
+    axis, in 3D along the second one: not all coincident, in 3D not all on a line), the rigid transform X minimising
+    Σ w_i ‖X·q_i − b_i‖² (weighted Kabsch: SVD of the cross-covariance, w_i = 1/trace(Cov q_i)).
+
+    These poses do not depend on the odometry, so they are a starting point that an odometry bias cannot spoil
+    (the filter's estimate, which integrates the biased twist between landmark updates, can be out of the landmark
+    factors' basin when the bias is large). Readings that do not qualify are skipped.
+    """
+    from ..datasets.polar import polar_to_cartesian
+
+    d = group.dim
+    S = _sensor_pose(group, extrinsic)
+    stamps, mats = [], []
+    for e in events:
+        if not isinstance(e, LandmarkEvent):
+            continue
+        ids = np.asarray(e.ids).reshape(-1).astype(np.int64)
+        if len(ids) < d:
+            continue
+        y = np.asarray(e.points, dtype=np.float64).reshape(len(ids), d)
+        C = _covariances(e.covariances, len(ids), d)
+        if polar:
+            q, J = polar_to_cartesian(y)
+            C = J @ C @ np.swapaxes(J, -1, -2)
+        else:
+            q = y
+        keep = np.array([int(j) in landmark_map for j in ids]) & np.all(np.isfinite(q), axis=1)
+        if keep.sum() < d:
+            continue
+        q, C = q[keep], C[keep]
+        if S is not None:
+            q = S.act(q)
+        b = np.array([landmark_map[int(j)] for j in ids[keep]])
+        w = 1.0 / np.maximum(np.trace(C, axis1=1, axis2=2), 1e-12)
+        w = w / w.sum()
+        qm, bm = w @ q, w @ b
+        qc, bc = q - qm, b - bm
+        if np.linalg.svd(qc, compute_uv=False)[d - 2] / np.sqrt(len(q)) < min_spread:
+            continue  # 2D: points (nearly) coincident; 3D: (nearly) on one line: the rotation is undetermined
+        U, _, Vt = np.linalg.svd((qc * w[:, None]).T @ bc)
+        D = np.eye(d)
+        D[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T))
+        R = Vt.T @ D @ U.T
+        M = np.eye(d + 1)
+        M[:d, :d], M[:d, d] = R, bm - R @ qm
+        stamps.append(int(e.stamp_ns))
+        mats.append(M)
+    if not stamps:
+        return Trajectory(np.zeros(0, dtype=np.int64), group.identity((0,)))
+    order = np.argsort(stamps, kind="stable")
+    st = np.array(stamps, dtype=np.int64)[order]
+    uniq = np.concatenate([[True], np.diff(st) > 0])
+    return Trajectory(st[uniq], group.from_matrix(np.array(mats)[order][uniq]))
 
 
 def pose_marginals(graph: Graph, keys: list) -> np.ndarray:
@@ -191,6 +284,26 @@ def pose_marginals(graph: Graph, keys: list) -> np.ndarray:
         Vk = V.reshape(len(keys), d, len(o))
         S = S + np.einsum("kai,ij,kbj->kab", Vk, M, Vk)
     return 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
+def _anchored_marginals(graph: Graph, poses: list, P0: np.ndarray) -> np.ndarray:
+    """Pose covariances relative to the first pose, for a graph whose only absolute information is x0's prior.
+
+    Without a map every factor but that prior is invariant under a global transformation (X_i ← T·X_i, b_k ← T·b_k
+    leaves X_i⁻¹X_j and X_i⁻¹·b_k unchanged), so at the optimum x0 sits exactly at the prior mean, and the world-frame
+    marginals of the other poses are their marginals relative to x0 plus x0's prior uncertainty carried along the
+    trajectory: an unobservable gauge term that says nothing about how well the bag determines the trajectory (and,
+    with the prior mean taken from the ground truth, as ``initial_pose: ground_truth`` does, the first pose has no
+    error at all, so that term only deflates the NEES). The map's frame is the first pose, as in a pose graph whose
+    first vertex is fixed: the covariances of x1.. are conditioned on x0 (x0 held fixed), x0 keeps its prior P0.
+    """
+    first = poses[0]
+    graph.set_fixed(first, True)
+    try:
+        rest = pose_marginals(graph, poses[1:]) if len(poses) > 1 else np.zeros((0,) + P0.shape)
+    finally:
+        graph.set_fixed(first, False)
+    return np.concatenate([np.asarray(P0, dtype=np.float64)[None], rest])
 
 
 def _tridiagonal_marginals(T: Any, d: int) -> np.ndarray:
@@ -242,20 +355,31 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     if bag.counts["odometry"] == 0:
         raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
     frames = bag.landmark_frames - {"base_link", ""}
-    if frames:
-        raise ValueError(f"landmark clouds in frame(s) {', '.join(sorted(frames))}: the smoother needs them in base_link")
+    if frames and params.sensor_extrinsic is None:
+        raise ValueError(f"landmark clouds are in frame(s) {', '.join(sorted(frames))}, not base_link: set "
+                         "sensor_extrinsic (the base_link -> sensor pose) in the parameters (--params)")
+    extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic") if frames else None
     X0, P0 = initial_state(group, params, bag.ground_truth)
-    initial = None
+    initial = anchors = None
     if landmark_map is not None:
-        # with a map the filter's estimate is a far better start than dead reckoning (a biased odometry drifts
-        # by radians over a bag, out of the basin of the landmark factors)
-        from ..replay import make_filter, run_filter
+        # Start from the poses the landmarks alone give, the odometry filling the gaps between them: anything that
+        # integrates the odometry (dead reckoning, the filter) can be spoiled by a large bias, and running the filter
+        # first costs more than the smoothing itself (9 s against 1 s on the 12 609 poses of Lost in the Woods).
+        anchors = register_poses(group, bag.events, landmark_map, extrinsic, bag.polar)
+        if len(anchors) < 2:
+            # with a map the filter's estimate is a far better start than dead reckoning
+            from ..replay import make_filter, run_filter
 
-        initial = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0)).estimates
-    graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial)
+            eskf = make_filter(group, params, landmark_map, X0, P0, polar=bag.polar)
+            initial = run_filter(bag.events, eskf).estimates
+    graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial,
+                                      extrinsic=extrinsic, polar=bag.polar, anchors=anchors)
     res = optimize(graph, options or SolverOptions(), callback=callback)
     poses = [("x", i) for i in range(len(stamps))]
-    cov = pose_marginals(graph, poses)
+    if landmark_map is None:
+        cov = _anchored_marginals(graph, poses, P0)
+    else:
+        cov = pose_marginals(graph, poses)
     G, idx = graph.indices(poses)
     est = Trajectory(stamps, G(graph.params(G)[idx]), cov)
     bias = bias_cov = None

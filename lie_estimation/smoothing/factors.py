@@ -10,7 +10,9 @@ few numpy calls whatever F is. Residuals, with Log the tangent-space error (eqs.
 * :class:`BiasedMotionFactors`: r = Log(X_i⁻¹X_j) − (ũ − B·c), the increment corrected by a bias variable c ∈ Rⁿ
   through a known matrix B (eq. 111: B selects c_v, c_ω; for a twist bias B = dt·S);
 * :class:`BetweenFactors`: r = Log(Z⁻¹X_i⁻¹X_j), the relative-pose edge of a pose graph (g2o);
-* :class:`LandmarkFactors`: r = X_i⁻¹·b_k − y, a landmark b_k ∈ Rᵈ seen at y in the body frame.
+* :class:`LandmarkFactors`: r = S⁻¹·X_i⁻¹·b_k − y, a landmark b_k ∈ Rᵈ seen at y in the sensor frame (S the
+  sensor's pose in the body frame, identity by default);
+* :class:`PolarLandmarkFactors`: r = polar(S⁻¹·X_i⁻¹·b_k) − y, the same seen as range, bearing (and elevation).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from .losses import Loss
 
 __all__ = [
     "FactorBatch", "PriorFactors", "MotionFactors", "BiasedMotionFactors", "BetweenFactors", "LandmarkFactors",
-    "sqrt_information",
+    "PolarLandmarkFactors", "sqrt_information",
 ]
 
 
@@ -202,14 +204,43 @@ class BiasedMotionFactors(MotionFactors):
         return tau - self.increments + Bc, [Ji, Jj, self.bias_map]
 
 
+def _sensor_inverse(group: type, extrinsic: Any) -> Optional[tuple[LieGroup, np.ndarray]]:
+    """(S⁻¹, its rotation R_Sᵀ = ∂(S⁻¹·q)/∂q) of a sensor pose S in the body frame, or None for the body frame."""
+    if extrinsic is None:
+        return None
+    if not isinstance(extrinsic, LieGroup) or type(extrinsic) is not group or extrinsic.shape != ():
+        raise TypeError(f"extrinsic must be a single {group.__name__} (the sensor pose in the body frame)")
+    Sinv = extrinsic.inverse()
+    return Sinv, np.ascontiguousarray(Sinv.matrix()[:group.dim, :group.dim])
+
+
+def _observe(X: LieGroup, b: LieGroup, sensor: Optional[tuple], jacobians: bool) -> Any:
+    """p = S⁻¹·X⁻¹·b (eqs. 107-108 with a sensor offset), and ∂p/∂X, ∂p/∂b by the chain rule (eqs. 41, 64-65)."""
+    if not jacobians:
+        q = X.inverse().act(b.params)
+        return q if sensor is None else sensor[0].act(q)
+    Xinv, J_inv = X.inverse(jacobians=True)
+    q, J_X, J_b = Xinv.act(b.params, jacobians=True)
+    J_X = J_X @ J_inv
+    if sensor is None:
+        return q, J_X, J_b
+    Sinv, R = sensor
+    return Sinv.act(q), R @ J_X, R @ J_b
+
+
 class LandmarkFactors(FactorBatch):
-    """r = X_i⁻¹·b_k − y: landmark variable b_k (Rn.of(dim)) observed at y (F, dim) in the body frame of X_i."""
+    """r = S⁻¹·X_i⁻¹·b_k − y: landmark variable b_k (Rn.of(dim)) observed at y (F, dim) in the sensor frame.
+
+    ``extrinsic`` S is the sensor pose in the body frame (a single element of ``group``); None (default) means the
+    points are in the body frame of X_i.
+    """
 
     def __init__(self, group: type, pose_keys: Sequence[Hashable], landmark_keys: Sequence[Hashable], points: Any, *,
                  information: Any = None, covariance: Any = None, sigma: Any = None, sqrt_info: Any = None,
-                 loss: Optional[Loss] = None) -> None:
+                 loss: Optional[Loss] = None, extrinsic: Optional[LieGroup] = None) -> None:
         self.dof = group.dim
         self.groups = (group, Rn.of(group.dim))
+        self.sensor = _sensor_inverse(group, extrinsic)
         F = len(pose_keys)
         self.points = np.array(np.broadcast_to(np.asarray(points, dtype=np.float64), (F, group.dim)))
         super().__init__([pose_keys, landmark_keys],
@@ -218,7 +249,51 @@ class LandmarkFactors(FactorBatch):
     def evaluate(self, args, jacobians=False):
         X, b = args
         if not jacobians:
-            return X.inverse().act(b.params) - self.points
-        Xinv, J_inv = X.inverse(jacobians=True)
-        p, J_X, J_b = Xinv.act(b.params, jacobians=True)
-        return p - self.points, [J_X @ J_inv, J_b]
+            return _observe(X, b, self.sensor, False) - self.points
+        p, J_X, J_b = _observe(X, b, self.sensor, True)
+        return p - self.points, [J_X, J_b]
+
+
+class PolarLandmarkFactors(FactorBatch):
+    """r = polar(S⁻¹·X_i⁻¹·b_k) − y, the bearing difference wrapped to [−π, π): range-bearing (SE2) or
+    range-bearing-elevation (SE3) readings y (F, dim) of landmark b_k, as a laser or radar reports them.
+
+    polar(p) = (|p|, atan2(p_y, p_x)[, atan2(p_z, hypot(p_x, p_y))]) is the sensor's own measurement function
+    (:func:`lie_estimation.datasets.polar.cartesian_to_polar`, the ESKF's polar model uses the same), so its noise
+    (range and angle variances) is used as given, with no linearised conversion to a Cartesian covariance. Its
+    Jacobian multiplies ∂p/∂X, ∂p/∂b from the library's blocks (chain rule). Undefined at the sensor origin.
+    """
+
+    def __init__(self, group: type, pose_keys: Sequence[Hashable], landmark_keys: Sequence[Hashable],
+                 measurements: Any, *, information: Any = None, covariance: Any = None, sigma: Any = None,
+                 sqrt_info: Any = None, loss: Optional[Loss] = None, extrinsic: Optional[LieGroup] = None) -> None:
+        from ..datasets.polar import wrap_angle
+
+        self.dof = group.dim
+        self.groups = (group, Rn.of(group.dim))
+        self.sensor = _sensor_inverse(group, extrinsic)
+        F = len(pose_keys)
+        y = np.array(np.broadcast_to(np.asarray(measurements, dtype=np.float64), (F, group.dim)))
+        if F and not np.all(y[:, 0] > 0):
+            raise ValueError("ranges must be > 0")
+        y[:, 1] = wrap_angle(y[:, 1])
+        self.measurements = y
+        super().__init__([pose_keys, landmark_keys],
+                         _info(F, group.dim, information, covariance, sigma, sqrt_info), loss)
+
+    def _residual(self, q: np.ndarray) -> np.ndarray:
+        from ..datasets.polar import wrap_angle
+
+        r = q - self.measurements
+        r[:, 1] = wrap_angle(r[:, 1])
+        return r
+
+    def evaluate(self, args, jacobians=False):
+        from ..datasets.polar import cartesian_to_polar
+
+        X, b = args
+        if not jacobians:
+            return self._residual(cartesian_to_polar(_observe(X, b, self.sensor, False))[0])
+        p, J_X, J_b = _observe(X, b, self.sensor, True)
+        q, Jq = cartesian_to_polar(p)
+        return self._residual(q), [Jq @ J_X, Jq @ J_b]

@@ -3,9 +3,10 @@
 Each iteration linearises every factor batch in one call (whitened residuals L·r and Jacobians L·J, robust
 reweighting), accumulates the normal equations H = JᵀJ, g = Jᵀr block by block with numpy, and scatters the blocks
 into a sparse matrix whose pattern is computed once (``np.bincount`` on precomputed slots, no Python loop over
-factors). The step solves (H + λD)·δx = −g with a sparse Cholesky (CHOLMOD through cvxopt when it is installed,
-its symbolic analysis done once) or else SuperLU from scipy with a minimum-degree ordering of H; then X ← X ⊕ δx per
-group (eq. 110).
+factors). The step solves (H + λD)·δx = −g with a sparse LDLᵀ (QDLDL, from the OSQP project; AMD ordering and
+elimination tree computed once, numeric refactorisation afterwards), or, when the ``qdldl`` package is not
+installed (a ROS install from apt), scipy's SuperLU with a minimum-degree ordering of H; then X ← X ⊕ δx per group
+(eq. 110).
 
 The cost is F(X) = ½ Σ ρ(‖L·r‖²), GTSAM's convention, so its tolerances carry over; χ² = Σ rᵀΩr is reported too.
 """
@@ -36,7 +37,8 @@ class SolverOptions:
     step_tolerance: stop when ‖δx‖ < this (0 disables).
     lambda_initial, lambda_factor, lambda_max: LM damping schedule (GTSAM's defaults); D = I, or diag(H) with
         ``diagonal_damping``.
-    linear_solver: ``"auto"`` (CHOLMOD if cvxopt is importable, else SuperLU), ``"cholmod"`` or ``"superlu"``.
+    linear_solver: ``"auto"`` (QDLDL's sparse LDLᵀ if the ``qdldl`` package is importable, else scipy's
+        SuperLU), ``"qdldl"`` or ``"superlu"``.
     """
 
     method: str = "lm"
@@ -53,8 +55,8 @@ class SolverOptions:
     def __post_init__(self) -> None:
         if self.method not in ("lm", "gn"):
             raise ValueError(f"method must be 'lm' or 'gn', got {self.method!r}")
-        if self.linear_solver not in ("auto", "cholmod", "superlu"):
-            raise ValueError(f"linear_solver must be auto, cholmod or superlu, got {self.linear_solver!r}")
+        if self.linear_solver not in ("auto", "qdldl", "superlu"):
+            raise ValueError(f"linear_solver must be auto, qdldl or superlu, got {self.linear_solver!r}")
         if int(self.max_iterations) < 0:
             raise ValueError("max_iterations must be >= 0")
 
@@ -104,50 +106,71 @@ class SolverResult:
 # ----------------------------------------------------------------------------------------------------------------
 # The linear system
 # ----------------------------------------------------------------------------------------------------------------
-class _Cholmod:
+class _QDLDL:
+    """Sparse LDLᵀ of the damped normal equations with QDLDL (the OSQP project's factorisation, AMD ordering).
+
+    H + λD is symmetric positive definite for LM (and for GN on a graph with its gauge fixed), so LDLᵀ without
+    pivoting is a Cholesky factorisation in another form. The AMD ordering and the elimination tree depend only on
+    the pattern of H, which the :class:`Linearization` fixes once (every slot kept, zeros included), so they are
+    computed by the first factorisation and every later one is ``update`` (numeric phase only).
+    """
+
+    name = "qdldl"
+
     def __init__(self, lin: "Linearization") -> None:
-        from cvxopt import cholmod, matrix, spmatrix
+        import qdldl
 
-        self._cholmod, self._matrix, self._spmatrix = cholmod, matrix, spmatrix
-        self._rows, self._cols = lin.lower_pattern()
-        self._n = lin.n
-        cholmod.options["supernodal"] = 2
-        self._F = cholmod.symbolic(self._sp(np.ones(len(self._rows))))
-        self.name = "cholmod"
+        self._qdldl = qdldl
+        self._lin = lin
+        self._indptr, self._indices = lin.upper_csc_pattern()
+        self._solver: Any = None
 
-    def _sp(self, data: np.ndarray) -> Any:
-        m = self._matrix
-        return self._spmatrix(m(data), m(self._rows), m(self._cols), (self._n, self._n))
-
-    def factor(self, lower_data: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-        A = self._sp(lower_data)
-        F = self._F
-        self._cholmod.numeric(A, F)
+    def factor(self, data: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """Factor H given as its values in :class:`Linearization` slot order; returns x = solve(b) for b (n,) or
+        (n, k), valid until the next call (the factorisation is updated in place). A zero pivot (H singular:
+        Gauss-Newton without a gauge) raises RuntimeError, which the LM loop answers with more damping."""
+        n = self._lin.n
+        U = sp.csc_matrix((self._lin.upper(data), self._indices, self._indptr), shape=(n, n))
+        if self._solver is None:
+            self._solver = self._qdldl.Solver(U, upper=True)
+        else:
+            self._solver.update(U, upper=True)
+        solver = self._solver
 
         def solve(b: np.ndarray) -> np.ndarray:
-            x = self._matrix(np.asarray(b, dtype=np.float64))
-            self._cholmod.solve(F, x)
-            return np.array(x).reshape(b.shape)
+            b = np.asarray(b, dtype=np.float64)
+            if b.ndim == 1:
+                return solver.solve(b)
+            return np.column_stack([solver.solve(np.ascontiguousarray(b[:, j])) for j in range(b.shape[1])])
 
         return solve
 
 
 class _SuperLU:
+    """Fallback when qdldl is not importable (e.g. a ROS install from apt): scipy's SuperLU, symmetric mode (no
+    pivoting off the diagonal), with a minimum-degree ordering of H. An LU, not a Cholesky: it does not use the
+    symmetry to halve the work, but its supernodes make it the faster of the two on sphere2500 (docs/smoothing.md)."""
+
     name = "superlu"
 
-    def factor(self, H: sp.csc_matrix) -> Callable[[np.ndarray], np.ndarray]:
-        lu = spla.splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    def __init__(self, lin: "Linearization") -> None:
+        self._lin = lin
+
+    def factor(self, data: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+        """Factor H given as its values in :class:`Linearization` slot order; returns x = solve(b)."""
+        lu = spla.splu(self._lin.matrix(data), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options={"SymmetricMode": True})
         return lu.solve
 
 
 def _make_linear_solver(name: str, lin: "Linearization") -> Any:
-    if name in ("auto", "cholmod"):
+    if name in ("auto", "qdldl"):
         try:
-            return _Cholmod(lin)
+            return _QDLDL(lin)
         except ImportError:
-            if name == "cholmod":
-                raise ImportError("linear_solver='cholmod' needs cvxopt (pip install cvxopt)") from None
-    return _SuperLU()
+            if name == "qdldl":
+                raise ImportError("linear_solver='qdldl' needs the qdldl package (pip install qdldl)") from None
+    return _SuperLU(lin)
 
 
 class Linearization:
@@ -201,12 +224,17 @@ class Linearization:
         self.indptr = np.cumsum(indptr)
         self.indices = c_u.astype(np.int32)
         self.diag_slots = self._slot[:n]
-        self._lower = r_u >= c_u
-        self._lower_rows, self._lower_cols = r_u[self._lower], c_u[self._lower]
+        # The slots are sorted by (row, col); read as CSC (column = row, H being symmetric) the ones with
+        # col <= row are the upper triangle, column by column with sorted row indices: what QDLDL takes.
+        self._upper = c_u <= r_u
+        up_ptr = np.zeros(n + 1, dtype=np.int64)
+        np.add.at(up_ptr, r_u[self._upper] + 1, 1)
+        self._upper_indptr = np.cumsum(up_ptr)
+        self._upper_indices = c_u[self._upper].astype(np.int64)
 
-    def lower_pattern(self) -> tuple[np.ndarray, np.ndarray]:
-        """(rows, cols) of the lower triangle of H, in the order of :meth:`lower`'s data."""
-        return self._lower_rows, self._lower_cols
+    def upper_csc_pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """(indptr, indices) of the upper triangle of H in CSC form, in the order of :meth:`upper`'s data."""
+        return self._upper_indptr, self._upper_indices
 
     def pattern(self) -> sp.csc_matrix:
         return sp.csc_matrix((np.ones(self.nnz), self.indices, self.indptr), shape=(self.n, self.n))
@@ -258,8 +286,9 @@ class Linearization:
     def matrix(self, data: np.ndarray) -> sp.csc_matrix:
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
-    def lower(self, data: np.ndarray) -> np.ndarray:
-        return data[self._lower]
+    def upper(self, data: np.ndarray) -> np.ndarray:
+        """The upper-triangle values of H (slot-order ``data``), in :meth:`upper_csc_pattern` order."""
+        return data[self._upper]
 
     def retract(self, values: dict, dx: np.ndarray) -> dict:
         out = {}
@@ -310,7 +339,7 @@ def optimize(graph: Graph, options: Optional[SolverOptions] = None, callback: Op
                 damp = lam * (np.maximum(diag, 1e-6) if opts.diagonal_damping else 1.0)
                 d[lin.diag_slots] += damp
             try:
-                solve = _factor(linsolver, lin, d)
+                solve = linsolver.factor(d)
                 dx = -solve(grad)
                 ok = bool(np.all(np.isfinite(dx)))
             except (RuntimeError, ArithmeticError, ValueError):
@@ -336,7 +365,8 @@ def optimize(graph: Graph, options: Optional[SolverOptions] = None, callback: Op
             # LM that cannot decrease the cost with any damping is at a (local) minimum
             converged = opts.method == "lm"
             break
-        step = float(np.linalg.norm(dx))
+        # not np.linalg.norm: BLAS threads a dot of this size, and on a loaded machine their hand-off costs ms
+        step = float(np.sqrt(np.einsum("i,i->", dx, dx)))
         old_cost = cost
         values = new_values
         data, grad, cost, chi2 = lin.linearize(values)
@@ -364,16 +394,11 @@ def optimize(graph: Graph, options: Optional[SolverOptions] = None, callback: Op
                         time.perf_counter() - t0, linsolver.name)
 
 
-def _factor(linsolver: Any, lin: Linearization, data: np.ndarray) -> Callable:
-    if isinstance(linsolver, _Cholmod):
-        return linsolver.factor(lin.lower(data))
-    return linsolver.factor(lin.matrix(data))
-
-
-def marginal_covariances(graph: Graph, keys: Sequence[Hashable], joint: bool = False) -> Any:
+def marginal_covariances(graph: Graph, keys: Sequence[Hashable], joint: bool = False,
+                         linear_solver: str = "auto") -> Any:
     """Marginal covariances (in each variable's tangent, right/local perturbation) at the graph's current values:
     blocks of H⁻¹ for the chosen free variables. Returns {key: (DoF, DoF)}, or with ``joint`` the full
-    (Σ DoF, Σ DoF) covariance of the keys in the given order."""
+    (Σ DoF, Σ DoF) covariance of the keys in the given order. ``linear_solver`` as in :class:`SolverOptions`."""
     lin = Linearization(graph)
     values = {g: np.array(graph.params(g)) for g in graph.groups}
     data, _, _, _ = lin.linearize(values)
@@ -387,8 +412,7 @@ def marginal_covariances(graph: Graph, keys: Sequence[Hashable], joint: bool = F
         sizes.append(g.DoF)
     E = np.zeros((lin.n, len(cols)))
     E[cols, np.arange(len(cols))] = 1.0
-    lu = spla.splu(lin.matrix(data), permc_spec="MMD_AT_PLUS_A")
-    S = lu.solve(E)[cols]
+    S = _make_linear_solver(linear_solver, lin).factor(data)(E)[cols]
     S = 0.5 * (S + S.T)
     if joint:
         return S
