@@ -52,6 +52,15 @@ def _ours(pg, X0):
     return g.values()[pg.group], res.chi2, len(res.iterations), res.linear_solver
 
 
+def _gtsam_lm(gtsam, graph, values):
+    """GTSAM's Levenberg-Marquardt with the stopping rule ours uses (relative and absolute error 1e-5, 100 its)."""
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-5)
+    params.setAbsoluteErrorTol(1e-5)
+    params.setMaxIterations(100)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+
+
 def _gtsam(pg, X0):
     import gtsam
     import numpy as np
@@ -78,12 +87,7 @@ def _gtsam(pg, X0):
     prior = gtsam.noiseModel.Constrained.All(d)
     P0 = values.atPose3(ids[0]) if is3d else values.atPose2(ids[0])
     graph.add(gtsam.PriorFactorPose3(ids[0], P0, prior) if is3d else gtsam.PriorFactorPose2(ids[0], P0, prior))
-    params = gtsam.LevenbergMarquardtParams()
-    params.setRelativeErrorTol(1e-5)
-    params.setAbsoluteErrorTol(1e-5)
-    params.setMaxIterations(100)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
-    result = opt.optimize()
+    result = _gtsam_lm(gtsam, graph, values)
     if is3d:
         out = SE3.from_matrix(np.stack([result.atPose3(v).matrix() for v in ids]))
     else:
@@ -211,12 +215,7 @@ def _litw_gtsam(prob, anchors):
     for i, j, (r, b), s in zip(pose_idx.tolist(), lm_keys, y.tolist(), sig.tolist()):
         graph.add(gtsam.BearingRangeFactor2D(X(i), L(j), gtsam.Rot2(b), r, gtsam.noiseModel.Diagonal.Sigmas(s)))
     t1 = time.perf_counter()
-    lp = gtsam.LevenbergMarquardtParams()
-    lp.setRelativeErrorTol(1e-5)
-    lp.setAbsoluteErrorTol(1e-5)
-    lp.setMaxIterations(100)
-    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lp)
-    result = opt.optimize()
+    result = _gtsam_lm(gtsam, graph, values)
     Y = np.stack([result.atPose2(X(i)).matrix() for i in range(n)])
     elapsed = time.perf_counter() - t0
     g.set_values({G: G.from_matrix(Y @ Sinv_m)})

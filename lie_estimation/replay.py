@@ -24,6 +24,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from . import bagio
+from .bundle import Bundle
 from .eskf import ESKF
 from .landmarks import CartesianLandmarkModel, LandmarkMap
 from .datasets.cloud import is_polar_cloud, polar_landmarks_from_cloud
@@ -66,6 +67,21 @@ class ReplayParams:
     sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
         initial_pose), or ``null`` when the clouds are in the body frame.
     max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
+
+    Self-calibration (``docs/eskf.md``, "Self-calibration"; all off by default). Each one adds states to the filter
+    (a ``Bundle`` state, paper section V-C), estimated online from the odometry and landmark readings alone;
+    the pose and its marginal covariance are what the replay reports.
+
+    odometry_calibration: prior standard deviations of the odometry calibration (c_s, c_α, c_ω, e_x, e_y): speed
+        scale error, crab angle [rad] (drive axis off body x), turn-rate scale error, and the body frame's
+        position [m] relative to the centre of rotation (``lie_estimation.calibration``); 0 fixes an entry at 0.
+        ``null``: off.
+    odometry_calibration_density: random-walk PSD of those five (one number or five; 0: constant).
+    sensor_offset_sigma: prior σ [m] of the error of the sensor's position in ``sensor_extrinsic`` (one number
+        or one per axis): the position is estimated.
+    sensor_delay_sigma: prior σ [s] of the landmark sensor's delay (the reading stamped t was taken at t − τ);
+        τ is estimated, together with the current odometry interval's twist error (``docs/eskf.md``).
+    range_bias_sigma: prior σ [m] of a constant range bias per landmark, estimated. Needs polar clouds.
     """
 
     mode: Optional[str] = None
@@ -83,6 +99,11 @@ class ReplayParams:
     max_dt: float = 0.2
     rpe_distance: float = 1.0
     alignment: str = "none"
+    odometry_calibration: Optional[Sequence[float]] = None
+    odometry_calibration_density: Any = 0.0
+    sensor_offset_sigma: Any = None
+    sensor_delay_sigma: Optional[float] = None
+    range_bias_sigma: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in GROUPS:
@@ -95,6 +116,31 @@ class ReplayParams:
             v = getattr(self, name)
             if v is not None and (len(v) != 6 or not all(math.isfinite(x) and x >= 0 for x in v)):
                 raise ValueError(f"{name} must list 6 variances >= 0 (vx vy vz wx wy wz)")
+        from .calibration import CALIBRATION_NAMES
+
+        nc = len(CALIBRATION_NAMES)
+        for name, sizes, allow_none in (("odometry_calibration", (nc,), True),
+                                        ("odometry_calibration_density", (1, nc), False),
+                                        ("sensor_offset_sigma", (1, 2, 3), True),
+                                        ("sensor_delay_sigma", (1,), True),
+                                        ("range_bias_sigma", (1,), True)):
+            v = getattr(self, name)
+            if v is None and allow_none:
+                continue
+            try:
+                a = np.asarray(v, dtype=np.float64).reshape(-1)
+            except (TypeError, ValueError):
+                a = None
+            if a is None or a.size not in sizes or not np.all(np.isfinite(a)) or np.any(a < 0):
+                what = " or ".join(str(n) for n in sizes)
+                extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
+                raise ValueError(f"{name} must be {what} number(s) >= 0{extra}, got {v!r}")
+
+    @property
+    def calibrated(self) -> bool:
+        """Whether any self-calibration state is switched on (the filter's state is then a Bundle)."""
+        return any(v is not None for v in (self.odometry_calibration, self.sensor_offset_sigma,
+                                           self.sensor_delay_sigma, self.range_bias_sigma))
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "ReplayParams":
@@ -281,6 +327,8 @@ class FilterRun:
     counters: dict
     run_time: float
     raw: list
+    calibration: Optional[dict] = None
+    """The self-calibration states at the end (:func:`calibration_estimate`), None without them."""
 
 
 def initial_state(group: type, params: ReplayParams, ground_truth: Optional[Trajectory]) -> tuple:
@@ -308,17 +356,115 @@ def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0
                 callback: Optional[Callable[[Estimate], None]] = None, *, polar: bool = False) -> Timeline:
     """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
 
-    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds.
+    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds. With any
+    self-calibration parameter set (:attr:`ReplayParams.calibrated`) the state is ``Bundle(pose, calibration
+    blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0.
     """
     extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
-    if polar:
+    process: Any = None
+    if params.calibrated:
+        X0, P0, process, model = calibrated_filter_parts(group, params, landmark_map, X0, P0, extrinsic, polar)
+    elif polar:
         from .datasets.polar import PolarLandmarkModel
 
         model: Any = PolarLandmarkModel(extrinsic)
     else:
         model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
-    eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model)
+    eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
     return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
+
+
+def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
+                            extrinsic: Any, polar: bool) -> tuple:
+    """(X0, P0, process model, landmark model) of the self-calibrating filter (``docs/eskf.md``).
+
+    The state is Bundle(pose, Rn.of(5) odometry calibration[, Rn.of(dim) sensor offset][, Rn.of(1) sensor
+    delay, Rn.of(pose DoF) twist error of the current odometry interval][, Rn.of(m) range biases]), with
+    block-diagonal prior covariance from the parameters. The odometry block
+    is always there (zero prior and zero density when ``odometry_calibration`` is null: the plain body-twist model)
+    because the delay needs the motion model's twist.
+    """
+    from .bundle import Bundle
+    from .calibration import CALIBRATION_NAMES, CalibratedPolarLandmarkModel, OdometryCalibrationModel
+    from .datasets.polar import BiasedPolarLandmarkModel
+    from .rn import Rn
+
+    nc = len(CALIBRATION_NAMES)
+    if not polar and params.range_bias_sigma is not None:
+        raise ValueError("range_bias_sigma needs polar landmark clouds (range, bearing fields: docs/bag_schema.md)")
+    cal_sigma = np.zeros(nc) if params.odometry_calibration is None else params.odometry_calibration
+    density = 0.0 if params.odometry_calibration is None else params.odometry_calibration_density
+    blocks: list = [X0, Rn(np.zeros(nc))]
+    sigmas: list = [np.asarray(cal_sigma, dtype=np.float64).reshape(-1)]
+    dim = landmark_map.dim
+    offset_block = delay_block = bias_block = None
+    if params.sensor_offset_sigma is not None:
+        offset_block = len(blocks)
+        blocks.append(Rn(np.zeros(dim)))
+        s = np.asarray(params.sensor_offset_sigma, dtype=np.float64).reshape(-1)
+        if s.size not in (1, dim):
+            raise ValueError(f"sensor_offset_sigma must be 1 or {dim} numbers for a {dim}D map")
+        sigmas.append(np.broadcast_to(s, (dim,)))
+    if params.sensor_delay_sigma is not None:
+        delay_block = len(blocks)
+        blocks.append(Rn(np.zeros(1)))
+        sigmas.append(np.full(1, float(params.sensor_delay_sigma)))
+    noise_block = None
+    if params.sensor_delay_sigma is not None:
+        # the twist error of the current odometry interval, so that the delayed pose's dependence on it is
+        # modelled (docs/eskf.md, "Self-calibration"); its covariance is set at every new interval
+        noise_block = len(blocks)
+        blocks.append(Rn(np.zeros(group.DoF)))
+        sigmas.append(np.zeros(group.DoF))
+    if params.range_bias_sigma is not None:
+        bias_block = len(blocks)
+        blocks.append(Rn(np.zeros(len(landmark_map))))
+        sigmas.append(np.full(len(landmark_map), float(params.range_bias_sigma)))
+    P0 = np.asarray(P0, dtype=np.float64)
+    k = P0.shape[0]
+    extra = np.concatenate(sigmas) ** 2
+    P = np.zeros((k + extra.size, k + extra.size))
+    P[:k, :k] = P0
+    P[k:, k:] = np.diag(extra)
+    process = OdometryCalibrationModel(density, noise_block=noise_block)
+    if polar or offset_block is not None or delay_block is not None:
+        index = BiasedPolarLandmarkModel.index_from_map(landmark_map) if bias_block is not None else None
+        model: Any = CalibratedPolarLandmarkModel(
+            extrinsic, offset_block=offset_block, delay_block=delay_block, motion=process,
+            range_bias_block=bias_block, index=index, polar=polar)
+    else:
+        model = CartesianLandmarkModel(extrinsic)
+    return Bundle(*blocks), P, process, model
+
+
+def calibration_estimate(timeline: Timeline) -> Optional[dict]:
+    """The self-calibration states' final estimates and standard deviations (None for a plain pose state)."""
+    from .bundle import Bundle
+    from .calibration import CALIBRATION_NAMES
+
+    eskf = timeline.eskf
+    X, P = eskf.X, eskf.P
+    if not isinstance(X, Bundle):
+        return None
+    model = eskf.landmark_model
+    names = {1: "odometry"}
+    for attr, name in (("offset_block", "sensor_offset"), ("delay_block", "sensor_delay"),
+                       ("range_bias_block", "range_bias")):
+        b = getattr(model, attr, None)
+        if b is not None:
+            names[b] = name
+    types = type(X).types
+    offsets = np.cumsum([0] + [t.DoF for t in types])
+    out = {}
+    for b, name in names.items():
+        o, n = int(offsets[b]), types[b].DoF
+        value = X.elements[b].params.tolist()
+        sd = np.sqrt(np.maximum(np.diag(P)[o:o + n], 0.0)).tolist()
+        if name == "odometry":
+            out[name] = {c: (v, s) for c, v, s in zip(CALIBRATION_NAMES, value, sd)}
+        else:
+            out[name] = {"value": value, "sigma": sd}
+    return out
 
 
 def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) -> FilterRun:
@@ -342,15 +488,23 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
                     nis_dofs.append(c.dof)
     stamps = [e.stamp_ns for e in out]
     group = timeline.eskf.group
-    if out:
+    if issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
+        group = group.types[0]
+        k = group.DoF
+        if out:
+            poses = group(np.stack([e.X.elements[0].params for e in out]))
+            covs = np.stack([e.P[:k, :k] for e in out])
+    elif out:
         poses = group(np.stack([e.X.params for e in out]))
         covs = np.stack([e.P for e in out])
+    if out:
         est = Trajectory.from_sequence(stamps, poses, covs, duplicates="last")
     else:
         est = Trajectory(np.zeros(0, dtype=np.int64), group.identity((0,)), np.zeros((0, group.DoF, group.DoF)))
     counters = dict(timeline.eskf.stats.as_dict())
     counters.update({f"timeline_{k}": v for k, v in timeline.stats.as_dict().items()})
-    return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out)
+    return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out,
+                     calibration_estimate(timeline))
 
 
 def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajectory]:

@@ -77,6 +77,20 @@ def test_2d_cartesian_import_replays_with_the_stock_replay(tmp_path):
     assert r.bag.counts["malformed"] == 0
 
 
+def test_2d_import_writes_a_self_calibrating_parameter_file(tmp_path):
+    from lie_estimation.replay import ReplayParams, replay
+
+    synthetic_2d(tmp_path / "d2.mat")
+    for cartesian in (False, True):
+        out = utias2d.import_bag(tmp_path / "d2.mat", tmp_path / f"o{cartesian}", cartesian=cartesian)
+        params = ReplayParams.from_yaml(out["params_calibrated"])
+        assert params.calibrated and (params.sensor_delay_sigma is not None)
+        r = replay(out["bag"], out["map"], params)
+        assert r.report.ate_position < 0.05 and r.run.estimates.poses.DoF == 3  # the pose, not the Bundle
+        crab, sd = r.run.calibration["odometry"]["crab_angle"]
+        assert abs(crab) < 4 * sd + 0.005  # the synthetic robot does not crab
+
+
 def test_import_refuses_wrong_files(tmp_path):
     with pytest.raises(FileNotFoundError):
         utias2d.load(tmp_path / "missing.mat")
@@ -163,18 +177,28 @@ needs_stereo = pytest.mark.skipif(not STEREO.is_file(),
 
 @needs_litw
 def test_lost_in_the_woods_import_and_replay_under_a_minute(tmp_path):
+    from lie_estimation.replay import ReplayParams, replay
+
     t0 = time.perf_counter()
     out = utias2d.import_bag(LITW, tmp_path)
     assert out["steps"] == 12609 and out["points"] == 61086 and out["ground_truth"] == 12278
+    # the self-calibrating filter of params_calibrated.yaml, through `localisation replay`'s pipeline
+    cal = replay(out["bag"], out["map"], ReplayParams.from_yaml(out["params_calibrated"]))
+    assert time.perf_counter() - t0 < 60  # import + replay
     base = ev.run(tmp_path)
-    tuned = ev.run(tmp_path, variant=ev.Variant(lateral_sigma=0.02))
-    assert time.perf_counter() - t0 < 60
-    # pinned figures (docs/datasets.md): dead reckoning 2.80 m; stated noise alone (no sideways motion) is poor;
-    # a 2 cm/s sideways-velocity noise, the size measured on the ground truth, gives the target accuracy
+    # pinned figures (docs/datasets.md): dead reckoning 2.80 m; stated noise alone (no sideways motion) is poor
     assert base["dead_reckoning_ate_m"] == pytest.approx(2.80, abs=0.01)
     assert 0.06 < base["ate_m"] < 0.08 and base["mean_nees"] > 100
-    assert tuned["ate_m"] <= 0.029 and tuned["rotation_rmse_rad"] <= 0.021
-    assert 10 < tuned["mean_nees"] < 25
+    # odometry calibration + laser offset + laser delay estimated online: the targets (ATE <= 0.032 m, NEES <= 10)
+    r = cal.report
+    assert r.ate_position <= 0.0200 and r.ate_rotation <= 0.0105
+    assert 5.0 < r.nees.mean <= 9.0
+    c = cal.run.calibration
+    # what the filter found from odometry and laser alone; docs/datasets.md compares it with the ground truth
+    assert c["odometry"]["crab_angle"][0] == pytest.approx(-0.080, abs=0.003)
+    assert c["odometry"]["turn_rate_scale"][0] == pytest.approx(-0.050, abs=0.01)
+    assert c["sensor_delay"]["value"][0] == pytest.approx(0.065, abs=0.008)
+    assert c["sensor_offset"]["value"][1] == pytest.approx(-0.015, abs=0.005)  # the laser is 1.5 cm right
 
 
 @needs_stereo

@@ -1,8 +1,8 @@
 """``localisation import DATASET FILE OUTDIR``: convert a public dataset into a bag of the localisation schema.
 
 Datasets: ``utias-2d`` (UTIAS Lost in the Woods, ``dataset2.mat``) and ``utias-stereo`` (UTIAS stereo
-``dataset3.mat``). OUTDIR receives the MCAP bag, ``map.yaml`` and ``params.yaml`` (for replay). See
-``docs/datasets.md``.
+``dataset3.mat``). OUTDIR receives the MCAP bag, ``map.yaml`` and ``params.yaml`` (for replay; utias-2d also
+``params_calibrated.yaml``, the self-calibrating filter). See ``docs/datasets.md``.
 """
 
 from __future__ import annotations
@@ -59,4 +59,6 @@ def run(args: argparse.Namespace) -> int:
           f"in {info['time']:.1f} s")
     print(f"wrote map: {info['map']}")
     print(f"wrote params: {info['params']}")
+    if "params_calibrated" in info:
+        print(f"wrote params: {info['params_calibrated']} (self-calibrating filter, docs/datasets.md)")
     return 0

@@ -55,14 +55,35 @@ def run(args: argparse.Namespace) -> int:
 
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
                  dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} ESKF")
+    calibration = result.run.calibration
     if args.json:
-        print(json.dumps(result.report.to_dict(), indent=2))
+        out = result.report.to_dict()
+        if calibration is not None:
+            out["calibration"] = calibration
+        print(json.dumps(out, indent=2))
     else:
         print(result.report.table())
+        if calibration is not None:
+            print(_calibration_table(calibration))
         for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot")):
             if path is not None:
                 print(f"wrote {what}: {path}")
     return 0
+
+
+def _calibration_table(calibration: dict) -> str:
+    """The self-calibration states at the end of the run, value ± σ (docs/eskf.md, "Self-calibration")."""
+    lines = ["self-calibration (final estimate ± 1σ)"]
+    for name, (value, sigma) in calibration.get("odometry", {}).items():
+        if sigma > 0:
+            lines.append(f"  odometry {name:<16} {value:+.5f} ± {sigma:.5f}")
+    units = {"sensor_offset": "m", "sensor_delay": "s", "range_bias": "m"}
+    for name in ("sensor_offset", "sensor_delay", "range_bias"):
+        if name in calibration:
+            v, s = calibration[name]["value"], calibration[name]["sigma"]
+            text = ", ".join(f"{a:+.4f} ± {b:.4f}" for a, b in zip(v, s))
+            lines.append(f"  {name:<25} {text} {units[name]}")
+    return "\n".join(lines)
 
 
 class _Progress:

@@ -41,6 +41,7 @@ __all__ = [
     "cartesian_to_polar",
     "polar_to_cartesian",
     "wrap_angle",
+    "check_sensor_geometry",
 ]
 
 _TWO_PI = 2.0 * math.pi
@@ -113,6 +114,15 @@ def polar_to_cartesian(polar: Any) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"polar coordinates must have 2 or 3 entries, got {q.shape}")
 
 
+def check_sensor_geometry(extrinsic: Optional[LieGroup], bearing_centre: float) -> tuple[Optional[LieGroup], float]:
+    """The sensor pose in the body frame (a single element, or None) and the bearing cut, validated."""
+    if extrinsic is not None and (not isinstance(extrinsic, LieGroup) or extrinsic.shape != ()):
+        raise TypeError("extrinsic must be a single group element (the sensor pose in the body frame)")
+    if not math.isfinite(bearing_centre):
+        raise ValueError("bearing_centre must be finite")
+    return extrinsic, float(bearing_centre)
+
+
 class PolarLandmarkModel:
     """y = polar((X·S)⁻¹·b) + n, with H = J_polar · ∂p/∂δx (``predict`` is the ESKF's landmark-model interface).
 
@@ -124,13 +134,8 @@ class PolarLandmarkModel:
     def __init__(
         self, extrinsic: Optional[LieGroup] = None, pose_block: int = 0, bearing_centre: float = 0.0
     ) -> None:
-        if extrinsic is not None and (not isinstance(extrinsic, LieGroup) or extrinsic.shape != ()):
-            raise TypeError("extrinsic must be a single group element (the sensor pose in the body frame)")
-        if not math.isfinite(bearing_centre):
-            raise ValueError("bearing_centre must be finite")
-        self.extrinsic = extrinsic
+        self.extrinsic, self.bearing_centre = check_sensor_geometry(extrinsic, bearing_centre)
         self.pose_block = int(pose_block)
-        self.bearing_centre = float(bearing_centre)
 
     def _cartesian(self, X: LieGroup, b: Any) -> tuple[np.ndarray, np.ndarray, int]:
         pose, offset = pose_of(X, self.pose_block)

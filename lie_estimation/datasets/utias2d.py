@@ -15,6 +15,9 @@ What the bag holds (``docs/datasets.md``):
   conversion (for the comparison and for today's ``localisation replay``).
 * ``/ground_truth`` PoseStamped where ``true_valid`` is 1 (the gaps are left out, not interpolated).
 * ``/tf_static`` base_link → laser, SE(2) (d, 0, 0).
+
+``params.yaml`` holds the plain filter's replay parameters, ``params_calibrated.yaml`` the self-calibrating one
+(odometry calibration, laser position and delay estimated online: ``docs/datasets.md``).
 """
 
 from __future__ import annotations
@@ -44,6 +47,21 @@ _REQUIRED = ("t", "v", "om", "r", "b", "l", "d", "x_true", "y_true", "th_true", 
 LATERAL_SIGMA = 0.02
 """m/s: sideways velocity noise of the replay parameters; the measured slip has std 0.016 around a -0.021 mean
 (docs/datasets.md)."""
+
+CALIBRATED_PARAMS = "params_calibrated.yaml"
+"""The second parameter file: the self-calibrating filter (docs/eskf.md, "Self-calibration")."""
+
+CALIBRATION = {
+    # prior σ of (speed scale, crab angle [rad], turn-rate scale, lever arm x, y [m]); the lever arm is fixed at 0:
+    # the body frame is the centre of rotation, and the sensor's position is estimated instead (the two are not
+    # separately observable)
+    "odometry_calibration": [0.05, 0.1, 0.05, 0.0, 0.0],
+    "sensor_offset_sigma": 0.015,  # m: the laser's mounting position as stated, to ~1.5 cm
+    "sensor_delay_sigma": 0.1,  # s: the laser's delay, unknown a priori
+}
+CALIBRATED_LATERAL_SIGMA = 0.01
+"""m/s: sideways slip noise once the crab angle is estimated (the slip around vy = c_α·v has std 0.0075 m/s on
+the ground truth; docs/datasets.md)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,7 +200,26 @@ def import_bag(
         f"~4.6° off); its odometry reports no vy, so vy gets variance ({LATERAL_SIGMA:g} m/s)² (docs/datasets.md).\n"
         + (f"Readings restricted to r < {max_range:g} m.\n" if max_range is not None else "")
     ))
+    calibrated_path = out / CALIBRATED_PARAMS
+    calibrated = {
+        "mode": "se2", "noise": "sample", "gate_probability": 0.999, "initial_pose": "ground_truth",
+        "initial_sigma": [0.01, 0.01, 0.01], "sensor_extrinsic": [data.d, 0.0, 0.0],
+        "twist_variance_floor": [0.0, CALIBRATED_LATERAL_SIGMA**2, 0.0, 0.0, 0.0, 0.0], "max_dt": 0.05,
+        "odometry_calibration": CALIBRATION["odometry_calibration"],
+    }
+    calibrated["sensor_offset_sigma"] = CALIBRATION["sensor_offset_sigma"]
+    calibrated["sensor_delay_sigma"] = CALIBRATION["sensor_delay_sigma"]
+    write_params(calibrated_path, calibrated, header=(
+        "UTIAS Lost in the Woods, self-calibrating filter (docs/eskf.md \"Self-calibration\", docs/datasets.md).\n"
+        "As params.yaml, plus states estimated online from the odometry and the laser alone (no ground truth):\n"
+        "odometry_calibration: prior sigma of speed scale, crab angle [rad], turn-rate scale, lever arm x, y [m]\n"
+        "(lever arm fixed: the body frame is the centre of rotation).\n"
+        + "sensor_offset_sigma: the laser's position error [m]; sensor_delay_sigma: the laser's delay [s].\n"
+        + f"twist_variance_floor: sideways slip ({CALIBRATED_LATERAL_SIGMA:g} m/s)^2 around the estimated crab.\n"
+        + (f"Readings restricted to r < {max_range:g} m.\n" if max_range is not None else "")
+    ))
     return {
-        "bag": bag_path, "map": map_path, "params": params_path, "steps": K, "points": n_points,
+        "bag": bag_path, "map": map_path, "params": params_path, "params_calibrated": calibrated_path,
+        "steps": K, "points": n_points,
         "ground_truth": int(data.valid[:K].sum()), "time": time.perf_counter() - t0,
     }
