@@ -94,6 +94,11 @@ class Correction(NamedTuple):
         return self.d2
 
 
+_new_tuple = tuple.__new__
+"""Builds a :class:`Correction` from a tuple of all five fields without the generated ``__new__`` (which costs
+as much again, per landmark); the result is the same record."""
+
+
 class FilterStats:
     """Counters of what the filter did since construction (``reset`` keeps them unless asked not to)."""
 
@@ -363,6 +368,18 @@ def _sym3(c: Sequence[float]) -> Optional[tuple]:
     return (a, b, c_, e, f, i)
 
 
+def _scaled_psd3(w: Optional[tuple], s: float) -> Optional[tuple]:
+    """W = Σ·s (upper triangles) if that is symmetric PSD (:func:`_psd3`), else None; None stays None."""
+    if w is None:
+        return None
+    w = (w[0] * s, w[1] * s, w[2] * s, w[3] * s, w[4] * s, w[5] * s)
+    return w if _psd3(w) else None
+
+
+_NO_COVARIANCE = object()
+"""Initial key of the twist covariance cache: matches no argument (not even None)."""
+
+
 def _sym3_to_array(p: tuple) -> np.ndarray:
     a, b, c, d, e, f = p
     return np.array((a, b, c, b, d, e, c, e, f)).reshape(3, 3)  # flat then reshape: half the cost of nested
@@ -378,40 +395,6 @@ def _psd3(p: tuple) -> bool:
         return False
     det = a * (d * f - e * e) - b * (b * f - c * e) + c * (b * e - c * d)
     return det >= -tol * a * d * f and math.isfinite(det)
-
-
-def _sandwich3(F: tuple, p: tuple, G: tuple, w: tuple) -> tuple:
-    """Upper triangle of F P Fᵀ + G W Gᵀ for 3x3 F, G (row-major) and symmetric P, W (upper triangles)."""
-    f00, f01, f02, f10, f11, f12, f20, f21, f22 = F
-    p00, p01, p02, p11, p12, p22 = p
-    a00 = f00 * p00 + f01 * p01 + f02 * p02
-    a01 = f00 * p01 + f01 * p11 + f02 * p12
-    a02 = f00 * p02 + f01 * p12 + f02 * p22
-    a10 = f10 * p00 + f11 * p01 + f12 * p02
-    a11 = f10 * p01 + f11 * p11 + f12 * p12
-    a12 = f10 * p02 + f11 * p12 + f12 * p22
-    a20 = f20 * p00 + f21 * p01 + f22 * p02
-    a21 = f20 * p01 + f21 * p11 + f22 * p12
-    a22 = f20 * p02 + f21 * p12 + f22 * p22
-    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G
-    w00, w01, w02, w11, w12, w22 = w
-    b00 = g00 * w00 + g01 * w01 + g02 * w02
-    b01 = g00 * w01 + g01 * w11 + g02 * w12
-    b02 = g00 * w02 + g01 * w12 + g02 * w22
-    b10 = g10 * w00 + g11 * w01 + g12 * w02
-    b11 = g10 * w01 + g11 * w11 + g12 * w12
-    b12 = g10 * w02 + g11 * w12 + g12 * w22
-    b20 = g20 * w00 + g21 * w01 + g22 * w02
-    b21 = g20 * w01 + g21 * w11 + g22 * w12
-    b22 = g20 * w02 + g21 * w12 + g22 * w22
-    return (
-        a00 * f00 + a01 * f01 + a02 * f02 + b00 * g00 + b01 * g01 + b02 * g02,
-        a00 * f10 + a01 * f11 + a02 * f12 + b00 * g10 + b01 * g11 + b02 * g12,
-        a00 * f20 + a01 * f21 + a02 * f22 + b00 * g20 + b01 * g21 + b02 * g22,
-        a10 * f10 + a11 * f11 + a12 * f12 + b10 * g10 + b11 * g11 + b12 * g12,
-        a10 * f20 + a11 * f21 + a12 * f22 + b10 * g20 + b11 * g21 + b12 * g22,
-        a20 * f20 + a21 * f21 + a22 * f22 + b20 * g20 + b21 * g21 + b22 * g22,
-    )
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -457,7 +440,7 @@ class ESKF:
         self.landmark_model = CartesianLandmarkModel() if landmark_model is None else landmark_model
         self.stats = FilterStats()
         self._fast = bool(fast) and SCALAR_SE2_AVAILABLE and self.group is SE2
-        self._cov_cache: tuple = (None, None)
+        self._cov_cache: tuple = (_NO_COVARIANCE, None, None, None)  # (array, Σ, scale, W = Σ·scale or None)
         self._gates: dict = {}
         self._eye = np.eye(self.dof)
         self._initial = (X0, self._check_P(P0))
@@ -546,8 +529,7 @@ class ESKF:
         if u.shape != (n,) or W.shape != (n, n):
             raise ValueError(f"predict needs u ({n},) and W ({n}, {n}), got {u.shape} and {W.shape}")
         if du_dx is None and self._fast:
-            u0, u1, u2 = u.tolist()
-            return self._predict_se2(u0, u1, u2, _sym3(W.ravel().tolist()))
+            return self._predict_twist_se2(u, W, 1.0, "density", None)  # u = twist·1 s, W = Σ·1 s: exactly u, W
         if not (np.isfinite(u).all() and _psd(W)) or (du_dx is not None and not np.isfinite(du_dx).all()):
             self.stats.invalid_predictions += 1
             return False
@@ -557,18 +539,6 @@ class ESKF:
             F = F + G @ np.asarray(du_dx, dtype=np.float64)
         Pn = F @ P @ F.T + G @ W @ G.T
         self._put(Xn, _readonly(0.5 * (Pn + Pn.T)))
-        self.stats.predictions += 1
-        return True
-
-    def _predict_se2(self, u0: float, u1: float, u2: float, w: Optional[tuple]) -> bool:
-        if not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2) and w is not None and _psd3(w)):
-            self.stats.invalid_predictions += 1
-            return False
-        # exactly what SE2.rplus(u, jacobians=True) evaluates: X∘Exp(u), Ad of Exp(u)⁻¹, Jr(u)
-        r = _se2_rplus_jacobians(_M, *self._x, u0, u1, u2)
-        self._p = _sandwich3(r[4:13], self._p, r[13:], w)
-        self._x = r[:4]
-        self._X = self._P = None
         self.stats.predictions += 1
         return True
 
@@ -591,10 +561,20 @@ class ESKF:
         return self.predict(inc.u, inc.W, du_dx=inc.du_dx)
 
     def _predict_twist_se2(self, twist: Any, cov: Any, dt: float, noise: str, interval: Optional[float]) -> bool:
-        t = (twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)).ravel().tolist()
-        cached, w = self._cov_cache
+        if noise == "density":
+            sc = dt
+        elif noise == "sample":
+            sc = dt * (dt if interval is None else float(interval))
+        else:
+            raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
+        t = twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)
+        t = t.tolist() if t.ndim == 1 else t.ravel().tolist()
+        cached, w, cached_sc, ws = self._cov_cache
         if cov is cached and len(t) == 6:
             v0, v1, v2 = t[0], t[1], t[5]
+            if sc != cached_sc:  # a new dt: scale and check again (the check is the same as for a fresh array)
+                ws = _scaled_psd3(w, sc)
+                self._cov_cache = (cached, w, sc, ws)
         else:
             c = (cov if type(cov) is np.ndarray else np.asarray(cov, dtype=np.float64)).ravel().tolist()
             if len(t) == 6 and len(c) == 36:  # ROS: (vx, vy, ωz) are entries 0, 1, 5
@@ -606,20 +586,51 @@ class ESKF:
                 v, S = twist_to_tangent(SE2, twist, cov)
                 (v0, v1, v2), c = v.tolist(), S.ravel().tolist()
             w = _sym3(c)
+            ws = _scaled_psd3(w, sc)
             # Odometry covariances rarely change, and a read-only array (the bag decoder returns one, reused while
-            # the bytes do not change) cannot change behind our back: keep its conversion for the next message.
+            # the bytes do not change) cannot change behind our back: keep its checked, scaled conversion (W for
+            # this dt) for the next message.
             if type(cov) is np.ndarray and not cov.flags.writeable and len(t) == 6 and len(c) == 9:
-                self._cov_cache = (cov, w)
-        if w is None:
-            return self._predict_se2(v0, v1, v2, None)
-        if noise == "density":
-            s = dt
-        elif noise == "sample":
-            s = dt * (dt if interval is None else float(interval))
-        else:
-            raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
-        w = (w[0] * s, w[1] * s, w[2] * s, w[3] * s, w[4] * s, w[5] * s)
-        return self._predict_se2(v0 * dt, v1 * dt, v2 * dt, w)
+                self._cov_cache = (cov, w, sc, ws)
+        u0, u1, u2 = v0 * dt, v1 * dt, v2 * dt
+        if ws is None or not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):
+            self.stats.invalid_predictions += 1
+            return False
+        # Eqs. (99-100): X̂ ← X̂∘Exp(u), P ← F P Fᵀ + G W Gᵀ with F = Ad_{Exp(u)}⁻¹, G = Jr(u) from the library's
+        # kernel for SE2.rplus(u, jacobians=True). Both blocks have the last row (0, 0, 1) (eqs. 159, 163: θ is
+        # left alone), so their products with it are written out: bit for bit what the full 3x3 products give
+        # (x·0 = 0, x·1 = x, y + 0 = y in floating point) for two thirds of the arithmetic (test_eskf.py checks
+        # the structure and the equality).
+        w00, w01, w02, w11, w12, w22 = ws
+        x0, x1, x2, x3 = self._x  # passed one by one: a *tuple call costs twice as much
+        (x0, x1, x2, x3, f00, f01, f02, f10, f11, f12, _, _, _,
+         g00, g01, g02, g10, g11, g12, _, _, _) = _se2_rplus_jacobians(_M, x0, x1, x2, x3, u0, u1, u2)
+        p00, p01, p02, p11, p12, p22 = self._p
+        # rows 0, 1 of F P and of G W (their row 2 is that of P and of W)
+        a00 = f00 * p00 + f01 * p01 + f02 * p02
+        a01 = f00 * p01 + f01 * p11 + f02 * p12
+        a02 = f00 * p02 + f01 * p12 + f02 * p22
+        a10 = f10 * p00 + f11 * p01 + f12 * p02
+        a11 = f10 * p01 + f11 * p11 + f12 * p12
+        a12 = f10 * p02 + f11 * p12 + f12 * p22
+        b00 = g00 * w00 + g01 * w01 + g02 * w02
+        b01 = g00 * w01 + g01 * w11 + g02 * w12
+        b02 = g00 * w02 + g01 * w12 + g02 * w22
+        b10 = g10 * w00 + g11 * w01 + g12 * w02
+        b11 = g10 * w01 + g11 * w11 + g12 * w12
+        b12 = g10 * w02 + g11 * w12 + g12 * w22
+        self._p = (
+            a00 * f00 + a01 * f01 + a02 * f02 + b00 * g00 + b01 * g01 + b02 * g02,
+            a00 * f10 + a01 * f11 + a02 * f12 + b00 * g10 + b01 * g11 + b02 * g12,
+            a02 + b02,
+            a10 * f10 + a11 * f11 + a12 * f12 + b10 * g10 + b11 * g11 + b12 * g12,
+            a12 + b12,
+            p22 + w22,
+        )
+        self._x = (x0, x1, x2, x3)
+        self._X = self._P = None
+        self.stats.predictions += 1
+        return True
 
     # --- correction ----------------------------------------------------------------------------------------------
     def _gate(self, m: int) -> float:
@@ -690,10 +701,9 @@ class ESKF:
         """
         model = self.landmark_model if model is None else model
         dim = landmark_map.dim
-        fast = self._fast and type(model) is CartesianLandmarkModel and dim == 2
-        ids_l, pts_l, covs_l = _landmark_inputs(ids, points, covs, dim, fast)
-        if fast:
-            return self._landmarks_se2(ids_l, pts_l, covs_l, landmark_map, model)
+        if self._fast and dim == 2 and type(model) is CartesianLandmarkModel:
+            return self._landmarks_se2(ids, points, covs, landmark_map, model)
+        ids_l, pts_l, covs_l = _landmark_inputs(ids, points, covs, dim, False)
         out = []
         stats = self.stats
         innovation = getattr(model, "innovation", None)
@@ -713,7 +723,12 @@ class ESKF:
             out.append(self._correct(z, H, R, lid, False))  # R checked by _landmark_inputs
         return out
 
-    def _landmarks_se2(self, ids: list, pts: list, covs: list, landmark_map: Any, model: Any) -> list[Correction]:
+    def _landmarks_se2(self, ids: Any, points: Any, covs: Any, landmark_map: Any, model: Any) -> list[Correction]:
+        """The scalar SE2 form of :meth:`correct_landmarks`, one :meth:`_correct` per landmark written out.
+
+        The Kalman update of each landmark is inline in the loop (no method call per landmark); it is the
+        arithmetic of :meth:`_correct` on the upper triangle of P, with H from the library's SE2 kernels.
+        """
         S = model.extrinsic
         if S is not None:
             # y = (X·S)⁻¹·b = S⁻¹·(X⁻¹·b): with a static S the measurement is moved to the body frame once,
@@ -721,120 +736,135 @@ class ESKF:
             if type(S) is not SE2:
                 raise TypeError("an SE2 state needs an SE2 extrinsic")
             sx, sy, sc, ss = S.params.tolist()
+        ids, pts, covs = _landmark_inputs(ids, points, covs, 2, True)  # covariances unchecked: done below
         stats = self.stats
         gate = self._gate(2)
         get = landmark_map.get
         out = []
+        isfinite = math.isfinite
         for lid, (y0, y1), r in zip(ids, pts, covs):
             b = get(lid)
             if b is None:
                 stats.unknown_id += 1
-                out.append(Correction(False, "unknown_id", math.nan, 2, lid))
+                out.append(_new_tuple(Correction, (False, "unknown_id", math.nan, 2, lid)))
                 continue
-            if r is None or not (math.isfinite(y0) and math.isfinite(y1)):
+            if r is not None:
+                # R finite, symmetric to rounding and PSD (the test of _psd), here rather than in a call per entry
+                (r00, r01), (r10, r11) = r
+                if r01 != r10:  # (NaN included: it fails the tolerance test)
+                    if abs(r01 - r10) <= 1e-9 * max(abs(r00), abs(r11), abs(r01), abs(r10)):
+                        r01 = 0.5 * (r01 + r10)
+                    else:
+                        r = None
+                if not (r00 >= 0.0 and r11 >= 0.0 and r00 * r11 - r01 * r01 >= -1e-12 * r00 * r11
+                        and isfinite(r00 + r01 + r11)):
+                    r = None
+            if r is None or not (isfinite(y0) and isfinite(y1)):
                 stats.invalid += 1
-                out.append(Correction(False, "invalid", math.nan, 2, lid))
+                out.append(_new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
                 continue
-            r00, r01, r11 = r
             if S is not None:
                 y0, y1 = sx + sc * y0 - ss * y1, sy + ss * y0 + sc * y1
-                q00 = sc * r00 - ss * r01
-                q01 = sc * r01 - ss * r11
-                q10 = ss * r00 + sc * r01
-                q11 = ss * r01 + sc * r11
-                r00, r01, r11 = q00 * sc - q01 * ss, q00 * ss + q01 * sc, q10 * ss + q11 * sc
-            out.append(self._update_se2(b[0], b[1], y0, y1, r00, r01, r11, gate, lid))
+                t00 = sc * r00 - ss * r01
+                t01 = sc * r01 - ss * r11
+                t10 = ss * r00 + sc * r01
+                t11 = ss * r01 + sc * r11
+                r00, r01, r11 = t00 * sc - t01 * ss, t00 * ss + t01 * sc, t10 * ss + t11 * sc
+            bx, by = b
+            # (the kernels get their arguments one by one: a *tuple call costs twice as much)
+            x0, x1, x2, x3 = self._x
+            # H = J^{X⁻¹·b}_{X⁻¹} · J^{X⁻¹}_X, the chain rule of the library's Jacobians (act, inverse = -Ad_X)
+            xi0, xi1, xi2, xi3 = _se2_inverse(_M, x0, x1, x2, x3)
+            e0, e1 = _se2_act(_M, xi0, xi1, xi2, xi3, bx, by)
+            j00, j01, j02, j10, j11, j12 = _se2_act_jacobian(_M, xi0, xi1, xi2, xi3, bx, by)
+            # Ad_X's last row is (0, 0, 1) (eq. 159): its products are written out, bit for bit the same
+            a00, a01, a02, a10, a11, a12, _, _, _ = _se2_adjoint(_M, x0, x1, x2, x3)
+            h00 = -(j00 * a00 + j01 * a10)
+            h01 = -(j00 * a01 + j01 * a11)
+            h02 = -(j00 * a02 + j01 * a12 + j02)
+            h10 = -(j10 * a00 + j11 * a10)
+            h11 = -(j10 * a01 + j11 * a11)
+            h12 = -(j10 * a02 + j11 * a12 + j12)
+            p00, p01, p02, p11, p12, p22 = self._p
+            # M = P Hᵀ (3x2), Z = H M + R
+            m00 = p00 * h00 + p01 * h01 + p02 * h02
+            m10 = p01 * h00 + p11 * h01 + p12 * h02
+            m20 = p02 * h00 + p12 * h01 + p22 * h02
+            m01 = p00 * h10 + p01 * h11 + p02 * h12
+            m11 = p01 * h10 + p11 * h11 + p12 * h12
+            m21 = p02 * h10 + p12 * h11 + p22 * h12
+            z00 = h00 * m00 + h01 * m10 + h02 * m20 + r00
+            z01 = h00 * m01 + h01 * m11 + h02 * m21 + r01
+            z11 = h10 * m01 + h11 * m11 + h12 * m21 + r11
+            det = z00 * z11 - z01 * z01
+            if not (z00 > 0.0 and det > 0.0 and isfinite(det)):
+                stats.invalid += 1
+                out.append(_new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
+                continue
+            i00, i01, i11 = z11 / det, -z01 / det, z00 / det
+            v0, v1 = y0 - e0, y1 - e1
+            w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1  # Z⁻¹ z
+            d2 = v0 * w0 + v1 * w1
+            if d2 > gate:
+                stats.gated += 1
+                out.append(_new_tuple(Correction, (False, "gated", d2, 2, lid)))
+                continue
+            # K = M Z⁻¹, δx = K z = M (Z⁻¹ z)
+            k00, k01 = m00 * i00 + m01 * i01, m00 * i01 + m01 * i11
+            k10, k11 = m10 * i00 + m11 * i01, m10 * i01 + m11 * i11
+            k20, k21 = m20 * i00 + m21 * i01, m20 * i01 + m21 * i11
+            d0, d1, d2x = m00 * w0 + m01 * w1, m10 * w0 + m11 * w1, m20 * w0 + m21 * w1
+            # Joseph form: A = I - K H, P ← (A P) Aᵀ + K R Kᵀ (upper triangle)
+            c00 = 1.0 - (k00 * h00 + k01 * h10)
+            c01 = -(k00 * h01 + k01 * h11)
+            c02 = -(k00 * h02 + k01 * h12)
+            c10 = -(k10 * h00 + k11 * h10)
+            c11 = 1.0 - (k10 * h01 + k11 * h11)
+            c12 = -(k10 * h02 + k11 * h12)
+            c20 = -(k20 * h00 + k21 * h10)
+            c21 = -(k20 * h01 + k21 * h11)
+            c22 = 1.0 - (k20 * h02 + k21 * h12)
+            # Q = A P = P - K (H P) = P - K Mᵀ (H P = (P Hᵀ)ᵀ for the symmetric P): 18 products instead of 27
+            q00 = p00 - (k00 * m00 + k01 * m01)
+            q01 = p01 - (k00 * m10 + k01 * m11)
+            q02 = p02 - (k00 * m20 + k01 * m21)
+            q10 = p01 - (k10 * m00 + k11 * m01)
+            q11 = p11 - (k10 * m10 + k11 * m11)
+            q12 = p12 - (k10 * m20 + k11 * m21)
+            q20 = p02 - (k20 * m00 + k21 * m01)
+            q21 = p12 - (k20 * m10 + k21 * m11)
+            q22 = p22 - (k20 * m20 + k21 * m21)
+            s00, s01 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11  # K R
+            s10, s11 = k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
+            s20, s21 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11
+            n00 = q00 * c00 + q01 * c01 + q02 * c02 + s00 * k00 + s01 * k01
+            n01 = q00 * c10 + q01 * c11 + q02 * c12 + s00 * k10 + s01 * k11
+            n02 = q00 * c20 + q01 * c21 + q02 * c22 + s00 * k20 + s01 * k21
+            n11 = q10 * c10 + q11 * c11 + q12 * c12 + s10 * k10 + s11 * k11
+            n12 = q10 * c20 + q11 * c21 + q12 * c22 + s10 * k20 + s11 * k21
+            n22 = q20 * c20 + q21 * c21 + q22 * c22 + s20 * k20 + s21 * k21
+            if not isfinite(d0 + d1 + d2x + n00 + n01 + n02 + n11 + n12 + n22):  # any inf or NaN makes the sum so
+                stats.invalid += 1
+                out.append(_new_tuple(Correction, (False, "invalid", d2, 2, lid)))
+                continue
+            t0, t1, t2, t3 = _se2_exp(_M, d0, d1, d2x)
+            self._x = _se2_compose(_M, x0, x1, x2, x3, t0, t1, t2, t3)
+            self._p = (n00, n01, n02, n11, n12, n22)
+            self._X = self._P = None
+            stats.accepted += 1
+            out.append(_new_tuple(Correction, (True, "accepted", d2, 2, lid)))
         return out
 
-    def _update_se2(
-        self, bx: float, by: float, y0: float, y1: float, r00: float, r01: float, r11: float, gate: float, lid: Any
-    ) -> Correction:
-        x = self._x
-        # H = J^{X⁻¹·b}_{X⁻¹} · J^{X⁻¹}_X, the chain rule of the library's Jacobians (act, inverse = -Ad_X)
-        xi = _se2_inverse(_M, *x)
-        e0, e1 = _se2_act(_M, *xi, bx, by)
-        j00, j01, j02, j10, j11, j12 = _se2_act_jacobian(_M, *xi, bx, by)
-        a00, a01, a02, a10, a11, a12, a20, a21, a22 = _se2_adjoint(_M, *x)
-        h00 = -(j00 * a00 + j01 * a10 + j02 * a20)
-        h01 = -(j00 * a01 + j01 * a11 + j02 * a21)
-        h02 = -(j00 * a02 + j01 * a12 + j02 * a22)
-        h10 = -(j10 * a00 + j11 * a10 + j12 * a20)
-        h11 = -(j10 * a01 + j11 * a11 + j12 * a21)
-        h12 = -(j10 * a02 + j11 * a12 + j12 * a22)
-        p00, p01, p02, p11, p12, p22 = self._p
-        # M = P Hᵀ (3x2), Z = H M + R
-        m00 = p00 * h00 + p01 * h01 + p02 * h02
-        m10 = p01 * h00 + p11 * h01 + p12 * h02
-        m20 = p02 * h00 + p12 * h01 + p22 * h02
-        m01 = p00 * h10 + p01 * h11 + p02 * h12
-        m11 = p01 * h10 + p11 * h11 + p12 * h12
-        m21 = p02 * h10 + p12 * h11 + p22 * h12
-        z00 = h00 * m00 + h01 * m10 + h02 * m20 + r00
-        z01 = h00 * m01 + h01 * m11 + h02 * m21 + r01
-        z11 = h10 * m01 + h11 * m11 + h12 * m21 + r11
-        det = z00 * z11 - z01 * z01
-        if not (z00 > 0.0 and det > 0.0 and math.isfinite(det)):
-            self.stats.invalid += 1
-            return Correction(False, "invalid", math.nan, 2, lid)
-        i00, i01, i11 = z11 / det, -z01 / det, z00 / det
-        v0, v1 = y0 - e0, y1 - e1
-        w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1  # Z⁻¹ z
-        d2 = v0 * w0 + v1 * w1
-        if d2 > gate:
-            self.stats.gated += 1
-            return Correction(False, "gated", d2, 2, lid)
-        # K = M Z⁻¹, δx = K z = M (Z⁻¹ z)
-        k00, k01 = m00 * i00 + m01 * i01, m00 * i01 + m01 * i11
-        k10, k11 = m10 * i00 + m11 * i01, m10 * i01 + m11 * i11
-        k20, k21 = m20 * i00 + m21 * i01, m20 * i01 + m21 * i11
-        d0, d1, d2x = m00 * w0 + m01 * w1, m10 * w0 + m11 * w1, m20 * w0 + m21 * w1
-        # Joseph form: A = I - K H, P ← A P Aᵀ + K R Kᵀ (upper triangle)
-        c00 = 1.0 - (k00 * h00 + k01 * h10)
-        c01 = -(k00 * h01 + k01 * h11)
-        c02 = -(k00 * h02 + k01 * h12)
-        c10 = -(k10 * h00 + k11 * h10)
-        c11 = 1.0 - (k10 * h01 + k11 * h11)
-        c12 = -(k10 * h02 + k11 * h12)
-        c20 = -(k20 * h00 + k21 * h10)
-        c21 = -(k20 * h01 + k21 * h11)
-        c22 = 1.0 - (k20 * h02 + k21 * h12)
-        q00 = c00 * p00 + c01 * p01 + c02 * p02
-        q01 = c00 * p01 + c01 * p11 + c02 * p12
-        q02 = c00 * p02 + c01 * p12 + c02 * p22
-        q10 = c10 * p00 + c11 * p01 + c12 * p02
-        q11 = c10 * p01 + c11 * p11 + c12 * p12
-        q12 = c10 * p02 + c11 * p12 + c12 * p22
-        q20 = c20 * p00 + c21 * p01 + c22 * p02
-        q21 = c20 * p01 + c21 * p11 + c22 * p12
-        q22 = c20 * p02 + c21 * p12 + c22 * p22
-        s00, s01 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11  # K R
-        s10, s11 = k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
-        s20, s21 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11
-        p = (
-            q00 * c00 + q01 * c01 + q02 * c02 + s00 * k00 + s01 * k01,
-            q00 * c10 + q01 * c11 + q02 * c12 + s00 * k10 + s01 * k11,
-            q00 * c20 + q01 * c21 + q02 * c22 + s00 * k20 + s01 * k21,
-            q10 * c10 + q11 * c11 + q12 * c12 + s10 * k10 + s11 * k11,
-            q10 * c20 + q11 * c21 + q12 * c22 + s10 * k20 + s11 * k21,
-            q20 * c20 + q21 * c21 + q22 * c22 + s20 * k20 + s21 * k21,
-        )
-        if not (math.isfinite(d0 + d1 + d2x) and math.isfinite(sum(p))):
-            self.stats.invalid += 1
-            return Correction(False, "invalid", d2, 2, lid)
-        self._x = _se2_compose(_M, *x, *_se2_exp(_M, d0, d1, d2x))
-        self._p = p
-        self._X = self._P = None
-        self.stats.accepted += 1
-        return Correction(True, "accepted", d2, 2, lid)
 
+def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, raw: bool) -> tuple[list, list, list]:
+    """A reading as lists: ids, points (as float lists) and one noise covariance each.
 
-def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, tri: bool) -> tuple[list, list, list]:
-    """A reading as lists: ids, points (as float lists) and one noise covariance each (None if invalid).
-
-    With ``tri`` (the scalar SE2 path) a covariance is its upper triangle (r00, r01, r11) as floats, otherwise a
-    symmetric (dim, dim) array.
+    Without ``raw`` a covariance is a checked symmetric (dim, dim) array, or None if it is not finite symmetric
+    PSD. With ``raw`` (the scalar SE2 path, which checks them in its loop) it is the 2x2 as nested sequences
+    ((r00, r01), (r10, r11)), unchecked, or None for an invalid σ.
     """
-    ids_l = (ids if type(ids) is np.ndarray else np.asarray(ids)).reshape(-1).tolist()
+    # the decoders hand out 1-D id arrays and float64 arrays: they skip the conversions (~0.2 µs each)
+    ids_l = (ids if type(ids) is np.ndarray and ids.ndim == 1 else np.asarray(ids).reshape(-1)).tolist()
     k = len(ids_l)
     P = points if type(points) is np.ndarray else np.asarray(points, dtype=np.float64)
     if P.shape != (k, dim):
@@ -844,16 +874,17 @@ def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, tri: bool) -> t
         sig = [float(covs)] * k
     else:
         C = covs if type(covs) is np.ndarray else np.asarray(covs, dtype=np.float64)
-        if C.ndim == 0 or C.shape == (k,):
+        shape = C.shape
+        if len(shape) == 3 and shape == (k, dim, dim):
+            return ids_l, pts, (C.tolist() if raw else [_cov_entry(R) for R in C.tolist()])
+        if C.ndim == 0 or shape == (k,):
             sig = [float(C)] * k if C.ndim == 0 else C.tolist()
-        elif C.shape == (dim, dim):
-            return ids_l, pts, [_cov_entry(C.tolist(), dim, tri)] * k
-        elif C.shape == (k, dim, dim):
-            return ids_l, pts, [_cov_entry(R, dim, tri) for R in C.tolist()]
+        elif shape == (dim, dim):
+            return ids_l, pts, [C.tolist() if raw else _cov_entry(C.tolist())] * k
         else:
             raise ValueError(
                 f"covs must be a scalar sigma, ({k},) sigmas, a ({dim}, {dim}) covariance or ({k}, {dim}, {dim}); "
-                f"got {C.shape}"
+                f"got {shape}"
             )
     out: list = []
     for s in sig:
@@ -861,19 +892,11 @@ def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, tri: bool) -> t
             out.append(None)
         else:
             v = s * s
-            out.append((v, 0.0, v) if tri else v * np.eye(dim))
+            out.append(((v, 0.0), (0.0, v)) if raw else v * np.eye(dim))
     return ids_l, pts, out
 
 
-def _cov_entry(R: list, dim: int, tri: bool) -> Any:
-    """One measurement covariance given as nested lists, validated (None if not finite symmetric PSD)."""
-    if tri and dim == 2:
-        (a, b), (c, d) = R
-        if not math.isfinite(a + b + c + d) or not (a >= 0.0 and d >= 0.0):
-            return None
-        if b != c and abs(b - c) > 1e-9 * max(abs(a), abs(d), abs(b), abs(c)):
-            return None
-        b = 0.5 * (b + c)
-        return (a, b, d) if a * d - b * b >= -1e-12 * a * d else None
+def _cov_entry(R: list) -> Optional[np.ndarray]:
+    """One measurement covariance given as nested lists, checked: symmetrised, or None if not finite symmetric PSD."""
     A = np.array(R)
     return 0.5 * (A + A.T) if _psd(A) else None

@@ -534,3 +534,123 @@ def test_default_model_on_a_bundle_moves_only_the_pose() -> None:
     np.testing.assert_array_equal(inc.u, [0.1, 0.0, 0.05, 0.0, 0.0, 0.0])
     np.testing.assert_array_equal(inc.W[3:], 0.0)
     assert inc.du_dx is None
+
+
+# --- the scalar SE2 path's shortcuts ---------------------------------------------------------------------------------
+def _angles() -> list:
+    return [0.0, 1e-9, -1e-5, 0.03, -0.7, 2.5, math.pi, -math.pi + 1e-12]
+
+
+def test_se2_jacobian_blocks_have_last_row_0_0_1() -> None:
+    """The scalar path skips the products with the last row of Ad (eq. 159) and Jr (eq. 163): it must be (0, 0, 1)
+    for every input the library's kernels can get, or the shortcut would be wrong."""
+    from lie_estimation import se2 as se2_kernels
+    from lie_estimation._math import SCALAR
+
+    rng = np.random.default_rng(5)
+    for th in _angles():
+        for _ in range(5):
+            x, y = rng.normal(size=2) * 3.0
+            X = SE2.from_xytheta(x, y, rng.uniform(-math.pi, math.pi))
+            u = (*(rng.normal(size=2) * 2.0), th)
+            r = se2_kernels._rplus_jacobians(SCALAR, *X.params.tolist(), *u)
+            assert r[10:13] == (0.0, 0.0, 1.0) and r[19:22] == (0.0, 0.0, 1.0), r
+            assert se2_kernels._adjoint(SCALAR, *X.params.tolist())[6:] == (0.0, 0.0, 1.0)
+
+
+def _full_sandwich(F: np.ndarray, P: np.ndarray, G: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """F P Fᵀ + G W Gᵀ with every 3x3 product written out left to right, zeros and ones included."""
+    F, P, G, W = (m.tolist() for m in (F, P, G, W))
+
+    def mul(A: list, B: list) -> list:
+        return [[A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j] for j in range(3)] for i in range(3)]
+
+    def t(A: list) -> list:
+        return [list(r) for r in zip(*A)]
+
+    FP, GW = mul(F, P), mul(G, W)
+    return np.array([[sum((FP[i][k] * F[j][k] for k in range(3)), 0.0) + GW[i][0] * G[j][0] + GW[i][1] * G[j][1]
+                      + GW[i][2] * G[j][2] for j in range(3)] for i in range(3)])
+
+
+def test_scalar_prediction_is_the_full_sandwich_bit_for_bit() -> None:
+    rng = np.random.default_rng(8)
+    for th in _angles():
+        X0 = SE2.from_xytheta(*rng.normal(size=2), rng.uniform(-3, 3))
+        A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
+        P0, W = A @ A.T * 0.01, B @ B.T * 0.02
+        u = np.array([*rng.normal(size=2), th])
+        f = ESKF(X0, P0)
+        assert f.predict(u, W)
+        _, F, G = X0.rplus(u, jacobians=True)
+        ref = _full_sandwich(F, 0.5 * (P0 + P0.T), G, 0.5 * (W + W.T))
+        # the reference's lower triangle is its own rounding of the same sums; the filter stores the upper one
+        iu = np.triu_indices(3)
+        np.testing.assert_array_equal(f.P[iu], ref[iu])
+        np.testing.assert_array_equal(f.P, f.P.T)
+
+
+def test_cached_twist_covariance_follows_dt_and_keeps_rejecting() -> None:
+    """A read-only covariance is converted once; a new dt must rescale it, and a bad one must fail every time."""
+    cov = np.diag([0.04, 0.04, 1e-6, 1e-6, 1e-6, 0.01])
+    cov[0, 5] = cov[5, 0] = 0.005
+    frozen = cov.copy()
+    frozen.setflags(write=False)
+    twist = np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.3])
+    a, b = ESKF(SE2.identity(), np.eye(3) * 0.01), ESKF(SE2.identity(), np.eye(3) * 0.01)
+    for dt, noise, interval in [(0.01, "sample", None), (0.01, "sample", None), (0.02, "sample", None),
+                                (0.02, "density", None), (0.02, "sample", 0.1), (0.0, "density", None)]:
+        assert a.predict_twist(twist, frozen, dt, noise=noise, interval=interval)
+        assert b.predict_twist(twist, cov.copy(), dt, noise=noise, interval=interval)  # a fresh array each time
+        np.testing.assert_array_equal(a.P, b.P)
+        np.testing.assert_array_equal(a.X.params, b.X.params)
+    bad = np.diag([0.04, -0.04, 1e-6, 1e-6, 1e-6, 0.01])
+    bad.setflags(write=False)
+    before = a.save_state()
+    for dt in (0.01, 0.01, 0.02):
+        assert not a.predict_twist(twist, bad, dt)
+    assert not a.predict_twist(twist, frozen, 0.01, noise="sample", interval=-1.0)  # W = Σ·dt·(-1): not PSD
+    assert a.stats.invalid_predictions == 4
+    assert a.save_state()[:2] == before[:2]
+    with pytest.raises(ValueError, match="noise"):
+        a.predict_twist(twist, frozen, 0.01, noise="psd")
+
+
+def test_scalar_corrections_are_correction_records() -> None:
+    """The fast path builds its records without the NamedTuple constructor: they must be the same records."""
+    X0 = SE2.from_xytheta(0.1, -0.1, 0.2)
+    lm = LandmarkMap({0: (2.0, 0.0), 1: (2.0, 1.0)})
+    ids, pts = [0, 1, 7], observe(X0, lm.lookup([0, 1, 0])[0])[0]
+    pts[1] += 3.0
+    out = {}
+    for fast in (True, False):
+        f = ESKF(X0, np.eye(3) * 1e-3, fast=fast)
+        out[fast] = f.correct_landmarks(ids, pts, np.array([[1e-4, 0.0], [0.0, 1e-4]]), lm)
+    for r, g in zip(out[True], out[False]):
+        assert type(r) is Correction and r._fields == g._fields
+        assert (r.accepted, r.reason, r.dof, r.id) == (g.accepted, g.reason, g.dof, g.id)
+        assert r.nis == r.d2 or (math.isnan(r.d2) and math.isnan(g.d2))
+    assert [r.reason for r in out[True]] == ["accepted", "gated", "unknown_id"]
+
+
+@pytest.mark.parametrize(
+    "cov, valid",
+    [
+        ([[1e-2, 1e-3], [1e-3 * (1 + 1e-12), 1e-2]], True),  # asymmetric only by rounding
+        ([[1e-2, 1e-3], [1.1e-3, 1e-2]], False),
+        ([[1e-2, 1e-3], [np.nan, 1e-2]], False),
+        ([[1e-2, np.inf], [np.inf, 1e-2]], False),
+        ([[0.0, 0.0], [0.0, 0.0]], True),  # zero noise is PSD
+        ([[1e-2, 1.1e-2], [1.1e-2, 1e-2]], False),
+    ],
+)
+def test_per_landmark_covariances_are_checked_like_the_generic_path(cov, valid: bool) -> None:
+    X0 = SE2.from_xytheta(0.1, 0.0, 0.0)
+    y = observe(X0, np.array([2.0, 1.0]))[0]
+    covs = np.array([cov, [[1e-4, 0.0], [0.0, 1e-4]]])  # (k, 2, 2): the first one is under test
+    reasons = {}
+    for fast in (True, False):
+        f = ESKF(X0, np.eye(3) * 1e-3, fast=fast)
+        reasons[fast] = [r.reason for r in f.correct_landmarks([1, 1], [y, y], covs, SE2_LANDMARKS)]
+    assert reasons[True] == reasons[False]
+    assert reasons[True][0] == ("accepted" if valid else "invalid") and reasons[True][1] == "accepted"
