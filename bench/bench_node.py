@@ -4,9 +4,12 @@ Targets (from the project's issue):
 
 1. Sustained input rate: the node takes at least 0.8x the odometry rate that a bare rclpy subscriber doing
    nothing takes without loss (same message type nav_msgs/Odometry, same QoS: the node's default input QoS,
-   best effort, keep-last 100). Each is fed for 2 s at a fixed rate by a publisher in this process;
+   best effort, keep-last 100). Each is fed for 2 s at a fixed rate by a publisher in this process (sleeping
+   between millisecond bursts, so that it does not take one of the two cores from the receiver under test);
    a rate passes when every message sent was received (node: ``odometry_received`` in /diagnostics; peer: its
    own count). The rate is ramped up until a step loses messages (one retry), then bisected (one retry too).
+   The node publishes its pose and odometry for every message, as deployed: a consumer process (``--peer
+   consumer``) takes both, so that the cost of receiving them does not fall on this process, the publisher.
    The target's peer is spun by rclpy's default SingleThreadedExecutor (what ``rclpy.spin`` does); the node spins
    its default ``executor: events`` (rclpy's C++ EventsExecutor), so an info row also gives a bare subscriber on
    the EventsExecutor, to show how much of the margin is the executor.
@@ -17,7 +20,7 @@ Targets (from the project's issue):
    Samples of the two alternate, so load from elsewhere hits both alike.
 
 The node runs with its defaults (``python -m localisation.node``, wall clock) plus the SE(2) bag's map and a
-0.1 s diagnostics period; the peers are this file run as ``--peer subscriber`` / ``subscriber-events`` / ``republisher``.
+0.1 s diagnostics period; the peers are this file run as ``--peer subscriber`` / ``subscriber-events`` / ``republisher`` / ``consumer``.
 Called by ``bench/run.py`` through :func:`run`; ``python bench/bench_node.py`` runs it alone.
 """
 
@@ -51,6 +54,7 @@ STEP_SECONDS = 2.0
 STEP_MIN_MESSAGES = 1000
 MIXED_SECONDS = 10.0
 LATENCY_SAMPLES = 400
+PACING = 0.001
 LATENCY_WARMUP = 20
 NS = 1_000_000_000
 
@@ -104,9 +108,16 @@ def peer_main(kind: str) -> int:
     elif kind == "republisher":
         echo = node.create_publisher(PointCloud2, "/bare/echo", _output_qos())
         node.create_subscription(PointCloud2, "/bare/landmarks", echo.publish, _input_qos())
+    elif kind == "consumer":
+        # What a robot stack does with the node's outputs: takes every pose and odometry message.
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+
+        node.create_subscription(PoseWithCovarianceStamped, "/localisation/pose", lambda d: None, _output_qos(),
+                                 raw=True)
+        node.create_subscription(Odometry, "/localisation/odometry", lambda d: None, _output_qos(), raw=True)
     else:
         raise SystemExit(f"unknown peer {kind!r}")
-    if kind == "subscriber-events":
+    if kind in ("subscriber-events", "consumer"):
         from rclpy.experimental import EventsExecutor
 
         executor = EventsExecutor()
@@ -182,7 +193,12 @@ class Stamps:
 # Measurements
 # ------------------------------------------------------------------------------------------------------------------
 def _send_at_rate(publish: Callable[[int], None], rate: float, n: int) -> float:
-    """Publish n messages paced at ``rate`` per second (catching up in bursts); returns the achieved rate."""
+    """Publish n messages paced at ``rate`` per second; returns the achieved rate.
+
+    The messages due are sent, then the loop sleeps for at least ``PACING`` s (so above 1/PACING messages/s they
+    go out in small bursts, a few per millisecond): a publisher spinning between messages would take a whole core
+    of the two, and starve whichever receiver is under test.
+    """
     t0 = time.perf_counter()
     sent = 0
     while sent < n:
@@ -192,8 +208,7 @@ def _send_at_rate(publish: Callable[[int], None], rate: float, n: int) -> float:
             sent += 1
         if sent < n:
             wait = t0 + sent / rate - time.perf_counter()
-            if wait > 0.0005:
-                time.sleep(wait - 0.0003)
+            time.sleep(max(wait, PACING))
     elapsed = time.perf_counter() - t0
     return n / elapsed if elapsed > 0 else float("inf")
 
@@ -224,8 +239,8 @@ class Harness:
         n.create_subscription(UInt64, "/bare_events/count", self._on_events_count, reliable_qos(10))
         self.arrivals: list[tuple[str, float, int]] = []  # (source, receipt time, stamp)
         self._lock = threading.Lock()
-        n.create_subscription(PoseWithCovarianceStamped, "/localisation/pose", lambda d: self._arrive("node", d), _output_qos(),
-                              raw=True)
+        self.pose_sub = n.create_subscription(PoseWithCovarianceStamped, "/localisation/pose",
+                                              lambda d: self._arrive("node", d), _output_qos(), raw=True)
         n.create_subscription(PointCloud2, "/bare/echo", lambda d: self._arrive("bare", d), _output_qos(), raw=True)
         self.stamps = Stamps()
         self.odom_msg = _odometry_template()
@@ -441,6 +456,7 @@ def run(*, write_json: bool = True) -> dict:
         procs["subscriber"] = start_process(me + ["subscriber"], domain, logs, "bare_subscriber")
         procs["subscriber_events"] = start_process(me + ["subscriber-events"], domain, logs, "bare_events")
         procs["republisher"] = start_process(me + ["republisher"], domain, logs, "bare_republisher")
+        procs["consumer"] = start_process(me + ["consumer"], domain, logs, "consumer")
         with RosSession(domain, "bench_node") as session:
             h = Harness(session, procs["node"])
             wait_until(lambda: all(p.get_subscription_count() > 0 for p in
@@ -452,6 +468,12 @@ def run(*, write_json: bool = True) -> dict:
 
             print("bench_node: (2) latency landmark -> corrected pose ...", flush=True)
             lat = h.latency()
+            # From here on the node's outputs go to the consumer process only, as in a robot stack: this process
+            # is the publisher, and taking thousands of poses a second here would slow the publisher, not the node.
+            session.node.destroy_subscription(h.pose_sub)
+            wait_until(lambda: session.node.count_subscribers("/localisation/pose") == 1
+                       and session.node.count_subscribers("/localisation/odometry") == 1, 10,
+                       what="the consumer alone on the node's outputs")
             print("bench_node: (1) sustained odometry rate, ramp ...", flush=True)
             ramp: list = []
             bare_rate, bare_limited = h.max_rate("bare", ramp)
@@ -528,7 +550,7 @@ def run(*, write_json: bool = True) -> dict:
 
 def main(argv: Optional[list] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--peer", choices=("subscriber", "subscriber-events", "republisher"), help="run a bare peer (internal)")
+    parser.add_argument("--peer", choices=("subscriber", "subscriber-events", "republisher", "consumer"), help="run a bare peer (internal)")
     args = parser.parse_args(argv)
     if args.peer:
         return peer_main(args.peer)

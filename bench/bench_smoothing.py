@@ -53,12 +53,14 @@ def _ours(pg, X0):
 
 
 def _gtsam_lm(gtsam, graph, values):
-    """GTSAM's Levenberg-Marquardt with the stopping rule ours uses (relative and absolute error 1e-5, 100 its)."""
+    """GTSAM's Levenberg-Marquardt with the stopping rule ours uses (relative and absolute error 1e-5, 100 its):
+    (result, iterations)."""
     params = gtsam.LevenbergMarquardtParams()
     params.setRelativeErrorTol(1e-5)
     params.setAbsoluteErrorTol(1e-5)
     params.setMaxIterations(100)
-    return gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+    return opt.optimize(), opt.iterations()
 
 
 def _gtsam(pg, X0):
@@ -87,13 +89,13 @@ def _gtsam(pg, X0):
     prior = gtsam.noiseModel.Constrained.All(d)
     P0 = values.atPose3(ids[0]) if is3d else values.atPose2(ids[0])
     graph.add(gtsam.PriorFactorPose3(ids[0], P0, prior) if is3d else gtsam.PriorFactorPose2(ids[0], P0, prior))
-    result = _gtsam_lm(gtsam, graph, values)
+    result, iterations = _gtsam_lm(gtsam, graph, values)
     if is3d:
         out = SE3.from_matrix(np.stack([result.atPose3(v).matrix() for v in ids]))
     else:
         p = [result.atPose2(v) for v in ids]
         out = SE2.from_xytheta([q.x() for q in p], [q.y() for q in p], [q.theta() for q in p])
-    return out, None, opt.iterations(), "gtsam"
+    return out, None, iterations, "gtsam"
 
 
 def _child(lib: str, name: str) -> dict:
@@ -215,11 +217,11 @@ def _litw_gtsam(prob, anchors):
     for i, j, (r, b), s in zip(pose_idx.tolist(), lm_keys, y.tolist(), sig.tolist()):
         graph.add(gtsam.BearingRangeFactor2D(X(i), L(j), gtsam.Rot2(b), r, gtsam.noiseModel.Diagonal.Sigmas(s)))
     t1 = time.perf_counter()
-    result = _gtsam_lm(gtsam, graph, values)
+    result, iterations = _gtsam_lm(gtsam, graph, values)
     Y = np.stack([result.atPose2(X(i)).matrix() for i in range(n)])
     elapsed = time.perf_counter() - t0
     g.set_values({G: G.from_matrix(Y @ Sinv_m)})
-    return g, stamps, opt.iterations(), elapsed, t1 - t0, "gtsam"
+    return g, stamps, iterations, elapsed, t1 - t0, "gtsam"
 
 
 def _litw_child(lib: str) -> dict:
