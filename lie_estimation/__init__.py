@@ -6,7 +6,6 @@ mapping to ROS messages) are fixed in ``docs/conventions.md``.
 """
 
 from . import covariance, jacobians
-from ._math import get_num_threads, set_num_threads
 from .base import LieGroup
 from .bundle import Bundle
 from .rn import Rn
@@ -15,6 +14,5 @@ from .se3 import SE3
 from .so2 import SO2
 from .so3 import SO3
 
-__all__ = ["LieGroup", "SO2", "SE2", "SO3", "SE3", "Rn", "Bundle", "covariance", "jacobians", "set_num_threads",
-           "get_num_threads"]
+__all__ = ["LieGroup", "SO2", "SE2", "SO3", "SE3", "Rn", "Bundle", "covariance", "jacobians"]
 __version__ = "0.1.0"

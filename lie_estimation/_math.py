@@ -22,81 +22,15 @@ cost of a batched call.
 from __future__ import annotations
 
 import math
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from types import SimpleNamespace
-from typing import Any, Callable, Optional
+from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin",
-           "c_cot", "c_quint", "set_num_threads", "get_num_threads"]
+__all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
 
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
-
-PARALLEL_MIN_CHUNKS = 4
-"""Batches of fewer chunks than this run on the calling thread alone (a hand-off costs tens of µs)."""
-
-
-def _threads_from_environment() -> int:
-    raw = os.environ.get("LIE_ESTIMATION_NUM_THREADS", "")
-    if raw.strip():
-        try:
-            n = int(raw)
-        except ValueError:
-            raise ValueError(f"LIE_ESTIMATION_NUM_THREADS must be a positive integer, got {raw!r}") from None
-        if n < 1:
-            raise ValueError(f"LIE_ESTIMATION_NUM_THREADS must be a positive integer, got {raw!r}")
-        return n
-    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
-
-
-_threads = _threads_from_environment()
-_pool: Optional[ThreadPoolExecutor] = None
-_pool_lock = threading.Lock()
-
-
-def set_num_threads(n: int) -> None:
-    """Use up to ``n`` threads for batched operations (1: only the calling thread).
-
-    The default is the number of CPUs this process may run on, at most 4, or ``LIE_ESTIMATION_NUM_THREADS``.
-    Chunks are the same whatever the thread count, so results are bit for bit identical; numpy releases the GIL
-    inside each array operation, which is what the extra threads use.
-    """
-    global _threads, _pool
-    n = int(n)
-    if n < 1:
-        raise ValueError(f"the number of threads must be >= 1, got {n}")
-    with _pool_lock:
-        _threads = n
-        if _pool is not None:
-            _pool.shutdown(wait=False)
-            _pool = None
-
-
-def get_num_threads() -> int:
-    """The number of threads batched operations use (see :func:`set_num_threads`)."""
-    return _threads
-
-
-def _workers() -> ThreadPoolExecutor:
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=_threads - 1, thread_name_prefix="lie_estimation")
-        return _pool
-
-
-def _forget_pool_after_fork() -> None:
-    # A forked child inherits the executor object but not its threads: work queued there would never run.
-    global _pool, _pool_lock
-    _pool, _pool_lock = None, threading.Lock()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_pool_after_fork)
 
 def _guard_scalar(x: float, small: bool, series: Callable, direct: Callable, *extra: Any) -> float:
     return series(x, *extra) if small else direct(x, *extra)
@@ -191,21 +125,8 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
     zeros = [i for i in range(len(values)) if i not in written]
     out = np.empty((len(values), n))
     store(0, values)
-    rest = starts[1:]
-    threads = min(_threads, len(rest))
-    if threads > 1 and len(starts) >= PARALLEL_MIN_CHUNKS:
-        # Chunks write disjoint column ranges of ``out``: the threads share nothing else.
-        def share(k: int) -> None:
-            for start in rest[k::threads]:
-                store(start, chunk(start))
-
-        futures = [_workers().submit(share, k) for k in range(1, threads)]
-        share(0)
-        for f in futures:
-            f.result()  # re-raises what a worker raised
-    else:
-        for start in rest:
-            store(start, chunk(start))
+    for start in starts[1:]:
+        store(start, chunk(start))
     # Results stay component-major in memory (a transposed view, no copy): every write above is contiguous,
     # and the next kernel reads the components back as contiguous columns.
     return out.T.reshape(shape + (out.shape[0],))
