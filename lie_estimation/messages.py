@@ -18,7 +18,7 @@ from __future__ import annotations
 import array
 import importlib
 import math
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -547,34 +547,27 @@ class _Layout(NamedTuple):
 _LAYOUTS: dict[tuple, _Layout] = {}
 
 
-def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
+def cloud_fields(key_fields: tuple) -> dict[str, tuple[int, int, int]]:
+    """PointCloud2 fields as ``{name: (offset, datatype, count)}``; a name given twice is a MessageError."""
     fields: dict[str, tuple[int, int, int]] = {}
     for name, offset, datatype, count in key_fields:
         name = str(name)
         if name in fields:
             raise MessageError("duplicate_field", name)
         fields[name] = (int(offset), int(datatype), int(count))
+    return fields
 
-    wanted = list(_AXES[:dim]) + ["id"]
-    cov_names = _COV_FIELDS[dim]
-    full = all(n in fields for n in cov_names)
-    if full:
-        wanted += cov_names
-    elif "sigma" in fields:
-        wanted.append("sigma")
-    else:
-        missing = [n for n in cov_names if n not in fields]
-        raise MessageError("missing_field", f"{', '.join(missing)} (or sigma)")
+
+def records_dtype(fields: dict, wanted: Sequence[str], point_step: int, datatypes: Callable[[str], tuple]) -> np.dtype:
+    """The numpy record type reading ``wanted`` fields from points of ``point_step`` bytes, after the checks every
+    landmark field set shares: each field present, of a datatype in ``datatypes(name)``, scalar, inside the point,
+    and no two overlapping. Raises MessageError naming the field."""
+    layout = []
     for name in wanted:
         if name not in fields:
             raise MessageError("missing_field", name)
-
-    allowed = {"id": (_UINT32,), "sigma": (_FLOAT64, _FLOAT32)}
-    layout = []
-    for name in wanted:
         offset, datatype, count = fields[name]
-        ok = allowed.get(name, (_FLOAT64, _FLOAT32) if name in _AXES else (_FLOAT64,))
-        if datatype not in ok:
+        if datatype not in datatypes(name):
             raise MessageError("bad_datatype", f"{name} has datatype {datatype}")
         if count != 1:
             raise MessageError("bad_count", f"{name} has count {count}")
@@ -586,7 +579,7 @@ def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
     for (o1, s1, n1, _), (o2, _, n2, _) in zip(layout, layout[1:]):
         if o1 + s1 > o2:
             raise MessageError("field_overlap", f"{n1} and {n2}")
-    dtype = np.dtype(
+    return np.dtype(
         {
             "names": [n for _, _, n, _ in layout],
             "formats": [f for _, _, _, f in layout],
@@ -594,7 +587,26 @@ def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
             "itemsize": point_step,
         }
     )
-    return _Layout(dtype, full)
+
+
+def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
+    fields = cloud_fields(key_fields)
+    wanted = list(_AXES[:dim]) + ["id"]
+    cov_names = _COV_FIELDS[dim]
+    full = all(n in fields for n in cov_names)
+    if full:
+        wanted += cov_names
+    elif "sigma" in fields:
+        wanted.append("sigma")
+    else:
+        missing = [n for n in cov_names if n not in fields]
+        raise MessageError("missing_field", f"{', '.join(missing)} (or sigma)")
+    allowed = {"id": (_UINT32,), "sigma": (_FLOAT64, _FLOAT32)}
+
+    def datatypes(name: str) -> tuple:
+        return allowed.get(name, (_FLOAT64, _FLOAT32) if name in _AXES else (_FLOAT64,))
+
+    return _Layout(records_dtype(fields, wanted, point_step, datatypes), full)
 
 
 def cloud_records(msg: Any, dim: int, max_points: int, layout_of: Callable, cache: dict) -> tuple:

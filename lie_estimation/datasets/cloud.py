@@ -31,9 +31,14 @@ from ..messages import (
     MAX_CLOUD_POINTS,
     LandmarkReading,
     MessageError,
+    _FLOAT32,
+    _FLOAT64,
+    _UINT32,
     _as_types,
+    cloud_fields,
     cloud_message,
     cloud_records,
+    records_dtype,
 )
 
 __all__ = ["POLAR_FIELDS", "VARIANCE_FIELDS", "is_polar_cloud", "polar_landmarks_from_cloud", "polar_landmark_cloud"]
@@ -41,8 +46,6 @@ __all__ = ["POLAR_FIELDS", "VARIANCE_FIELDS", "is_polar_cloud", "polar_landmarks
 POLAR_FIELDS = {2: ("range", "bearing"), 3: ("range", "bearing", "elevation")}
 VARIANCE_FIELDS = {2: ("var_range", "var_bearing"), 3: ("var_range", "var_bearing", "var_elevation")}
 
-_FLOAT32, _FLOAT64, _UINT32 = 7, 8, 6
-_FORMATS = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
 _MAX_VARIANCE = 1e100
 
 
@@ -59,39 +62,17 @@ class _Layout(NamedTuple):
 _LAYOUTS: dict[tuple, _Layout] = {}
 
 
+def _datatypes(name: str) -> tuple:
+    return (_UINT32,) if name == "id" else (_FLOAT64,) if name.startswith("var_") else (_FLOAT64, _FLOAT32)
+
+
 def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
-    fields: dict[str, tuple[int, int, int]] = {}
-    for name, offset, datatype, count in key_fields:
-        name = str(name)
-        if name in fields:
-            raise MessageError("duplicate_field", name)
-        fields[name] = (int(offset), int(datatype), int(count))
+    fields = cloud_fields(key_fields)
     wanted = list(POLAR_FIELDS[dim]) + ["id"] + list(VARIANCE_FIELDS[dim])
     missing = [n for n in wanted if n not in fields]
-    if missing:
+    if missing:  # all of them named at once, not only the first
         raise MessageError("missing_field", ", ".join(missing))
-    layout = []
-    for name in wanted:
-        offset, datatype, count = fields[name]
-        ok = (_UINT32,) if name == "id" else (_FLOAT64,) if name.startswith("var_") else (_FLOAT64, _FLOAT32)
-        if datatype not in ok:
-            raise MessageError("bad_datatype", f"{name} has datatype {datatype}")
-        if count != 1:
-            raise MessageError("bad_count", f"{name} has count {count}")
-        size = int(_FORMATS[datatype][-1])
-        if offset < 0 or offset + size > point_step:
-            raise MessageError("point_step", f"{name} at offset {offset} does not fit point_step {point_step}")
-        layout.append((offset, size, name, _FORMATS[datatype]))
-    layout.sort()
-    for (o1, s1, n1, _), (o2, _, n2, _) in zip(layout, layout[1:]):
-        if o1 + s1 > o2:
-            raise MessageError("field_overlap", f"{n1} and {n2}")
-    return _Layout(np.dtype({
-        "names": [n for _, _, n, _ in layout],
-        "formats": [f for _, _, _, f in layout],
-        "offsets": [o for o, _, _, _ in layout],
-        "itemsize": point_step,
-    }))
+    return _Layout(records_dtype(fields, wanted, point_step, _datatypes))
 
 
 def polar_landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_POINTS) -> LandmarkReading:
