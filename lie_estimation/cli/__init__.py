@@ -15,9 +15,10 @@ import argparse
 import importlib
 import importlib.util
 import sys
-from typing import Sequence
+from pathlib import Path
+from typing import Optional, Sequence
 
-__all__ = ["COMMANDS", "CommandError", "main", "build_parser"]
+__all__ = ["COMMANDS", "CommandError", "main", "build_parser", "add_result_options", "check_inputs"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # command: (module, one-line summary shown by `localisation --help`)
@@ -37,6 +38,25 @@ class CommandError(Exception):
     def __init__(self, message: str, status: int = 1) -> None:
         super().__init__(message)
         self.status = status
+
+
+def add_result_options(p: argparse.ArgumentParser, what: str) -> None:
+    """The outputs ``replay`` and ``smooth`` share; ``what`` names the trajectory ("estimated", "smoothed")."""
+    p.add_argument("--output", type=Path, metavar="OUT.mcap",
+                   help="write the input topics plus /localisation/pose (PoseWithCovarianceStamped)")
+    p.add_argument("--tum", type=Path, metavar="TRAJ.txt", help=f"the {what} trajectory in TUM format (evo)")
+    p.add_argument("--plot", type=Path, metavar="FIG.png", help="trajectory, errors with bounds and NEES")
+    p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
+    p.add_argument("--force", action="store_true", help="overwrite --output if it exists")
+
+
+def check_inputs(args: argparse.Namespace, bag: Path, landmark_map: Optional[Path]) -> None:
+    """Refuse to overwrite ``--output`` without ``--force``, and name a missing bag or map."""
+    if args.output is not None and args.output.exists() and not args.force:
+        raise CommandError(f"{args.output} exists (use --force to overwrite)")
+    for path, what in ((bag, "bag"), (landmark_map, "map")):
+        if path is not None and not path.exists():
+            raise CommandError(f"{what} not found: {path}")
 
 
 class _Parser(argparse.ArgumentParser):

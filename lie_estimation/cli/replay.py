@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from . import COMMANDS, CommandError
+from . import COMMANDS, add_result_options, check_inputs
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -22,12 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--map", required=True, type=Path, metavar="MAP", help="landmark map YAML")
     p.add_argument("--params", type=Path, metavar="YAML",
                    help="filter/evaluation parameters (keys: see lie_estimation.replay.ReplayParams)")
-    p.add_argument("--output", type=Path, metavar="OUT.mcap",
-                   help="write the input topics plus /localisation/pose (PoseWithCovarianceStamped)")
-    p.add_argument("--plot", type=Path, metavar="FIG.png", help="trajectory, errors with bounds and NEES")
-    p.add_argument("--tum", type=Path, metavar="TRAJ.txt", help="the estimated trajectory in TUM format (evo)")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
-    p.add_argument("--force", action="store_true", help="overwrite --output if it exists")
+    add_result_options(p, "estimated")
     return p
 
 
@@ -35,11 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from lie_estimation.replay import ReplayParams, replay, write_output
 
     params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
-    if args.output is not None and args.output.exists() and not args.force:
-        raise CommandError(f"{args.output} exists (use --force to overwrite)")
-    for path, what in ((args.bag, "bag"), (args.map, "map")):
-        if not path.exists():
-            raise CommandError(f"{what} not found: {path}")
+    check_inputs(args, args.bag, args.map)
     progress = _Progress() if sys.stderr.isatty() and not args.json else None
     result = replay(args.bag, args.map, params, progress=progress)
     if progress:

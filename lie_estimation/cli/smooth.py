@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from . import COMMANDS, CommandError
+from . import COMMANDS, CommandError, add_result_options, check_inputs
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -28,12 +28,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--calibrate", action="store_true", help="estimate a constant odometry twist bias as well")
     p.add_argument("--solver", choices=("gn", "lm"), default="lm", help="Gauss-Newton or Levenberg-Marquardt (default)")
     p.add_argument("--max-iterations", type=int, default=100, metavar="N")
-    p.add_argument("--output", type=Path, metavar="OUT.mcap",
-                   help="write the input topics plus /localisation/pose (PoseWithCovarianceStamped)")
-    p.add_argument("--tum", type=Path, metavar="TRAJ.txt", help="the smoothed trajectory in TUM format (evo)")
-    p.add_argument("--plot", type=Path, metavar="FIG.png", help="trajectory, errors with bounds and NEES")
-    p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
-    p.add_argument("--force", action="store_true", help="overwrite --output if it exists")
+    add_result_options(p, "smoothed")
     return p
 
 
@@ -43,12 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from lie_estimation.smoothing.solver import SolverOptions
 
     params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
-    if args.output is not None and args.output.exists() and not args.force:
-        raise CommandError(f"{args.output} exists (use --force to overwrite)")
-    if not args.bag.exists():
-        raise CommandError(f"bag not found: {args.bag}")
-    if args.map is not None and not args.map.exists():
-        raise CommandError(f"map not found: {args.map}")
+    check_inputs(args, args.bag, args.map)
     if args.map is None and not (args.mode or params.mode):
         raise CommandError("without --map, give --mode se2|se3", status=2)
     opts = SolverOptions(method=args.solver, max_iterations=args.max_iterations)
