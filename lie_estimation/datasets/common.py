@@ -36,6 +36,15 @@ def check_mat(path: Union[str, Path], required: tuple) -> dict:
     return data
 
 
+def start_import(outdir: Union[str, Path], t: np.ndarray, steps: Any) -> tuple[Path, int, np.ndarray, MessageTypes]:
+    """What every importer starts with: the output folder (created), the number of steps kept (all, or the first
+    ``steps``), their stamps in ns and the rosbags message types to write with."""
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    K = t.shape[0] if steps is None else min(int(steps), t.shape[0])
+    return out, K, stamps_ns(t[:K]), MessageTypes.rosbags(bagio.typestore())
+
+
 def stamps_ns(t: Any, offset_s: float = 0.0) -> np.ndarray:
     """Seconds -> integer nanoseconds (rounded, so that a 0.1 s grid stays exact)."""
     return np.round((np.asarray(t, dtype=np.float64).reshape(-1) + offset_s) * 1e9).astype(np.int64)

@@ -33,7 +33,8 @@ from .. import bagio, messages
 from ..landmarks import LandmarkMap
 from ..se2 import SE2
 from .cloud import polar_landmark_cloud
-from .common import TF_MESSAGE, TF_STATIC_TOPIC, check_mat, stamps_ns, tf_static_message, write_params
+from .common import (TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message,
+                     write_params)
 from .polar import polar_to_cartesian
 
 __all__ = ["Utias2D", "load", "import_bag", "SENSOR_FRAME", "BAG_NAME"]
@@ -140,11 +141,7 @@ def import_bag(
     t0 = time.perf_counter()
     if not isinstance(data, Utias2D):
         data = load(data)
-    out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
-    K = data.t.shape[0] if steps is None else min(int(steps), data.t.shape[0])
-    stamps = stamps_ns(data.t[:K])
-    types = messages.MessageTypes.rosbags(bagio.typestore())
+    out, K, stamps, types = start_import(outdir, data.t, steps)
     cov = np.zeros((6, 6))
     cov[0, 0], cov[5, 5] = data.v_var, data.om_var
     S = data.extrinsic

@@ -27,7 +27,8 @@ from .. import bagio, messages
 from ..landmarks import LandmarkMap
 from ..se3 import SE3
 from ..so3 import SO3
-from .common import TF_MESSAGE, TF_STATIC_TOPIC, check_mat, stamps_ns, tf_static_message, write_params
+from .common import (TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message,
+                     write_params)
 
 __all__ = ["Stereo", "load", "triangulate", "import_bag", "SENSOR_FRAME", "BAG_NAME"]
 
@@ -141,11 +142,7 @@ def import_bag(
     t0 = time.perf_counter()
     if not isinstance(data, Stereo):
         data = load(data)
-    out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
-    K = data.t.shape[0] if steps is None else min(int(steps), data.t.shape[0])
-    stamps = stamps_ns(data.t[:K])
-    types = messages.MessageTypes.rosbags(bagio.typestore())
+    out, K, stamps, types = start_import(outdir, data.t, steps)
     cov = np.diag(np.concatenate([data.v_var, data.w_var]))
     truth = data.truth()
     ids_all = data.ids
