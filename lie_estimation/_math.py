@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["SCALAR", "VECTOR", "evaluate", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
+__all__ = ["SCALAR", "VECTOR", "evaluate", "block_form", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
 
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
@@ -97,6 +97,10 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
         else:
             flat.append(np.broadcast_to(a, shape + a.shape[-1:]).reshape(n, a.shape[-1]))
 
+    block = getattr(kernel, "block", None)
+    if block is not None:
+        return _evaluate_blocks(block, kernel.outputs, flat, shape, n)
+
     def chunk(start: int) -> tuple:
         stop = min(start + CHUNK, n)
         args: list = []
@@ -130,6 +134,42 @@ def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:
     # Results stay component-major in memory (a transposed view, no copy): every write above is contiguous,
     # and the next kernel reads the components back as contiguous columns.
     return out.T.reshape(shape + (out.shape[0],))
+
+
+def block_form(kernel: Callable[..., tuple], outputs: int) -> Callable[[Callable], Callable]:
+    """Give a component kernel a *block form* for batches: ``block(out, *operands)``.
+
+    The block form computes the same formula on whole blocks: ``out`` is the (outputs, chunk) slice of the
+    component-major result, and each operand arrives as a (components, chunk) array (or (components, 1) for a value
+    shared by the batch). Writing straight into ``out`` with ufunc ``out=`` arguments, and applying one ufunc call to
+    several rows at once, saves the copy of every result component and most of the per-call overhead; that matters
+    only for cheap operations whose cost is mostly memory traffic (SE(2) compose, SE(3) adjoint). Single elements
+    keep using the component kernel, and the tests hold the two forms to the same bits.
+    """
+
+    def attach(block: Callable) -> Callable:
+        kernel.block = block  # type: ignore[attr-defined]
+        kernel.outputs = outputs  # type: ignore[attr-defined]
+        return block
+
+    return attach
+
+
+def _evaluate_blocks(block: Callable, outputs: int, flat: list, shape: tuple, n: int) -> np.ndarray:
+    shared = [np.array(a)[:, None] if type(a) is list else None for a in flat]
+    out = np.empty((outputs, n))
+    for start in range(0, max(n, 1), CHUNK):
+        stop = min(start + CHUNK, n)
+        args = []
+        for a, s in zip(flat, shared):
+            if s is not None:
+                args.append(s)
+            elif a.strides[0] == a.itemsize:  # component-major: the transposed slice has contiguous rows
+                args.append(a[start:stop].T)
+            else:
+                args.append(np.ascontiguousarray(a[start:stop].T))
+        block(out[:, start:stop], *args)
+    return out.T.reshape(shape + (outputs,))
 
 
 def as_array(raw: Any) -> np.ndarray:

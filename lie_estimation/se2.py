@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import VECTOR, as_array, as_matrix, c_sin, evaluate
+from ._math import VECTOR, as_array, as_matrix, block_form, c_sin, evaluate
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import SO2, check_rotation_matrix, normalize_unit
 
@@ -73,6 +73,18 @@ def _log(m, x, y, c, s):  # eq. (157); V⁻¹ = [[a, θ/2], [-θ/2, a]] with a =
 
 def _compose(m, x1, y1, c1, s1, x2, y2, c2, s2):  # eq. (155)
     return x1 + c1 * x2 - s1 * y2, y1 + s1 * x2 + c1 * y2, c1 * c2 - s1 * s2, s1 * c2 + c1 * s2
+
+
+@block_form(_compose, 4)
+def _compose_block(o, a, b):
+    # Both halves of eq. (155) are c1·v + s1·v⊥ with v⊥ = (-v_y, v_x): v = t2 (plus t1) and v = (c2, s2). So a few
+    # ufunc calls cover all four rows, adding in the component kernel's order (the tests hold them to the same bits).
+    np.multiply(a[2], b, out=o)
+    t = a[3] * b
+    o[0] += a[0]
+    o[0::2] -= t[1::2]
+    t[0] += a[1]
+    o[1::2] += t[0::2]
 
 
 def _inverse(m, x, y, c, s):  # eq. (154)

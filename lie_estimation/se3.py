@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import as_array, as_matrix, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
+from ._math import as_array, as_matrix, block_form, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import check_rotation_matrix, normalize_unit
 from .so3 import (
@@ -14,10 +14,12 @@ from .so3 import (
     half_angle,
     jacobian_terms,
     log_half_angle,
+    matrix_rows,
     quaternion_from_matrix,
     quaternion_product,
     rotate,
     rotation_matrix,
+    write_rotation,
 )
 
 __all__ = ["SE3"]
@@ -94,6 +96,18 @@ def _adjoint(m, x, y, z, qx, qy, qz, qw):
         x * r[3] - y * r[0], x * r[4] - y * r[1], x * r[5] - y * r[2],
     )
     return _upper_block_triangular(r, tr)
+
+
+@block_form(_adjoint, 36)
+def _adjoint_block(o, p):
+    a = matrix_rows(o, 6, 6)
+    r = a[0:3, 0:3]
+    write_rotation(r, *p[3:])
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # row i of [t]x R is t_j R_k - t_k R_j, as in _adjoint
+        np.multiply(p[j], r[k], out=a[i, 3:6])
+        a[i, 3:6] -= p[k] * r[j]
+    a[3:6, 3:6] = r
+    a[3:6, 0:3] = 0.0
 
 
 def _q_block(m, rx, ry, rz, wx, wy, wz):

@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import as_array, as_matrix, c_cos, c_cot, c_sin, evaluate, sinc_half, sincos_half
+from ._math import as_array, as_matrix, block_form, c_cos, c_cot, c_sin, evaluate, sinc_half, sincos_half
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import check_rotation_matrix, normalize_unit
 
@@ -87,6 +87,32 @@ def rotation_matrix(m, x, y, z, w):
         xy + wz, 1.0 - (xx + zz), yz - wx,
         xz - wy, yz + wx, 1.0 - (xx + yy),
     )
+
+
+def write_rotation(r: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, w: np.ndarray) -> None:
+    """R(q) into the (3, 3, chunk) block r: the products of rotation_matrix, each written into its place."""
+    x2, y2, z2 = x + x, y + y, z + z
+    xx, yy, zz = x * x2, y * y2, z * z2
+    xy, xz, yz = x * y2, x * z2, y * z2
+    wx, wy, wz = w * x2, w * y2, w * z2
+    for i, a, b in ((0, yy, zz), (1, xx, zz), (2, xx, yy)):
+        np.add(a, b, out=r[i, i])
+        np.subtract(1.0, r[i, i], out=r[i, i])
+    for i, j, op, a, b in ((0, 1, np.subtract, xy, wz), (0, 2, np.add, xz, wy), (1, 0, np.add, xy, wz),
+                           (1, 2, np.subtract, yz, wx), (2, 0, np.subtract, xz, wy), (2, 1, np.add, yz, wx)):
+        op(a, b, out=r[i, j])
+
+
+def matrix_rows(o: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """The (rows·cols, chunk) output block of a block form as a (rows, cols, chunk) view (never a copy)."""
+    v = o.view()
+    v.shape = (rows, cols, o.shape[-1])  # raises instead of copying, so writes into v always reach the result
+    return v
+
+
+@block_form(rotation_matrix, 9)
+def _rotation_block(o, q):
+    write_rotation(matrix_rows(o, 3, 3), *q)
 
 
 def jacobian_terms(m, wx, wy, wz, sign, second):

@@ -633,3 +633,55 @@ def test_bundle_of_batched_components_has_broadcast_shape() -> None:
     b = Bundle(SE2.identity((3,)), Rn.of(2).identity((3,)))
     assert b.shape == (3,)
     assert np.asarray(b.log()).shape == (3, 5)
+
+
+# ----- block forms: the batch fast path computes the component kernel's numbers, bit for bit ----------------------
+
+def _kernels_with_block_form() -> list:
+    import lie_estimation.se2 as se2
+    import lie_estimation.se3 as se3
+    import lie_estimation.so3 as so3
+
+    found = {id(k): k for mod in (se2, se3, so3) for k in vars(mod).values() if callable(k) and hasattr(k, "block")}
+    return sorted(found.values(), key=lambda k: f"{k.__module__}.{k.__name__}")
+
+
+BLOCK_KERNELS = _kernels_with_block_form()
+BLOCK_GROUPS = {"lie_estimation.se2": SE2, "lie_estimation.se3": SE3, "lie_estimation.so3": SO3}
+
+
+def test_the_fast_batch_operations_have_block_forms() -> None:
+    names = {f"{k.__module__}.{k.__name__}" for k in BLOCK_KERNELS}
+    assert {"lie_estimation.se2._compose", "lie_estimation.se3._adjoint"} <= names
+
+
+@pytest.mark.parametrize("kernel", BLOCK_KERNELS, ids=lambda k: f"{k.__module__.split('.')[-1]}.{k.__name__}")
+@pytest.mark.parametrize("layout", ["component_major", "row_major", "shared_first", "shared_last", "empty"])
+def test_block_form_equals_component_kernel_bit_for_bit(kernel, layout: str) -> None:
+    from inspect import signature
+
+    from lie_estimation import _math
+
+    G = BLOCK_GROUPS[kernel.__module__]
+    arity = (len(signature(kernel).parameters) - 1) // G._nparams
+    if arity == 1 and layout.startswith("shared"):
+        pytest.skip("a one-operand kernel has no operand to share across a batch")
+    n = 0 if layout == "empty" else 2 * _math.CHUNK + 37  # several chunks and a ragged last one
+    rng = rng_for("block form", kernel.__name__, layout)
+    ops = []
+    for i in range(arity):
+        p = G.random(rng, (n,)).params if G is not SE2 else G.exp(rng.normal(size=(n, 3))).params
+        if layout == "row_major":
+            p = np.ascontiguousarray(p)
+        if (layout == "shared_first" and i == 0) or (layout == "shared_last" and i == arity - 1):
+            p = p[0] if n else G.identity().params
+        ops.append(p)
+    got = _math.evaluate(kernel, *ops)
+    block = kernel.block
+    try:
+        del kernel.block
+        expected = _math.evaluate(kernel, *ops)
+    finally:
+        kernel.block = block
+    assert got.shape == expected.shape == (n, kernel.outputs)
+    np.testing.assert_array_equal(got, expected)
