@@ -12,6 +12,7 @@ Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/benc
 from __future__ import annotations
 
 import json
+import math
 import os
 import timeit
 from pathlib import Path
@@ -59,29 +60,45 @@ def _single_step_costs() -> dict:
     bag = bagio.open_bag(BAGS["se2"])
     odom = next(r for r in bag.raw([bagio.ODOM_TOPIC]))
     store = bagio.typestore()
-    deser = _best(lambda: store.deserialize_cdr(odom.data, odom.msgtype), number=2000)
     lm_map = LandmarkMap({1: (3.0, 1.0)})
     twist = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.2])
     cov = np.diag([0.04, 0.04, 1e-6, 1e-6, 1e-6, 0.01])
+    # As in a bag replay: the decoder hands out the same read-only covariance while its bytes do not change.
+    cov_reused = cov.copy()
+    cov_reused.setflags(write=False)
     ids, pts, covs = np.array([1], dtype=np.uint32), np.array([[2.9, 1.1]]), np.array([[[0.01, 0.0], [0.0, 0.01]]])
     f = ESKF(SE2.identity(), np.eye(3) * 0.01, gate_probability=None)
     state = f.save_state()
 
-    def step() -> None:
-        f.restore_state(state)  # the same step every time: the cost does not drift with the estimate
-        f.predict_twist(twist, cov, 0.01, noise="sample")
-        f.correct_landmarks(ids, pts, covs, lm_map)
+    def step(c: np.ndarray) -> Callable[[], None]:
+        def run() -> None:
+            f.restore_state(state)  # the same step every time: the cost does not drift with the estimate
+            f.predict_twist(twist, c, 0.01, noise="sample")
+            f.correct_landmarks(ids, pts, covs, lm_map)
+        return run
 
-    def restore() -> None:
-        f.restore_state(state)
-
-    fresh = _best(step, number=2000) - _best(restore, number=2000)
-    # As in a bag replay: the decoder hands out the same read-only covariance while its bytes do not change.
-    cov.setflags(write=False)
-    reused = _best(step, number=2000) - _best(restore, number=2000)
+    best = _interleaved_best({
+        "deserialise": lambda: store.deserialize_cdr(odom.data, odom.msgtype),
+        "restore": lambda: f.restore_state(state),
+        "reused": step(cov_reused),
+        "fresh": step(cov),
+    }, number=1000, rounds=3 * REPEATS)
     bag.close()
-    return {"deserialise_odometry_us": deser * 1e6, "predict_plus_update_us": reused * 1e6,
-            "predict_plus_update_fresh_covariance_us": fresh * 1e6}
+    return {"deserialise_odometry_us": best["deserialise"] * 1e6,
+            "predict_plus_update_us": (best["reused"] - best["restore"]) * 1e6,
+            "predict_plus_update_fresh_covariance_us": (best["fresh"] - best["restore"]) * 1e6}
+
+
+def _interleaved_best(fns: dict[str, Callable[[], Any]], number: int, rounds: int) -> dict[str, float]:
+    """Seconds per call of each function: the best of ``rounds`` rounds of ``number`` calls, the rounds of all the
+    functions interleaved so that a slow spell of the (shared) machine hits every side of a ratio alike."""
+    for fn in fns.values():
+        fn()
+    best = {name: math.inf for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            best[name] = min(best[name], timeit.timeit(fn, number=number) / number)
+    return best
 
 
 def _fmt_row(cells: list) -> str:

@@ -32,8 +32,17 @@ __all__ = ["SCALAR", "VECTOR", "evaluate", "block_form", "as_array", "as_matrix"
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
 
-def _guard_scalar(x: float, small: bool, series: Callable, direct: Callable, *extra: Any) -> float:
-    return series(x, *extra) if small else direct(x, *extra)
+_NONE = object()
+
+
+def _guard_scalar(x: float, small: bool, series: Callable, direct: Callable, e: Any = _NONE, *extra: Any) -> float:
+    # Most guards pass one extra (all of those on the filter's hot path): a call without star-arguments takes
+    # about half the time of the general form (~90 against ~180 ns here), and a filter step makes several.
+    if extra:
+        return series(x, e, *extra) if small else direct(x, e, *extra)
+    if e is _NONE:
+        return series(x) if small else direct(x)
+    return series(x, e) if small else direct(x, e)
 
 
 def _guard_vector(x: np.ndarray, small: np.ndarray, series: Callable, direct: Callable, *extra: Any) -> np.ndarray:
@@ -230,6 +239,8 @@ def _c_sin_direct(x, sin_t):
 
 def c_sin(m: Any, t: Any, sin_t: Any) -> Any:
     """(t - sin t)/t³, eq. (143), given sin t; series below 0.05 where the difference cancels."""
+    if m is SCALAR:  # on every SE2 filter prediction: the guard's dispatch call saved
+        return _c_sin_series(t, sin_t) if t < 0.05 else _c_sin_direct(t, sin_t)
     return m.guard(t, t < 0.05, _c_sin_series, _c_sin_direct, sin_t)
 
 

@@ -8,10 +8,11 @@ of eq. 102, which loses symmetry and positivity under rounding). The same class 
 
 Two implementations of the arithmetic sit behind one interface:
 
-* the generic one, for any group: library operations with ``jacobians=True`` and numpy matrices;
+* the generic one, here, for any group: library operations with ``jacobians=True`` and numpy matrices;
 * a scalar one for a plain SE2 state, which is the common case and the one whose cost is pinned by a benchmark:
-  it calls the same SE2 formulas of the library on Python floats and keeps the 3x3 algebra unrolled, because at
-  this size each numpy call (~0.5-1 µs) costs more than the arithmetic it performs. The two agree to rounding
+  :class:`lie_estimation.eskf_se2.ScalarSE2ESKF`, the subclass that ``ESKF(X0, P0)`` returns for an SE2 X0. It
+  calls the same SE2 formulas of the library on Python floats and keeps the 3x3 algebra unrolled, because at this
+  size each numpy call (~0.5-1 µs) costs more than the arithmetic it performs. The two agree to rounding
   (``test/test_eskf.py`` checks it); ``ESKF(..., fast=False)`` forces the generic one.
 
 scipy (for the χ² gate quantiles) is imported on first use only: ``import lie_estimation`` stays numpy-only.
@@ -33,17 +34,6 @@ from .se2 import SE2
 from .se3 import SE3
 from .so2 import SO2
 from .so3 import SO3
-
-try:  # the library's SE2 formulas on Python floats, for the scalar path (see the module docstring)
-    from . import se2 as _se2
-    from ._math import SCALAR as _M
-
-    _se2_exp, _se2_compose, _se2_inverse = _se2._exp, _se2._compose, _se2._inverse
-    _se2_adjoint, _se2_jr, _se2_act, _se2_act_jacobian = _se2._adjoint, _se2._jr, _se2._act, _se2._act_jacobian
-    _se2_rplus_jacobians = _se2._rplus_jacobians
-    SCALAR_SE2_AVAILABLE = True
-except (ImportError, AttributeError):  # pragma: no cover - the generic path still works, only slower
-    SCALAR_SE2_AVAILABLE = False
 
 __all__ = [
     "ESKF",
@@ -97,6 +87,7 @@ class Correction(NamedTuple):
 _new_tuple = tuple.__new__
 """Builds a :class:`Correction` from a tuple of all five fields without the generated ``__new__`` (which costs
 as much again, per landmark); the result is the same record."""
+_isfinite = math.isfinite
 
 
 class FilterStats:
@@ -349,14 +340,9 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Scalar SE2 path: the library's SE2 formulas on floats, the Kalman algebra unrolled.
-# P is kept as its upper triangle (p00, p01, p02, p11, p12, p22), so it is symmetric by construction.
+# 3x3 symmetric matrices as upper triangles (p00, p01, p02, p11, p12, p22): the generic path's closed-form PSD test
+# and the scalar SE2 filter (eskf_se2.py) share them.
 # ----------------------------------------------------------------------------------------------------------------
-def _sym3_from_array(P: np.ndarray) -> tuple:
-    (a, b, c), (d, e, f), (g, h, i) = P.tolist()
-    return (a, 0.5 * (b + d), 0.5 * (c + g), e, 0.5 * (f + h), i)
-
-
 def _sym3(c: Sequence[float]) -> Optional[tuple]:
     """Upper triangle of a row-major 3x3, or None if it is not symmetric to rounding (the test of :func:`_psd`)."""
     a, b, c_, d, e, f, g, h, i = c
@@ -366,23 +352,6 @@ def _sym3(c: Sequence[float]) -> Optional[tuple]:
             return None
         return (a, 0.5 * (b + d), 0.5 * (c_ + g), e, 0.5 * (f + h), i)
     return (a, b, c_, e, f, i)
-
-
-def _scaled_psd3(w: Optional[tuple], s: float) -> Optional[tuple]:
-    """W = Σ·s (upper triangles) if that is symmetric PSD (:func:`_psd3`), else None; None stays None."""
-    if w is None:
-        return None
-    w = (w[0] * s, w[1] * s, w[2] * s, w[3] * s, w[4] * s, w[5] * s)
-    return w if _psd3(w) else None
-
-
-_NO_COVARIANCE = object()
-"""Initial key of the twist covariance cache: matches no argument (not even None)."""
-
-
-def _sym3_to_array(p: tuple) -> np.ndarray:
-    a, b, c, d, e, f = p
-    return np.array((a, b, c, b, d, e, c, e, f)).reshape(3, 3)  # flat then reshape: half the cost of nested
 
 
 def _psd3(p: tuple) -> bool:
@@ -431,39 +400,51 @@ class ESKF:
     ) -> None:
         if not isinstance(X0, LieGroup) or X0.shape != ():
             raise TypeError("X0 must be a single Lie group element")
-        if gate_probability is not None and not 0.0 < float(gate_probability) <= 1.0:
-            raise ValueError(f"gate_probability must be in (0, 1] or None, got {gate_probability!r}")
         self.group: type = type(X0)
         self.dof: int = X0.DoF
-        self.gate_probability = None if gate_probability is None else float(gate_probability)
+        self.gate_probability = gate_probability
         self.process_model: ProcessModel = process_model if process_model is not None else BodyTwistModel()
         self.landmark_model = CartesianLandmarkModel() if landmark_model is None else landmark_model
         self.stats = FilterStats()
-        self._fast = bool(fast) and SCALAR_SE2_AVAILABLE and self.group is SE2
-        self._cov_cache: tuple = (_NO_COVARIANCE, None, None, None)  # (array, Σ, scale, W = Σ·scale or None)
-        self._gates: dict = {}
         self._eye = np.eye(self.dof)
         self._initial = (X0, self._check_P(P0))
         self._put(*self._initial)
 
     # --- state -------------------------------------------------------------------------------------------------
+    def __new__(cls, X0: Any = None, *args: Any, fast: bool = True, **kwargs: Any) -> "ESKF":
+        # A plain SE2 state gets the scalar implementation (a subclass, so that its hot methods are the public ones
+        # themselves, without a dispatch call); fast=False or any other group keeps this generic one.
+        if cls is ESKF and fast and type(X0) is SE2:
+            from .eskf_se2 import ScalarSE2ESKF
+
+            cls = ScalarSE2ESKF
+        return super().__new__(cls)
+
+    @property
+    def gate_probability(self) -> Optional[float]:
+        """Probability of the χ² gate of the updates (None: no gate); setting it takes effect at the next update."""
+        return self._gate_probability
+
+    @gate_probability.setter
+    def gate_probability(self, probability: Optional[float]) -> None:
+        if probability is not None and not 0.0 < float(probability) <= 1.0:
+            raise ValueError(f"gate_probability must be in (0, 1] or None, got {probability!r}")
+        self._gate_probability = None if probability is None else float(probability)
+        self._gates: dict = {}  # thresholds by measurement dimension, for this probability
+
     @property
     def fast(self) -> bool:
-        """Whether the scalar SE2 implementation is in use."""
-        return self._fast
+        """Whether the scalar SE2 implementation (:class:`lie_estimation.eskf_se2.ScalarSE2ESKF`) is in use."""
+        return False
 
     @property
     def X(self) -> LieGroup:
         """The current estimate X̂."""
-        if self._X is None:
-            self._X = SE2._wrap(self._x)
         return self._X
 
     @property
     def P(self) -> np.ndarray:
         """The covariance (DoF, DoF) of the local error X ⊖ X̂, read-only."""
-        if self._P is None:
-            self._P = _readonly(_sym3_to_array(self._p))
         return self._P
 
     def _check_P(self, P: Any) -> np.ndarray:
@@ -478,9 +459,6 @@ class ESKF:
     def _put(self, X: LieGroup, P: np.ndarray) -> None:
         """Store a new estimate (X, P from the generic path; P symmetric and read-only)."""
         self._X, self._P = X, P
-        if self._fast:
-            self._x = tuple(X.params.tolist())
-            self._p = _sym3_from_array(P)
 
     def reset(self, X0: Optional[LieGroup] = None, P0: Any = None, *, clear_stats: bool = False) -> None:
         """Back to the initial estimate (or to the given X0, P0, which then become the initial one)."""
@@ -495,23 +473,15 @@ class ESKF:
 
     def save_state(self) -> FilterState:
         """A snapshot of estimate, covariance and counters (cheap: the stored values are immutable)."""
-        if self._fast:
-            return FilterState(self._x, self._p, self.stats.as_tuple())
         return FilterState(self._X, self._P, self.stats.as_tuple())
 
     def state_estimate(self, state: FilterState) -> tuple[LieGroup, np.ndarray]:
         """The estimate X̂ and covariance P (read-only) held by a snapshot of this filter."""
-        if self._fast:
-            return SE2._wrap(state.x), _readonly(_sym3_to_array(state.p))
         return state.x, state.p
 
     def restore_state(self, state: FilterState) -> None:
         """Return exactly (bit for bit) to a snapshot of this filter."""
-        if self._fast:
-            self._x, self._p = state.x, state.p
-            self._X = self._P = None
-        else:
-            self._X, self._P = state.x, state.p
+        self._X, self._P = state.x, state.p
         self.stats.load(state.stats)
 
     # --- prediction ----------------------------------------------------------------------------------------------
@@ -528,8 +498,6 @@ class ESKF:
         W = np.asarray(W, dtype=np.float64)
         if u.shape != (n,) or W.shape != (n, n):
             raise ValueError(f"predict needs u ({n},) and W ({n}, {n}), got {u.shape} and {W.shape}")
-        if du_dx is None and self._fast:
-            return self._predict_twist_se2(u, W, 1.0, "density", None)  # u = twist·1 s, W = Σ·1 s: exactly u, W
         if not (np.isfinite(u).all() and _psd(W)) or (du_dx is not None and not np.isfinite(du_dx).all()):
             self.stats.invalid_predictions += 1
             return False
@@ -553,84 +521,10 @@ class ESKF:
         ``"sample"`` where ``interval`` (default dt) is the odometry interval that dt is a piece of.
         """
         dt = float(dt)
-        if not dt >= 0.0 or not math.isfinite(dt):
+        if not dt >= 0.0 or not _isfinite(dt):
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
-        if self._fast and type(self.process_model) is BodyTwistModel:
-            return self._predict_twist_se2(twist, cov, dt, noise, interval)
         inc = self.process_model.increment(self.X, twist, cov, dt, noise=noise, interval=interval)
         return self.predict(inc.u, inc.W, du_dx=inc.du_dx)
-
-    def _predict_twist_se2(self, twist: Any, cov: Any, dt: float, noise: str, interval: Optional[float]) -> bool:
-        if noise == "density":
-            sc = dt
-        elif noise == "sample":
-            sc = dt * (dt if interval is None else float(interval))
-        else:
-            raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
-        t = twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)
-        t = t.tolist() if t.ndim == 1 else t.ravel().tolist()
-        cached, w, cached_sc, ws = self._cov_cache
-        if cov is cached and len(t) == 6:
-            v0, v1, v2 = t[0], t[1], t[5]
-            if sc != cached_sc:  # a new dt: scale and check again (the check is the same as for a fresh array)
-                ws = _scaled_psd3(w, sc)
-                self._cov_cache = (cached, w, sc, ws)
-        else:
-            c = (cov if type(cov) is np.ndarray else np.asarray(cov, dtype=np.float64)).ravel().tolist()
-            if len(t) == 6 and len(c) == 36:  # ROS: (vx, vy, ωz) are entries 0, 1, 5
-                v0, v1, v2 = t[0], t[1], t[5]
-                c = (c[0], c[1], c[5], c[6], c[7], c[11], c[30], c[31], c[35])
-            elif len(t) == 3 and len(c) == 9:
-                v0, v1, v2 = t
-            else:  # mixed forms (ROS twist with a 3x3 covariance, ...) or wrong shapes: the general conversion
-                v, S = twist_to_tangent(SE2, twist, cov)
-                (v0, v1, v2), c = v.tolist(), S.ravel().tolist()
-            w = _sym3(c)
-            ws = _scaled_psd3(w, sc)
-            # Odometry covariances rarely change, and a read-only array (the bag decoder returns one, reused while
-            # the bytes do not change) cannot change behind our back: keep its checked, scaled conversion (W for
-            # this dt) for the next message.
-            if type(cov) is np.ndarray and not cov.flags.writeable and len(t) == 6 and len(c) == 9:
-                self._cov_cache = (cov, w, sc, ws)
-        u0, u1, u2 = v0 * dt, v1 * dt, v2 * dt
-        if ws is None or not (math.isfinite(u0) and math.isfinite(u1) and math.isfinite(u2)):
-            self.stats.invalid_predictions += 1
-            return False
-        # Eqs. (99-100): X̂ ← X̂∘Exp(u), P ← F P Fᵀ + G W Gᵀ with F = Ad_{Exp(u)}⁻¹, G = Jr(u) from the library's
-        # kernel for SE2.rplus(u, jacobians=True). Both blocks have the last row (0, 0, 1) (eqs. 159, 163: θ is
-        # left alone), so their products with it are written out: bit for bit what the full 3x3 products give
-        # (x·0 = 0, x·1 = x, y + 0 = y in floating point) for two thirds of the arithmetic (test_eskf.py checks
-        # the structure and the equality).
-        w00, w01, w02, w11, w12, w22 = ws
-        x0, x1, x2, x3 = self._x  # passed one by one: a *tuple call costs twice as much
-        (x0, x1, x2, x3, f00, f01, f02, f10, f11, f12, _, _, _,
-         g00, g01, g02, g10, g11, g12, _, _, _) = _se2_rplus_jacobians(_M, x0, x1, x2, x3, u0, u1, u2)
-        p00, p01, p02, p11, p12, p22 = self._p
-        # rows 0, 1 of F P and of G W (their row 2 is that of P and of W)
-        a00 = f00 * p00 + f01 * p01 + f02 * p02
-        a01 = f00 * p01 + f01 * p11 + f02 * p12
-        a02 = f00 * p02 + f01 * p12 + f02 * p22
-        a10 = f10 * p00 + f11 * p01 + f12 * p02
-        a11 = f10 * p01 + f11 * p11 + f12 * p12
-        a12 = f10 * p02 + f11 * p12 + f12 * p22
-        b00 = g00 * w00 + g01 * w01 + g02 * w02
-        b01 = g00 * w01 + g01 * w11 + g02 * w12
-        b02 = g00 * w02 + g01 * w12 + g02 * w22
-        b10 = g10 * w00 + g11 * w01 + g12 * w02
-        b11 = g10 * w01 + g11 * w11 + g12 * w12
-        b12 = g10 * w02 + g11 * w12 + g12 * w22
-        self._p = (
-            a00 * f00 + a01 * f01 + a02 * f02 + b00 * g00 + b01 * g01 + b02 * g02,
-            a00 * f10 + a01 * f11 + a02 * f12 + b00 * g10 + b01 * g11 + b02 * g12,
-            a02 + b02,
-            a10 * f10 + a11 * f11 + a12 * f12 + b10 * g10 + b11 * g11 + b12 * g12,
-            a12 + b12,
-            p22 + w22,
-        )
-        self._x = (x0, x1, x2, x3)
-        self._X = self._P = None
-        self.stats.predictions += 1
-        return True
 
     # --- correction ----------------------------------------------------------------------------------------------
     def _gate(self, m: int) -> float:
@@ -701,8 +595,6 @@ class ESKF:
         """
         model = self.landmark_model if model is None else model
         dim = landmark_map.dim
-        if self._fast and dim == 2 and type(model) is CartesianLandmarkModel:
-            return self._landmarks_se2(ids, points, covs, landmark_map, model)
         ids_l, pts_l, covs_l = _landmark_inputs(ids, points, covs, dim, False)
         out = []
         stats = self.stats
@@ -722,139 +614,6 @@ class ESKF:
             z = innovation(np.array(y), y_pred) if innovation is not None else np.array(y) - y_pred
             out.append(self._correct(z, H, R, lid, False))  # R checked by _landmark_inputs
         return out
-
-    def _landmarks_se2(self, ids: Any, points: Any, covs: Any, landmark_map: Any, model: Any) -> list[Correction]:
-        """The scalar SE2 form of :meth:`correct_landmarks`, one :meth:`_correct` per landmark written out.
-
-        The Kalman update of each landmark is inline in the loop (no method call per landmark); it is the
-        arithmetic of :meth:`_correct` on the upper triangle of P, with H from the library's SE2 kernels.
-        """
-        S = model.extrinsic
-        if S is not None:
-            # y = (X·S)⁻¹·b = S⁻¹·(X⁻¹·b): with a static S the measurement is moved to the body frame once,
-            # (S·y, R_S R R_Sᵀ), which gives the same update as the model with the extrinsic.
-            if type(S) is not SE2:
-                raise TypeError("an SE2 state needs an SE2 extrinsic")
-            sx, sy, sc, ss = S.params.tolist()
-        ids, pts, covs = _landmark_inputs(ids, points, covs, 2, True)  # covariances unchecked: done below
-        stats = self.stats
-        gate = self._gate(2)
-        get = landmark_map.get
-        out = []
-        isfinite = math.isfinite
-        for lid, (y0, y1), r in zip(ids, pts, covs):
-            b = get(lid)
-            if b is None:
-                stats.unknown_id += 1
-                out.append(_new_tuple(Correction, (False, "unknown_id", math.nan, 2, lid)))
-                continue
-            if r is not None:
-                # R finite, symmetric to rounding and PSD (the test of _psd), here rather than in a call per entry
-                (r00, r01), (r10, r11) = r
-                if r01 != r10:  # (NaN included: it fails the tolerance test)
-                    if abs(r01 - r10) <= 1e-9 * max(abs(r00), abs(r11), abs(r01), abs(r10)):
-                        r01 = 0.5 * (r01 + r10)
-                    else:
-                        r = None
-                if not (r00 >= 0.0 and r11 >= 0.0 and r00 * r11 - r01 * r01 >= -1e-12 * r00 * r11
-                        and isfinite(r00 + r01 + r11)):
-                    r = None
-            if r is None or not (isfinite(y0) and isfinite(y1)):
-                stats.invalid += 1
-                out.append(_new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
-                continue
-            if S is not None:
-                y0, y1 = sx + sc * y0 - ss * y1, sy + ss * y0 + sc * y1
-                t00 = sc * r00 - ss * r01
-                t01 = sc * r01 - ss * r11
-                t10 = ss * r00 + sc * r01
-                t11 = ss * r01 + sc * r11
-                r00, r01, r11 = t00 * sc - t01 * ss, t00 * ss + t01 * sc, t10 * ss + t11 * sc
-            bx, by = b
-            # (the kernels get their arguments one by one: a *tuple call costs twice as much)
-            x0, x1, x2, x3 = self._x
-            # H = J^{X⁻¹·b}_{X⁻¹} · J^{X⁻¹}_X, the chain rule of the library's Jacobians (act, inverse = -Ad_X)
-            xi0, xi1, xi2, xi3 = _se2_inverse(_M, x0, x1, x2, x3)
-            e0, e1 = _se2_act(_M, xi0, xi1, xi2, xi3, bx, by)
-            j00, j01, j02, j10, j11, j12 = _se2_act_jacobian(_M, xi0, xi1, xi2, xi3, bx, by)
-            # Ad_X's last row is (0, 0, 1) (eq. 159): its products are written out, bit for bit the same
-            a00, a01, a02, a10, a11, a12, _, _, _ = _se2_adjoint(_M, x0, x1, x2, x3)
-            h00 = -(j00 * a00 + j01 * a10)
-            h01 = -(j00 * a01 + j01 * a11)
-            h02 = -(j00 * a02 + j01 * a12 + j02)
-            h10 = -(j10 * a00 + j11 * a10)
-            h11 = -(j10 * a01 + j11 * a11)
-            h12 = -(j10 * a02 + j11 * a12 + j12)
-            p00, p01, p02, p11, p12, p22 = self._p
-            # M = P Hᵀ (3x2), Z = H M + R
-            m00 = p00 * h00 + p01 * h01 + p02 * h02
-            m10 = p01 * h00 + p11 * h01 + p12 * h02
-            m20 = p02 * h00 + p12 * h01 + p22 * h02
-            m01 = p00 * h10 + p01 * h11 + p02 * h12
-            m11 = p01 * h10 + p11 * h11 + p12 * h12
-            m21 = p02 * h10 + p12 * h11 + p22 * h12
-            z00 = h00 * m00 + h01 * m10 + h02 * m20 + r00
-            z01 = h00 * m01 + h01 * m11 + h02 * m21 + r01
-            z11 = h10 * m01 + h11 * m11 + h12 * m21 + r11
-            det = z00 * z11 - z01 * z01
-            if not (z00 > 0.0 and det > 0.0 and isfinite(det)):
-                stats.invalid += 1
-                out.append(_new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
-                continue
-            i00, i01, i11 = z11 / det, -z01 / det, z00 / det
-            v0, v1 = y0 - e0, y1 - e1
-            w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1  # Z⁻¹ z
-            d2 = v0 * w0 + v1 * w1
-            if d2 > gate:
-                stats.gated += 1
-                out.append(_new_tuple(Correction, (False, "gated", d2, 2, lid)))
-                continue
-            # K = M Z⁻¹, δx = K z = M (Z⁻¹ z)
-            k00, k01 = m00 * i00 + m01 * i01, m00 * i01 + m01 * i11
-            k10, k11 = m10 * i00 + m11 * i01, m10 * i01 + m11 * i11
-            k20, k21 = m20 * i00 + m21 * i01, m20 * i01 + m21 * i11
-            d0, d1, d2x = m00 * w0 + m01 * w1, m10 * w0 + m11 * w1, m20 * w0 + m21 * w1
-            # Joseph form: A = I - K H, P ← (A P) Aᵀ + K R Kᵀ (upper triangle)
-            c00 = 1.0 - (k00 * h00 + k01 * h10)
-            c01 = -(k00 * h01 + k01 * h11)
-            c02 = -(k00 * h02 + k01 * h12)
-            c10 = -(k10 * h00 + k11 * h10)
-            c11 = 1.0 - (k10 * h01 + k11 * h11)
-            c12 = -(k10 * h02 + k11 * h12)
-            c20 = -(k20 * h00 + k21 * h10)
-            c21 = -(k20 * h01 + k21 * h11)
-            c22 = 1.0 - (k20 * h02 + k21 * h12)
-            # Q = A P = P - K (H P) = P - K Mᵀ (H P = (P Hᵀ)ᵀ for the symmetric P): 18 products instead of 27
-            q00 = p00 - (k00 * m00 + k01 * m01)
-            q01 = p01 - (k00 * m10 + k01 * m11)
-            q02 = p02 - (k00 * m20 + k01 * m21)
-            q10 = p01 - (k10 * m00 + k11 * m01)
-            q11 = p11 - (k10 * m10 + k11 * m11)
-            q12 = p12 - (k10 * m20 + k11 * m21)
-            q20 = p02 - (k20 * m00 + k21 * m01)
-            q21 = p12 - (k20 * m10 + k21 * m11)
-            q22 = p22 - (k20 * m20 + k21 * m21)
-            s00, s01 = k00 * r00 + k01 * r01, k00 * r01 + k01 * r11  # K R
-            s10, s11 = k10 * r00 + k11 * r01, k10 * r01 + k11 * r11
-            s20, s21 = k20 * r00 + k21 * r01, k20 * r01 + k21 * r11
-            n00 = q00 * c00 + q01 * c01 + q02 * c02 + s00 * k00 + s01 * k01
-            n01 = q00 * c10 + q01 * c11 + q02 * c12 + s00 * k10 + s01 * k11
-            n02 = q00 * c20 + q01 * c21 + q02 * c22 + s00 * k20 + s01 * k21
-            n11 = q10 * c10 + q11 * c11 + q12 * c12 + s10 * k10 + s11 * k11
-            n12 = q10 * c20 + q11 * c21 + q12 * c22 + s10 * k20 + s11 * k21
-            n22 = q20 * c20 + q21 * c21 + q22 * c22 + s20 * k20 + s21 * k21
-            if not isfinite(d0 + d1 + d2x + n00 + n01 + n02 + n11 + n12 + n22):  # any inf or NaN makes the sum so
-                stats.invalid += 1
-                out.append(_new_tuple(Correction, (False, "invalid", d2, 2, lid)))
-                continue
-            t0, t1, t2, t3 = _se2_exp(_M, d0, d1, d2x)
-            self._x = _se2_compose(_M, x0, x1, x2, x3, t0, t1, t2, t3)
-            self._p = (n00, n01, n02, n11, n12, n22)
-            self._X = self._P = None
-            stats.accepted += 1
-            out.append(_new_tuple(Correction, (True, "accepted", d2, 2, lid)))
-        return out
-
 
 def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, raw: bool) -> tuple[list, list, list]:
     """A reading as lists: ids, points (as float lists) and one noise covariance each.

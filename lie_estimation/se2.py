@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import VECTOR, as_array, as_matrix, block_form, c_sin, evaluate
+from ._math import SCALAR, VECTOR, as_array, as_matrix, block_form, c_sin, evaluate
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import SO2, check_rotation_matrix, normalize_unit
 
@@ -30,7 +30,10 @@ def _trig(m, th):
     v = m.tan(0.5 * th)
     v2 = v * v
     d = 1.0 + v2
-    r = m.guard(th, th == 0.0, _ratio_series, _ratio_direct, v)
+    if m is SCALAR:  # the hot path of every SE2 filter step: the guard inline, without its two calls
+        r = v / th if th != 0.0 else 0.5
+    else:
+        r = m.guard(th, th == 0.0, _ratio_series, _ratio_direct, v)
     return (1.0 - v2) / d, 2.0 * v / d, 2.0 * r / d, 2.0 * r * r / d
 
 
@@ -99,8 +102,18 @@ def _act_jacobian(m, x, y, c, s, px, py):  # eq. (166): [R, R [1]x p]
     return c, -s, -(s * px + c * py), s, c, c * px - s * py
 
 
+def _act_jacobians(m, x, y, c, s, px, py):
+    """X·p and J_X of eq. (166) in one call, the same numbers as _act and _act_jacobian (each landmark update
+    needs both, and a kernel call costs about as much as the arithmetic)."""
+    return x + c * px - s * py, y + s * px + c * py, c, -s, -(s * px + c * py), s, c, c * px - s * py
+
+
 def _adjoint(m, x, y, c, s):  # eq. (159)
     return c, -s, y, s, c, -x, 0.0, 0.0, 1.0
+
+
+def _inverse_adjoint(m, x, y, c, s):  # Ad_X⁻¹ = Ad_{X⁻¹} (eq. 33): eq. (154) substituted into (159)
+    return c, s, s * x - c * y, -s, c, c * x + s * y, 0.0, 0.0, 1.0
 
 
 def _jr_parts(m, rx, ry, th):
@@ -135,8 +148,8 @@ def _rplus_jacobians(m, x, y, c0, s0, u0, u1, u2):
     t = m.abs(u2)
     C = u2 * c_sin(m, t, t * A)
     ex, ey = A * u0 - B * u1, B * u0 + A * u1
-    J = (A, B, u0 * C - u1 * D, -B, A, u0 * D + u1 * C, 0.0, 0.0, 1.0)
-    return _compose(m, x, y, c0, s0, ex, ey, c, s) + _adjoint(m, *_inverse(m, ex, ey, c, s)) + J
+    return (*_compose(m, x, y, c0, s0, ex, ey, c, s), *_inverse_adjoint(m, ex, ey, c, s),
+            A, B, u0 * C - u1 * D, -B, A, u0 * D + u1 * C, 0.0, 0.0, 1.0)
 
 
 class SE2(LieGroup):
@@ -208,6 +221,9 @@ class SE2(LieGroup):
 
     def _adjoint(self) -> np.ndarray:
         return as_matrix(evaluate(_adjoint, self), 3, 3)
+
+    def _inverse_adjoint(self) -> np.ndarray:
+        return as_matrix(evaluate(_inverse_adjoint, self), 3, 3)
 
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:  # eq. (153)

@@ -341,6 +341,13 @@ def test_gate_rejects_a_ten_sigma_outlier(fast: bool) -> None:
     # gating off: the outlier is taken
     f2 = ESKF(X0, P0, gate_probability=None, fast=fast)
     assert f2.correct_landmarks([0], outlier[None], Rm, SE2_LANDMARKS)[0].accepted
+    # a gate probability changed on a filter that has gated before applies from the next update on
+    f.restore_state(before)
+    assert not f.correct_landmarks([0], outlier[None], Rm, SE2_LANDMARKS)[0].accepted
+    f.gate_probability = None
+    assert f.correct_landmarks([0], outlier[None], Rm, SE2_LANDMARKS)[0].accepted
+    with pytest.raises(ValueError, match="gate_probability"):
+        f.gate_probability = 0.0
 
 
 @pytest.mark.parametrize("fast", [True, False])
@@ -454,6 +461,31 @@ def test_constructor_checks() -> None:
         ESKF(SE2.identity(), np.eye(3), gate_probability=1.5)
     assert not ESKF(SE2.identity(), np.eye(3), fast=False).fast
     assert not ESKF(SE3.identity(), np.eye(6)).fast
+
+
+def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> None:
+    import copy
+
+    from lie_estimation.eskf_se2 import ScalarSE2ESKF
+
+    f = ESKF(SE2.from_xytheta(0.2, 0.1, 0.3), np.diag([0.01, 0.01, 0.005]))
+    assert type(f) is ScalarSE2ESKF and isinstance(f, ESKF) and f.fast
+    assert type(ESKF(SE2.identity(), np.eye(3), fast=False)) is ESKF
+    assert type(ESKF(SE3.identity(), np.eye(6))) is ESKF
+    f.predict_twist([0.5, 0.0, 0.1], np.eye(3) * 1e-3, 0.1)
+    g = copy.deepcopy(f)
+    assert type(g) is ScalarSE2ESKF and g.save_state() == f.save_state()
+    # any other process model (even a subclass) goes to the generic implementation, which works on the same state
+    class Custom(BodyTwistModel):
+        pass
+
+    generic = ESKF(f.X, f.P, fast=False)
+    for h in (f, generic):
+        h.process_model = Custom()
+        assert h.predict_twist([0.5, 0.0, 0.1], np.eye(3) * 1e-3, 0.1)
+    np.testing.assert_array_equal(f.X.params, generic.X.params)
+    np.testing.assert_array_equal(f.P, generic.P)
+    assert g.save_state() != f.save_state()
 
 
 # --- a bias-augmented variant through Bundle, same filter ----------------------------------------------------------
