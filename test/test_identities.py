@@ -685,3 +685,21 @@ def test_block_form_equals_component_kernel_bit_for_bit(kernel, layout: str) -> 
         kernel.block = block
     assert got.shape == expected.shape == (n, kernel.outputs)
     np.testing.assert_array_equal(got, expected)
+
+
+@pytest.mark.parametrize("kind", ["identity", "near_identity", "random"])
+def test_se2_fused_kernels_equal_their_parts_bit_for_bit(kind: str) -> None:
+    import lie_estimation.se2 as se2
+    from lie_estimation._math import SCALAR
+
+    rng = rng_for("se2 fused kernels", kind)
+    for _ in range(50):
+        X = {"identity": SE2.identity(), "near_identity": SE2.exp(1e-8 * rng.normal(size=3)),
+             "random": SE2.random(rng)}[kind]
+        x = X.params.tolist()
+        p = rng.normal(size=2).tolist()
+        assert se2._act_jacobians(SCALAR, *x, *p) == se2._act(SCALAR, *x, *p) + se2._act_jacobian(SCALAR, *x, *p)
+        assert se2._inverse_adjoint(SCALAR, *x) == se2._adjoint(SCALAR, *se2._inverse(SCALAR, *x))
+        np.testing.assert_array_equal(X._inverse_adjoint(), X.inverse().adjoint())
+    batch = SE2.random(rng, (7,))
+    np.testing.assert_array_equal(batch._inverse_adjoint(), batch.inverse().adjoint())
