@@ -6,7 +6,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from ._math import as_array, as_matrix, block_form, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
+from ._math import VECTOR, as_array, as_matrix, block_form, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
 from .base import ArrayLike, LieGroup, _as_float_array
 from .so2 import check_rotation_matrix, normalize_unit
 from .so3 import (
@@ -51,6 +51,21 @@ def _log(m, x, y, z, qx, qy, qz, qw):
     cx, cy, cz = _cross(wx, wy, wz, x, y, z)
     dx, dy, dz = _cross(wx, wy, wz, cx, cy, cz)
     return x - 0.5 * cx + c * dx, y - 0.5 * cy + c * dy, z - 0.5 * cz + c * dz, wx, wy, wz
+
+
+@block_form(_log, 6)
+def _log_block(o, p):
+    # ρ written straight into the result, in _log's order: x - ½cx + c·dx with x - ½cx computed as x + (-½cx)
+    (wx, wy, wz), (t, sh, ch) = log_half_angle(VECTOR, *p[3:])
+    c = c_cot(VECTOR, t, sh, ch)
+    cx, cy, cz = _cross(wx, wy, wz, p[0], p[1], p[2])
+    dx, dy, dz = _cross(wx, wy, wz, cx, cy, cz)
+    for i, (ci, di) in enumerate(((cx, dx), (cy, dy), (cz, dz))):
+        np.multiply(-0.5, ci, out=o[i])
+        o[i] += p[i]
+        di *= c
+        o[i] += di
+    o[3], o[4], o[5] = wx, wy, wz
 
 
 def _compose(m, x1, y1, z1, qx1, qy1, qz1, qw1, x2, y2, z2, qx2, qy2, qz2, qw2):  # eq. (171)

@@ -652,7 +652,7 @@ BLOCK_GROUPS = {"lie_estimation.se2": SE2, "lie_estimation.se3": SE3, "lie_estim
 
 def test_the_fast_batch_operations_have_block_forms() -> None:
     names = {f"{k.__module__}.{k.__name__}" for k in BLOCK_KERNELS}
-    assert {"lie_estimation.se2._compose", "lie_estimation.se3._adjoint"} <= names
+    assert {"lie_estimation.se2._compose", "lie_estimation.se3._adjoint", "lie_estimation.se3._log"} <= names
 
 
 @pytest.mark.parametrize("kernel", BLOCK_KERNELS, ids=lambda k: f"{k.__module__.split('.')[-1]}.{k.__name__}")
