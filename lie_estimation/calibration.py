@@ -39,7 +39,6 @@ pass through unchanged.
 
 from __future__ import annotations
 
-import math
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -244,7 +243,9 @@ class CalibratedPolarLandmarkModel:
     y = polar((X_d·S)⁻¹·b − e) + (β_j, 0[, 0]) + n,   X_d = X ⊕ (−ξ·τ)
 
     (with ``polar=False``: y = (X_d·S)⁻¹·b − e + n, the Cartesian model of eq. 95 with the same extra states;
-    no range biases), where:
+    no range biases; with ``projection`` π, a callable q -> (π(q), ∂π/∂q) such as
+    :meth:`lie_estimation.stereo.StereoLandmarkModel.project`: y = π((X_d·S)⁻¹·b − e) + n, no range biases),
+    where:
 
     * S is the nominal extrinsic (the mounting as stated) and e (dim,) the error of the sensor's position, in the
       sensor frame: block ``offset_block`` = ``Rn.of(dim)`` of the state;
@@ -286,6 +287,8 @@ class CalibratedPolarLandmarkModel:
         index: Optional[dict] = None,
         bearing_centre: float = 0.0,
         polar: bool = True,
+        projection: Any = None,
+        measurement_dim: Optional[int] = None,
     ) -> None:
         self.extrinsic, bearing_centre = check_sensor_geometry(extrinsic, bearing_centre)
         self.pose_block = int(pose_block)
@@ -299,7 +302,13 @@ class CalibratedPolarLandmarkModel:
             raise ValueError("range_bias_block needs the landmark index (position tuple -> bias entry)")
         self.index = None if index is None else {tuple(float(v) for v in k): int(i) for k, i in index.items()}
         self.bearing_centre = float(bearing_centre)
-        self.polar = bool(polar)
+        if projection is not None and not callable(projection):
+            raise TypeError("projection must be a callable q -> (y, dy/dq)")
+        if (projection is None) != (measurement_dim is None):
+            raise ValueError("a projection needs its measurement_dim (numbers per landmark), and only a projection")
+        self.projection = projection
+        self.measurement_dim = None if measurement_dim is None else int(measurement_dim)
+        self.polar = bool(polar) and projection is None
         if self.range_bias_block is not None and not self.polar:
             raise ValueError("range biases need the polar model")
 
@@ -329,11 +338,13 @@ class CalibratedPolarLandmarkModel:
             if types[self.offset_block].DoF != dim:
                 raise ValueError(f"the sensor-offset block must be Rn.of({dim})")
             q = q - X.elements[self.offset_block].params
-        if self.polar:
+        if self.projection is not None:
+            y, Jq = self.projection(q)
+        elif self.polar:
             y, Jq = cartesian_to_polar(q)
         else:  # the Cartesian point itself (eq. 95 with the extra states)
             y, Jq = q, np.eye(dim)
-        H = np.zeros((dim, X.DoF))
+        H = np.zeros((y.shape[-1], X.DoF))
         if xi is None:
             H[:, po:po + k] = Jq @ Hq
         else:

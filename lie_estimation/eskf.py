@@ -46,6 +46,7 @@ __all__ = [
     "BiasedTwistModel",
     "twist_to_tangent",
     "gate_threshold",
+    "measurement_dim",
     "NOISE_MODELS",
 ]
 
@@ -588,13 +589,14 @@ class ESKF:
         """Update with one sensor reading of known landmarks: y_i = X⁻¹·b_i + n_i (eq. 95), one at a time.
 
         ``ids`` (k,) index ``landmark_map`` (a :class:`~lie_estimation.landmarks.LandmarkMap`); ``points``
-        (k, dim) are the measured positions in the body frame (or the sensor frame of ``model.extrinsic``);
-        ``covs`` is a scalar σ for all, (k,) σ per landmark, one (dim, dim) covariance for all or (k, dim, dim).
+        (k, dim) are the measurements: positions in the body frame (or the sensor frame of ``model.extrinsic``),
+        or what the model measures, ``dim`` being :func:`measurement_dim`; ``covs`` is a scalar σ for all, (k,) σ
+        per landmark, one (dim, dim) covariance for all or (k, dim, dim).
         The landmarks are processed sequentially, each linearised at the estimate the previous one left and gated
         on its own; unknown ids are counted (``unknown_id``) and skipped. Returns one :class:`Correction` each.
         """
         model = self.landmark_model if model is None else model
-        dim = landmark_map.dim
+        dim = measurement_dim(model, landmark_map)
         ids_l, pts_l, covs_l = _landmark_inputs(ids, points, covs, dim, False)
         out = []
         stats = self.stats
@@ -614,6 +616,12 @@ class ESKF:
             z = innovation(np.array(y), y_pred) if innovation is not None else np.array(y) - y_pred
             out.append(self._correct(z, H, R, lid, False))  # R checked by _landmark_inputs
         return out
+
+def measurement_dim(model: Any, landmark_map: Any) -> int:
+    """Numbers per landmark in a reading: the model's ``measurement_dim`` if it has one (a stereo pixel quadruple
+    has 4), else the map's dimension (a Cartesian or polar point)."""
+    return getattr(model, "measurement_dim", None) or landmark_map.dim
+
 
 def _landmark_inputs(ids: Any, points: Any, covs: Any, dim: int, raw: bool) -> tuple[list, list, list]:
     """A reading as lists: ids, points (as float lists) and one noise covariance each.

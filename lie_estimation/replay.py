@@ -28,7 +28,8 @@ from .bundle import Bundle
 from .eskf import ESKF
 from .landmarks import CartesianLandmarkModel, LandmarkMap
 from .datasets.cloud import is_polar_cloud, polar_landmarks_from_cloud
-from .messages import MessageError, landmarks_from_cloud, pose_from_message
+from .messages import (MessageError, is_stereo_cloud, landmarks_from_cloud, pose_from_message,
+                       stereo_landmarks_from_cloud)
 from .se2 import SE2
 from .se3 import SE3
 from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
@@ -82,6 +83,17 @@ class ReplayParams:
     sensor_delay_sigma: prior σ [s] of the landmark sensor's delay (the reading stamped t was taken at t − τ);
         τ is estimated, together with the current odometry interval's twist error (``docs/eskf.md``).
     range_bias_sigma: prior σ [m] of a constant range bias per landmark, estimated. Needs polar clouds.
+
+    twist_bias_sigma: prior standard deviations of a constant additive bias of the odometry twist (one number or
+        6, ROS order vx vy vz wx wy wz; 3 for SE2: vx vy wz), estimated with the pose
+        (:class:`lie_estimation.eskf.BiasedTwistModel`: u = (ṽ − b)·dt); 0 fixes an axis. ``null``: off. Not
+        with the self-calibration keys above.
+    twist_bias_density: random-walk PSD of that bias (one number or one per axis; 0: constant).
+    stereo_camera: the intrinsics ``{fu, fv, cu, cv, baseline}`` ([px], [px], [px], [px], [m]; the entries of
+        ``sensor_msgs/CameraInfo``'s P of a rectified pair) for landmark clouds in the stereo pixel field set
+        (``ul, vl, ur, vr``: ``docs/bag_schema.md``), which the native stereo model
+        (:class:`lie_estimation.stereo.StereoLandmarkModel`) reads; ``sensor_extrinsic`` is then the left
+        camera's optical frame. Required for such clouds, ignored otherwise.
     """
 
     mode: Optional[str] = None
@@ -104,6 +116,9 @@ class ReplayParams:
     sensor_offset_sigma: Any = None
     sensor_delay_sigma: Optional[float] = None
     range_bias_sigma: Optional[float] = None
+    twist_bias_sigma: Any = None
+    twist_bias_density: Any = 0.0
+    stereo_camera: Any = None
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in GROUPS:
@@ -123,7 +138,9 @@ class ReplayParams:
                                         ("odometry_calibration_density", (1, nc), False),
                                         ("sensor_offset_sigma", (1, 2, 3), True),
                                         ("sensor_delay_sigma", (1,), True),
-                                        ("range_bias_sigma", (1,), True)):
+                                        ("range_bias_sigma", (1,), True),
+                                        ("twist_bias_sigma", (1, 3, 6), True),
+                                        ("twist_bias_density", (1, 3, 6), False)):
             v = getattr(self, name)
             if v is None and allow_none:
                 continue
@@ -135,6 +152,12 @@ class ReplayParams:
                 what = " or ".join(str(n) for n in sizes)
                 extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
                 raise ValueError(f"{name} must be {what} number(s) >= 0{extra}, got {v!r}")
+        if self.twist_bias_sigma is not None and self.calibrated:
+            raise ValueError("twist_bias_sigma cannot be combined with the self-calibration keys")
+        if self.stereo_camera is not None:
+            from .stereo import StereoCamera
+
+            StereoCamera.from_mapping(self.stereo_camera)
 
     @property
     def calibrated(self) -> bool:
@@ -182,6 +205,8 @@ class BagEvents:
     landmark_frames: set
     polar: bool
     read_time: float
+    stereo: bool = False
+    """The landmark clouds are stereo pixel quadruples (points (k, 4))."""
 
 
 _POSE = struct.Struct("<7d")
@@ -242,7 +267,7 @@ def read_bag(
         gt_params: list = []
         unknown: set = set()
         frames: set = set()
-        polar = cartesian = False
+        polar = cartesian = stereo = False
         floor = None if params.twist_variance_floor is None else np.asarray(params.twist_variance_floor, float)
         floored: tuple = (None, None)
         known = set(int(i) for i in landmark_map.ids)
@@ -271,7 +296,10 @@ def read_bag(
                     counts["odometry"] += 1
                 elif raw.topic == params.landmarks_topic:
                     msg = bag.deserialize(raw.data, raw.msgtype)
-                    if is_polar_cloud(msg):  # range, bearing(, elevation) field set: docs/bag_schema.md
+                    if is_stereo_cloud(msg):  # ul, vl, ur, vr field set: docs/bag_schema.md
+                        lm = stereo_landmarks_from_cloud(msg)
+                        stereo = True
+                    elif is_polar_cloud(msg):  # range, bearing(, elevation) field set: docs/bag_schema.md
                         lm = polar_landmarks_from_cloud(msg, dim)
                         polar = True
                     else:
@@ -310,9 +338,12 @@ def read_bag(
         if keep.any() and len(stamps):
             traj = Trajectory(stamps[keep], SE3(p[keep]))
             ground_truth = traj.to_se2() if group is SE2 else traj
-    if polar and cartesian:
-        raise ValueError(f"{path}: {params.landmarks_topic} mixes Cartesian and polar landmark clouds")
-    return BagEvents(events, ground_truth, counts, messages, unknown, frames, polar, time.perf_counter() - t0)
+    if polar + cartesian + stereo > 1:
+        raise ValueError(f"{path}: {params.landmarks_topic} mixes landmark field sets (Cartesian, polar, stereo)")
+    if stereo and dim != 3:
+        raise ValueError(f"{path}: stereo pixel clouds need a 3D map (SE3), the map is {dim}D")
+    return BagEvents(events, ground_truth, counts, messages, unknown, frames, polar, time.perf_counter() - t0,
+                     stereo)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -353,17 +384,45 @@ def initial_state(group: type, params: ReplayParams, ground_truth: Optional[Traj
 
 
 def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
-                callback: Optional[Callable[[Estimate], None]] = None, *, polar: bool = False) -> Timeline:
+                callback: Optional[Callable[[Estimate], None]] = None, *, polar: bool = False,
+                stereo: bool = False) -> Timeline:
     """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
 
-    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds. With any
+    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds, ``stereo``
+    the native stereo model for pixel clouds (``params.stereo_camera`` required; its readings have 4 numbers per
+    landmark, the model's ``measurement_dim``). With any
     self-calibration parameter set (:attr:`ReplayParams.calibrated`) the state is ``Bundle(pose, calibration
     blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0.
     """
     extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
     process: Any = None
+    stereo_model = None
+    if stereo:
+        from .stereo import StereoLandmarkModel
+
+        if polar:
+            raise ValueError("polar and stereo landmark models are exclusive")
+        if params.stereo_camera is None:
+            raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
+                             "baseline} in the parameters (docs/bag_schema.md)")
+        if group is not SE3:
+            raise ValueError("stereo pixel clouds need an SE3 filter (a 3D map)")
+        stereo_model = StereoLandmarkModel(params.stereo_camera, extrinsic)
     if params.calibrated:
-        X0, P0, process, model = calibrated_filter_parts(group, params, landmark_map, X0, P0, extrinsic, polar)
+        X0, P0, process, model = calibrated_filter_parts(group, params, landmark_map, X0, P0, extrinsic, polar,
+                                                         stereo_model)
+    elif params.twist_bias_sigma is not None:
+        X0, P0, process = _twist_bias_parts(group, params, X0, P0)
+        if stereo_model is not None:
+            model = stereo_model
+        elif polar:
+            from .datasets.polar import PolarLandmarkModel
+
+            model = PolarLandmarkModel(extrinsic)
+        else:
+            model = CartesianLandmarkModel(extrinsic)
+    elif stereo_model is not None:
+        model = stereo_model
     elif polar:
         from .datasets.polar import PolarLandmarkModel
 
@@ -374,9 +433,29 @@ def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0
     return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
 
 
+def _twist_bias_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray) -> tuple:
+    """(Bundle(pose, Rn.of(DoF) twist bias), P0, BiasedTwistModel) from ``twist_bias_sigma`` / ``_density``."""
+    from .eskf import BiasedTwistModel
+    from .rn import Rn
+
+    k = group.DoF
+    sig = np.asarray(params.twist_bias_sigma, dtype=np.float64).reshape(-1)
+    dens = np.asarray(params.twist_bias_density, dtype=np.float64).reshape(-1)
+    for name, v in (("twist_bias_sigma", sig), ("twist_bias_density", dens)):
+        if v.size not in (1, k):
+            raise ValueError(f"{name} must be 1 or {k} numbers for {group.__name__}")
+    P = np.zeros((2 * k, 2 * k))
+    P[:k, :k] = P0
+    P[k:, k:] = np.diag(np.broadcast_to(sig, (k,)) ** 2)  # a zero σ keeps that axis at 0 (and its P row at 0)
+    return Bundle(X0, Rn(np.zeros(k))), P, BiasedTwistModel(np.broadcast_to(dens, (k,)).copy())
+
+
 def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
-                            extrinsic: Any, polar: bool) -> tuple:
+                            extrinsic: Any, polar: bool, stereo_model: Any = None) -> tuple:
     """(X0, P0, process model, landmark model) of the self-calibrating filter (``docs/eskf.md``).
+
+    ``stereo_model`` (a :class:`~lie_estimation.stereo.StereoLandmarkModel`): the readings are stereo pixels, and
+    its projection replaces the polar/Cartesian measurement function of the calibrated model.
 
     The state is Bundle(pose, Rn.of(5) odometry calibration[, Rn.of(dim) sensor offset][, Rn.of(1) sensor
     delay, Rn.of(pose DoF) twist error of the current odometry interval][, Rn.of(m) range biases]), with
@@ -390,7 +469,7 @@ def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: Lan
     from .rn import Rn
 
     nc = len(CALIBRATION_NAMES)
-    if not polar and params.range_bias_sigma is not None:
+    if (not polar or stereo_model is not None) and params.range_bias_sigma is not None:
         raise ValueError("range_bias_sigma needs polar landmark clouds (range, bearing fields: docs/bag_schema.md)")
     cal_sigma = np.zeros(nc) if params.odometry_calibration is None else params.odometry_calibration
     density = 0.0 if params.odometry_calibration is None else params.odometry_calibration_density
@@ -427,11 +506,13 @@ def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: Lan
     P[:k, :k] = P0
     P[k:, k:] = np.diag(extra)
     process = OdometryCalibrationModel(density, noise_block=noise_block)
-    if polar or offset_block is not None or delay_block is not None:
+    if polar or stereo_model is not None or offset_block is not None or delay_block is not None:
         index = BiasedPolarLandmarkModel.index_from_map(landmark_map) if bias_block is not None else None
         model: Any = CalibratedPolarLandmarkModel(
             extrinsic, offset_block=offset_block, delay_block=delay_block, motion=process,
-            range_bias_block=bias_block, index=index, polar=polar)
+            range_bias_block=bias_block, index=index, polar=polar,
+            projection=None if stereo_model is None else stereo_model.project,
+            measurement_dim=None if stereo_model is None else stereo_model.measurement_dim)
     else:
         model = CartesianLandmarkModel(extrinsic)
     return Bundle(*blocks), P, process, model
@@ -442,10 +523,16 @@ def calibration_estimate(timeline: Timeline) -> Optional[dict]:
     from .bundle import Bundle
     from .calibration import CALIBRATION_NAMES
 
+    from .eskf import BiasedTwistModel
+
     eskf = timeline.eskf
     X, P = eskf.X, eskf.P
     if not isinstance(X, Bundle):
         return None
+    if isinstance(eskf.process_model, BiasedTwistModel):
+        k = X.elements[0].DoF
+        return {"twist_bias": {"value": X.elements[1].params.tolist(),
+                               "sigma": np.sqrt(np.maximum(np.diag(P)[k:2 * k], 0.0)).tolist()}}
     model = eskf.landmark_model
     names = {1: "odometry"}
     for attr, name in (("offset_block", "sensor_offset"), ("delay_block", "sensor_delay"),
@@ -577,7 +664,8 @@ def replay(
             "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, polar=bag.polar), progress)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, polar=bag.polar,
+                                                 stereo=bag.stereo), progress)
     dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]

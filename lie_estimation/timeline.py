@@ -35,7 +35,7 @@ from typing import Any, Callable, Iterable, NamedTuple, Optional, Union
 import numpy as np
 
 from .base import LieGroup
-from .eskf import ESKF
+from .eskf import ESKF, measurement_dim
 
 __all__ = ["Timeline", "OdometryEvent", "LandmarkEvent", "Estimate", "TimelineStats"]
 
@@ -338,7 +338,8 @@ class Timeline:
         """Reject malformed readings at the door, so that processing (perhaps much later) cannot fail."""
         if self.landmark_map is None:
             raise ValueError("a landmark event needs a Timeline with a landmark_map")
-        dim = self.landmark_map.dim
+        model = self.landmark_model if self.landmark_model is not None else self.eskf.landmark_model
+        dim = measurement_dim(model, self.landmark_map)
         k = int(np.size(event.ids))
         if np.shape(event.points) != (k, dim):
             raise ValueError(f"landmark points must have shape ({k}, {dim}) for {k} ids, got {np.shape(event.points)}")

@@ -2,8 +2,6 @@
 
 import math
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -167,6 +165,29 @@ def test_cli_import_errors(tmp_path):
     assert main(["import", "utias-2d", str(tmp_path / "d2.mat"), str(tmp_path / "o")]) == 0
     assert main(["import", "utias-2d", str(tmp_path / "d2.mat"), str(tmp_path / "o")]) == 1  # exists
     assert main(["import", "utias-stereo", str(tmp_path / "d2.mat"), str(tmp_path / "o"), "--cartesian"]) == 2
+    assert main(["import", "utias-2d", str(tmp_path / "d2.mat"), str(tmp_path / "o2"), "--stereo", "pixels"]) == 2
+
+
+def test_stereo_pixel_import_replays_with_the_native_model(tmp_path):
+    from lie_estimation.replay import ReplayParams, replay
+
+    synthetic_stereo(tmp_path / "d3.mat")
+    out = utias_stereo.import_bag(tmp_path / "d3.mat", tmp_path / "px", stereo_output="pixels")
+    params = ReplayParams.from_yaml(out["params"])
+    assert params.stereo_camera == {"fu": 484.5, "fv": 484.5, "cu": 321.7, "cv": 247.5, "baseline": 0.24}
+    res = replay(out["bag"], out["map"], params)
+    assert res.bag.stereo and res.run.counters["accepted"] > 100 and res.run.counters["invalid"] == 0
+    r = res.report
+    assert r.nis.expected == 4.0  # 4 pixel coordinates per reading
+    assert r.ate_position < 0.3 * r.dead_reckoning_ate_position
+    # the same readings triangulated, through the Cartesian model
+    pts = utias_stereo.import_bag(tmp_path / "d3.mat", tmp_path / "pt", stereo_output="points")
+    rp = replay(pts["bag"], pts["map"], ReplayParams.from_yaml(pts["params"])).report
+    assert r.ate_position < 2 * rp.ate_position and rp.nis.expected == 3.0
+    with pytest.raises(ValueError, match="stereo_camera"):
+        replay(out["bag"], out["map"], ReplayParams.from_yaml(pts["params"]))
+    with pytest.raises(ValueError, match="stereo_output"):
+        utias_stereo.import_bag(tmp_path / "d3.mat", tmp_path / "x", stereo_output="rays")
 
 
 # --- real data ---------------------------------------------------------------------------------------------------
@@ -208,3 +229,26 @@ def test_stereo_dataset3_import_and_replay(tmp_path):
     res = ev.run(tmp_path)
     assert res["ate_m"] < 0.3 * res["dead_reckoning_ate_m"]
     assert res["ate_m"] < 0.05 and res["dead_reckoning_ate_m"] > 1.0
+
+
+@needs_stereo
+@pytest.mark.parametrize("output", ["pixels", "points"])
+def test_stereo_dataset3_replay_pinned(tmp_path, output):
+    # docs/datasets.md, "Stereo dataset3": measured ATE 0.0289 m (pixels, native model) and 0.0275 m (points),
+    # NEES 23.1 and 22.9 (the reference's disagreement with the camera, not the filter: see there), NIS 0.221 / 4
+    # and 0.194 / 3, dead reckoning 1.273 m
+    from lie_estimation.replay import ReplayParams, replay
+
+    t0 = time.perf_counter()
+    out = utias_stereo.import_bag(STEREO, tmp_path, stereo_output=output)
+    res = replay(out["bag"], out["map"], ReplayParams.from_yaml(out["params"]))
+    assert time.perf_counter() - t0 < 20
+    r = res.report
+    assert res.bag.stereo == (output == "pixels")
+    assert r.nis.expected == (4.0 if output == "pixels" else 3.0)
+    assert r.dead_reckoning_ate_position == pytest.approx(1.273, abs=0.005)
+    assert r.ate_position == pytest.approx(0.0289 if output == "pixels" else 0.0275, abs=0.0015)
+    assert r.ate_rotation < 0.075
+    assert 20.0 < r.nees.mean < 26.0
+    assert r.nis.mean == pytest.approx(0.221 if output == "pixels" else 0.194, abs=0.02)
+    assert res.run.counters["invalid"] == 0 and res.run.counters["accepted"] == 9410

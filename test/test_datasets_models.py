@@ -12,7 +12,6 @@ from lie_estimation.datasets.polar import (
     PolarLandmarkModel,
     cartesian_to_polar,
     polar_to_cartesian,
-    wrap_angle,
 )
 from lie_estimation.messages import MessageError
 

@@ -319,7 +319,7 @@ def test_table_has_aligned_columns_units_and_values():
     est, gt = _run(SE2)
     r = evaluate(est, gt, counters={"gated": 7}, messages=10, run_time=2.0)
     lines = r.table().splitlines()
-    header, rule = lines[0], lines[1]
+    rule = lines[1]
     value_end = len(rule.split("  ")[0]) + 2 + len(rule.split("  ")[1])
     body = lines[2:]
     assert len(body) >= 12

@@ -1,6 +1,7 @@
 """The smoother on the real datasets of issue 6 (when ../shared/data is present): UTIAS Lost in the Woods (2D, a
 laser's range-bearing readings 0.219 m ahead of the centre) and UTIAS stereo dataset3 (3D, a camera's triangulated
-points), each imported with ``localisation import`` and smoothed with ``localisation smooth``'s library call."""
+points or its stereo pixels), each imported with ``localisation import`` and smoothed with ``localisation smooth``'s
+library call."""
 
 from __future__ import annotations
 
@@ -17,13 +18,13 @@ LITW = DATA / "lost_in_the_woods" / "dataset2.mat"
 STEREO = DATA / "utias_dataset3_stereo" / "dataset3.mat"
 
 
-def _imported(tmp_path_factory, kind: str, mat: Path, bag_name: str) -> tuple[Path, Path, ReplayParams]:
+def _imported(tmp_path_factory, kind: str, mat: Path, bag_name: str, *extra: str) -> tuple[Path, Path, ReplayParams]:
     if not mat.is_file():
         pytest.skip(f"{mat} not found: the real-data smoothing tests need ../shared/data (or $LOCALISATION_DATA)")
     from lie_estimation.cli import main
 
     out = tmp_path_factory.mktemp(kind)
-    assert main(["import", kind, str(mat), str(out)]) == 0
+    assert main(["import", kind, str(mat), str(out), *extra]) == 0
     return out / bag_name, out / "map.yaml", ReplayParams.from_yaml(out / "params.yaml")
 
 
@@ -50,12 +51,20 @@ def test_readings_in_a_sensor_frame_need_the_extrinsic(litw):
         smooth_bag(bag, lmap, ReplayParams(mode="se2"))
 
 
-def test_utias_stereo_dataset3_smoothed(tmp_path_factory):
-    # the 3D comparison point of issue 6 (the SE(3) ESKF must be within 1.5x of it): measured ATE 0.02082 m,
-    # rotation 0.04527 rad, from the registration start, the filter's estimate or dead reckoning alike
-    bag, lmap, params = _imported(tmp_path_factory, "utias-stereo", STEREO, "utias_stereo_dataset3.mcap")
+@pytest.mark.parametrize("output", ["points", "pixels"])
+def test_utias_stereo_dataset3_smoothed(tmp_path_factory, output):
+    # the 3D comparison point of issue 6 (the SE(3) ESKF must be within 1.5x of it): measured ATE 0.0204 m,
+    # rotation 0.0444 rad (triangulated points), 0.0206 m and 0.0443 rad (pixels, stereo factors); the ESKF on the
+    # same bag: 0.0275 and 0.0289 m (docs/datasets.md)
+    from lie_estimation.replay import replay
+
+    bag, lmap, params = _imported(tmp_path_factory, "utias-stereo", STEREO, "utias_stereo_dataset3.mcap",
+                                  "--stereo", output)
+    assert (params.stereo_camera is not None) == (output == "pixels")
     res = smooth_bag(bag, lmap, params)
     d = res.report.to_dict()
-    assert res.solver.converged and d["counters"]["nodes"] == 1900
-    assert d["ate"]["position_rmse_m"] <= 0.022, d["ate"]
-    assert d["ate"]["rotation_rmse_rad"] <= 0.048, d["ate"]
+    assert res.solver.converged and d["counters"]["nodes"] == 1900 and d["counters"]["observations"] == 9410
+    assert d["ate"]["position_rmse_m"] <= 0.0215, d["ate"]
+    assert d["ate"]["rotation_rmse_rad"] <= 0.046, d["ate"]
+    eskf = replay(bag, lmap, params).report
+    assert eskf.ate_position <= 1.5 * d["ate"]["position_rmse_m"]

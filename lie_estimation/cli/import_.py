@@ -2,7 +2,8 @@
 
 Datasets: ``utias-2d`` (UTIAS Lost in the Woods, ``dataset2.mat``) and ``utias-stereo`` (UTIAS stereo
 ``dataset3.mat``). OUTDIR receives the MCAP bag, ``map.yaml`` and ``params.yaml`` (for replay; utias-2d also
-``params_calibrated.yaml``, the self-calibrating filter). See ``docs/datasets.md``.
+``params_calibrated.yaml``, the self-calibrating filter). utias-stereo writes triangulated points, or with
+``--stereo pixels`` the stereo pixels for the native stereo model. See ``docs/datasets.md``.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--cartesian", action="store_true",
                    help="utias-2d: write the landmarks as Cartesian points with first-order covariance instead of "
                    "the native polar field set")
+    p.add_argument("--stereo", choices=("pixels", "points"), default=None,
+                   help="utias-stereo: write triangulated points with first-order covariance (points, the default) "
+                   "or the stereo pixels for the native stereo model (pixels); docs/datasets.md compares them")
     p.add_argument("--force", action="store_true", help="overwrite an existing bag in OUTDIR")
     return p
 
@@ -39,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     if args.dataset == "utias-2d":
         from lie_estimation.datasets import utias2d
 
+        if args.stereo is not None:
+            raise CommandError("--stereo applies to utias-stereo only", 2)
         if args.max_range is not None and not args.max_range > 0:
             raise CommandError("--max-range must be > 0", 2)
         bag = args.outdir / utias2d.BAG_NAME
@@ -54,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
         bag = args.outdir / utias_stereo.BAG_NAME
         if bag.exists() and not args.force:
             raise CommandError(f"{bag} exists (use --force to overwrite)")
-        info = utias_stereo.import_bag(args.file, args.outdir, overwrite=True)
+        info = utias_stereo.import_bag(args.file, args.outdir, stereo_output=args.stereo or "points",
+                                       overwrite=True)
     print(f"wrote bag: {info['bag']} ({info['steps']} steps, {info['points']} landmark readings) "
           f"in {info['time']:.1f} s")
     print(f"wrote map: {info['map']}")

@@ -8,10 +8,12 @@ Conventions turned into the library's: the vehicle pose in the map is X = (R, t)
 t = r_i_vk_i; the camera pose in the body frame is S = (C_c_vᵀ, rho_v_c_v), so that a landmark b is seen at
 p_c = S⁻¹·X⁻¹·b = C_c_v (C_vk_i (b - r) - rho_v_c_v), the dataset's own formula.
 
-Each pixel quadruple is triangulated into a point of the (optical, z forward) camera frame:
-z = fu·b/(ul - ur), x = (ul - cu)·z/fu, y = (v̄ - cv)·z/fv with v̄ = (vl + vr)/2, and its covariance is
-J·diag(y_var)·Jᵀ, J = ∂(x, y, z)/∂(ul, vl, ur, vr) (first order). A disparity below ``min_disparity`` pixels
-(a point too far to triangulate) is dropped.
+By default (``stereo_output="points"``) each pixel quadruple is triangulated into a point of the (optical,
+z forward) camera frame: z = fu·b/(ul - ur), x = (ul - cu)·z/fu, y = (v̄ - cv)·z/fv with v̄ = (vl + vr)/2, with
+covariance J·diag(y_var)·Jᵀ, J = ∂(x, y, z)/∂(ul, vl, ur, vr) (first order); a disparity below
+``min_disparity`` pixels (a point too far to triangulate) is dropped. With ``stereo_output="pixels"`` the
+quadruples go into the bag as they are, in the stereo field set, for the native stereo model
+(:mod:`lie_estimation.stereo`).
 """
 
 from __future__ import annotations
@@ -23,17 +25,19 @@ from typing import Optional, Union
 
 import numpy as np
 
-from .. import bagio, messages
+from .. import bagio, messages, stereo
 from ..landmarks import LandmarkMap
 from ..se3 import SE3
 from ..so3 import SO3
 from .common import (TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message,
                      write_params)
 
-__all__ = ["Stereo", "load", "triangulate", "import_bag", "SENSOR_FRAME", "BAG_NAME"]
+__all__ = ["Stereo", "load", "triangulate", "import_bag", "SENSOR_FRAME", "BAG_NAME", "STEREO_OUTPUTS"]
 
 SENSOR_FRAME = "camera"
 BAG_NAME = "utias_stereo_dataset3.mcap"
+STEREO_OUTPUTS = ("pixels", "points")
+"""What the landmark clouds carry: the pixel quadruples (native stereo model) or triangulated points."""
 _REQUIRED = ("t", "theta_vk_i", "r_i_vk_i", "v_vk_vk_i", "w_vk_vk_i", "rho_i_pj_i", "y_k_j", "C_c_v", "rho_v_c_v",
              "fu", "fv", "cu", "cv", "b", "y_var", "v_var", "w_var")
 
@@ -74,6 +78,11 @@ class Stereo:
         """The Vicon poses (K,) of the vehicle in the map."""
         return SE3.from_rotation_translation(SO3.exp(self.theta), self.r)
 
+    @property
+    def camera(self) -> stereo.StereoCamera:
+        """The rectified pair's intrinsics."""
+        return stereo.StereoCamera(self.fu, self.fv, self.cu, self.cv, self.baseline)
+
     def landmark_map(self) -> LandmarkMap:
         return LandmarkMap({int(i): p for i, p in zip(self.ids, self.landmarks.tolist())})
 
@@ -99,36 +108,20 @@ def triangulate(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Points (n, 3) in the left camera's optical frame and their first-order covariances (n, 3, 3).
 
-    ``pixels`` (n, 4) are [ul, vl, ur, vr] of a rectified pair, ``pixel_var`` (4,) their independent variances.
+    ``pixels`` (n, 4) are [ul, vl, ur, vr] of a rectified pair, ``pixel_var`` (4,) their independent variances
+    (:func:`lie_estimation.stereo.triangulate` with these intrinsics).
     """
-    q = np.asarray(pixels, dtype=np.float64).reshape(-1, 4)
-    ul, vl, ur, vr = q.T
-    d = ul - ur
-    vm = 0.5 * (vl + vr)
-    z = fu * baseline / d
-    x = (ul - cu) * baseline / d
-    y = (vm - cv) * fu * baseline / (fv * d)
-    p = np.stack([x, y, z], axis=1)
-    J = np.zeros((len(q), 3, 4))
-    d2 = d * d
-    J[:, 0, 0] = baseline / d - (ul - cu) * baseline / d2
-    J[:, 0, 2] = (ul - cu) * baseline / d2
-    k = fu * baseline / fv
-    J[:, 1, 0] = -(vm - cv) * k / d2
-    J[:, 1, 2] = (vm - cv) * k / d2
-    J[:, 1, 1] = J[:, 1, 3] = 0.5 * k / d
-    J[:, 2, 0] = -fu * baseline / d2
-    J[:, 2, 2] = fu * baseline / d2
-    C = J @ (np.asarray(pixel_var, dtype=np.float64)[:, None] * np.swapaxes(J, 1, 2))
-    return p, C
+    return stereo.triangulate(pixels, stereo.StereoCamera(fu, fv, cu, cv, baseline), pixel_var)
 
 
 def import_bag(
     data: Union[Stereo, str, Path],
     outdir: Union[str, Path],
     *,
+    stereo_output: str = "points",
     min_disparity: float = 1.0,
     angular_sign: float = -1.0,
+    angular_lag: int = 1,
     overwrite: bool = False,
     steps: Optional[int] = None,
 ) -> dict:
@@ -138,7 +131,25 @@ def import_bag(
     velocity is -w: a fit of Log(R_kᵀR_{k+1})/dt on w has slopes (-0.88, -0.84, -0.48) and the residual std is
     (0.095, 0.13, 0.42) rad/s with -w against (0.35, 0.28, 0.53) with +w (``docs/datasets.md``). The stated
     w_var equals the latter, so it is kept as a conservative variance.
+
+    ``angular_lag``: the odometry message at t_k carries v_{k-1} and w_{k-1+angular_lag}. Measured the same way,
+    the rotation over (t_k, t_{k+1}] is described best by w_{k+1} (increment residual std (0.0062, 0.0108,
+    0.0287) rad against (0.0111, 0.0151, 0.0328) for w_k and (0.0106, 0.0119, 0.0290) for w_{k+2}), the
+    translation by v_k ((0.0035, 0.0038, 0.0028) m against (0.0080, 0.0056, 0.0045) for v_{k+1}): the angular
+    rate is stamped one sample later than the velocity. Hence the default 1 (0: the samples as paired in the file).
+
+    ``stereo_output`` ``points`` writes the triangulated Cartesian points (disparities below ``min_disparity`` px
+    dropped); ``pixels`` the pixel quadruples in the stereo field set (``docs/bag_schema.md``) and the intrinsics
+    as ``stereo_camera`` in params.yaml, for the native model (:mod:`lie_estimation.stereo`). Measured on dataset3
+    (``docs/datasets.md``), the triangulated points are marginally better (ESKF ATE 0.0275 against 0.0289 m, NEES
+    22.9 against 23.1, smoother 0.0204 against 0.0206 m) and faster, hence the default: every disparity of the
+    file is ≥ 32 px, where first-order triangulation is adequate.
     """
+    if stereo_output not in STEREO_OUTPUTS:
+        raise ValueError(f"stereo_output must be one of {', '.join(STEREO_OUTPUTS)}, got {stereo_output!r}")
+    if angular_lag not in (0, 1):
+        raise ValueError(f"angular_lag must be 0 or 1, got {angular_lag!r}")
+    pixels_out = stereo_output == "pixels"
     t0 = time.perf_counter()
     if not isinstance(data, Stereo):
         data = load(data)
@@ -158,22 +169,29 @@ def import_bag(
         for k in range(K):
             stamp = int(stamps[k])
             j = max(k - 1, 0)
-            tw = np.concatenate([data.v[j], angular_sign * data.w[j]])
+            jw = min(max(k - 1 + angular_lag, 0), K - 1)
+            tw = np.concatenate([data.v[j], angular_sign * data.w[jw]])
             w.write(bagio.ODOM_TOPIC, stamp, messages.odometry_message(stamp, tw, cov, types=types))
             px = data.pixels[k]
             seen = (px != -1.0).all(axis=1)
-            good = seen & (px[:, 0] - px[:, 2] >= min_disparity)
-            dropped += int(np.count_nonzero(seen & ~good))
-            idx = np.flatnonzero(good)
-            p, C = triangulate(px[idx], data.fu, data.fv, data.cu, data.cv, data.baseline, data.y_var)
+            if pixels_out:  # the native model needs no disparity cut: a far point is just a small disparity
+                idx = np.flatnonzero(seen)
+                cloud = messages.stereo_landmark_cloud(ids_all[idx], px[idx], data.y_var, stamp_ns=stamp,
+                                                       frame_id=SENSOR_FRAME, types=types)
+            else:
+                good = seen & (px[:, 0] - px[:, 2] >= min_disparity)
+                dropped += int(np.count_nonzero(seen & ~good))
+                idx = np.flatnonzero(good)
+                p, C = stereo.triangulate(px[idx], data.camera, data.y_var)
+                cloud = messages.landmark_cloud(ids_all[idx], p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME,
+                                                types=types)
             n_points += len(idx)
-            w.write(bagio.LANDMARKS_TOPIC, stamp,
-                    messages.landmark_cloud(ids_all[idx], p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME, types=types))
+            w.write(bagio.LANDMARKS_TOPIC, stamp, cloud)
             w.write(bagio.GROUND_TRUTH_TOPIC, stamp, messages.pose_stamped(truth[k], stamp, messages.MAP_FRAME, types))
     map_path = out / "map.yaml"
     data.landmark_map().to_yaml(map_path)
     params_path = out / "params.yaml"
-    write_params(params_path, {
+    values = {
         "mode": "se3",
         "noise": "sample",
         "gate_probability": 0.999,
@@ -181,13 +199,18 @@ def import_bag(
         "initial_sigma": [0.01, 0.01, 0.01, 0.01, 0.01, 0.01],
         "sensor_extrinsic": data.extrinsic.params.tolist(),
         "max_dt": 0.05,
-    }, header=(
+    }
+    if pixels_out:
+        values["stereo_camera"] = data.camera.to_dict()
+    write_params(params_path, values, header=(
         "UTIAS stereo dataset3.mat, imported by `localisation import utias-stereo`.\n"
         f"Odometry noise per sample: v_var {data.v_var.tolist()} (m/s)^2, w_var {data.w_var.tolist()} (rad/s)^2.\n"
-        f"Landmarks: stereo pixels (y_var {data.y_var.tolist()} px^2) triangulated, first-order covariance.\n"
+        f"Landmarks: stereo pixels (y_var {data.y_var.tolist()} px^2) "
+        + ("[ul, vl, ur, vr], native stereo model (stereo_camera: the intrinsics).\n" if pixels_out else
+           "triangulated, first-order covariance.\n") +
         "sensor_extrinsic: base_link -> camera (optical frame) [x, y, z, qx, qy, qz, qw] (also on /tf_static).\n"
     ))
     return {
         "bag": bag_path, "map": map_path, "params": params_path, "steps": K, "points": n_points,
-        "dropped_low_disparity": dropped, "time": time.perf_counter() - t0,
+        "dropped_low_disparity": dropped, "stereo_output": stereo_output, "time": time.perf_counter() - t0,
     }

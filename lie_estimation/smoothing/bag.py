@@ -7,7 +7,8 @@ t_a < t_b a motion factor carries u = v·(t_b − t_a), v the twist of the odome
 The first node has the filter's prior (``initial_pose``, ``initial_sigma``). With a map the initial guess is the
 poses registered on the landmarks of each reading (:func:`register_poses`), the odometry composed between them;
 without one the composed odometry. Each landmark reading adds y = S⁻¹·X_i⁻¹·b_k + n (S the sensor extrinsic), or
-y = polar(S⁻¹·X_i⁻¹·b_k) + n for range-bearing clouds; known landmarks (a map) are fixed variables, unknown ones
+y = polar(S⁻¹·X_i⁻¹·b_k) + n for range-bearing clouds, y = π(S⁻¹·X_i⁻¹·b_k) + n (the stereo projection of
+``stereo_camera``, :mod:`lie_estimation.stereo`) for stereo pixel clouds; known landmarks (a map) are fixed variables, unknown ones
 are estimated from the first observation. With ``calibrate`` a constant twist bias c ∈ R^DoF enters every motion
 factor as u = (ṽ − c)·Δt (eq. 111 with B = Δt·I); it has a weak zero prior (σ = 10 in twist units) so that
 unobservable axes stay finite.
@@ -35,7 +36,8 @@ from ..rn import Rn
 from ..se2 import SE2
 from ..timeline import LandmarkEvent, OdometryEvent
 from ..trajectory import Trajectory
-from .factors import BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors
+from .factors import (BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors,
+                      StereoLandmarkFactors)
 from .graph import Graph
 from .solver import Linearization, SolverOptions, SolverResult, optimize
 
@@ -77,15 +79,19 @@ def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
 def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], X0: Any, P0: np.ndarray,
                 noise: str = "sample", calibrate: bool = False,
                 initial: Optional[Trajectory] = None, *, extrinsic: Any = None, polar: bool = False,
-                anchors: Optional[Trajectory] = None) -> tuple[Graph, np.ndarray, dict]:
+                anchors: Optional[Trajectory] = None, stereo: Any = None) -> tuple[Graph, np.ndarray, dict]:
     """The smoothing graph of a bag's events; returns (graph, node stamps, info) with the poses keyed ("x", i),
     landmarks ("b", id), the bias "c".
 
     Initial poses: ``initial`` (e.g. the filter's estimates; each node takes the latest estimate at or before its
     stamp); else the odometry composed from X0, restarted at every pose of ``anchors`` (poses at landmark stamps,
     e.g. from :func:`register_poses`). ``extrinsic`` is the sensor pose in the body frame (None: the readings are
-    in base_link); ``polar`` says that the readings are (range, bearing[, elevation]) (:class:`PolarLandmarkFactors`).
+    in base_link); ``polar`` says that the readings are (range, bearing[, elevation]) (:class:`PolarLandmarkFactors`),
+    ``stereo`` (a :class:`~lie_estimation.stereo.StereoCamera` or its mapping) that they are stereo pixels
+    (ul, vl, ur, vr) of that camera (:class:`StereoLandmarkFactors`).
     """
+    if stereo is not None and polar:
+        raise ValueError("polar and stereo readings are exclusive")
     odo = sorted((e for e in events if isinstance(e, OdometryEvent)), key=lambda e: e.stamp_ns)
     if len(odo) < 2:
         raise ValueError("smoothing needs at least two odometry messages")
@@ -136,12 +142,13 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     else:
         g.add(MotionFactors(group, poses[:-1], poses[1:], u, covariance=W))
     dim = group.dim
+    m = 4 if stereo is not None else dim  # numbers per reading
     node = {int(s): i for i, s in enumerate(stamps)}
     pi, bk, ys, Rs = [], [], [], []
     for e in lms:
         ids = np.asarray(e.ids).reshape(-1).astype(np.int64)
-        pts = np.asarray(e.points, dtype=np.float64).reshape(len(ids), dim)
-        R = _covariances(e.covariances, len(ids), dim)
+        pts = np.asarray(e.points, dtype=np.float64).reshape(len(ids), m)
+        R = _covariances(e.covariances, len(ids), m)
         i = node[int(e.stamp_ns)]
         pi.extend([poses[i]] * len(ids))
         bk.extend(("b", int(j)) for j in ids)
@@ -160,7 +167,7 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
             g.add_variables([("b", j) for j in seen], L(np.array([landmark_map[j] for j in seen])), fixed=True)
         else:
             # first observation through the initial pose as the landmark's initial guess
-            body = _body_points(group, ys, extrinsic, polar)
+            body = _body_points(group, ys, extrinsic, polar, stereo)
             first = {}
             for p, b, y, good in zip(pi, bk, body, ok):
                 if good and b not in first:
@@ -170,8 +177,12 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
             info["estimated_landmarks"] = len(keys)
         sel = np.flatnonzero(ok)
         S = _sensor_pose(group, extrinsic)
-        kind = PolarLandmarkFactors if polar else LandmarkFactors
-        g.add(kind(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], covariance=Rs[sel], extrinsic=S))
+        if stereo is not None:
+            g.add(StereoLandmarkFactors(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], stereo,
+                                        covariance=Rs[sel], extrinsic=S))
+        else:
+            kind = PolarLandmarkFactors if polar else LandmarkFactors
+            g.add(kind(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], covariance=Rs[sel], extrinsic=S))
         info["observations"] = int(len(sel))
     return g, stamps, info
 
@@ -184,18 +195,33 @@ def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
     return _element(group, extrinsic, "extrinsic")
 
 
-def _body_points(group: type, ys: np.ndarray, extrinsic: Any, polar: bool) -> np.ndarray:
-    """Readings (k, dim) as Cartesian points in base_link: polar → sensor-frame points, then through the extrinsic."""
+def _sensor_points(ys: np.ndarray, C: np.ndarray, polar: bool, stereo: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Readings (k, m) with covariances (k, m, m) as sensor-frame points (k, dim) with first-order covariances:
+    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are."""
     from ..datasets.polar import polar_to_cartesian
 
-    q = polar_to_cartesian(ys)[0] if polar else np.asarray(ys, dtype=np.float64)
+    if stereo is not None:
+        from ..stereo import StereoCamera, triangulate
+
+        return triangulate(ys, StereoCamera.from_mapping(stereo), np.diagonal(C, axis1=-2, axis2=-1))
+    if polar:
+        q, J = polar_to_cartesian(ys)
+        return q, J @ C @ np.swapaxes(J, -1, -2)
+    return np.asarray(ys, dtype=np.float64), C
+
+
+def _body_points(group: type, ys: np.ndarray, extrinsic: Any, polar: bool, stereo: Any = None) -> np.ndarray:
+    """Readings as Cartesian points in base_link: polar → sensor-frame points, stereo pixels → triangulated, then
+    through the extrinsic."""
+    q = _sensor_points(ys, np.broadcast_to(np.eye(ys.shape[-1]), ys.shape[:1] + (ys.shape[-1],) * 2), polar,
+                       stereo)[0]
     if extrinsic is None:
         return q
     return _sensor_pose(group, extrinsic).act(q)
 
 
 def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrinsic: Any = None,
-                   polar: bool = False, min_spread: float = 0.1) -> Trajectory:
+                   polar: bool = False, min_spread: float = 0.1, stereo: Any = None) -> Trajectory:
     """Absolute poses from the landmark readings alone: for each reading of ≥ 2 (SE2) / ≥ 3 (SE3) mapped landmarks
     whose body-frame points spread over at least ``min_spread`` (m, RMS about their centroid along the principal
     axis, in 3D along the second one: not all coincident, in 3D not all on a line), the rigid transform X minimising
@@ -203,11 +229,11 @@ def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrins
 
     These poses do not depend on the odometry, so they are a starting point that an odometry bias cannot spoil
     (the filter's estimate, which integrates the biased twist between landmark updates, can be out of the landmark
-    factors' basin when the bias is large). Readings that do not qualify are skipped.
+    factors' basin when the bias is large). Readings that do not qualify are skipped. Stereo pixel readings
+    (``stereo`` the camera) are triangulated first (a disparity ≤ 0 is skipped).
     """
-    from ..datasets.polar import polar_to_cartesian
-
     d = group.dim
+    m = 4 if stereo is not None else d
     S = _sensor_pose(group, extrinsic)
     stamps, mats = [], []
     for e in events:
@@ -216,14 +242,11 @@ def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrins
         ids = np.asarray(e.ids).reshape(-1).astype(np.int64)
         if len(ids) < d:
             continue
-        y = np.asarray(e.points, dtype=np.float64).reshape(len(ids), d)
-        C = _covariances(e.covariances, len(ids), d)
-        if polar:
-            q, J = polar_to_cartesian(y)
-            C = J @ C @ np.swapaxes(J, -1, -2)
-        else:
-            q = y
-        keep = np.array([int(j) in landmark_map for j in ids]) & np.all(np.isfinite(q), axis=1)
+        y = np.asarray(e.points, dtype=np.float64).reshape(len(ids), m)
+        C = _covariances(e.covariances, len(ids), m)
+        q, C = _sensor_points(y, C, polar, stereo)
+        keep = (np.array([int(j) in landmark_map for j in ids]) & np.all(np.isfinite(q), axis=1)
+                & np.all(np.isfinite(C), axis=(1, 2)))
         if keep.sum() < d:
             continue
         q, C = q[keep], C[keep]
@@ -359,21 +382,29 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
         raise ValueError(f"landmark clouds are in frame(s) {', '.join(sorted(frames))}, not base_link: set "
                          "sensor_extrinsic (the base_link -> sensor pose) in the parameters (--params)")
     extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic") if frames else None
+    stereo = None
+    if bag.stereo:
+        if params.stereo_camera is None:
+            raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
+                             "baseline} in the parameters (--params; docs/bag_schema.md)")
+        from ..stereo import StereoCamera
+
+        stereo = StereoCamera.from_mapping(params.stereo_camera)
     X0, P0 = initial_state(group, params, bag.ground_truth)
     initial = anchors = None
     if landmark_map is not None:
         # Start from the poses the landmarks alone give, the odometry filling the gaps between them: anything that
         # integrates the odometry (dead reckoning, the filter) can be spoiled by a large bias, and running the filter
         # first costs more than the smoothing itself (9 s against 1 s on the 12 609 poses of Lost in the Woods).
-        anchors = register_poses(group, bag.events, landmark_map, extrinsic, bag.polar)
+        anchors = register_poses(group, bag.events, landmark_map, extrinsic, bag.polar, stereo=stereo)
         if len(anchors) < 2:
             # with a map the filter's estimate is a far better start than dead reckoning
             from ..replay import make_filter, run_filter
 
-            eskf = make_filter(group, params, landmark_map, X0, P0, polar=bag.polar)
+            eskf = make_filter(group, params, landmark_map, X0, P0, polar=bag.polar, stereo=bag.stereo)
             initial = run_filter(bag.events, eskf).estimates
     graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial,
-                                      extrinsic=extrinsic, polar=bag.polar, anchors=anchors)
+                                      extrinsic=extrinsic, polar=bag.polar, anchors=anchors, stereo=stereo)
     res = optimize(graph, options or SolverOptions(), callback=callback)
     poses = [("x", i) for i in range(len(stamps))]
     if landmark_map is None:

@@ -12,7 +12,9 @@ few numpy calls whatever F is. Residuals, with Log the tangent-space error (eqs.
 * :class:`BetweenFactors`: r = Log(Z⁻¹X_i⁻¹X_j), the relative-pose edge of a pose graph (g2o);
 * :class:`LandmarkFactors`: r = S⁻¹·X_i⁻¹·b_k − y, a landmark b_k ∈ Rᵈ seen at y in the sensor frame (S the
   sensor's pose in the body frame, identity by default);
-* :class:`PolarLandmarkFactors`: r = polar(S⁻¹·X_i⁻¹·b_k) − y, the same seen as range, bearing (and elevation).
+* :class:`PolarLandmarkFactors`: r = polar(S⁻¹·X_i⁻¹·b_k) − y, the same seen as range, bearing (and elevation);
+* :class:`StereoLandmarkFactors`: r = π(S⁻¹·X_i⁻¹·b_k) − y, the same seen as the pixels (ul, vl, ur, vr) of a
+  rectified stereo pair (:mod:`lie_estimation.stereo`, the ESKF's stereo model uses the same π).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from .losses import Loss
 
 __all__ = [
     "FactorBatch", "PriorFactors", "MotionFactors", "BiasedMotionFactors", "BetweenFactors", "LandmarkFactors",
-    "PolarLandmarkFactors", "sqrt_information",
+    "PolarLandmarkFactors", "StereoLandmarkFactors", "sqrt_information",
 ]
 
 
@@ -297,3 +299,44 @@ class PolarLandmarkFactors(FactorBatch):
         p, J_X, J_b = _observe(X, b, self.sensor, True)
         q, Jq = cartesian_to_polar(p)
         return self._residual(q), [Jq @ J_X, Jq @ J_b]
+
+
+class StereoLandmarkFactors(FactorBatch):
+    """r = π(S⁻¹·X_i⁻¹·b_k) − y: stereo pixel readings y (F, 4) = (ul, vl, ur, vr) of landmark b_k (SE3 only).
+
+    π is the rectified stereo projection of ``camera`` (:func:`lie_estimation.stereo.stereo_project`), S the left
+    camera's pose in the body frame. The residual is whitened by the pixel noise as given; its Jacobians are
+    ∂π/∂p times ∂p/∂X, ∂p/∂b from the library's blocks (chain rule), as in the ESKF's
+    :class:`~lie_estimation.stereo.StereoLandmarkModel`. A point at z ≤ ``min_depth`` has no projection: its
+    residual is NaN, which the solver's step test rejects (a step that would put a landmark behind the camera).
+    """
+
+    def __init__(self, group: type, pose_keys: Sequence[Hashable], landmark_keys: Sequence[Hashable],
+                 measurements: Any, camera: Any, *, information: Any = None, covariance: Any = None,
+                 sigma: Any = None, sqrt_info: Any = None, loss: Optional[Loss] = None,
+                 extrinsic: Optional[LieGroup] = None, min_depth: float = 1e-3) -> None:
+        from ..stereo import MEASUREMENT_DIM, StereoCamera
+
+        if group.dim != 3:
+            raise TypeError(f"stereo factors need 3D poses, got {group.__name__}")
+        self.dof = MEASUREMENT_DIM
+        self.groups = (group, Rn.of(3))
+        self.camera = StereoCamera.from_mapping(camera)
+        self.min_depth = float(min_depth)
+        self.sensor = _sensor_inverse(group, extrinsic)
+        F = len(pose_keys)
+        self.measurements = np.array(np.broadcast_to(np.asarray(measurements, dtype=np.float64), (F, self.dof)))
+        if not np.all(np.isfinite(self.measurements)):
+            raise ValueError("stereo measurements must be finite")
+        super().__init__([pose_keys, landmark_keys],
+                         _info(F, self.dof, information, covariance, sigma, sqrt_info), loss)
+
+    def evaluate(self, args, jacobians=False):
+        from ..stereo import stereo_project
+
+        X, b = args
+        if not jacobians:
+            return stereo_project(_observe(X, b, self.sensor, False), self.camera, self.min_depth)[0] - self.measurements
+        p, J_X, J_b = _observe(X, b, self.sensor, True)
+        y, Jp, _ = stereo_project(p, self.camera, self.min_depth)
+        return y - self.measurements, [Jp @ J_X, Jp @ J_b]
