@@ -82,6 +82,19 @@ def test_bearing_interval_and_innovation_wrap():
     assert z[1] == pytest.approx(-0.02)
 
 
+def test_the_filter_wraps_the_bearing_of_a_landmark_straight_behind():
+    from lie_estimation.eskf import ESKF
+    from lie_estimation.landmarks import LandmarkMap
+
+    # predicted bearing just under +π, measured just over -π: the raw difference is ≈ -2π, the wrapped one 0.02 rad
+    f = ESKF(SE2.identity(), np.diag([1e-4, 1e-4, 1e-4]), landmark_model=PolarLandmarkModel())
+    lm = LandmarkMap({1: [-2.0, 0.02]})
+    measured = np.array([[2.0, -math.pi + 0.01]])
+    c = f.correct_landmarks([1], measured, np.diag([1e-4, 1e-2]), lm)[0]
+    assert c.accepted and c.d2 < 1.0
+    assert abs(f.X.log()[2]) < 0.03  # the heading moved by a fraction of the 0.02 rad, not by ~2π
+
+
 def test_biased_model_adds_the_landmarks_bias_and_its_column():
     lm = {(1.0, 2.0): 0, (3.0, -1.0): 1}
     X = Bundle(SE2.from_xytheta(0.1, 0.2, 0.3), Rn(np.array([0.05, -0.02])), Rn(np.array([0.01, 0.002])))

@@ -1,11 +1,12 @@
-"""Run the ESKF with a chosen landmark model over an imported dataset bag and evaluate it against ground truth.
+"""The research runner of the model-variant study in ``docs/datasets.md``: the ESKF over an imported dataset bag
+with a chosen landmark model and state augmentation, evaluated against ground truth.
 
-``localisation replay`` builds its filter in ``replay.make_filter`` with the Cartesian model and decodes only the
-Cartesian landmark field set. Until it learns the polar set (``docs/datasets.md``: the change to merge), this thin
-runner does the same thing with the models of :mod:`lie_estimation.datasets.polar`: one pass over the bag, the
-same :class:`~lie_estimation.timeline.Timeline` and :class:`~lie_estimation.eskf.ESKF`, the same
-:func:`lie_estimation.metrics.evaluate`. It also holds the state augmentations used to study the filter's
-consistency (``docs/datasets.md``): per-landmark range-bias states and odometry-bias states (paper section V-C).
+Users evaluate with ``localisation replay``, whose parameters hold what the study settled on (self-calibration,
+``lie_estimation.calibration``). This runner keeps the study reproducible: one pass over the bag, the same
+:class:`~lie_estimation.timeline.Timeline`, :class:`~lie_estimation.eskf.ESKF` and
+:func:`lie_estimation.metrics.evaluate`, plus the knobs of the study that are not user parameters (covariance
+scales, a lateral-velocity σ, per-landmark range and bearing bias states, odometry-bias states, a range cut). It
+reads Cartesian and polar clouds (paper section V-C for the bias states), not stereo pixel clouds.
 
     python -m lie_estimation.datasets.evaluate OUTDIR [--model polar|cartesian] [--max-range R] [--range-bias S]
 """

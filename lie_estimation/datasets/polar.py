@@ -14,14 +14,10 @@ Conventions (sensor frame, x forward, y left, z up, as ROS sensor frames):
 * bearing β = atan2(p_y, p_x), positive to the left;
 * elevation ε = atan2(p_z, hypot(p_x, p_y)), positive up, in [-π/2, π/2] (3D only).
 
-Angle wrapping. The ESKF forms the innovation as y - ŷ (``ESKF.correct_landmarks``) and gives the model no hook
-to wrap it. The model therefore reports the predicted bearing in the half-open interval
-[c - π, c + π) around ``bearing_centre`` c, and :meth:`PolarLandmarkModel.normalise` puts measured bearings in the
-same interval. y - ŷ is then the wrapped innovation whenever measurement and prediction lie on the same side of
-the cut at c + π, i.e. for every landmark not within a few σ of straight behind c. For a sensor whose field of
-view excludes that direction (Lost in the Woods: |β| ≤ 2.10 rad, the cut at ±π is 1.05 rad ≈ 40σ away) this is
-exact; a 360° sensor needs the hook :meth:`PolarLandmarkModel.innovation` called by the filter
-(``docs/datasets.md`` gives the two-line change to ``eskf.py``).
+Angle wrapping. The model reports the predicted bearing in the half-open interval [c - π, c + π) around
+``bearing_centre`` c, and :meth:`PolarLandmarkModel.normalise` puts measured bearings in the same interval;
+:meth:`PolarLandmarkModel.innovation`, which the ESKF calls when a model has it, wraps the bearing difference to
+[-π, π), so a landmark straight behind the sensor (a 360° scanner) is handled too.
 """
 
 from __future__ import annotations
