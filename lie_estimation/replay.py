@@ -411,24 +411,17 @@ def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0
     if params.calibrated:
         X0, P0, process, model = calibrated_filter_parts(group, params, landmark_map, X0, P0, extrinsic, polar,
                                                          stereo_model)
-    elif params.twist_bias_sigma is not None:
-        X0, P0, process = _twist_bias_parts(group, params, X0, P0)
+    else:
+        if params.twist_bias_sigma is not None:
+            X0, P0, process = _twist_bias_parts(group, params, X0, P0)
         if stereo_model is not None:
             model = stereo_model
         elif polar:
             from .datasets.polar import PolarLandmarkModel
 
             model = PolarLandmarkModel(extrinsic)
-        else:
-            model = CartesianLandmarkModel(extrinsic)
-    elif stereo_model is not None:
-        model = stereo_model
-    elif polar:
-        from .datasets.polar import PolarLandmarkModel
-
-        model: Any = PolarLandmarkModel(extrinsic)
-    else:
-        model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
+        else:  # None: the filter's default, the Cartesian model in the body frame
+            model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
     eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
     return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
 
