@@ -35,7 +35,8 @@ localisation:
     noise: sample                   # odometry covariance convention: sample (per message) or density (PSD)
     twist_covariance: []            # 6 variances (vx vy vz wx wy wz) for messages without one; TwistStamped needs it
     twist_variance_floor: []        # 6 lower bounds for every twist covariance's diagonal (unmodelled slip)
-    landmark_model: cartesian       # cartesian (x y z fields) or polar (range bearing elevation fields)
+    landmark_model: cartesian       # cartesian (x y z fields), polar (range bearing elevation) or stereo (ul vl ur vr)
+    stereo_camera: []               # fu fv cu cv baseline (px px px px m) for landmark_model stereo
     gate_probability: 0.999         # chi-square gate of landmark updates, in (0, 1]; 1 disables the gate
     lag: 0.5                        # s: a message this late is still applied in stamp order; older ones are dropped
     sensor_extrinsic: []            # base_link->sensor pose of the landmark clouds (same form as initial_pose)

@@ -50,8 +50,10 @@ from lie_estimation.messages import (
     MessageError,
     MessageTypes,
     header_message,
+    is_stereo_cloud,
     landmarks_from_cloud,
     pose_from_message,
+    stereo_landmarks_from_cloud,
 )
 from lie_estimation.replay import make_filter
 from lie_estimation.se2 import SE2
@@ -275,7 +277,7 @@ class Localisation:
             self._counter_base.update({f"timeline_{k}": v for k, v in self.timeline.stats.as_dict().items()})
         cfg = self.config
         self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
-                                    polar=cfg.landmark_model == "polar")
+                                    polar=cfg.landmark_model == "polar", stereo=cfg.landmark_model == "stereo")
         self._latest = None
         self._last_published = None
         self._last_odom_stamp: Optional[int] = None  # newest odometry given to this Timeline
@@ -306,7 +308,7 @@ class Localisation:
             (lambda: handle.get_now().nanoseconds) if handle is not None and hasattr(handle, "get_now")
             else (lambda: clock.now().nanoseconds))
         self._dim = cfg.landmark_map.dim
-        self._polar = cfg.landmark_model == "polar"
+        self._cloud_kind = cfg.landmark_model
         floor = cfg.replay_params.twist_variance_floor
         self._floor = None if floor is None else np.asarray(floor, dtype=np.float64)
         self._floored: tuple = (None, None)
@@ -315,7 +317,7 @@ class Localisation:
         self._build_filter(cfg.X0, cfg.P0)
         # The gate's χ² quantile imports scipy on first use (~1 s): pay it now, not on the first landmark reading
         # while the odometry queue overflows behind it.
-        gate_threshold(cfg.replay_params.gate_probability, self._dim)
+        gate_threshold(cfg.replay_params.gate_probability, 4 if self._cloud_kind == "stereo" else self._dim)
         self._waiting = bool(cfg.initial_pose_from_topic)
         self._odom_keep_ns = int(round((cfg.replay_params.lag + 1.0) * 1e9))
 
@@ -485,12 +487,13 @@ class Localisation:
 
     def _on_landmarks(self, data: bytes) -> None:
         msg = _deserialize(data, PointCloud2)
-        polar = is_polar_cloud(msg)
-        if polar != self._polar:
-            raise MessageError(
-                "wrong_cloud_kind", f"a {'polar' if polar else 'Cartesian'} cloud, but landmark_model is "
-                f"{self.config.landmark_model}")
-        lm = (polar_landmarks_from_cloud if polar else landmarks_from_cloud)(msg, self._dim)
+        kind = "stereo" if is_stereo_cloud(msg) else "polar" if is_polar_cloud(msg) else "cartesian"
+        if kind != self._cloud_kind:
+            raise MessageError("wrong_cloud_kind", f"a {kind} cloud, but landmark_model is {self._cloud_kind}")
+        if kind == "stereo":
+            lm = stereo_landmarks_from_cloud(msg)
+        else:
+            lm = (polar_landmarks_from_cloud if kind == "polar" else landmarks_from_cloud)(msg, self._dim)
         if self._body_frames is not None and lm.frame_id not in self._body_frames:
             raise MessageError(
                 "wrong_frame", f"cloud in frame {lm.frame_id!r}, not {self.config.base_link_frame!r}: set "

@@ -23,6 +23,7 @@ from lie_estimation.landmarks import LandmarkMap
 from lie_estimation.replay import GROUPS, ReplayParams, initial_state
 from lie_estimation.se2 import SE2
 from lie_estimation.se3 import SE3
+from lie_estimation.stereo import CAMERA_KEYS, StereoCamera
 
 __all__ = ["Spec", "PARAMETERS", "ODOM_TYPES", "ParameterError", "NodeConfig", "declare", "read", "defaults"]
 
@@ -99,8 +100,12 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("twist_variance_floor", [], "double_array",
          "6 lower bounds (vx vy vz wx wy wz) for the diagonal of every odometry twist covariance; empty for none"),
     Spec("landmark_model", "cartesian", "string",
-         "landmark clouds: cartesian (x, y, z fields) or polar (range, bearing, elevation fields)",
-         choices=("cartesian", "polar")),
+         "landmark clouds: cartesian (x, y, z fields), polar (range, bearing, elevation fields) or stereo "
+         "(ul, vl, ur, vr pixel fields; needs stereo_camera and an SE3 map)",
+         choices=("cartesian", "polar", "stereo")),
+    Spec("stereo_camera", [], "double_array",
+         "fu fv cu cv baseline of the rectified stereo pair (px px px px m) for landmark_model stereo; "
+         "sensor_extrinsic is then the left camera's optical frame"),
     Spec("gate_probability", 0.999, "double", "chi-square gate of the landmark updates; 1 disables it",
          low=0.0, high=1.0),
     Spec("lag", 0.5, "double", "seconds a message may arrive late and still be applied in order",
@@ -283,6 +288,21 @@ def _topic(values: dict, name: str, required: bool) -> None:
         raise ParameterError(name, f"{v!r} is not a valid topic name ({' '.join(str(err).split())})") from None
 
 
+def _stereo_camera(values: dict, landmark_map: LandmarkMap) -> Optional[dict]:
+    """``stereo_camera`` as ReplayParams takes it, checked; None unless ``landmark_model`` is stereo."""
+    if values["landmark_model"] != "stereo":
+        return None
+    cam = values["stereo_camera"]
+    if len(cam) != len(CAMERA_KEYS):
+        raise ParameterError("stereo_camera", f"landmark_model stereo needs {' '.join(CAMERA_KEYS)}, got {cam!r}")
+    if landmark_map.dim != 3:
+        raise ParameterError("landmark_model", "stereo needs a 3D landmark map (mode se3)")
+    try:
+        return StereoCamera.from_mapping(dict(zip(CAMERA_KEYS, cam))).to_dict()
+    except ValueError as err:
+        raise ParameterError("stereo_camera", str(err).removeprefix("stereo_camera: ")) from None
+
+
 def _landmark_map(values: dict, group: type) -> LandmarkMap:
     path, ids, positions = values["landmark_map_file"], values["landmarks.ids"], values["landmarks.positions"]
     if path and (ids or positions):
@@ -376,6 +396,7 @@ def validate(values: dict) -> NodeConfig:
     if values["marker_scale"] <= 0.0:
         raise ParameterError("marker_scale", f"must be > 0, got {values['marker_scale']!r}")
     landmark_map = _landmark_map(values, group)
+    camera = _stereo_camera(values, landmark_map)
     initial_pose = _pose("initial_pose", values["initial_pose"], group)
     extrinsic = _pose("sensor_extrinsic", values["sensor_extrinsic"], group)
     sigma = values["initial_sigma"]
@@ -394,6 +415,7 @@ def validate(values: dict) -> NodeConfig:
             initial_pose=initial_pose if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
             sensor_extrinsic=extrinsic,
+            stereo_camera=camera,
         )
     except ValueError as err:  # pragma: no cover - each field is checked above
         raise ParameterError("mode", str(err)) from None

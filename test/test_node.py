@@ -38,7 +38,7 @@ from std_srvs.srv import SetBool, Trigger  # noqa: E402
 from visualization_msgs.msg import MarkerArray  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 
-from lie_estimation import SE2, SE3  # noqa: E402
+from lie_estimation import SE2, SE3, SO3  # noqa: E402
 from lie_estimation import bagio  # noqa: E402
 from lie_estimation import messages as M  # noqa: E402
 from lie_estimation.covariance import to_ros_covariance  # noqa: E402
@@ -269,6 +269,10 @@ BAD_PARAMETERS = [
     (dict(landmark_map_file="", **{"landmarks.ids": [1, 2], "landmarks.positions": [1.0, 2.0, 3.0]}),
      "landmarks.positions", "2 numbers per id"),
     (dict(landmark_map_file=""), "landmark_map_file", "no landmark map"),
+    (dict(landmark_model="stereo"), "stereo_camera", "fu fv cu cv baseline"),
+    (dict(landmark_model="stereo", stereo_camera=[484.5, 484.5, 320.0, 240.0, 0.24]), "landmark_model", "3D"),
+    (dict(mode="se3", landmark_map_file=str(MAP3), landmark_model="stereo",
+          stereo_camera=[484.5, 484.5, 320.0, 240.0, 0.0]), "stereo_camera", "baseline"),
 ]
 
 
@@ -859,6 +863,29 @@ def test_clouds_of_the_wrong_frame_or_kind_are_rejected(harness):
     assert h2.loc.rejections["wrong_cloud_kind"] == 1
     h2.send("landmarks", polar)  # the native range-bearing model takes it
     assert len(h2.poses) == 1 and sum(h2.loc.timeline.eskf.stats.as_dict()[k] for k in ("accepted", "gated")) == 1
+
+
+def test_stereo_pixel_clouds_run_the_native_stereo_model(harness):
+    from lie_estimation.stereo import StereoCamera, StereoLandmarkModel
+
+    cam = StereoCamera(484.5, 484.5, 320.0, 240.0, 0.24)
+    # camera looking along base_link x (optical z forward, x right, y down), 10 cm ahead
+    S = SE3.from_rotation_translation(SO3.from_matrix(np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])),
+                                      [0.1, 0.0, 0.0])
+    t = bag_prefix(BAG3, 0.05)[0][1]
+    X0 = SE3(np.array(gt_pose_param("se3")))
+    lm = LandmarkMap.from_yaml(MAP3)
+    ids = [i for i in lm.ids.tolist() if StereoLandmarkModel(cam, S).predict(X0, lm[i])[0][2] > 0][:3]
+    pixels = np.array([StereoLandmarkModel(cam, S).predict(X0, lm[i])[0] for i in ids]) + 0.5
+    stereo = M.stereo_landmark_cloud(ids, pixels, [1.0, 1.0, 1.0, 1.0], stamp_ns=t, frame_id="camera", types=TYPES)
+    h = harness(mode="se3", landmark_map_file=str(MAP3), initial_pose=gt_pose_param("se3"), landmark_model="stereo",
+                stereo_camera=[cam.fu, cam.fv, cam.cu, cam.cv, cam.baseline],
+                sensor_extrinsic=[float(v) for v in S.params])
+    h.send("landmarks", cloud(t, [1], [[1.0, 0.0, 0.0]], frame_id="camera"))
+    assert h.loc.rejections["wrong_cloud_kind"] == 1
+    h.send("landmarks", stereo)
+    assert len(h.poses) == 1
+    assert h.loc.timeline.eskf.stats.accepted == len(ids) >= 2
 
 
 def test_a_reading_ahead_of_its_odometry_waits_for_it(harness):
