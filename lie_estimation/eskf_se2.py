@@ -98,7 +98,8 @@ class ScalarSE2ESKF(ESKF):
         self.stats.load(state.stats)
 
     def predict(self, u: Any, W: Any, *, du_dx: Any = None) -> bool:
-        """:meth:`ESKF.predict <lie_estimation.eskf.ESKF.predict>`."""
+        """:meth:`ESKF.predict <lie_estimation.eskf.ESKF.predict>` (scalar with the plain body-twist process model,
+        which predict_twist then applies with dt = 1 s; generic otherwise, and with ``du_dx``)."""
         if du_dx is not None or type(self.process_model) is not BodyTwistModel:
             return super().predict(u, W, du_dx=du_dx)
         u = np.asarray(u, dtype=np.float64)
