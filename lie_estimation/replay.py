@@ -89,6 +89,13 @@ class ReplayParams:
         (:class:`lie_estimation.eskf.BiasedTwistModel`: u = (ṽ − b)·dt); 0 fixes an axis. ``null``: off. Not
         with the self-calibration keys above.
     twist_bias_density: random-walk PSD of that bias (one number or one per axis; 0: constant).
+    sensor_pose_sigma: stationary standard deviations of a time-correlated error of the landmark sensor's pose
+        relative to the body (one number or one per axis of the pose tangent, (ρ, θ): 3 for SE2, 6 for SE3; 0
+        switches an axis off), a first-order Gauss-Markov state of time constant ``sensor_pose_tau``
+        (:mod:`lie_estimation.sensor_offset`): the part of the landmark errors common to one reading's landmarks
+        and to successive readings, which white per-landmark noise cannot represent. ``null``: off. Combines
+        with every other key.
+    sensor_pose_tau: that error's time constant [s] (> 0; the correlation over a lag Δ is exp(−Δ/τ)).
     stereo_camera: the intrinsics ``{fu, fv, cu, cv, baseline}`` ([px], [px], [px], [px], [m]; the entries of
         ``sensor_msgs/CameraInfo``'s P of a rectified pair) for landmark clouds in the stereo pixel field set
         (``ul, vl, ur, vr``: ``docs/bag_schema.md``), which the native stereo model
@@ -119,6 +126,8 @@ class ReplayParams:
     twist_bias_sigma: Any = None
     twist_bias_density: Any = 0.0
     stereo_camera: Any = None
+    sensor_pose_sigma: Any = None
+    sensor_pose_tau: float = 1.0
 
     def __post_init__(self) -> None:
         if self.mode is not None and self.mode not in GROUPS:
@@ -140,7 +149,8 @@ class ReplayParams:
                                         ("sensor_delay_sigma", (1,), True),
                                         ("range_bias_sigma", (1,), True),
                                         ("twist_bias_sigma", (1, 3, 6), True),
-                                        ("twist_bias_density", (1, 3, 6), False)):
+                                        ("twist_bias_density", (1, 3, 6), False),
+                                        ("sensor_pose_sigma", (1, 3, 6), True)):
             v = getattr(self, name)
             if v is None and allow_none:
                 continue
@@ -152,6 +162,9 @@ class ReplayParams:
                 what = " or ".join(str(n) for n in sizes)
                 extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
                 raise ValueError(f"{name} must be {what} number(s) >= 0{extra}, got {v!r}")
+        tau = self.sensor_pose_tau
+        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not (math.isfinite(tau) and tau > 0):
+            raise ValueError(f"sensor_pose_tau must be a time constant > 0 [s], got {tau!r}")
         if self.twist_bias_sigma is not None and self.calibrated:
             raise ValueError("twist_bias_sigma cannot be combined with the self-calibration keys")
         if self.stereo_camera is not None:
@@ -422,8 +435,27 @@ def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0
             model = PolarLandmarkModel(extrinsic)
         else:  # None: the filter's default, the Cartesian model in the body frame
             model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
+    if params.sensor_pose_sigma is not None:
+        X0, P0, process, model = _sensor_pose_parts(group, params, X0, P0, process, model)
     eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
     return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
+
+
+def _sensor_pose_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray, process: Any, model: Any) -> tuple:
+    """The state, covariance and models with the Gauss-Markov sensor-pose offset block appended (the pose stays
+    block 0; :mod:`lie_estimation.sensor_offset`)."""
+    from .eskf import BodyTwistModel
+    from .sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel, augment_state
+
+    sigma = np.asarray(params.sensor_pose_sigma, dtype=np.float64).reshape(-1)
+    if sigma.size not in (1, group.DoF):
+        raise ValueError(f"sensor_pose_sigma must be 1 or {group.DoF} numbers for {group.__name__} (tangent order)")
+    X0, P0, block = augment_state(X0, P0, sigma)
+    process = GaussMarkovOffsetProcess(BodyTwistModel() if process is None else process,
+                                       np.broadcast_to(sigma, (group.DoF,)), float(params.sensor_pose_tau),
+                                       block=block)
+    model = SensorPoseOffsetModel(CartesianLandmarkModel() if model is None else model, block=block)
+    return X0, P0, process, model
 
 
 def _twist_bias_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray) -> tuple:
@@ -514,29 +546,34 @@ def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: Lan
 def calibration_estimate(timeline: Timeline) -> Optional[dict]:
     """The self-calibration states' final estimates and standard deviations (None for a plain pose state)."""
     from .bundle import Bundle
-    from .calibration import CALIBRATION_NAMES
-
+    from .calibration import CALIBRATION_NAMES, OdometryCalibrationModel
     from .eskf import BiasedTwistModel
+    from .sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel
 
     eskf = timeline.eskf
     X, P = eskf.X, eskf.P
     if not isinstance(X, Bundle):
         return None
-    if isinstance(eskf.process_model, BiasedTwistModel):
-        k = X.elements[0].DoF
-        return {"twist_bias": {"value": X.elements[1].params.tolist(),
-                               "sigma": np.sqrt(np.maximum(np.diag(P)[k:2 * k], 0.0)).tolist()}}
-    model = eskf.landmark_model
-    names = {1: "odometry"}
-    for attr, name in (("offset_block", "sensor_offset"), ("delay_block", "sensor_delay"),
-                       ("range_bias_block", "range_bias")):
-        b = getattr(model, attr, None)
-        if b is not None:
-            names[b] = name
+    process, model = eskf.process_model, eskf.landmark_model
+    names: dict = {}
+    if isinstance(process, GaussMarkovOffsetProcess):
+        names[process.block] = "sensor_pose"
+        process = process.inner
+    if isinstance(model, SensorPoseOffsetModel):
+        model = model.inner
+    if isinstance(process, BiasedTwistModel):
+        names[process.bias_block] = "twist_bias"
+    elif isinstance(process, OdometryCalibrationModel):
+        names[process.calibration_block] = "odometry"
+        for attr, name in (("offset_block", "sensor_offset"), ("delay_block", "sensor_delay"),
+                           ("range_bias_block", "range_bias")):
+            b = getattr(model, attr, None)
+            if b is not None:
+                names[b] = name
     types = type(X).types
     offsets = np.cumsum([0] + [t.DoF for t in types])
     out = {}
-    for b, name in names.items():
+    for b, name in sorted(names.items()):
         o, n = int(offsets[b]), types[b].DoF
         value = X.elements[b].params.tolist()
         sd = np.sqrt(np.maximum(np.diag(P)[o:o + n], 0.0)).tolist()

@@ -328,3 +328,14 @@ def skew(v: Sequence[float]) -> np.ndarray:
     """3x3 cross-product matrix, written independently of the library."""
     x, y, z = v
     return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def model_jacobian(model: Any, X: Any, b: Any, eps: float = 1e-6) -> np.ndarray:
+    """Central differences of a landmark model's prediction over the state's local perturbations: the H that
+    ``model.predict(X, b)`` should return."""
+    cols = []
+    for i in range(X.DoF):
+        d = np.zeros(X.DoF)
+        d[i] = eps
+        cols.append((model.predict(X + d, b)[0] - model.predict(X + (-d), b)[0]) / (2 * eps))
+    return np.stack(cols, axis=-1)

@@ -252,3 +252,26 @@ def test_stereo_dataset3_replay_pinned(tmp_path, output):
     assert 20.0 < r.nees.mean < 26.0
     assert r.nis.mean == pytest.approx(0.221 if output == "pixels" else 0.194, abs=0.02)
     assert res.run.counters["invalid"] == 0 and res.run.counters["accepted"] == 9410
+    # the Gauss-Markov camera-pose state (params_calibrated.yaml): measured ATE 0.0287 / 0.0271 m, NEES 5.43 /
+    # 5.33, NIS unchanged. The same readings, the same ATE, an honest covariance.
+    cal = ReplayParams.from_yaml(out["params_calibrated"])
+    assert cal.sensor_pose_sigma is not None
+    assert cal.stereo_camera == ReplayParams.from_yaml(out["params"]).stereo_camera
+    rc = replay(out["bag"], out["map"], cal)
+    c = rc.report
+    assert c.ate_position == pytest.approx(0.0287 if output == "pixels" else 0.0271, abs=0.0015)
+    assert c.ate_position < 1.5 * (0.0206 if output == "pixels" else 0.0204)  # the smoother on the same bag
+    assert 4.5 < c.nees.mean < 6.5 and c.nees.mean < r.nees.mean / 3
+    assert c.nis.mean == pytest.approx(r.nis.mean, rel=0.05)
+    assert rc.run.counters["accepted"] == 9410 and set(rc.run.calibration) == {"sensor_pose"}
+
+
+@needs_stereo
+def test_dataset3_camera_disagrees_with_the_ground_truth_by_a_correlated_rotation():
+    # docs/datasets.md: per-frame fits leave 0.35 px (median) against the stated σ of 6-11 px; the offset's
+    # correlated part is mostly rotation (σ 0.0085, 0.0205, 0.0060 rad) with τ ≈ 1.8 s
+    d = utias_stereo.camera_disagreement(STEREO)
+    assert np.count_nonzero(np.isfinite(d.offsets[:, 0])) == 988
+    assert np.nanmedian(d.rms) < 0.5 < np.sqrt(utias_stereo.load(STEREO).y_var.min()) / 10
+    assert d.sigma[3:] == pytest.approx([0.0085, 0.0205, 0.0060], abs=0.001)
+    assert np.all(d.sigma[:3] < 0.005) and 1.0 < d.tau < 3.0

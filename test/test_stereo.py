@@ -27,19 +27,12 @@ from lie_estimation.stereo import (
 )
 from lie_estimation.timeline import LandmarkEvent, OdometryEvent
 
+from lie_fixtures import model_jacobian
+
 CAM = StereoCamera(fu=484.5, fv=484.5, cu=321.7, cv=247.5, baseline=0.24)
 # optical frame (z forward, x right, y down) of a camera looking along body x, a few cm off the body origin
 S = SE3.from_rotation_translation(SO3.from_matrix(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])),
                                   [0.05, -0.1, 0.03])
-
-
-def numeric_jacobian(model, X, b, eps=1e-6):
-    cols = []
-    for i in range(X.DoF):
-        d = np.zeros(X.DoF)
-        d[i] = eps
-        cols.append((model.predict(X + d, b)[0] - model.predict(X + (-d), b)[0]) / (2 * eps))
-    return np.stack(cols, axis=-1)
 
 
 def pixels_of(p):
@@ -67,7 +60,7 @@ def test_prediction_is_the_projection_and_H_matches_finite_differences(seed):
     y, H = m.predict(X, b)
     np.testing.assert_allclose(y, pixels_of((X @ S).inverse().act(b)), rtol=1e-12)
     assert H.shape == (4, 6)
-    np.testing.assert_allclose(H, numeric_jacobian(m, X, b), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(H, model_jacobian(m, X, b), rtol=1e-6, atol=1e-5)
     np.testing.assert_array_equal(H[1], H[3])  # vl = vr in a rectified pair
 
 
@@ -94,7 +87,7 @@ def test_bundle_state_puts_H_in_the_pose_columns():
     y, H = m.predict(X, b)
     np.testing.assert_array_equal(H[:, :2], 0.0)
     np.testing.assert_allclose(H[:, 2:], StereoLandmarkModel(CAM, S).predict(X.elements[1], b)[1])
-    np.testing.assert_allclose(H, numeric_jacobian(m, X, b), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(H, model_jacobian(m, X, b), rtol=1e-6, atol=1e-5)
 
 
 def test_batched_landmarks_broadcast():
@@ -341,7 +334,7 @@ def test_stereo_with_sensor_offset_state_jacobian_and_filter():
     assert H.shape == (4, X.DoF)
     # y = π((X·S)⁻¹·b − e)
     np.testing.assert_allclose(y, pixels_of((pose @ S).inverse().act(b) - X.elements[2].params), rtol=1e-12)
-    np.testing.assert_allclose(H, numeric_jacobian(m, X, b), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(H, model_jacobian(m, X, b), rtol=1e-6, atol=1e-5)
     with pytest.raises(ValueError, match="range biases"):
         CalibratedPolarLandmarkModel(S, range_bias_block=3, index={}, projection=stereo.project, measurement_dim=4)
     # through the replay's parameters: the same readings, the offset estimated

@@ -1,8 +1,9 @@
 """``localisation import DATASET FILE OUTDIR``: convert a public dataset into a bag of the localisation schema.
 
 Datasets: ``utias-2d`` (UTIAS Lost in the Woods, ``dataset2.mat``) and ``utias-stereo`` (UTIAS stereo
-``dataset3.mat``). OUTDIR receives the MCAP bag, ``map.yaml`` and ``params.yaml`` (for replay; utias-2d also
-``params_calibrated.yaml``, the self-calibrating filter). utias-stereo writes triangulated points, or with
+``dataset3.mat``). OUTDIR receives the MCAP bag, ``map.yaml``, ``params.yaml`` (for replay) and
+``params_calibrated.yaml`` (the filter with calibration states: self-calibration for utias-2d, the Gauss-Markov
+camera-pose state for utias-stereo). utias-stereo writes triangulated points, or with
 ``--stereo pixels`` the stereo pixels for the native stereo model. See ``docs/datasets.md``.
 """
 
@@ -67,5 +68,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote map: {info['map']}")
     print(f"wrote params: {info['params']}")
     if "params_calibrated" in info:
-        print(f"wrote params: {info['params_calibrated']} (self-calibrating filter, docs/datasets.md)")
+        print(f"wrote params: {info['params_calibrated']} (filter with calibration states, docs/datasets.md)")
     return 0

@@ -68,8 +68,9 @@ def _calibration_table(calibration: dict) -> str:
     for name, (value, sigma) in calibration.get("odometry", {}).items():
         if sigma > 0:
             lines.append(f"  odometry {name:<16} {value:+.5f} ± {sigma:.5f}")
-    units = {"sensor_offset": "m", "sensor_delay": "s", "range_bias": "m"}
-    for name in ("sensor_offset", "sensor_delay", "range_bias"):
+    units = {"sensor_offset": "m", "sensor_delay": "s", "range_bias": "m", "twist_bias": "(m/s, rad/s)",
+             "sensor_pose": "(ρ m, θ rad; Gauss-Markov, its value at the end)"}
+    for name in ("sensor_offset", "sensor_delay", "range_bias", "twist_bias", "sensor_pose"):
         if name in calibration:
             v, s = calibration[name]["value"], calibration[name]["sigma"]
             text = ", ".join(f"{a:+.4f} ± {b:.4f}" for a, b in zip(v, s))

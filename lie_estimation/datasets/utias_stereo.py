@@ -32,11 +32,14 @@ from ..so3 import SO3
 from .common import (TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message,
                      write_params)
 
-__all__ = ["Stereo", "load", "triangulate", "import_bag", "SENSOR_FRAME", "BAG_NAME", "STEREO_OUTPUTS"]
+__all__ = ["Stereo", "load", "triangulate", "import_bag", "camera_disagreement", "Disagreement", "SENSOR_FRAME",
+           "BAG_NAME", "STEREO_OUTPUTS", "CALIBRATED_PARAMS"]
 
 SENSOR_FRAME = "camera"
 BAG_NAME = "utias_stereo_dataset3.mcap"
 STEREO_OUTPUTS = ("pixels", "points")
+CALIBRATED_PARAMS = "params_calibrated.yaml"
+"""The filter with the Gauss-Markov camera-pose state (:func:`camera_disagreement`)."""
 """What the landmark clouds carry: the pixel quadruples (native stereo model) or triangulated points."""
 _REQUIRED = ("t", "theta_vk_i", "r_i_vk_i", "v_vk_vk_i", "w_vk_vk_i", "rho_i_pj_i", "y_k_j", "C_c_v", "rho_v_c_v",
              "fu", "fv", "cu", "cv", "b", "y_var", "v_var", "w_var")
@@ -112,6 +115,84 @@ def triangulate(
     (:func:`lie_estimation.stereo.triangulate` with these intrinsics).
     """
     return stereo.triangulate(pixels, stereo.StereoCamera(fu, fv, cu, cv, baseline), pixel_var)
+
+
+@dataclasses.dataclass(frozen=True)
+class Disagreement:
+    """How the camera and the Vicon ground truth disagree, frame by frame (:func:`camera_disagreement`).
+
+    ``offsets`` (K, 6): e_k with X_k·Exp(e_k) the body pose that fits frame k's pixels best (tangent order
+    (ρ, θ), body frame; NaN where fewer than ``min_landmarks`` landmarks were seen); ``rms`` (K,) that fit's pixel
+    residual RMS [px]; ``mean`` (6,) the mean offset; ``sigma`` (6,) and ``tau`` [s] the first-order Gauss-Markov
+    process fitted to the offsets' autocovariance (one τ for all axes); ``white`` (6,) the σ of the part that is
+    uncorrelated from frame to frame (the lag-0 variance the process does not explain).
+    """
+
+    offsets: np.ndarray
+    rms: np.ndarray
+    mean: np.ndarray
+    sigma: np.ndarray
+    tau: float
+    white: np.ndarray
+
+
+def camera_disagreement(data: Union[Stereo, str, Path], *, min_landmarks: int = 4, max_lag: int = 30,
+                        iterations: int = 8) -> Disagreement:
+    """Fit each frame's body pose to its pixels alone, starting from the ground truth, and describe the offset.
+
+    Each frame with at least ``min_landmarks`` landmarks gets a Gauss-Newton fit of e_k (``iterations`` steps of
+    the native stereo model's H, :class:`lie_estimation.stereo.StereoLandmarkModel`). Measured on dataset3
+    (``docs/datasets.md``): the fits leave 0.35 px RMS (median), far below the stated pixel σ of 6-11 px, which is
+    the scatter about the ground truth; what separates the two is the offset, a body rotation of 1-2 cm / 0.01-0.02
+    rad that is common to the frame's landmarks and correlated over about 1.5 s. This is why white, independent
+    pixel noise makes the filter over-confident there, and what the Gauss-Markov sensor-pose state
+    (:mod:`lie_estimation.sensor_offset`) represents.
+
+    The autocovariance is taken over lags of 1..``max_lag`` frames (at the mean time those lags span: the steps are
+    irregular), with the mean removed; τ minimises the summed squared misfit of σ_i²·exp(−Δ/τ) over the axes,
+    each σ_i² then being linear least squares.
+    """
+    from scipy.optimize import minimize_scalar
+
+    if not isinstance(data, Stereo):
+        data = load(data)
+    X = data.truth()
+    model = stereo.StereoLandmarkModel(data.camera, data.extrinsic)
+    K = len(data.t)
+    seen = (data.pixels != -1.0).all(axis=2)
+    offsets = np.full((K, 6), np.nan)
+    rms = np.full(K, np.nan)
+    for k in np.flatnonzero(seen.sum(axis=1) >= min_landmarks):
+        js = np.flatnonzero(seen[k])
+        y, b = data.pixels[k, js], data.landmarks[js]
+        Y = X[k]
+        for _ in range(iterations):
+            yp, H = model.predict(Y, b)
+            step = np.linalg.lstsq(H.reshape(-1, 6), (y - yp).ravel(), rcond=None)[0]
+            Y = Y.rplus(step)
+        offsets[k] = Y.rminus(X[k])
+        rms[k] = float(np.sqrt(np.mean((y - model.predict(Y, b)[0]) ** 2)))
+    mean = np.nanmean(offsets, axis=0)
+    x = offsets - mean
+    acov = np.zeros((max_lag + 1, 6))
+    lag_time = np.zeros(max_lag + 1)
+    for lag in range(max_lag + 1):
+        a, c = x[:K - lag], x[lag:]
+        ok = ~np.isnan(a[:, 0]) & ~np.isnan(c[:, 0])
+        acov[lag] = np.mean(a[ok] * c[ok], axis=0)
+        lag_time[lag] = np.mean(data.t[lag:][ok] - data.t[:K - lag][ok])
+    decay = lambda tau: np.exp(-lag_time[1:] / tau)  # noqa: E731
+
+    def misfit(log_tau: float) -> float:
+        g = decay(np.exp(log_tau))
+        s2 = np.maximum(g @ acov[1:] / (g @ g), 0.0)
+        return float(np.sum((acov[1:] - np.outer(g, s2)) ** 2))
+
+    tau = float(np.exp(minimize_scalar(misfit, bounds=(np.log(0.01), np.log(100.0)), method="bounded").x))
+    g = decay(tau)
+    s2 = np.maximum(g @ acov[1:] / (g @ g), 0.0)
+    white = np.sqrt(np.maximum(acov[0] - s2, 0.0))
+    return Disagreement(offsets, rms, mean, np.sqrt(s2), tau, white)
 
 
 def import_bag(
@@ -210,7 +291,21 @@ def import_bag(
            "triangulated, first-order covariance.\n") +
         "sensor_extrinsic: base_link -> camera (optical frame) [x, y, z, qx, qy, qz, qw] (also on /tf_static).\n"
     ))
+    fit = camera_disagreement(data)
+    calibrated_path = out / CALIBRATED_PARAMS
+    values["sensor_pose_sigma"] = [round(float(v), 5) for v in fit.sigma]
+    values["sensor_pose_tau"] = round(fit.tau, 3)
+    write_params(calibrated_path, values, header=(
+        "UTIAS stereo dataset3.mat: as params.yaml, plus a Gauss-Markov camera-pose state\n"
+        "(docs/eskf.md, docs/datasets.md).\n"
+        "The camera and the Vicon ground truth disagree by a body rotation common to a frame's landmarks and\n"
+        "correlated over seconds: per-frame fits to the pixels alone leave "
+        f"{float(np.nanmedian(fit.rms)):.2f} px RMS (median), the stated pixel sigma is the\n"
+        "scatter about the ground truth. sensor_pose_sigma / sensor_pose_tau: that offset's Gauss-Markov fit\n"
+        "(lie_estimation.datasets.utias_stereo.camera_disagreement), tangent order (rho [m], theta [rad]).\n"
+    ))
     return {
-        "bag": bag_path, "map": map_path, "params": params_path, "steps": K, "points": n_points,
-        "dropped_low_disparity": dropped, "stereo_output": stereo_output, "time": time.perf_counter() - t0,
+        "bag": bag_path, "map": map_path, "params": params_path, "params_calibrated": calibrated_path, "steps": K,
+        "points": n_points, "dropped_low_disparity": dropped, "stereo_output": stereo_output,
+        "time": time.perf_counter() - t0,
     }
