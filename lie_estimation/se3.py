@@ -117,10 +117,12 @@ def _adjoint(m, x, y, z, qx, qy, qz, qw):
 def _adjoint_block(o, p):
     a = matrix_rows(o, 6, 6)
     r = a[0:3, 0:3]
-    write_rotation(r, *p[3:])
+    write_rotation(r, p[3:6], p[6])
+    tmp = np.empty((3, a.shape[2]))  # reused by the three rows
     for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):  # row i of [t]x R is t_j R_k - t_k R_j, as in _adjoint
         np.multiply(p[j], r[k], out=a[i, 3:6])
-        a[i, 3:6] -= p[k] * r[j]
+        np.multiply(p[k], r[j], out=tmp)
+        np.subtract(a[i, 3:6], tmp, out=a[i, 3:6])
     a[3:6, 3:6] = r
     a[3:6, 0:3] = 0.0
 

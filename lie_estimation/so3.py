@@ -89,17 +89,18 @@ def rotation_matrix(m, x, y, z, w):
     )
 
 
-def write_rotation(r: np.ndarray, x: np.ndarray, y: np.ndarray, z: np.ndarray, w: np.ndarray) -> None:
-    """R(q) into the (3, 3, chunk) block r: the products of rotation_matrix, each written into its place."""
-    x2, y2, z2 = x + x, y + y, z + z
-    xx, yy, zz = x * x2, y * y2, z * z2
-    xy, xz, yz = x * y2, x * z2, y * z2
-    wx, wy, wz = w * x2, w * y2, w * z2
-    for i, a, b in ((0, yy, zz), (1, xx, zz), (2, xx, yy)):
-        np.add(a, b, out=r[i, i])
+def write_rotation(r: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
+    """R(q) into the (3, 3, chunk) block r from the vector part v (3, chunk) and w (chunk,) of q: the products of
+    rotation_matrix (x·2y, w·2x, ...), formed by broadcasting in two calls, each entry written into its place."""
+    v2 = v + v
+    P = v[:, None] * v2[None]  # P[i, j] = v_i·2v_j, bit for bit the kernel's products
+    W = w * v2  # 2w·v_i
+    for i, j, k in ((0, 1, 2), (1, 0, 2), (2, 0, 1)):
+        np.add(P[j, j], P[k, k], out=r[i, i])
         np.subtract(1.0, r[i, i], out=r[i, i])
-    for i, j, op, a, b in ((0, 1, np.subtract, xy, wz), (0, 2, np.add, xz, wy), (1, 0, np.add, xy, wz),
-                           (1, 2, np.subtract, yz, wx), (2, 0, np.subtract, xz, wy), (2, 1, np.add, yz, wx)):
+    for i, j, op, a, b in ((0, 1, np.subtract, P[0, 1], W[2]), (0, 2, np.add, P[0, 2], W[1]),
+                           (1, 0, np.add, P[0, 1], W[2]), (1, 2, np.subtract, P[1, 2], W[0]),
+                           (2, 0, np.subtract, P[0, 2], W[1]), (2, 1, np.add, P[1, 2], W[0])):
         op(a, b, out=r[i, j])
 
 
@@ -112,7 +113,7 @@ def matrix_rows(o: np.ndarray, rows: int, cols: int) -> np.ndarray:
 
 @block_form(rotation_matrix, 9)
 def _rotation_block(o, q):
-    write_rotation(matrix_rows(o, 3, 3), *q)
+    write_rotation(matrix_rows(o, 3, 3), q[:3], q[3])
 
 
 def jacobian_terms(m, wx, wy, wz, sign, second):
