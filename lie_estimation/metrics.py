@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
@@ -34,6 +34,7 @@ __all__ = [
     "nees",
     "nis",
     "chi2_mean_test",
+    "effective_sample_size",
     "nees_monte_carlo",
     "evaluate",
     "dead_reckoning",
@@ -266,6 +267,12 @@ class ChiSquareTest:
 
     For n independent samples, sample k χ²-distributed with d_k degrees of freedom, the sum is χ²(Σd_k); so the
     mean lies in [χ²⁻¹((1−p)/2; Σd_k), χ²⁻¹((1+p)/2; Σd_k)] / n with probability p. ``expected`` = Σd_k / n.
+
+    The NEES and NIS of one filter run are not independent: an error lasts as long as the filter takes to correct
+    it, so successive samples are correlated and the χ² interval, which narrows as 1/√n, is too strict for a long
+    run. ``batch_lower``/``batch_upper`` is the acceptance region that allows for the correlation: the same χ²
+    interval for ``n_effective`` independent samples, estimated from ``batches`` contiguous batches of
+    ``batch_length`` samples (:func:`effective_sample_size`; NaN and 0 with fewer than 100 samples).
     """
 
     mean: float
@@ -275,6 +282,11 @@ class ChiSquareTest:
     n: int
     dof_total: int
     probability: float
+    batch_lower: float = math.nan
+    batch_upper: float = math.nan
+    batches: int = 0
+    batch_length: int = 0
+    n_effective: float = math.nan
 
     @property
     def consistent(self) -> bool | None:
@@ -294,6 +306,17 @@ class ChiSquareTest:
             return "under-confident"
         return "consistent"
 
+    @property
+    def batch_verdict(self) -> str:
+        """:attr:`verdict` against the batch-means region (``"n/a"`` without it)."""
+        if self.batches == 0 or not math.isfinite(self.batch_lower):
+            return "n/a"
+        if self.mean > self.batch_upper:
+            return "over-confident"
+        if self.mean < self.batch_lower:
+            return "under-confident"
+        return "consistent"
+
     def to_dict(self) -> dict:
         return {
             "mean": _json_float(self.mean),
@@ -305,13 +328,48 @@ class ChiSquareTest:
             "probability": self.probability,
             "consistent": self.consistent,
             "verdict": self.verdict,
+            "batch_means": {
+                "lower": _json_float(self.batch_lower),
+                "upper": _json_float(self.batch_upper),
+                "batches": self.batches,
+                "batch_length": self.batch_length,
+                "n_effective": _json_float(self.n_effective),
+                "verdict": self.batch_verdict,
+            },
         }
+
+
+def effective_sample_size(values: Any, batches: Optional[int] = None) -> Optional[tuple[float, int, int]]:
+    """(effective number of independent samples n_eff, number of batches b, batch length B) of a time-correlated
+    sequence, by the method of batch means; None for fewer than 100 values.
+
+    The sequence (in time order) is cut into b contiguous batches of B samples (b = ⌊√n⌋ by default; the last
+    n − b·B samples are left out). When B is much longer than the correlation time the batch means are nearly
+    independent, and B·Var(batch means)/Var(samples) estimates the integrated autocorrelation time τ (1 for
+    independent samples; taken as at least 1), so n_eff = n/τ. The ratio does not depend on the samples' scale, so
+    a filter whose covariance is off by a factor gets the same n_eff as a consistent one.
+    """
+    x = np.asarray(values, dtype=np.float64).ravel()
+    n = x.size
+    if n < 100:
+        return None
+    b = int(math.isqrt(n)) if batches is None else int(batches)
+    if not 2 <= b <= n // 2:
+        raise ValueError(f"batches must be between 2 and half the number of values ({n}), got {batches!r}")
+    B = n // b
+    var = float(x.var(ddof=1))
+    if not var > 0.0:
+        return float(n), b, B
+    means = x[: b * B].reshape(b, B).mean(axis=1)
+    tau = max(1.0, B * float(means.var(ddof=1)) / var)
+    return n / tau, b, B
 
 
 def chi2_mean_test(values: Any, dof: Union[int, Any], probability: float = 0.95) -> ChiSquareTest:
     """Test the mean of NEES or NIS samples against the χ² interval for ``n`` samples (see :class:`ChiSquareTest`).
 
-    ``dof`` is one number for all samples or one per sample.
+    ``dof`` is one number for all samples or one per sample; ``values`` in time order, for the batch-means region
+    that allows for their correlation.
     """
     from scipy.stats import chi2
 
@@ -324,7 +382,14 @@ def chi2_mean_test(values: Any, dof: Union[int, Any], probability: float = 0.95)
         return ChiSquareTest(math.nan, math.nan, math.nan, math.nan, 0, 0, probability)
     total = int(d.sum())
     lo, hi = chi2.ppf([(1.0 - probability) / 2.0, (1.0 + probability) / 2.0], total) / n
-    return ChiSquareTest(float(x.mean()), total / n, float(lo), float(hi), n, total, probability)
+    expected = total / n
+    ess = effective_sample_size(x)
+    if ess is None:
+        return ChiSquareTest(float(x.mean()), expected, float(lo), float(hi), n, total, probability)
+    n_eff, b, B = ess
+    blo, bhi = chi2.ppf([(1.0 - probability) / 2.0, (1.0 + probability) / 2.0], expected * n_eff) / n_eff
+    return ChiSquareTest(float(x.mean()), expected, float(lo), float(hi), n, total, probability,
+                         float(blo), float(bhi), b, B, float(n_eff))
 
 
 @dataclass(frozen=True, eq=False)
@@ -495,6 +560,12 @@ class Report:
                 (f"mean {name} (expected {test.expected:.3g})", _fmt(test.mean),
                  f"{pct} interval [{_fmt(test.lower)}, {_fmt(test.upper)}] over {test.n}: {test.verdict}")
             )
+            if test.batches:
+                rows.append(
+                    (f"{name} effective samples (batch means)", f"{test.n_effective:.0f}",
+                     f"{pct} interval [{_fmt(test.batch_lower)}, {_fmt(test.batch_upper)}] for the mean, "
+                     f"allowing for time correlation: {test.batch_verdict}")
+                )
         if self.dead_reckoning_ate_position is not None:
             ratio = ""
             if self.ate_position is not None and self.dead_reckoning_ate_position:

@@ -262,6 +262,10 @@ def test_stereo_dataset3_replay_pinned(tmp_path, output):
     assert c.ate_position == pytest.approx(0.0287 if output == "pixels" else 0.0271, abs=0.0015)
     assert c.ate_position < 1.5 * (0.0206 if output == "pixels" else 0.0204)  # the smoother on the same bag
     assert 4.5 < c.nees.mean < 6.5 and c.nees.mean < r.nees.mean / 3
+    # allowing for the samples' time correlation (about 115 effective of 1900): over-confident before, and now at
+    # or inside the lower edge of the region (5.38 / 5.39)
+    assert r.nees.batch_verdict == "over-confident" and 90 < c.nees.n_effective < 150
+    assert c.nees.mean > 0.95 * c.nees.batch_lower
     assert c.nis.mean == pytest.approx(r.nis.mean, rel=0.05)
     assert rc.run.counters["accepted"] == 9410 and set(rc.run.calibration) == {"sensor_pose"}
 

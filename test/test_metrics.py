@@ -194,6 +194,55 @@ def test_chi2_interval_matches_tabulated_quantiles():
     assert fifty.expected == 3.0 and fifty.consistent
 
 
+def correlated_chi2(rng, n, dof, rho):
+    """n samples of χ²(dof), each the squared norm of dof AR(1) Gaussian channels of lag-1 correlation rho (the
+    shape of one filter run's NEES: consistent, but every error lasts)."""
+    e = np.empty((n, dof))
+    e[0] = rng.normal(size=dof)
+    w = rng.normal(size=(n, dof)) * math.sqrt(1 - rho * rho)
+    for k in range(1, n):
+        e[k] = rho * e[k - 1] + w[k]
+    return np.sum(e * e, axis=1)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.9, 0.97])
+def test_effective_sample_size_of_correlated_samples(rho):
+    from lie_estimation.metrics import effective_sample_size
+
+    rng = np.random.default_rng(int(rho * 100))
+    n = 20000
+    x = correlated_chi2(rng, n, 3, rho)
+    n_eff, b, B = effective_sample_size(x)
+    assert (b, B) == (141, 141)
+    # squared AR(1) has lag-k correlation ρ^(2k): integrated time (1 + ρ²)/(1 − ρ²)
+    tau = (1 + rho**2) / (1 - rho**2)
+    assert n_eff == pytest.approx(n / tau, rel=0.35)
+    assert effective_sample_size(x[:99]) is None
+    with pytest.raises(ValueError, match="batches"):
+        effective_sample_size(x, batches=1)
+
+
+def test_batch_means_region_accepts_a_correlated_consistent_run_and_rejects_a_scaled_one():
+    rng = np.random.default_rng(5)
+    verdicts = {"iid": [], "batch": [], "scaled": []}
+    for _ in range(20):
+        x = correlated_chi2(rng, 2000, 6, 0.95)
+        t = chi2_mean_test(x, 6)
+        verdicts["iid"].append(t.verdict)
+        verdicts["batch"].append(t.batch_verdict)
+        assert t.batch_lower < t.lower < t.upper < t.batch_upper and t.n_effective < 2000
+        verdicts["scaled"].append(chi2_mean_test(1.5 * x, 6).batch_verdict)
+    # the independent-sample interval rejects most consistent runs, the batch-means region about 5 % of them
+    assert verdicts["iid"].count("consistent") <= 8
+    assert verdicts["batch"].count("consistent") >= 17
+    assert verdicts["scaled"].count("over-confident") >= 17
+    short = chi2_mean_test(np.full(50, 3.0), 3)
+    assert short.batches == 0 and short.batch_verdict == "n/a" and math.isnan(short.batch_lower)
+    d = chi2_mean_test(correlated_chi2(rng, 500, 2, 0.5), 2).to_dict()["batch_means"]
+    assert d["batches"] == 22 and d["batch_length"] == 22 and d["verdict"] in ("consistent", "under-confident",
+                                                                               "over-confident")
+
+
 @pytest.mark.parametrize("G, seed", [(SE2, 11), (SE3, 12)])
 def test_nees_of_correctly_sampled_errors_is_consistent_and_shrunk_covariance_is_not(G, seed):
     rng = np.random.default_rng(seed)
