@@ -261,6 +261,14 @@ def nis(innovations: Sequence[Any], S: Sequence[Any]) -> tuple[np.ndarray, np.nd
     return values, dofs
 
 
+def _verdict(mean: float, lower: float, upper: float) -> str:
+    if mean > upper:
+        return "over-confident"
+    if mean < lower:
+        return "under-confident"
+    return "consistent"
+
+
 @dataclass(frozen=True)
 class ChiSquareTest:
     """Two-sided χ² test of a mean of normalised squared errors.
@@ -298,24 +306,12 @@ class ChiSquareTest:
     @property
     def verdict(self) -> str:
         """``"consistent"``, ``"over-confident"`` (mean above the interval), ``"under-confident"`` or ``"n/a"``."""
-        if self.n == 0:
-            return "n/a"
-        if self.mean > self.upper:
-            return "over-confident"
-        if self.mean < self.lower:
-            return "under-confident"
-        return "consistent"
+        return _verdict(self.mean, self.lower, self.upper) if self.n else "n/a"
 
     @property
     def batch_verdict(self) -> str:
         """:attr:`verdict` against the batch-means region (``"n/a"`` without it)."""
-        if self.batches == 0 or not math.isfinite(self.batch_lower):
-            return "n/a"
-        if self.mean > self.batch_upper:
-            return "over-confident"
-        if self.mean < self.batch_lower:
-            return "under-confident"
-        return "consistent"
+        return _verdict(self.mean, self.batch_lower, self.batch_upper) if self.batches else "n/a"
 
     def to_dict(self) -> dict:
         return {
