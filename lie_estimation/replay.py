@@ -405,7 +405,8 @@ def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0
     the native stereo model for pixel clouds (``params.stereo_camera`` required; its readings have 4 numbers per
     landmark, the model's ``measurement_dim``). With any
     self-calibration parameter set (:attr:`ReplayParams.calibrated`) the state is ``Bundle(pose, calibration
-    blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0.
+    blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0. ``sensor_pose_sigma`` appends the
+    Gauss-Markov sensor-pose block last, to any of these states (:mod:`lie_estimation.sensor_offset`).
     """
     extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
     process: Any = None
