@@ -91,8 +91,10 @@ class GaussMarkovOffsetProcess:
     def __init__(self, inner: Any, sigma: Any, tau: float, *, block: int) -> None:
         if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau > 0):
             raise ValueError(f"sensor pose tau must be a time constant > 0 [s], got {tau!r}")
+        s = np.asarray(sigma, dtype=np.float64).reshape(-1)
+        _check_sigma(s, s.size)
         self.inner = inner
-        self.sigma = np.asarray(sigma, dtype=np.float64).reshape(-1)
+        self.sigma = s
         self.tau = float(tau)
         self.block = int(block)
 
@@ -103,7 +105,7 @@ class GaussMarkovOffsetProcess:
         o = int(_offsets(X)[self.block])
         e = X.elements[self.block].params
         k = e.shape[0]
-        s = _check_sigma(self.sigma, k)
+        s = self.sigma if self.sigma.size == k else _check_sigma(self.sigma, k)  # checked in __init__
         a = math.exp(-dt / self.tau)
         u = np.array(inc.u, dtype=np.float64)
         W = np.array(inc.W, dtype=np.float64)

@@ -72,6 +72,8 @@ def test_gauss_markov_block_keeps_its_stationary_variance_and_decays_its_mean():
         GaussMarkovOffsetProcess(BodyTwistModel(), sigma, 0.0, block=1)
     with pytest.raises(ValueError, match="sigma"):
         augment_state(SE2.identity(), np.eye(3), [0.1, 0.2])
+    with pytest.raises(ValueError, match="sigma"):
+        GaussMarkovOffsetProcess(BodyTwistModel(), [0.1, -0.1, 0.1], 1.0, block=1)
 
 
 def simulate_wobble(with_state, seed=0, K=600, dt=0.05, sigma=0.03, tau=1.0):

@@ -293,9 +293,9 @@ def import_bag(
     ))
     fit = camera_disagreement(data)
     calibrated_path = out / CALIBRATED_PARAMS
-    values["sensor_pose_sigma"] = [round(float(v), 5) for v in fit.sigma]
-    values["sensor_pose_tau"] = round(fit.tau, 3)
-    write_params(calibrated_path, values, header=(
+    calibrated = {**values, "sensor_pose_sigma": [round(float(v), 5) for v in fit.sigma],
+                  "sensor_pose_tau": round(fit.tau, 3)}
+    write_params(calibrated_path, calibrated, header=(
         "UTIAS stereo dataset3.mat: as params.yaml, plus a Gauss-Markov camera-pose state\n"
         "(docs/eskf.md, docs/datasets.md).\n"
         "The camera and the Vicon ground truth disagree by a body rotation common to a frame's landmarks and\n"
