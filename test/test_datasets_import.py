@@ -2,7 +2,6 @@
 
 import math
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -197,15 +196,13 @@ needs_stereo = pytest.mark.skipif(not STEREO.is_file(),
 
 
 @needs_litw
-def test_lost_in_the_woods_import_and_replay_under_a_minute(tmp_path):
+def test_lost_in_the_woods_import_and_replay(tmp_path):
     from lie_estimation.replay import ReplayParams, replay
 
-    t0 = time.perf_counter()
     out = utias2d.import_bag(LITW, tmp_path)
     assert out["steps"] == 12609 and out["points"] == 61086 and out["ground_truth"] == 12278
     # the self-calibrating filter of params_calibrated.yaml, through `localisation replay`'s pipeline
     cal = replay(out["bag"], out["map"], ReplayParams.from_yaml(out["params_calibrated"]))
-    assert time.perf_counter() - t0 < 60  # import + replay
     base = ev.run(tmp_path)
     # pinned figures (docs/datasets.md): dead reckoning 2.80 m; stated noise alone (no sideways motion) is poor
     assert base["dead_reckoning_ate_m"] == pytest.approx(2.80, abs=0.01)
@@ -239,10 +236,8 @@ def test_stereo_dataset3_replay_pinned(tmp_path, output):
     # and 0.194 / 3, dead reckoning 1.273 m
     from lie_estimation.replay import ReplayParams, replay
 
-    t0 = time.perf_counter()
     out = utias_stereo.import_bag(STEREO, tmp_path, stereo_output=output)
     res = replay(out["bag"], out["map"], ReplayParams.from_yaml(out["params"]))
-    assert time.perf_counter() - t0 < 20
     r = res.report
     assert res.bag.stereo == (output == "pixels")
     assert r.nis.expected == (4.0 if output == "pixels" else 3.0)

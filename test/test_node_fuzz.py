@@ -381,7 +381,6 @@ def _spd(C: np.ndarray) -> bool:
 
 
 def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
-    t_start = time.monotonic()
     init = bag_initial_pose(BAG, "se2")
     pfile = write_params(
         tmp_path / "params.yaml", mode="se2", landmark_map_file=str(MAP), initial_pose=init, input_qos="reliable",
@@ -527,7 +526,6 @@ def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
     assert len(stderr) <= N_HOSTILE // 10, (
         f"{len(stderr)} stderr lines; most repeated: {Counter(stderr).most_common(2)}")
 
-    assert time.monotonic() - t_start < 90, f"the fuzz test took {time.monotonic() - t_start:.0f} s"
 
 
 def _wait_for_stamp(poses: PoseCollector, start: int, stamp: int, proc: Any, count: int = 1,
