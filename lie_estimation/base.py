@@ -14,6 +14,7 @@ From these, this class derives ⊕, ⊖, between, interpolation, the left Jacobi
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, Sequence, TypeVar, Union
 
 import numpy as np
@@ -46,6 +47,43 @@ def _eye(n: int, shape: tuple) -> np.ndarray:
 
 def _first_bad_index(mask: np.ndarray) -> tuple:
     return tuple(int(i) for i in np.argwhere(mask)[0]) if mask.ndim else ()
+
+
+def _check_finite(a: np.ndarray, what: str, cls: type | None = None) -> None:
+    """Raise ValueError naming the first batch index of ``a`` (..., k) that holds NaN or Inf; the message starts
+    with ``cls.what`` (built only then: formatting it on every call would cost more than the test).
+
+    Every way of making a group element from numbers goes through this (or the constructor): Exp, ⊕ and the
+    named constructors map finite inputs to finite parameters, so checking the input is enough, and cheaper than
+    checking the output. The fast test is a sum, which is finite whenever every term is; only a non-finite sum
+    (NaN, Inf, or an overflow of huge finite terms) pays for the element-wise test.
+    """
+    if a.ndim == 1:
+        # a single vector: a Python sum over a list is ~5x cheaper than any numpy call on 1-6 elements
+        if math.isfinite(sum(a.tolist())):
+            return
+    elif math.isfinite(np.add.reduce(a, axis=None)):
+        return
+    bad = ~np.isfinite(a)
+    if a.ndim:
+        bad = bad.any(axis=-1)
+    if bad.any():
+        what = what if cls is None else f"{cls.__name__}.{what}"
+        raise ValueError(f"{what} contains NaN or Inf at batch index {_first_bad_index(bad)}")
+
+
+def _check_last_row(M: np.ndarray, name: str) -> None:
+    """Raise ValueError naming the batch index unless the last row of the homogeneous matrices M is (0, ..., 0, 1)
+    (NaN fails: the comparison is written so that it must hold, not so that its negation must fail)."""
+    n = M.shape[-1]
+    bottom = np.zeros(n)
+    bottom[-1] = 1.0
+    bad = ~(np.abs(M[..., -1, :] - bottom) <= 1e-9).all(axis=-1)
+    if np.any(bad):
+        row = ", ".join(["0"] * (n - 1) + ["1"])
+        raise ValueError(f"{name}: last row of the homogeneous matrix at batch index {_first_bad_index(bad)} "
+                         f"is not ({row})")
+
 
 
 class LieGroup:
@@ -124,6 +162,7 @@ class LieGroup:
     def exp(cls: type[G], tau: ArrayLike, jacobians: bool = False) -> Any:
         """Exp: tangent vector (..., DoF) -> group element, eq. (23). Jacobian: Jr(τ), eq. (67)."""
         tau = _as_float_array(tau, cls.DoF, "tangent vector")
+        _check_finite(tau, "exp: tangent vector", cls)
         X = cls._wrap(cls._exp(tau))
         if jacobians:
             return X, cls.jr(tau)
@@ -265,6 +304,67 @@ class LieGroup:
             raise TypeError(f"{op} needs two {type(self).__name__} values, got {type(other).__name__}")
 
     # ----------------------------------------------------------------------------------------------------------
+    # Comparison (docs/conventions.md, "Equality and closeness")
+    # ----------------------------------------------------------------------------------------------------------
+    @classmethod
+    def _canonical(cls, p: np.ndarray) -> np.ndarray:
+        """The parameters with the storage's redundancy removed (a quaternion and its negation are one element)."""
+        return p
+
+    def __eq__(self, other: Any) -> Any:
+        """Exact equality of the whole value: same group, same batch shape, the same elements bit for bit (a
+        quaternion q and −q being the same rotation). One bool, like ``np.array_equal``; ``isclose`` compares
+        element by element with tolerances."""
+        if not isinstance(other, LieGroup):
+            return NotImplemented
+        if type(other) is not type(self):
+            return False
+        a, b = self.params, other.params
+        if a.shape != b.shape:
+            return False
+        return bool(np.array_equal(self._canonical(a), self._canonical(b)))
+
+    def __hash__(self) -> int:
+        # Values are immutable, so they hash, consistently with ==: −0.0 + 0.0 is 0.0, and NaN never occurs.
+        p = self._canonical(self.params) + 0.0
+        return hash((type(self), p.shape, p.tobytes()))
+
+    def _isclose(self, other: "LieGroup", rtol: float, atol: float) -> np.ndarray:
+        """Element-wise closeness (see isclose) of the rotation part, the translation part or both."""
+        cls = type(self)
+        has_rotation, has_translation = hasattr(cls, "rotation"), hasattr(cls, "translation")
+        if not (has_rotation or has_translation):
+            raise NotImplementedError(f"{cls.__name__} defines no closeness")
+        ok = np.ones(np.broadcast_shapes(self.shape, other.shape), dtype=bool)
+        if has_rotation:
+            # the angle of R_X⁻¹R_Y, through the group: q and −q are at angle 0
+            angle = np.linalg.norm(other.rotation.rminus(self.rotation), axis=-1)
+            ok &= angle <= atol + rtol
+        if has_translation:
+            ta, tb = self.translation, other.translation
+            gap = np.linalg.norm(tb - ta, axis=-1)
+            ok &= gap <= atol + rtol * np.maximum(np.linalg.norm(ta, axis=-1), np.linalg.norm(tb, axis=-1))
+        return ok
+
+    def isclose(self, other: "LieGroup", rtol: float = 1e-5, atol: float = 1e-8) -> Any:
+        """Element-wise closeness, broadcast over the batch shapes like ``np.isclose`` (and with its defaults).
+
+        Rotations are close when the angle of R_X⁻¹R_Y is at most ``atol + rtol`` (an angle has the scale of one
+        radian; q and −q are at angle 0); translations when ‖t_Y − t_X‖ ≤ atol + rtol·max(‖t_X‖, ‖t_Y‖), in the
+        parent frame; an SE(n) element needs both, a Bundle every block. Returns a bool array of the broadcast
+        batch shape (a numpy bool for single elements).
+        """
+        self._check_same(other, "isclose")
+        if rtol < 0 or atol < 0:
+            raise ValueError(f"tolerances must be >= 0, got rtol={rtol}, atol={atol}")
+        out = self._isclose(other, float(rtol), float(atol))
+        return out[()] if out.ndim == 0 else out
+
+    def allclose(self, other: "LieGroup", rtol: float = 1e-5, atol: float = 1e-8) -> bool:
+        """Whether every element pair is close (see isclose), like ``np.allclose``."""
+        return bool(np.all(self.isclose(other, rtol, atol)))
+
+    # ----------------------------------------------------------------------------------------------------------
     # Group operations with Jacobians (section III-B)
     # ----------------------------------------------------------------------------------------------------------
     def log(self, jacobians: bool = False) -> Any:
@@ -330,6 +430,7 @@ class LieGroup:
     def rplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Right plus X ⊕ τ = X∘Exp(τ), eq. (25). Jacobians: Ad_{Exp(τ)}⁻¹ and Jr(τ), eqs. (80-81)."""
         tau = _as_float_array(tau, self.DoF, "tangent vector")
+        _check_finite(tau, "rplus: tangent vector", type(self))
         if jacobians:
             raw, F, G = self._rplus_jacobians(tau)
             Y = type(self)._wrap(raw)
@@ -353,6 +454,7 @@ class LieGroup:
     def lplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Left plus τ ⊕ X = Exp(τ)∘X, eq. (27). Jacobians: I and Ad_X⁻¹ Jr(τ)."""
         tau = _as_float_array(tau, self.DoF, "tangent vector")
+        _check_finite(tau, "lplus: tangent vector", type(self))
         E = type(self)._wrap(self._exp(tau))
         Y = type(self)._wrap(E._compose(self))
         if jacobians:

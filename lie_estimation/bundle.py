@@ -108,6 +108,15 @@ class Bundle(LieGroup):
         return p
 
     @classmethod
+    def _canonical(cls, p: np.ndarray) -> np.ndarray:
+        return np.concatenate([t._canonical(p[..., s]) for t, s in zip(cls.types, cls._param_slices)], axis=-1)
+
+    def _isclose(self, other: "Bundle", rtol: float, atol: float) -> np.ndarray:
+        # every block by its own group's rule, so a large landmark position does not loosen a rotation's test
+        ok = [a._isclose(b, rtol, atol) for a, b in zip(self._blocks(), other._blocks())]
+        return np.logical_and.reduce(np.broadcast_arrays(*ok)) if len(ok) > 1 else ok[0]
+
+    @classmethod
     def _identity_params(cls) -> np.ndarray:
         return np.concatenate([t._identity_params() for t in cls.types])
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import ArrayLike, LieGroup, _as_float_array
+from .base import ArrayLike, LieGroup, _as_float_array, _check_last_row, _first_bad_index
 
 __all__ = ["Rn"]
 
@@ -63,8 +63,12 @@ class Rn(LieGroup):
         n = M.shape[-1] - 1
         if cls is not Rn and n != cls.DoF:
             raise ValueError(f"{cls.__name__}: matrix must be ({cls.DoF + 1}, {cls.DoF + 1}), got {M.shape}")
-        if M.ndim < 2 or M.shape[-2] != n + 1 or np.any(np.abs(M[..., :n, :n] - np.eye(n)) > 1e-9):
+        if M.ndim < 2 or M.shape[-2] != n + 1:
             raise ValueError(f"Rn: not a T(n) matrix [[I, t], [0, 1]] of shape {M.shape}")
+        bad = ~(np.abs(M[..., :n, :n] - np.eye(n)) <= 1e-9).all(axis=(-2, -1))  # NaN fails
+        if np.any(bad):
+            raise ValueError(f"{cls.__name__}: matrix at batch index {_first_bad_index(bad)} is not [[I, t], [0, 1]]")
+        _check_last_row(M, cls.__name__)
         return np.array(M[..., :n, n])
 
     @classmethod

@@ -7,10 +7,11 @@ from typing import ClassVar
 import numpy as np
 
 from ._math import VECTOR, as_array, as_matrix, block_form, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
-from .base import ArrayLike, LieGroup, _as_float_array
+from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _check_last_row
 from .so2 import check_rotation_matrix, normalize_unit
 from .so3 import (
     SO3,
+    canonical_quaternion,
     half_angle,
     jacobian_terms,
     log_half_angle,
@@ -191,6 +192,10 @@ class SE3(LieGroup):
         return p
 
     @classmethod
+    def _canonical(cls, p: np.ndarray) -> np.ndarray:
+        return np.concatenate([p[..., :3], canonical_quaternion(p[..., 3:])], axis=-1)
+
+    @classmethod
     def _identity_params(cls) -> np.ndarray:
         return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])
 
@@ -204,8 +209,7 @@ class SE3(LieGroup):
         if M.ndim < 2 or M.shape[-2:] != (4, 4):
             raise ValueError(f"SE3: homogeneous matrix must have shape (..., 4, 4), got {M.shape}")
         check_rotation_matrix(M[..., :3, :3], 3, cls.__name__)
-        if np.any(np.abs(M[..., 3, :] - [0.0, 0.0, 0.0, 1.0]) > 1e-9):
-            raise ValueError("SE3: last row of a homogeneous matrix must be (0, 0, 0, 1)")
+        _check_last_row(M, cls.__name__)
         return np.concatenate([M[..., :3, 3], quaternion_from_matrix(M[..., :3, :3])], axis=-1)
 
     @classmethod
@@ -273,6 +277,7 @@ class SE3(LieGroup):
         t = _as_float_array(t, 3, "translation")
         if not isinstance(R, SO3):
             raise TypeError(f"R must be an SO3, got {type(R).__name__}")
+        _check_finite(t, "from_rotation_translation: translation", cls)
         shape = np.broadcast_shapes(R.shape, t.shape[:-1])
         r = np.broadcast_to(R.params, shape + R.params.shape[-1:])
         return cls._wrap(np.concatenate([np.broadcast_to(t, shape + t.shape[-1:]), r], axis=-1))

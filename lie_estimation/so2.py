@@ -7,12 +7,15 @@ from typing import ClassVar
 import numpy as np
 
 from ._math import as_array, evaluate
-from .base import ArrayLike, LieGroup, _as_float_array, _first_bad_index
+from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _first_bad_index
 
 __all__ = ["SO2"]
 
 UNIT_TOLERANCE = 1e-6
 """Parameters whose rotation part is off unit norm by more than this are rejected rather than renormalised."""
+
+UNIT_ROUNDING = 4 * np.finfo(np.float64).eps
+"""Norms within this of one are rounding (the library's own results are within 2 eps): left as they are."""
 
 
 def normalize_unit(p: np.ndarray, what: str, name: str) -> np.ndarray:
@@ -25,7 +28,9 @@ def normalize_unit(p: np.ndarray, what: str, name: str) -> np.ndarray:
             f"{name}: {what} at batch index {idx} has norm {float(np.asarray(n)[idx]):.9g}, "
             f"not 1 within {UNIT_TOLERANCE:g}"
         )
-    p /= n[..., None]
+    # A block already unit to rounding (as every value the library computes is) is kept bit for bit, so that
+    # G(X.params) == X exactly and renormalising twice is renormalising once.
+    p /= np.where(np.abs(n - 1.0) <= UNIT_ROUNDING, 1.0, n)[..., None]
     return p
 
 
@@ -137,5 +142,6 @@ class SO2(LieGroup):
     @classmethod
     def from_angle(cls, theta: ArrayLike) -> "SO2":
         """From the angle θ (any shape)."""
-        t = np.asarray(theta, dtype=np.float64)
-        return cls._wrap(cls._exp(t[..., None]))
+        t = np.asarray(theta, dtype=np.float64)[..., None]
+        _check_finite(t, "from_angle: theta", cls)
+        return cls._wrap(cls._exp(t))

@@ -7,7 +7,7 @@ from typing import ClassVar
 import numpy as np
 
 from ._math import as_array, as_matrix, block_form, c_cos, c_cot, c_sin, evaluate, sinc_half, sincos_half
-from .base import ArrayLike, LieGroup, _as_float_array
+from .base import ArrayLike, LieGroup, _as_float_array, _check_finite
 from .so2 import check_rotation_matrix, normalize_unit
 
 __all__ = ["SO3"]
@@ -147,6 +147,14 @@ def _act_jacobian(m, x, y, z, w, px, py, pz):  # eq. (150): -R [p]x
     return tuple(out)
 
 
+def canonical_quaternion(q: np.ndarray) -> np.ndarray:
+    """The one of ±q (..., 4) whose first nonzero component in the order (w, x, y, z) is positive: a unique
+    representative of the rotation, for exact comparison and hashing."""
+    key = q[..., [3, 0, 1, 2]]
+    lead = np.take_along_axis(key, np.argmax(key != 0.0, axis=-1)[..., None], axis=-1)
+    return np.where(lead < 0.0, -q, q)
+
+
 def quaternion_from_matrix(R: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) -> unit quaternions (x, y, z, w), w >= 0, by Shepperd's branch choice.
 
@@ -193,6 +201,10 @@ class SO3(LieGroup):
     @classmethod
     def _normalize(cls, p: np.ndarray) -> np.ndarray:
         return normalize_unit(p, "quaternion", cls.__name__)
+
+    @classmethod
+    def _canonical(cls, p: np.ndarray) -> np.ndarray:
+        return canonical_quaternion(p)
 
     @classmethod
     def _identity_params(cls) -> np.ndarray:
@@ -258,6 +270,8 @@ class SO3(LieGroup):
     def from_rpy(cls, roll: ArrayLike, pitch: ArrayLike, yaw: ArrayLike) -> "SO3":
         """R = Rz(yaw)·Ry(pitch)·Rx(roll), the fixed-axis roll-pitch-yaw of tf2 and REP-103."""
         r, p, y = np.broadcast_arrays(*(0.5 * np.asarray(v, dtype=np.float64) for v in (roll, pitch, yaw)))
+        for v, name in ((r, "roll"), (p, "pitch"), (y, "yaw")):
+            _check_finite(v[..., None], f"from_rpy: {name}", cls)
         cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
         q = np.stack(
             [

@@ -34,8 +34,9 @@ class G2oError(ValueError):
 
 @dataclasses.dataclass
 class PoseGraph:
-    """A pose graph as read: vertex ids (sorted by first appearance), poses, edges (index pairs into the vertices),
-    measurements, information matrices, fixed vertex ids."""
+    """A pose graph as read: vertex ids (in the order of the VERTEX lines, or increasing for a file of edges
+    only), poses (None when the file has no VERTEX lines), edges (index pairs into the vertices), measurements,
+    information matrices, fixed vertex ids."""
 
     group: type
     ids: np.ndarray
@@ -54,7 +55,7 @@ class PoseGraph:
     def graph(self, poses: Optional[object] = None, fix_first: bool = True) -> Graph:
         """A :class:`Graph` with one variable per vertex (keys = vertex ids) and one BetweenFactors batch.
         Vertices listed by FIX are fixed; with none, ``fix_first`` fixes the first vertex (the gauge)."""
-        poses = self.poses if poses is None else poses
+        poses = self._poses(poses)
         g = Graph()
         fixed = np.array([int(v) in self.fixed for v in self.ids])
         if not fixed.any() and fix_first and len(fixed):
@@ -65,6 +66,19 @@ class PoseGraph:
                                  [int(v) for v in self.ids[self.edges[:, 1]]], self.measurements,
                                  information=self.information))
         return g
+
+    @property
+    def has_vertices(self) -> bool:
+        """Whether the file gave vertex values (VERTEX lines); without them an initialisation must."""
+        return self.poses is not None
+
+    def _poses(self, poses: Optional[object]) -> object:
+        if poses is not None:
+            return poses
+        if self.poses is None:
+            raise ValueError("the graph has no vertex values (the file has only EDGE lines): "
+                             "initialise them (odometry or lago)")
+        return self.poses
 
     def chi2(self, poses: object) -> float:
         """Σ rᵀΩr over the edges at ``poses`` (tangent-space error)."""
@@ -79,11 +93,37 @@ def _upper_to_full(v: np.ndarray, m: int) -> np.ndarray:
     return M
 
 
+_ID_RANGE = 2**63
+"""Vertex ids are stored as int64."""
+
+
+def _vertex_id(text: str, where: str, what: str) -> int:
+    """An integer id from its token: '12', or '12.0' / '1.2e1' as some writers print it; in int64's range."""
+    try:
+        v = int(text)
+    except ValueError:
+        try:
+            f = float(text)
+        except ValueError:
+            raise G2oError(f"{where}: {what} {text!r} is not an integer") from None
+        if not f.is_integer():
+            raise G2oError(f"{where}: {what} {text!r} is not an integer") from None
+        v = int(f)
+    if not -_ID_RANGE <= v < _ID_RANGE:
+        raise G2oError(f"{where}: {what} {text} is out of range (ids are 64-bit integers)")
+    return v
+
+
 def read_g2o(path: str | Path) -> PoseGraph:
-    """Read a 2D or 3D g2o pose graph (not both in one file)."""
+    """Read a 2D or 3D g2o pose graph (not both in one file).
+
+    A file with only EDGE lines (as the SE-Sync and Cartan-Sync benchmarks ship them) gives one vertex per id the
+    edges name, in increasing order, and ``poses`` None: an initialisation (``odometry``, ``lago``) supplies them.
+    A file with VERTEX lines must define every vertex its edges and FIX lines name.
+    """
     path = Path(path)
     group = None
-    vid, vpar, eij, epar, fixed, lines = [], [], [], [], set(), []
+    vid, vpar, vlines, eij, epar, fixed, fix_lines, lines = [], [], [], [], [], {}, {}, []
     with open(path, "r", encoding="utf-8", errors="replace") as f:
         for lineno, line in enumerate(f, 1):
             tok = line.split()
@@ -92,10 +132,12 @@ def read_g2o(path: str | Path) -> PoseGraph:
             tag = tok[0]
             where = f"{path}:{lineno}"
             if tag == "FIX":
-                try:
-                    fixed.update(int(t) for t in tok[1:])
-                except ValueError:
-                    raise G2oError(f"{where}: FIX needs integer vertex ids") from None
+                for t in tok[1:]:
+                    try:
+                        v = int(t)
+                    except ValueError:
+                        raise G2oError(f"{where}: FIX needs integer vertex ids, got {t!r}") from None
+                    fix_lines.setdefault(v, lineno)
                 continue
             if tag not in _TAGS:
                 raise G2oError(f"{where}: unsupported element {tag!r} (supported: {', '.join(_TAGS)}, FIX)")
@@ -106,51 +148,60 @@ def read_g2o(path: str | Path) -> PoseGraph:
                 raise G2oError(f"{where}: {tag} in a {'2D' if group is SE2 else '3D'} graph (mixed dimensions)")
             if len(tok) - 1 != n:
                 raise G2oError(f"{where}: {tag} needs {n} numbers, got {len(tok) - 1}")
+            k = 1 if tag.startswith("VERTEX") else 2
+            ids = [_vertex_id(t, where, "vertex id") for t in tok[1:1 + k]]
             try:
-                nums = [float(t) for t in tok[1:]]
+                nums = [float(t) for t in tok[1 + k:]]
             except ValueError as e:
                 raise G2oError(f"{where}: {tag}: not a number ({e})") from None
             if not np.all(np.isfinite(nums)):
                 raise G2oError(f"{where}: {tag}: NaN or Inf")
-            if tag.startswith("VERTEX"):
-                if nums[0] != int(nums[0]):
-                    raise G2oError(f"{where}: vertex id must be an integer")
-                vid.append(int(nums[0]))
-                vpar.append(nums[1:])
+            if k == 1:
+                vid.append(ids[0])
+                vpar.append(nums)
+                vlines.append(lineno)
             else:
-                if nums[0] != int(nums[0]) or nums[1] != int(nums[1]):
-                    raise G2oError(f"{where}: edge vertex ids must be integers")
-                eij.append((int(nums[0]), int(nums[1])))
-                epar.append(nums[2:])
+                eij.append((ids[0], ids[1]))
+                epar.append(nums)
                 lines.append(lineno)
     if group is None:
         raise G2oError(f"{path}: no vertex or edge found")
-    ids = np.array(vid, dtype=np.int64)
+    have_vertices = bool(vid)
     if len(set(vid)) != len(vid):
-        dup = next(v for v in vid if vid.count(v) > 1)
-        raise G2oError(f"{path}: vertex {dup} defined twice")
+        seen = set()
+        for v, ln in zip(vid, vlines):
+            if v in seen:
+                raise G2oError(f"{path}:{ln}: vertex {v} defined twice")
+            seen.add(v)
+    if not have_vertices:  # edges only: the vertices are the ids the edges name
+        vid = sorted({v for e in eij for v in e})
+    ids = np.array(vid, dtype=np.int64)
     index = {v: i for i, v in enumerate(vid)}
     E = np.zeros((len(eij), 2), dtype=np.int64)
     for k, (i, j) in enumerate(eij):
         if i not in index or j not in index:
             raise G2oError(f"{path}:{lines[k]}: edge refers to undefined vertex {i if i not in index else j}")
         E[k] = index[i], index[j]
+    for v, ln in sorted(fix_lines.items(), key=lambda item: item[1]):
+        if v not in index:
+            raise G2oError(f"{path}:{ln}: FIX names vertex {v}, which the graph does not have")
+        fixed[v] = ln
     P = np.array(epar, dtype=np.float64).reshape(len(eij), _TAGS["EDGE" + _SUFFIX[group]][1] - 2)
-    V = np.array(vpar, dtype=np.float64).reshape(len(vid), _TAGS["VERTEX" + _SUFFIX[group]][1] - 1)
+    V = np.array(vpar, dtype=np.float64).reshape(len(vpar), _TAGS["VERTEX" + _SUFFIX[group]][1] - 1)
     m = group.DoF
     if group is SE2:
-        poses = SE2.from_xytheta(V[:, 0], V[:, 1], V[:, 2]) if len(V) else SE2.identity((0,))
+        poses = SE2.from_xytheta(V[:, 0], V[:, 1], V[:, 2]) if len(V) else None
         meas = SE2.from_xytheta(P[:, 0], P[:, 1], P[:, 2]) if len(P) else SE2.identity((0,))
         info = _upper_to_full(P[:, 3:], m)
     else:
-        poses = _se3(V, path, "vertex", vid) if len(V) else SE3.identity((0,))
+        poses = _se3(V, path, "vertex", vid) if len(V) else None
         meas = _se3(P[:, :7], path, "edge", lines) if len(P) else SE3.identity((0,))
         info = _upper_to_full(P[:, 7:], m)
     if len(info):
         bad = np.linalg.eigvalsh(info)[:, 0] <= 0
         if bad.any():
             raise G2oError(f"{path}:{lines[int(np.argmax(bad))]}: information matrix is not positive definite")
-    return PoseGraph(group, ids, poses, E, meas, info, fixed)
+    return PoseGraph(group, ids, poses, E, meas, info, set(fixed))
 
 
 def _se3(rows: np.ndarray, path: Path, what: str, where: list) -> SE3:
@@ -168,7 +219,7 @@ def _se3(rows: np.ndarray, path: Path, what: str, where: list) -> SE3:
 
 def write_g2o(path: str | Path | TextIO, pg: PoseGraph, poses: Optional[object] = None) -> None:
     """Write the graph with vertices at ``poses`` (default: the graph's) and the edges as read."""
-    poses = pg.poses if poses is None else poses
+    poses = pg._poses(poses)
     out = []
     iu = np.triu_indices(pg.group.DoF)
     if pg.group is SE2:

@@ -49,14 +49,20 @@ def _tree(pg: PoseGraph, root: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndar
     return order, parent, link
 
 
+def _root(pg: PoseGraph) -> object:
+    """The first vertex's pose: the file's, or the identity when the file has no VERTEX lines."""
+    return pg.poses[0] if pg.has_vertices else pg.group.identity()
+
+
 def odometry_init(pg: PoseGraph) -> object:
-    """Poses composed along the odometry-preferring spanning tree, the first vertex kept where the file has it."""
+    """Poses composed along the odometry-preferring spanning tree, the first vertex kept where the file has it
+    (at the identity when the file has no VERTEX lines)."""
     order, parent, link = _tree(pg)
     G = pg.group
     Z = pg.measurements
     Zi = Z.inverse()
     out = np.zeros((len(pg), G._nparams))
-    out[order[0]] = pg.poses.params[order[0]]
+    out[order[0]] = _root(pg).params
     zp, zip_ = Z.params, Zi.params
     for v in order[1:]:
         k = link[v]
@@ -85,14 +91,15 @@ def _edge_rows(m: int, i: np.ndarray, j: np.ndarray, n_free: int, col: np.ndarra
 
 
 def lago_init(pg: PoseGraph) -> object:
-    """LAGO-style initial poses (rotations first, then positions); the first vertex stays where the file puts it."""
+    """LAGO-style initial poses (rotations first, then positions); the first vertex stays where the file puts it
+    (at the identity when the file has no VERTEX lines)."""
     n, G = len(pg), pg.group
     i, j = pg.edges[:, 0], pg.edges[:, 1]
     m = len(i)
     col = np.arange(n) - 1
     col[0] = -1
     cov = np.linalg.inv(pg.information)
-    X0 = pg.poses[0]
+    X0 = _root(pg)
     if G is SE2:
         tree = odometry_init(pg)
         th_tree = np.arctan2(tree.params[:, 3], tree.params[:, 2])
@@ -159,8 +166,12 @@ def _block_diag(W: np.ndarray) -> sp.csr_matrix:
 
 
 def initialize(pg: PoseGraph, method: str) -> object:
-    """Initial poses by ``method``: ``file``, ``odometry`` or ``lago``."""
+    """Initial poses by ``method``: ``file``, ``odometry`` or ``lago``. ``file`` needs VERTEX lines; the other two
+    need only the edges."""
     if method == "file":
+        if not pg.has_vertices:
+            raise ValueError("init 'file' needs the file's VERTEX lines, and this graph has only edges: "
+                             "use odometry or lago")
         return pg.poses
     if method == "odometry":
         return odometry_init(pg)
