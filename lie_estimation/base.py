@@ -34,6 +34,36 @@ def _as_float_array(x: ArrayLike, last: int, what: str) -> np.ndarray:
     return a
 
 
+def _tangent(x: ArrayLike, n: int, op: str, cls: type) -> np.ndarray:
+    """A tangent vector (..., n) as float64, refused (ValueError naming ``cls.op`` and the first bad batch index) if
+    it holds NaN or Inf; for the groups whose single-element Exp is a tuple kernel (``_tuple_exp``), a single vector
+    is left to the caller, which checks the tuple it gives (_check_single).
+
+    Exp and ⊕ map finite tangents to finite parameters (up to overflow, for magnitudes near the float range), so
+    this check on the input is what keeps every element the library makes finite. For a single vector the fast
+    test is a sum, finite whenever every term is; only a non-finite sum (NaN, Inf, or an overflow of huge terms)
+    pays for the element-wise test.
+    """
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] != n:
+        raise ValueError(f"tangent vector must have shape (..., {n}), got {a.shape}")
+    if a.ndim > 1:
+        if not np.isfinite(a).all():  # measured cheaper on batches than a sum (and exact)
+            _check_finite(a, f"{op}: tangent vector", cls)
+    elif not cls._tuple_exp and not math.isfinite(sum(a.tolist())):
+        _check_finite(a, f"{op}: tangent vector", cls)
+    return a
+
+
+def _check_single(raw: tuple, tau: np.ndarray, op: str, cls: type) -> None:
+    """The check of a single tangent τ on the tuple of parameters computed from it (Exp(τ), X ⊕ τ), called when
+    their sum is not finite (the callers test that inline: for one element it costs half of testing τ, there being
+    no list to build). Raises ValueError naming the tangent, or the overflow of the result; returns if neither."""
+    _check_finite(tau, f"{op}: tangent vector", cls)
+    if not all(map(math.isfinite, raw)):
+        raise ValueError(f"{cls.__name__}.{op}: the result overflows (not finite)")
+
+
 def _broadcast_matrix(J: np.ndarray, shape: tuple) -> np.ndarray:
     """Give a Jacobian the batch shape of the result (a fresh, writable array)."""
     if J.shape[:-2] == shape:
@@ -53,17 +83,8 @@ def _check_finite(a: np.ndarray, what: str, cls: type | None = None) -> None:
     """Raise ValueError naming the first batch index of ``a`` (..., k) that holds NaN or Inf; the message starts
     with ``cls.what`` (built only then: formatting it on every call would cost more than the test).
 
-    Every way of making a group element from numbers goes through this (or the constructor): Exp, ⊕ and the
-    named constructors map finite inputs to finite parameters, so checking the input is enough, and cheaper than
-    checking the output. The fast test is a sum, which is finite whenever every term is; only a non-finite sum
-    (NaN, Inf, or an overflow of huge finite terms) pays for the element-wise test.
+    Callers run it when the fast test of :func:`_tangent` (or their own) failed; it returns when nothing is bad.
     """
-    if a.ndim == 1:
-        # a single vector: a Python sum over a list is ~5x cheaper than any numpy call on 1-6 elements
-        if math.isfinite(sum(a.tolist())):
-            return
-    elif math.isfinite(np.add.reduce(a, axis=None)):
-        return
     bad = ~np.isfinite(a)
     if a.ndim:
         bad = bad.any(axis=-1)
@@ -99,6 +120,8 @@ class LieGroup:
     dim: ClassVar[int]
     """Size of the vectors the group acts on."""
     _nparams: ClassVar[int]
+    _tuple_exp: ClassVar[bool] = False
+    """Whether ``_exp`` of a single tangent returns a kernel's tuple of floats (checked on it, see _tangent)."""
 
     # A single element computed by the library keeps its parameters as a tuple of floats until someone reads
     # ``params`` (see _math.evaluate); everything else holds a read-only float64 array.
@@ -161,9 +184,15 @@ class LieGroup:
     @classmethod
     def exp(cls: type[G], tau: ArrayLike, jacobians: bool = False) -> Any:
         """Exp: tangent vector (..., DoF) -> group element, eq. (23). Jacobian: Jr(τ), eq. (67)."""
-        tau = _as_float_array(tau, cls.DoF, "tangent vector")
-        _check_finite(tau, "exp: tangent vector", cls)
-        X = cls._wrap(cls._exp(tau))
+        tau = _tangent(tau, cls.DoF, "exp", cls)
+        try:
+            raw = cls._exp(tau)
+        except ValueError:  # the math module's domain error on an infinite angle
+            _check_finite(tau, "exp: tangent vector", cls)
+            raise
+        if type(raw) is tuple and not math.isfinite(sum(raw)):
+            _check_single(raw, tau, "exp", cls)
+        X = cls._wrap(raw)
         if jacobians:
             return X, cls.jr(tau)
         return X
@@ -429,13 +458,34 @@ class LieGroup:
 
     def rplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Right plus X ⊕ τ = X∘Exp(τ), eq. (25). Jacobians: Ad_{Exp(τ)}⁻¹ and Jr(τ), eqs. (80-81)."""
-        tau = _as_float_array(tau, self.DoF, "tangent vector")
-        _check_finite(tau, "rplus: tangent vector", type(self))
+        cls = type(self)
+        tau = _tangent(tau, self.DoF, "rplus", cls)
         if jacobians:
-            raw, F, G = self._rplus_jacobians(tau)
-            Y = type(self)._wrap(raw)
+            if cls._tuple_exp and tau.ndim == 1 and self.shape:  # one tangent for a batch: checked before the
+                _check_finite(tau, "rplus: tangent vector", cls)   # batch runs on it (it is cheap beside the batch)
+            try:
+                raw, F, G = self._rplus_jacobians(tau)
+            except ValueError:
+                _check_finite(tau, "rplus: tangent vector", cls)
+                raise
+            if type(raw) is tuple and not math.isfinite(sum(raw)):
+                _check_single(raw, tau, "rplus", cls)
+            Y = cls._wrap(raw)
             return Y, _broadcast_matrix(F, Y.shape), _broadcast_matrix(G, Y.shape)
-        return type(self)._wrap(self._compose(type(self)._wrap(self._exp(tau))))
+        E = self._exp_checked(tau, "rplus")
+        return cls._wrap(self._compose(cls._wrap(E)))
+
+    def _exp_checked(self, tau: np.ndarray, op: str) -> Any:
+        """Parameters of Exp(τ) for ⊕, a single τ checked on them (composing two valid elements is valid)."""
+        cls = type(self)
+        try:
+            E = self._exp(tau)
+        except ValueError:
+            _check_finite(tau, f"{op}: tangent vector", cls)
+            raise
+        if type(E) is tuple and not math.isfinite(sum(E)):
+            _check_single(E, tau, op, cls)
+        return E
 
     def _rplus_jacobians(self, tau: np.ndarray) -> tuple:
         """Parameters of X ⊕ τ, Ad_{Exp(τ)}⁻¹ and Jr(τ); a group may fuse them into one kernel."""
@@ -453,9 +503,8 @@ class LieGroup:
 
     def lplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Left plus τ ⊕ X = Exp(τ)∘X, eq. (27). Jacobians: I and Ad_X⁻¹ Jr(τ)."""
-        tau = _as_float_array(tau, self.DoF, "tangent vector")
-        _check_finite(tau, "lplus: tangent vector", type(self))
-        E = type(self)._wrap(self._exp(tau))
+        tau = _tangent(tau, self.DoF, "lplus", type(self))
+        E = type(self)._wrap(self._exp_checked(tau, "lplus"))
         Y = type(self)._wrap(E._compose(self))
         if jacobians:
             J_tau = _broadcast_matrix(self._inverse_adjoint() @ self.jr(tau), Y.shape)

@@ -159,6 +159,7 @@ class SE2(LieGroup):
     dim: ClassVar[int] = 2
     _nparams: ClassVar[int] = 4
     __slots__ = ()
+    _tuple_exp: ClassVar[bool] = True
 
     @classmethod
     def _normalize(cls, p: np.ndarray) -> np.ndarray:

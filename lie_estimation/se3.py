@@ -185,6 +185,7 @@ class SE3(LieGroup):
     dim: ClassVar[int] = 3
     _nparams: ClassVar[int] = 7
     __slots__ = ()
+    _tuple_exp: ClassVar[bool] = True
 
     @classmethod
     def _normalize(cls, p: np.ndarray) -> np.ndarray:

@@ -197,6 +197,7 @@ class SO3(LieGroup):
     dim: ClassVar[int] = 3
     _nparams: ClassVar[int] = 4
     __slots__ = ()
+    _tuple_exp: ClassVar[bool] = True
 
     @classmethod
     def _normalize(cls, p: np.ndarray) -> np.ndarray:
