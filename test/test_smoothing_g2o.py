@@ -133,3 +133,106 @@ def test_cli_optimize(tmp_path, capsys):
 
     with pytest.raises(CommandError):
         cmd.run(parser.parse_args(["optimize", str(tmp_path / "missing.g2o")]))
+
+
+# ----- files from elsewhere and hostile input (issues 12 §6, 13 item 15) --------------------------------------------
+def _edges_only(text: str) -> str:
+    return "".join(line + "\n" for line in text.splitlines() if line.startswith("EDGE"))
+
+
+@pytest.mark.parametrize("G", [SE2, SE3], ids=lambda g: g.__name__)
+@pytest.mark.parametrize("init", ["odometry", "lago"])
+def test_a_file_of_edges_only_is_initialised_from_the_edges(G, init, tmp_path):
+    text, X = _ring(G, 9, np.random.default_rng(5))
+    path = tmp_path / "edges.g2o"
+    path.write_text(_edges_only(text))
+    pg = read_g2o(path)
+    assert not pg.has_vertices and pg.poses is None
+    assert list(pg.ids) == list(range(9)) and len(pg.edges) == 9
+    g = pg.graph(initialize(pg, init))
+    res = optimize(g)
+    assert res.chi2 < 1e-8
+    for i in range(9):  # the ring starts at the identity, where the first vertex is put
+        assert np.allclose(g.value(i).rminus(X[i]), 0, atol=1e-5)
+
+
+def test_a_file_of_edges_only_names_the_init_it_needs(tmp_path):
+    text, _ = _ring(SE2, 5, np.random.default_rng(6))
+    path = tmp_path / "edges.g2o"
+    path.write_text(_edges_only(text))
+    pg = read_g2o(path)
+    with pytest.raises(ValueError, match="odometry or lago"):
+        initialize(pg, "file")
+    with pytest.raises(ValueError, match="only EDGE lines"):
+        pg.graph()
+
+
+def test_edges_only_ids_need_not_be_consecutive(tmp_path):
+    path = tmp_path / "e.g2o"
+    path.write_text("EDGE_SE2 10 30 1 0 0 1 0 0 1 0 1\nEDGE_SE2 30 20 1 0 0 1 0 0 1 0 1\n")
+    pg = read_g2o(path)
+    assert list(pg.ids) == [10, 20, 30]
+    X = initialize(pg, "odometry")
+    assert np.allclose(X.params[2], [1.0, 0.0, 1.0, 0.0]) and np.allclose(X.params[1], [2.0, 0.0, 1.0, 0.0])
+
+
+@pytest.mark.parametrize("text,match", [
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 0\nFIX 7\n",
+     r":5: FIX names vertex 7, which the graph does not have"),
+    ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 2\n", r":2: FIX names vertex 2"),
+    ("VERTEX_SE2 1e30 0 0 0\n", r":1: vertex id 1e30 is out of range"),
+    ("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1e30 1 0 0 1 0 0 1 0 1\n", r":2: vertex id 1e30 is out of range"),
+    ("VERTEX_SE2 99999999999999999999 0 0 0\n", r":1: vertex id 99999999999999999999 is out of range"),
+    ("VERTEX_SE2 1.5 0 0 0\n", r":1: vertex id '1.5' is not an integer"),
+    ("VERTEX_SE2 nan 0 0 0\n", r":1: vertex id 'nan' is not an integer"),
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 0 1 0 0\n", r":2: vertex 0 defined twice"),
+    ("FIX x\nVERTEX_SE2 0 0 0 0\n", r":1: FIX needs integer vertex ids, got 'x'"),
+])
+def test_bad_ids_name_the_line(tmp_path, text, match):
+    path = tmp_path / "bad.g2o"
+    path.write_text(text)
+    with pytest.raises(G2oError, match=match):
+        read_g2o(path)
+
+
+def _cli(argv, capsys):
+    from lie_estimation.cli import main
+
+    status = main(["optimize", *map(str, argv)])
+    out, err = capsys.readouterr()
+    return status, out, err
+
+
+def test_cli_optimizes_a_file_of_edges_only_and_says_how_it_started(tmp_path, capsys):
+    text, _ = _ring(SE3, 6, np.random.default_rng(7))
+    path = tmp_path / "edges.g2o"
+    path.write_text(_edges_only(text))
+    status, out, err = _cli([path, "--init", "lago"], capsys)
+    assert status == 0, err
+    assert "6 vertices (the file has no VERTEX lines: made from the edges' ids)" in out and "init lago" in out
+    status, out, err = _cli([path], capsys)  # the default init is the file's vertices, which it has not
+    assert status == 2 and err.count("\n") == 1 and "use --init odometry or --init lago" in err
+
+
+@pytest.mark.parametrize("text", ["VERTEX_SE2 1e30 0 0 0\n",
+                                  "VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 3\n"])
+def test_cli_refuses_bad_ids_in_one_line(tmp_path, capsys, text):
+    path = tmp_path / "bad.g2o"
+    path.write_text(text)
+    status, out, err = _cli([path], capsys)
+    assert status == 2 and err.count("\n") == 1 and "Traceback" not in err and f"{path}:" in err
+
+
+def test_singular_gauss_newton_fails_with_a_status(tmp_path, capsys):
+    # vertex 2 has no edge: H is singular, which Gauss-Newton cannot solve (LM's damping can)
+    path = tmp_path / "g.g2o"
+    out_path = tmp_path / "out.g2o"
+    path.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nVERTEX_SE2 2 2 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\n")
+    res = optimize(read_g2o(path).graph(), method="gn")
+    assert res.failed and not res.converged and "singular" in res.reason
+    status, out, err = _cli([path, "--solver", "gn", "--output", out_path], capsys)
+    assert status == 1 and err.count("\n") == 1 and "singular system" in err
+    assert not out_path.exists()  # not a solution: nothing written
+    status, out, err = _cli([path, "--solver", "lm"], capsys)
+    assert status == 0, err
+    assert not optimize(read_g2o(path).graph(), method="lm").failed

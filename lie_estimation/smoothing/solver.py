@@ -81,7 +81,11 @@ class IterationRecord:
 
 @dataclasses.dataclass
 class SolverResult:
-    """The outcome: final values (also written into the graph), the report, why it stopped."""
+    """The outcome: final values (also written into the graph), the report, why it stopped.
+
+    ``failed`` is set when the linear system could not be solved (Gauss-Newton on a singular system): the values
+    are then those of the last accepted iteration, not a solution, and ``reason`` says why.
+    """
 
     values: dict
     initial_cost: float
@@ -93,6 +97,7 @@ class SolverResult:
     reason: str
     time: float
     linear_solver: str
+    failed: bool = False
 
     def report(self) -> str:
         """GTSAM-verbose-like text: the initial cost, one line per iteration, the stop reason."""
@@ -327,7 +332,7 @@ def optimize(graph: Graph, options: Optional[SolverOptions] = None, callback: Op
     initial_cost, initial_chi2 = cost, chi2
     lam = opts.lambda_initial if opts.method == "lm" else 0.0
     records: list[IterationRecord] = []
-    converged, reason = False, "maximum iterations reached"
+    converged, failed, reason = False, False, "maximum iterations reached"
     diag = data[lin.diag_slots].copy()
     for it in range(1, opts.max_iterations + 1):
         tries = 0
@@ -349,7 +354,7 @@ def optimize(graph: Graph, options: Optional[SolverOptions] = None, callback: Op
                 new_cost, new_chi2 = lin.cost(new_values)
             if opts.method == "gn":
                 if not ok:
-                    reason = "singular system (Gauss-Newton); fix a gauge or use lm"
+                    failed, reason = True, "singular system (Gauss-Newton); fix a gauge or use lm"
                     break
                 accepted = True
                 break
@@ -391,7 +396,7 @@ def optimize(graph: Graph, options: Optional[SolverOptions] = None, callback: Op
             break
     graph.set_values(values)
     return SolverResult(graph.values(), initial_cost, initial_chi2, cost, chi2, records, converged, reason,
-                        time.perf_counter() - t0, linsolver.name)
+                        time.perf_counter() - t0, linsolver.name, failed)
 
 
 def marginal_covariances(graph: Graph, keys: Sequence[Hashable], joint: bool = False,
