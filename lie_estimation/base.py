@@ -127,6 +127,9 @@ class LieGroup:
     # ``params`` (see _math.evaluate); everything else holds a read-only float64 array.
     __slots__ = ("_v",)
 
+    # numpy's operators defer to ours (an array == X is False, not an object array of X's elements)
+    __array_ufunc__ = None
+
     # ----------------------------------------------------------------------------------------------------------
     # Construction
     # ----------------------------------------------------------------------------------------------------------
@@ -179,6 +182,11 @@ class LieGroup:
     def from_matrix(cls: type[G], M: ArrayLike) -> G:
         """From the matrix representation (rotation matrix, or homogeneous transform for SE(n))."""
         M = np.asarray(M, dtype=np.float64)
+        if M.ndim >= 2:
+            bad = ~np.isfinite(M).all(axis=(-2, -1))
+            if bad.any():
+                raise ValueError(f"{cls.__name__}.from_matrix: matrix contains NaN or Inf at batch index "
+                                 f"{_first_bad_index(bad)}")
         return cls(cls._from_matrix_params(M))
 
     @classmethod

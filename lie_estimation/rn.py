@@ -36,7 +36,7 @@ class Rn(LieGroup):
         if int(n) != n or n < 1:
             raise ValueError(f"Rn.of needs a positive integer dimension, got {n!r}")
         n = int(n)
-        return type(f"R{n}", (Rn,), {"DoF": n, "dim": n, "_nparams": n, "__slots__": ()})
+        return type(f"R{n}", (Rn,), {"DoF": n, "dim": n, "_nparams": n, "__slots__": (), "__module__": __name__})
 
     @classmethod
     def _require_n(cls) -> int:
@@ -129,3 +129,10 @@ class Rn(LieGroup):
     @property
     def translation(self) -> np.ndarray:
         return np.array(self.params)
+
+
+def __getattr__(name: str) -> type:
+    # Rn.of(n) classes are made on demand; naming them here lets pickle find R3 & co. by reference (PEP 562)
+    if name[:1] == "R" and name[1:].isdigit() and int(name[1:]) > 0:
+        return Rn.of(int(name[1:]))
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
