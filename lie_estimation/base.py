@@ -106,7 +106,6 @@ def _check_last_row(M: np.ndarray, name: str) -> None:
                          f"is not ({row})")
 
 
-
 class LieGroup:
     """An immutable, batch-shaped element (or array of elements) of a matrix Lie group.
 
@@ -193,14 +192,7 @@ class LieGroup:
     def exp(cls: type[G], tau: ArrayLike, jacobians: bool = False) -> Any:
         """Exp: tangent vector (..., DoF) -> group element, eq. (23). Jacobian: Jr(τ), eq. (67)."""
         tau = _tangent(tau, cls.DoF, "exp", cls)
-        try:
-            raw = cls._exp(tau)
-        except ValueError:  # the math module's domain error on an infinite angle
-            _check_finite(tau, "exp: tangent vector", cls)
-            raise
-        if type(raw) is tuple and not math.isfinite(sum(raw)):
-            _check_single(raw, tau, "exp", cls)
-        X = cls._wrap(raw)
+        X = cls._wrap(cls._exp_checked(tau, "exp"))
         if jacobians:
             return X, cls.jr(tau)
         return X
@@ -483,12 +475,12 @@ class LieGroup:
         E = self._exp_checked(tau, "rplus")
         return cls._wrap(self._compose(cls._wrap(E)))
 
-    def _exp_checked(self, tau: np.ndarray, op: str) -> Any:
-        """Parameters of Exp(τ) for ⊕, a single τ checked on them (composing two valid elements is valid)."""
-        cls = type(self)
+    @classmethod
+    def _exp_checked(cls, tau: np.ndarray, op: str) -> Any:
+        """Parameters of Exp(τ) (for Exp, ⊕), a single τ checked on them (composing two valid elements is valid)."""
         try:
-            E = self._exp(tau)
-        except ValueError:
+            E = cls._exp(tau)
+        except ValueError:  # the math module's domain error on an infinite angle
             _check_finite(tau, f"{op}: tangent vector", cls)
             raise
         if type(E) is tuple and not math.isfinite(sum(E)):

@@ -21,7 +21,8 @@ UNIT_ROUNDING = 4 * np.finfo(np.float64).eps
 def normalize_unit(p: np.ndarray, what: str, name: str) -> np.ndarray:
     """Renormalise the unit-norm block ``p`` in place if within tolerance, else raise ValueError naming the index."""
     n = np.sqrt(np.sum(p * p, axis=-1))
-    bad = np.abs(n - 1.0) > UNIT_TOLERANCE
+    off = np.abs(n - 1.0)
+    bad = off > UNIT_TOLERANCE
     if np.any(bad):
         idx = _first_bad_index(bad)
         raise ValueError(
@@ -30,7 +31,11 @@ def normalize_unit(p: np.ndarray, what: str, name: str) -> np.ndarray:
         )
     # A block already unit to rounding (as every value the library computes is) is kept bit for bit, so that
     # G(X.params) == X exactly and renormalising twice is renormalising once.
-    p /= np.where(np.abs(n - 1.0) <= UNIT_ROUNDING, 1.0, n)[..., None]
+    if n.ndim == 0:
+        if off > UNIT_ROUNDING:
+            p /= n
+        return p
+    p /= np.where(off <= UNIT_ROUNDING, 1.0, n)[..., None]
     return p
 
 

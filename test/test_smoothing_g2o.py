@@ -95,6 +95,17 @@ def test_odometry_init_composes_the_chain(tmp_path):
     ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 -1\n", r":3: information matrix is not positive"),
     ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 2\n", r"vertex 0: quaternion norm 2"),
     ("# nothing\n", r"no vertex or edge"),
+    # ids (issue 13 item 15): each refused naming the line
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 0\nFIX 7\n",
+     r":5: FIX names vertex 7, which the graph does not have"),
+    ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 2\n", r":2: FIX names vertex 2"),
+    ("VERTEX_SE2 1e30 0 0 0\n", r":1: vertex id 1e30 is out of range"),
+    ("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1e30 1 0 0 1 0 0 1 0 1\n", r":2: vertex id 1e30 is out of range"),
+    ("VERTEX_SE2 99999999999999999999 0 0 0\n", r":1: vertex id 99999999999999999999 is out of range"),
+    ("VERTEX_SE2 1.5 0 0 0\n", r":1: vertex id '1.5' is not an integer"),
+    ("VERTEX_SE2 nan 0 0 0\n", r":1: vertex id 'nan' is not an integer"),
+    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 0 1 0 0\n", r":2: vertex 0 defined twice"),
+    ("FIX x\nVERTEX_SE2 0 0 0 0\n", r":1: FIX needs integer vertex ids, got 'x'"),
 ])
 def test_malformed_files_name_the_line(tmp_path, text, match):
     path = tmp_path / "bad.g2o"
@@ -174,25 +185,6 @@ def test_edges_only_ids_need_not_be_consecutive(tmp_path):
     assert list(pg.ids) == [10, 20, 30]
     X = initialize(pg, "odometry")
     assert np.allclose(X.params[2], [1.0, 0.0, 1.0, 0.0]) and np.allclose(X.params[1], [2.0, 0.0, 1.0, 0.0])
-
-
-@pytest.mark.parametrize("text,match", [
-    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nEDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 0\nFIX 7\n",
-     r":5: FIX names vertex 7, which the graph does not have"),
-    ("EDGE_SE2 0 1 1 0 0 1 0 0 1 0 1\nFIX 2\n", r":2: FIX names vertex 2"),
-    ("VERTEX_SE2 1e30 0 0 0\n", r":1: vertex id 1e30 is out of range"),
-    ("VERTEX_SE2 0 0 0 0\nEDGE_SE2 0 1e30 1 0 0 1 0 0 1 0 1\n", r":2: vertex id 1e30 is out of range"),
-    ("VERTEX_SE2 99999999999999999999 0 0 0\n", r":1: vertex id 99999999999999999999 is out of range"),
-    ("VERTEX_SE2 1.5 0 0 0\n", r":1: vertex id '1.5' is not an integer"),
-    ("VERTEX_SE2 nan 0 0 0\n", r":1: vertex id 'nan' is not an integer"),
-    ("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 0 1 0 0\n", r":2: vertex 0 defined twice"),
-    ("FIX x\nVERTEX_SE2 0 0 0 0\n", r":1: FIX needs integer vertex ids, got 'x'"),
-])
-def test_bad_ids_name_the_line(tmp_path, text, match):
-    path = tmp_path / "bad.g2o"
-    path.write_text(text)
-    with pytest.raises(G2oError, match=match):
-        read_g2o(path)
 
 
 def _cli(argv, capsys):

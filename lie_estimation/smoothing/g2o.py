@@ -4,7 +4,8 @@ Lines: ``VERTEX_SE2 id x y θ``, ``EDGE_SE2 i j dx dy dθ`` + 6 upper-triangular
 ``VERTEX_SE3:QUAT id x y z qx qy qz qw``, ``EDGE_SE3:QUAT i j dx dy dz qx qy qz qw`` + 21 entries (order x, y, z,
 rx, ry, rz). Both orders are the library's tangent order (ρ, θ), so the information is used as is, on the
 tangent-space error Log(Z⁻¹X_i⁻¹X_j). ``FIX id`` marks fixed vertices; other tags are errors (they would change
-the problem silently). Errors name the file and the line.
+the problem silently). Errors name the file and the line. A file of EDGE lines only is a graph without vertex
+values, which an initialisation (``smoothing.init``: odometry, lago) provides.
 """
 
 from __future__ import annotations
