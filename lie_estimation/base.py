@@ -14,6 +14,7 @@ From these, this class derives ⊕, ⊖, between, interpolation, the left Jacobi
 
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar, Sequence, TypeVar, Union
 
 import numpy as np
@@ -33,6 +34,36 @@ def _as_float_array(x: ArrayLike, last: int, what: str) -> np.ndarray:
     return a
 
 
+def _tangent(x: ArrayLike, n: int, op: str, cls: type) -> np.ndarray:
+    """A tangent vector (..., n) as float64, refused (ValueError naming ``cls.op`` and the first bad batch index) if
+    it holds NaN or Inf; for the groups whose single-element Exp is a tuple kernel (``_tuple_exp``), a single vector
+    is left to the caller, which checks the tuple it gives (_check_single).
+
+    Exp and ⊕ map finite tangents to finite parameters (up to overflow, for magnitudes near the float range), so
+    this check on the input is what keeps every element the library makes finite. For a single vector the fast
+    test is a sum, finite whenever every term is; only a non-finite sum (NaN, Inf, or an overflow of huge terms)
+    pays for the element-wise test.
+    """
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 0 or a.shape[-1] != n:
+        raise ValueError(f"tangent vector must have shape (..., {n}), got {a.shape}")
+    if a.ndim > 1:
+        if not np.isfinite(a).all():  # measured cheaper on batches than a sum (and exact)
+            _check_finite(a, f"{op}: tangent vector", cls)
+    elif not cls._tuple_exp and not math.isfinite(sum(a.tolist())):
+        _check_finite(a, f"{op}: tangent vector", cls)
+    return a
+
+
+def _check_single(raw: tuple, tau: np.ndarray, op: str, cls: type) -> None:
+    """The check of a single tangent τ on the tuple of parameters computed from it (Exp(τ), X ⊕ τ), called when
+    their sum is not finite (the callers test that inline: for one element it costs half of testing τ, there being
+    no list to build). Raises ValueError naming the tangent, or the overflow of the result; returns if neither."""
+    _check_finite(tau, f"{op}: tangent vector", cls)
+    if not all(map(math.isfinite, raw)):
+        raise ValueError(f"{cls.__name__}.{op}: the result overflows (not finite)")
+
+
 def _broadcast_matrix(J: np.ndarray, shape: tuple) -> np.ndarray:
     """Give a Jacobian the batch shape of the result (a fresh, writable array)."""
     if J.shape[:-2] == shape:
@@ -48,6 +79,33 @@ def _first_bad_index(mask: np.ndarray) -> tuple:
     return tuple(int(i) for i in np.argwhere(mask)[0]) if mask.ndim else ()
 
 
+def _check_finite(a: np.ndarray, what: str, cls: type | None = None) -> None:
+    """Raise ValueError naming the first batch index of ``a`` (..., k) that holds NaN or Inf; the message starts
+    with ``cls.what`` (built only then: formatting it on every call would cost more than the test).
+
+    Callers run it when the fast test of :func:`_tangent` (or their own) failed; it returns when nothing is bad.
+    """
+    bad = ~np.isfinite(a)
+    if a.ndim:
+        bad = bad.any(axis=-1)
+    if bad.any():
+        what = what if cls is None else f"{cls.__name__}.{what}"
+        raise ValueError(f"{what} contains NaN or Inf at batch index {_first_bad_index(bad)}")
+
+
+def _check_last_row(M: np.ndarray, name: str) -> None:
+    """Raise ValueError naming the batch index unless the last row of the homogeneous matrices M is (0, ..., 0, 1)
+    (NaN fails: the comparison is written so that it must hold, not so that its negation must fail)."""
+    n = M.shape[-1]
+    bottom = np.zeros(n)
+    bottom[-1] = 1.0
+    bad = ~(np.abs(M[..., -1, :] - bottom) <= 1e-9).all(axis=-1)
+    if np.any(bad):
+        row = ", ".join(["0"] * (n - 1) + ["1"])
+        raise ValueError(f"{name}: last row of the homogeneous matrix at batch index {_first_bad_index(bad)} "
+                         f"is not ({row})")
+
+
 class LieGroup:
     """An immutable, batch-shaped element (or array of elements) of a matrix Lie group.
 
@@ -61,10 +119,15 @@ class LieGroup:
     dim: ClassVar[int]
     """Size of the vectors the group acts on."""
     _nparams: ClassVar[int]
+    _tuple_exp: ClassVar[bool] = False
+    """Whether ``_exp`` of a single tangent returns a kernel's tuple of floats (checked on it, see _tangent)."""
 
     # A single element computed by the library keeps its parameters as a tuple of floats until someone reads
     # ``params`` (see _math.evaluate); everything else holds a read-only float64 array.
     __slots__ = ("_v",)
+
+    # numpy's operators defer to ours (an array == X is False, not an object array of X's elements)
+    __array_ufunc__ = None
 
     # ----------------------------------------------------------------------------------------------------------
     # Construction
@@ -118,13 +181,18 @@ class LieGroup:
     def from_matrix(cls: type[G], M: ArrayLike) -> G:
         """From the matrix representation (rotation matrix, or homogeneous transform for SE(n))."""
         M = np.asarray(M, dtype=np.float64)
+        if M.ndim >= 2:
+            bad = ~np.isfinite(M).all(axis=(-2, -1))
+            if bad.any():
+                raise ValueError(f"{cls.__name__}.from_matrix: matrix contains NaN or Inf at batch index "
+                                 f"{_first_bad_index(bad)}")
         return cls(cls._from_matrix_params(M))
 
     @classmethod
     def exp(cls: type[G], tau: ArrayLike, jacobians: bool = False) -> Any:
         """Exp: tangent vector (..., DoF) -> group element, eq. (23). Jacobian: Jr(τ), eq. (67)."""
-        tau = _as_float_array(tau, cls.DoF, "tangent vector")
-        X = cls._wrap(cls._exp(tau))
+        tau = _tangent(tau, cls.DoF, "exp", cls)
+        X = cls._wrap(cls._exp_checked(tau, "exp"))
         if jacobians:
             return X, cls.jr(tau)
         return X
@@ -265,6 +333,67 @@ class LieGroup:
             raise TypeError(f"{op} needs two {type(self).__name__} values, got {type(other).__name__}")
 
     # ----------------------------------------------------------------------------------------------------------
+    # Comparison (docs/conventions.md, "Equality and closeness")
+    # ----------------------------------------------------------------------------------------------------------
+    @classmethod
+    def _canonical(cls, p: np.ndarray) -> np.ndarray:
+        """The parameters with the storage's redundancy removed (a quaternion and its negation are one element)."""
+        return p
+
+    def __eq__(self, other: Any) -> Any:
+        """Exact equality of the whole value: same group, same batch shape, the same elements bit for bit (a
+        quaternion q and −q being the same rotation). One bool, like ``np.array_equal``; ``isclose`` compares
+        element by element with tolerances."""
+        if not isinstance(other, LieGroup):
+            return NotImplemented
+        if type(other) is not type(self):
+            return False
+        a, b = self.params, other.params
+        if a.shape != b.shape:
+            return False
+        return bool(np.array_equal(self._canonical(a), self._canonical(b)))
+
+    def __hash__(self) -> int:
+        # Values are immutable, so they hash, consistently with ==: −0.0 + 0.0 is 0.0, and NaN never occurs.
+        p = self._canonical(self.params) + 0.0
+        return hash((type(self), p.shape, p.tobytes()))
+
+    def _isclose(self, other: "LieGroup", rtol: float, atol: float) -> np.ndarray:
+        """Element-wise closeness (see isclose) of the rotation part, the translation part or both."""
+        cls = type(self)
+        has_rotation, has_translation = hasattr(cls, "rotation"), hasattr(cls, "translation")
+        if not (has_rotation or has_translation):
+            raise NotImplementedError(f"{cls.__name__} defines no closeness")
+        ok = np.ones(np.broadcast_shapes(self.shape, other.shape), dtype=bool)
+        if has_rotation:
+            # the angle of R_X⁻¹R_Y, through the group: q and −q are at angle 0
+            angle = np.linalg.norm(other.rotation.rminus(self.rotation), axis=-1)
+            ok &= angle <= atol + rtol
+        if has_translation:
+            ta, tb = self.translation, other.translation
+            gap = np.linalg.norm(tb - ta, axis=-1)
+            ok &= gap <= atol + rtol * np.maximum(np.linalg.norm(ta, axis=-1), np.linalg.norm(tb, axis=-1))
+        return ok
+
+    def isclose(self, other: "LieGroup", rtol: float = 1e-5, atol: float = 1e-8) -> Any:
+        """Element-wise closeness, broadcast over the batch shapes like ``np.isclose`` (and with its defaults).
+
+        Rotations are close when the angle of R_X⁻¹R_Y is at most ``atol + rtol`` (an angle has the scale of one
+        radian; q and −q are at angle 0); translations when ‖t_Y − t_X‖ ≤ atol + rtol·max(‖t_X‖, ‖t_Y‖), in the
+        parent frame; an SE(n) element needs both, a Bundle every block. Returns a bool array of the broadcast
+        batch shape (a numpy bool for single elements).
+        """
+        self._check_same(other, "isclose")
+        if rtol < 0 or atol < 0:
+            raise ValueError(f"tolerances must be >= 0, got rtol={rtol}, atol={atol}")
+        out = self._isclose(other, float(rtol), float(atol))
+        return out[()] if out.ndim == 0 else out
+
+    def allclose(self, other: "LieGroup", rtol: float = 1e-5, atol: float = 1e-8) -> bool:
+        """Whether every element pair is close (see isclose), like ``np.allclose``."""
+        return bool(np.all(self.isclose(other, rtol, atol)))
+
+    # ----------------------------------------------------------------------------------------------------------
     # Group operations with Jacobians (section III-B)
     # ----------------------------------------------------------------------------------------------------------
     def log(self, jacobians: bool = False) -> Any:
@@ -329,12 +458,34 @@ class LieGroup:
 
     def rplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Right plus X ⊕ τ = X∘Exp(τ), eq. (25). Jacobians: Ad_{Exp(τ)}⁻¹ and Jr(τ), eqs. (80-81)."""
-        tau = _as_float_array(tau, self.DoF, "tangent vector")
+        cls = type(self)
+        tau = _tangent(tau, self.DoF, "rplus", cls)
         if jacobians:
-            raw, F, G = self._rplus_jacobians(tau)
-            Y = type(self)._wrap(raw)
+            if cls._tuple_exp and tau.ndim == 1 and self.shape:  # one tangent for a batch: checked before the
+                _check_finite(tau, "rplus: tangent vector", cls)   # batch runs on it (it is cheap beside the batch)
+            try:
+                raw, F, G = self._rplus_jacobians(tau)
+            except ValueError:
+                _check_finite(tau, "rplus: tangent vector", cls)
+                raise
+            if type(raw) is tuple and not math.isfinite(sum(raw)):
+                _check_single(raw, tau, "rplus", cls)
+            Y = cls._wrap(raw)
             return Y, _broadcast_matrix(F, Y.shape), _broadcast_matrix(G, Y.shape)
-        return type(self)._wrap(self._compose(type(self)._wrap(self._exp(tau))))
+        E = self._exp_checked(tau, "rplus")
+        return cls._wrap(self._compose(cls._wrap(E)))
+
+    @classmethod
+    def _exp_checked(cls, tau: np.ndarray, op: str) -> Any:
+        """Parameters of Exp(τ) (for Exp, ⊕), a single τ checked on them (composing two valid elements is valid)."""
+        try:
+            E = cls._exp(tau)
+        except ValueError:  # the math module's domain error on an infinite angle
+            _check_finite(tau, f"{op}: tangent vector", cls)
+            raise
+        if type(E) is tuple and not math.isfinite(sum(E)):
+            _check_single(E, tau, op, cls)
+        return E
 
     def _rplus_jacobians(self, tau: np.ndarray) -> tuple:
         """Parameters of X ⊕ τ, Ad_{Exp(τ)}⁻¹ and Jr(τ); a group may fuse them into one kernel."""
@@ -352,8 +503,8 @@ class LieGroup:
 
     def lplus(self: G, tau: ArrayLike, jacobians: bool = False) -> Any:
         """Left plus τ ⊕ X = Exp(τ)∘X, eq. (27). Jacobians: I and Ad_X⁻¹ Jr(τ)."""
-        tau = _as_float_array(tau, self.DoF, "tangent vector")
-        E = type(self)._wrap(self._exp(tau))
+        tau = _tangent(tau, self.DoF, "lplus", type(self))
+        E = type(self)._wrap(self._exp_checked(tau, "lplus"))
         Y = type(self)._wrap(E._compose(self))
         if jacobians:
             J_tau = _broadcast_matrix(self._inverse_adjoint() @ self.jr(tau), Y.shape)

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import ArrayLike, LieGroup, _as_float_array
+from .base import ArrayLike, LieGroup, _as_float_array, _check_last_row, _first_bad_index
 
 __all__ = ["Rn"]
 
@@ -36,7 +36,7 @@ class Rn(LieGroup):
         if int(n) != n or n < 1:
             raise ValueError(f"Rn.of needs a positive integer dimension, got {n!r}")
         n = int(n)
-        return type(f"R{n}", (Rn,), {"DoF": n, "dim": n, "_nparams": n, "__slots__": ()})
+        return type(f"R{n}", (Rn,), {"DoF": n, "dim": n, "_nparams": n, "__slots__": (), "__module__": __name__})
 
     @classmethod
     def _require_n(cls) -> int:
@@ -63,8 +63,12 @@ class Rn(LieGroup):
         n = M.shape[-1] - 1
         if cls is not Rn and n != cls.DoF:
             raise ValueError(f"{cls.__name__}: matrix must be ({cls.DoF + 1}, {cls.DoF + 1}), got {M.shape}")
-        if M.ndim < 2 or M.shape[-2] != n + 1 or np.any(np.abs(M[..., :n, :n] - np.eye(n)) > 1e-9):
+        if M.ndim < 2 or M.shape[-2] != n + 1:
             raise ValueError(f"Rn: not a T(n) matrix [[I, t], [0, 1]] of shape {M.shape}")
+        bad = ~(np.abs(M[..., :n, :n] - np.eye(n)) <= 1e-9).all(axis=(-2, -1))  # NaN fails
+        if np.any(bad):
+            raise ValueError(f"{cls.__name__}: matrix at batch index {_first_bad_index(bad)} is not [[I, t], [0, 1]]")
+        _check_last_row(M, cls.__name__)
         return np.array(M[..., :n, n])
 
     @classmethod
@@ -125,3 +129,10 @@ class Rn(LieGroup):
     @property
     def translation(self) -> np.ndarray:
         return np.array(self.params)
+
+
+def __getattr__(name: str) -> type:
+    # Rn.of(n) classes are made on demand; naming them here lets pickle find R3 & co. by reference (PEP 562)
+    if name[:1] == "R" and name[1:].isdigit() and int(name[1:]) > 0:
+        return Rn.of(int(name[1:]))
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

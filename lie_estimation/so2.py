@@ -7,25 +7,35 @@ from typing import ClassVar
 import numpy as np
 
 from ._math import as_array, evaluate
-from .base import ArrayLike, LieGroup, _as_float_array, _first_bad_index
+from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _first_bad_index
 
 __all__ = ["SO2"]
 
 UNIT_TOLERANCE = 1e-6
 """Parameters whose rotation part is off unit norm by more than this are rejected rather than renormalised."""
 
+UNIT_ROUNDING = 4 * np.finfo(np.float64).eps
+"""Norms within this of one are rounding (the library's own results are within 2 eps): left as they are."""
+
 
 def normalize_unit(p: np.ndarray, what: str, name: str) -> np.ndarray:
     """Renormalise the unit-norm block ``p`` in place if within tolerance, else raise ValueError naming the index."""
     n = np.sqrt(np.sum(p * p, axis=-1))
-    bad = np.abs(n - 1.0) > UNIT_TOLERANCE
+    off = np.abs(n - 1.0)
+    bad = off > UNIT_TOLERANCE
     if np.any(bad):
         idx = _first_bad_index(bad)
         raise ValueError(
             f"{name}: {what} at batch index {idx} has norm {float(np.asarray(n)[idx]):.9g}, "
             f"not 1 within {UNIT_TOLERANCE:g}"
         )
-    p /= n[..., None]
+    # A block already unit to rounding (as every value the library computes is) is kept bit for bit, so that
+    # G(X.params) == X exactly and renormalising twice is renormalising once.
+    if n.ndim == 0:
+        if off > UNIT_ROUNDING:
+            p /= n
+        return p
+    p /= np.where(off <= UNIT_ROUNDING, 1.0, n)[..., None]
     return p
 
 
@@ -137,5 +147,6 @@ class SO2(LieGroup):
     @classmethod
     def from_angle(cls, theta: ArrayLike) -> "SO2":
         """From the angle θ (any shape)."""
-        t = np.asarray(theta, dtype=np.float64)
-        return cls._wrap(cls._exp(t[..., None]))
+        t = np.asarray(theta, dtype=np.float64)[..., None]
+        _check_finite(t, "from_angle: theta", cls)
+        return cls._wrap(cls._exp(t))
