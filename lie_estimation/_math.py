@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["SCALAR", "VECTOR", "evaluate", "block_form", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
+__all__ = ["SCALAR", "VECTOR", "PORTABLE", "evaluate", "evaluate_portable", "block_form", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
 
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""
@@ -74,6 +74,62 @@ VECTOR = SimpleNamespace(
 ``direct(x, *extra)`` elsewhere; in the vector back end ``direct`` sees 1.0 in place of the small entries of ``x``, so
 it may divide by ``x`` freely, and ``series`` sees only the small entries of ``x`` and of the ``extra`` arrays.
 """
+
+
+class _Portable(SimpleNamespace):
+    """The PORTABLE back end; mpmath is imported on first use (the library itself needs numpy only)."""
+
+    def __getattr__(self, name: str) -> Any:  # only reached before the first use
+        from mpmath.libmp import from_float, mpf_atan2, mpf_cos_sin, mpf_exp, round_nearest, to_float
+
+        def one(f: Callable) -> Callable[[float], float]:
+            return lambda x: to_float(f(from_float(x), 53, round_nearest), rnd=round_nearest)
+
+        def cos_sin(x: float) -> tuple[float, float]:
+            c, s = mpf_cos_sin(from_float(x), 53, round_nearest)
+            return to_float(c, rnd=round_nearest), to_float(s, rnd=round_nearest)
+
+        self.__dict__.update(
+            sin=one(lambda x, p, r: mpf_cos_sin(x, p, r, 2)), cos=one(lambda x, p, r: mpf_cos_sin(x, p, r, 1)),
+            tan=one(lambda x, p, r: mpf_cos_sin(x, p, r, 3)), exp=one(mpf_exp), cos_sin=cos_sin,
+            atan2=lambda y, x: to_float(mpf_atan2(from_float(y), from_float(x), 53, round_nearest),
+                                        rnd=round_nearest),
+        )
+        return self.__dict__[name]
+
+
+PORTABLE = _Portable(sqrt=math.sqrt, abs=abs, copysign=math.copysign, guard=_guard_scalar,
+                     where=lambda c, a, b: a if c else b)
+"""Back end for numbers that must not depend on the machine (the simulator's bags): Python floats, with sin, cos,
+tan, atan2 and exp (plus ``cos_sin``) from mpmath's integer arithmetic, rounded to nearest.
+
+The other back ends give different last bits on different CPUs: numpy picks its float64 tan, arctan2, sin, cos,
+exp, log loops at import by CPU feature (SVML on AVX-512 machines: ``numpy.lib.introspect.opt_func_info``), and
+glibc's libm, behind the math module, picks FMA or SSE2 builds of sin, cos, tan, atan, atan2, exp, log and pow
+the same way. Arithmetic and sqrt are correctly rounded by IEEE 754 everywhere, so kernels that use only those
+are portable on any back end. About 100 times slower than SCALAR.
+"""
+
+
+def evaluate_portable(kernel: Callable[..., tuple], *operands: Any) -> np.ndarray:
+    """Run a component kernel element by element with :data:`PORTABLE`; operands broadcast as in :func:`evaluate`.
+
+    Returns an array ``broadcast(leading shapes) + (k,)`` (``(k,)`` for single elements).
+    """
+    arrays = [np.asarray(o if type(o) is np.ndarray else o.params, dtype=np.float64) for o in operands]
+    shape = np.broadcast_shapes(*(a.shape[:-1] for a in arrays))
+    n = math.prod(shape)
+    rows = [np.broadcast_to(a, shape + a.shape[-1:]).reshape(n, a.shape[-1]).tolist() for a in arrays]
+    out = []
+    for i in range(n):
+        args: list = []
+        for r in rows:
+            args += r[i]
+        out.append(kernel(PORTABLE, *args))
+    if not out:
+        k = len(kernel(PORTABLE, *[0.0] * sum(a.shape[-1] for a in arrays)))
+        return np.empty(shape + (k,))
+    return np.array(out, dtype=np.float64).reshape(shape + (-1,))
 
 
 def evaluate(kernel: Callable[..., tuple], *operands: Any) -> Any:

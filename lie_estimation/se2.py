@@ -271,3 +271,9 @@ class SE2(LieGroup):
     def angle(self) -> np.ndarray:
         """Heading θ in (-π, π], shape ``X.shape``."""
         return np.arctan2(self.params[..., 3], self.params[..., 2])
+
+
+# The component kernels of Exp and Log, for other back ends (_math.evaluate_portable); assigned here because inside
+# the class body the names _exp and _log are the methods.
+SE2._exp_kernel = staticmethod(_exp)  # type: ignore[attr-defined]
+SE2._log_kernel = staticmethod(_log)  # type: ignore[attr-defined]

@@ -293,3 +293,9 @@ class SE3(LieGroup):
     def angle(self) -> np.ndarray:
         """Rotation angle in [0, π], shape ``X.shape``."""
         return self.rotation.angle
+
+
+# The component kernels of Exp and Log, for other back ends (_math.evaluate_portable); assigned here because inside
+# the class body the names _exp and _log are the methods.
+SE3._exp_kernel = staticmethod(_exp)  # type: ignore[attr-defined]
+SE3._log_kernel = staticmethod(_log)  # type: ignore[attr-defined]

@@ -24,6 +24,16 @@ random direction times outlier_magnitude, keeping the nominal R_i; dropouts remo
 
 Determinism: one numpy Generator per random stream, spawned from ``seed``, and every stream is drawn the same way
 whatever the other options are, so a run with outliers differs from the clean run by the outliers only.
+
+Portability: the same config gives the same numbers, to the bit, on every machine, because the bundled bags are
+compared byte for byte. numpy's float64 tan, arctan2, sin, cos, exp and log loops, and libm behind the math module,
+are chosen by CPU feature (numpy's AVX-512 tan differs from the others by 1-2 ulp on 25 of the 6001 poses of the
+circle bag), and so are BLAS/LAPACK kernels. So every transcendental function here comes from the PORTABLE back
+end of ``_math`` (mpmath), the groups' Exp and Log run on it (``_math.evaluate_portable``), and everything else is
+IEEE arithmetic and sqrt, which round the same everywhere: the landmark noise is applied through the closed-form
+square root of R (no Cholesky, no einsum), an SE(2) pose's quaternion comes from half-angle identities. The random
+draws are numpy's (integer arithmetic; the normal ziggurat's rare tail goes through libm's log1p, which glibc does
+not dispatch by CPU).
 """
 
 from __future__ import annotations
@@ -38,6 +48,8 @@ from typing import Any
 
 import numpy as np
 
+from ._math import PORTABLE as _P
+from ._math import evaluate_portable
 from .se2 import SE2
 from .se3 import SE3
 
@@ -232,14 +244,15 @@ class Simulation:
         seq = 0
 
         cov = self.twist_covariance
+        dead_reckoning, truth = _message_poses(self.dead_reckoning), _message_poses(self.truth)
         for k in np.flatnonzero(self.odom_published):
             msg = messages.odometry_message(
-                int(self.stamps_ns[k]), self.twists[k], cov, pose=self.dead_reckoning[int(k)], types=types
+                int(self.stamps_ns[k]), self.twists[k], cov, pose=dead_reckoning[int(k)], types=types
             )
             events.append((int(self.stamps_ns[k]), 0, seq, bagio.ODOM_TOPIC, bagio.ODOMETRY, ser(msg, bagio.ODOMETRY)))
             seq += 1
         for k in self.ground_truth_ticks:
-            msg = messages.pose_stamped(self.truth[int(k)], int(self.stamps_ns[k]), messages.MAP_FRAME, types)
+            msg = messages.pose_stamped(truth[int(k)], int(self.stamps_ns[k]), messages.MAP_FRAME, types)
             events.append(
                 (int(self.stamps_ns[k]), 1, seq, bagio.GROUND_TRUTH_TOPIC, bagio.POSE_STAMPED,
                  ser(msg, bagio.POSE_STAMPED))
@@ -290,12 +303,63 @@ def map_yaml(content: dict, config: SimulationConfig | None = None) -> str:
 
 
 # ---------------------------------------------------------------------------------------------------------------
+# Portable numerics (see the module docstring)
+# ---------------------------------------------------------------------------------------------------------------
+def _exp(G: type, tau: np.ndarray) -> Any:
+    """G.exp(tau) computed on the PORTABLE back end."""
+    return G._wrap(evaluate_portable(G._exp_kernel, tau))
+
+
+def _log(X: Any) -> np.ndarray:
+    """X.log() computed on the PORTABLE back end."""
+    return evaluate_portable(type(X)._log_kernel, X)
+
+
+def _map(f: Any, *arrays: np.ndarray) -> np.ndarray:
+    """A scalar function of the PORTABLE back end over the elements of float arrays of one shape."""
+    a = [np.asarray(x, dtype=np.float64) for x in arrays]
+    return np.array([f(*v) for v in zip(*(x.ravel().tolist() for x in a))], dtype=np.float64).reshape(a[0].shape)
+
+
+def _cos_sin(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    cs = np.array([_P.cos_sin(v) for v in np.ravel(x).tolist()], dtype=np.float64).reshape(np.shape(x) + (2,))
+    return cs[..., 0], cs[..., 1]
+
+
+def _norm(p: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis (of size 2 or 3), summed in a fixed order."""
+    sq = p[..., 0] * p[..., 0] + p[..., 1] * p[..., 1]
+    if p.shape[-1] == 3:
+        sq = sq + p[..., 2] * p[..., 2]
+    return np.sqrt(sq)
+
+
+def _message_poses(X: Any) -> Any:
+    """The poses as written to the messages. An SE2 becomes the SE3 with the yaw quaternion (0, 0, sin θ/2, cos θ/2),
+    cos θ/2 >= 0, from the half-angle identities (sqrt and division: no libm call, unlike messages.pose_message),
+    each in the form without cancellation on its half circle."""
+    if isinstance(X, SE3):
+        return X
+    p = X.params
+    c, s = p[..., 2], p[..., 3]
+    w_pos = np.sqrt(0.5 * (1.0 + c))  # >= sqrt(1/2) where used
+    z_neg = np.copysign(np.sqrt(0.5 * (1.0 - c)), s)
+    right = c >= 0.0
+    q = np.zeros(p.shape[:-1] + (7,))
+    q[..., :2] = p[..., :2]
+    with np.errstate(divide="ignore", invalid="ignore"):  # z_neg is 0 only at θ = 0, where it is not used
+        q[..., 5] = np.where(right, s / (2.0 * w_pos), z_neg)
+        q[..., 6] = np.where(right, w_pos, s / (2.0 * z_neg))
+    return SE3._wrap(q)
+
+
+# ---------------------------------------------------------------------------------------------------------------
 # Trajectories
 # ---------------------------------------------------------------------------------------------------------------
 def _circle(cfg: SimulationConfig, G: type, t: np.ndarray) -> Any:
     w = cfg.speed / cfg.radius
     xi = np.array([cfg.speed, 0.0, w]) if G is SE2 else np.array([cfg.speed, 0.0, cfg.climb, 0.0, 0.0, w])
-    return G.exp(t[:, None] * xi)
+    return _exp(G, t[:, None] * xi)
 
 
 def _figure8(cfg: SimulationConfig, G: type, t: np.ndarray) -> Any:
@@ -304,31 +368,43 @@ def _figure8(cfg: SimulationConfig, G: type, t: np.ndarray) -> Any:
 
     def path(phi: np.ndarray) -> tuple[np.ndarray, ...]:
         # Lemniscate of Gerono turned by -45° so that it leaves the origin along +x; z rises and falls once a lap.
-        u, v = a * np.sin(phi), 0.5 * a * np.sin(2 * phi)
-        du, dv = a * np.cos(phi), a * np.cos(2 * phi)
+        c1, s1 = _cos_sin(phi)
+        c2, s2 = _cos_sin(2 * phi)
+        u, v = a * s1, 0.5 * a * s2
+        du, dv = a * c1, a * c2
         c = math.sqrt(0.5)
-        return c * (u + v), c * (v - u), h * (1 - np.cos(phi)), c * (du + dv), c * (dv - du), h * np.sin(phi)
+        return c * (u + v), c * (v - u), h * (1 - c1), c * (du + dv), c * (dv - du), h * s1
 
     grid = np.linspace(0.0, 2 * np.pi, 4097)[:-1]
     _, _, _, dx, dy, dz = path(grid)
-    phi_rate = cfg.speed / float(np.mean(np.sqrt(dx**2 + dy**2 + dz**2)))
+    phi_rate = cfg.speed / (math.fsum(np.sqrt(dx * dx + dy * dy + dz * dz).tolist()) / len(grid))
     x, y, z, dx, dy, dz = path(phi_rate * t)
-    yaw = np.unwrap(np.arctan2(dy, dx))
+    yaw = np.unwrap(_map(_P.atan2, dy, dx))
     if G is SE2:
-        return SE2.from_xytheta(x, y, yaw)
+        return SE2._wrap(np.stack([x, y, *_cos_sin(yaw)], axis=-1))
     from .so3 import SO3
 
-    speed = phi_rate * np.sqrt(dx**2 + dy**2 + dz**2)
-    pitch = -np.arctan2(dz, np.hypot(dx, dy))
+    horizontal = np.sqrt(dx * dx + dy * dy)
+    speed = phi_rate * np.sqrt(dx * dx + dy * dy + dz * dz)
+    pitch = -_map(_P.atan2, dz, horizontal)
     # Bank like a coordinated turn (exaggerated three times) so that all six twist components move.
     yaw_rate = np.gradient(yaw, t) if len(t) > 1 else np.zeros_like(t)
-    roll = np.arctan2(3.0 * speed * yaw_rate, 9.81)
-    return SE3.from_rotation_translation(SO3.from_rpy(roll, pitch, yaw), np.stack([x, y, z], axis=-1))
+    roll = _map(_P.atan2, 3.0 * speed * yaw_rate, np.full_like(t, 9.81))
+
+    def about(axis: int, angle: np.ndarray) -> SO3:
+        c, s = _cos_sin(0.5 * angle)
+        q = np.zeros(angle.shape + (4,))
+        q[..., axis], q[..., 3] = s, c
+        return SO3._wrap(q)
+
+    # R = Rz(yaw)·Ry(pitch)·Rx(roll), as SO3.from_rpy, with portable half-angle sines and cosines
+    R = about(2, yaw) @ about(1, pitch) @ about(0, roll)
+    return SE3.from_rotation_translation(R, np.stack([x, y, z], axis=-1))
 
 
 def _ou(rng: np.random.Generator, n: int, dt: float, tau: float) -> np.ndarray:
     """(n, 5) independent unit-variance Ornstein-Uhlenbeck channels with correlation time tau, sampled every dt."""
-    a = math.exp(-dt / tau)
+    a = _P.exp(-dt / tau)
     s = math.sqrt(1 - a * a)
     e = rng.standard_normal((n, 5))
     out = np.empty_like(e)
@@ -348,29 +424,28 @@ def _random_walk(cfg: SimulationConfig, G: type, t: np.ndarray, rng: np.random.G
     X = G.identity()
     for k in range(n):
         params[k] = X.params
-        p = X.translation
+        p = X.translation.tolist()
         if G is SE2:
-            heading = float(X.angle)
+            heading = _P.atan2(float(X.params[3]), float(X.params[2]))
         else:
-            R = X.rotation.matrix()
-            heading = math.atan2(R[1, 0], R[0, 0])
-        d = math.hypot(p[0], p[1])
+            R = X.rotation.matrix().tolist()
+            heading = _P.atan2(R[1][0], R[0][0])
+        d = math.sqrt(p[0] * p[0] + p[1] * p[1])
         # Steer back towards the start once outside the radius, harder the further out.
         home = 0.0
         if d > cfg.radius:
-            err = math.atan2(-p[1], -p[0]) - heading
-            err = math.atan2(math.sin(err), math.cos(err))
+            err = math.remainder(_P.atan2(-p[1], -p[0]) - heading, 2 * math.pi)  # exact: wrapped to [-π, π]
             home = 2.0 * w_scale * err * min(1.0, (d - cfg.radius) / cfg.radius)
         v = cfg.speed * (1.0 + 0.3 * ou[k, 0])
         w = w_scale * ou[k, 1] + home
         if G is SE2:
             xi = np.array([v, 0.0, w])
         else:
-            roll = math.atan2(R[2, 1], R[2, 2])
-            pitch = -math.asin(max(-1.0, min(1.0, R[2, 0])))
+            roll = _P.atan2(R[2][1], R[2][2])
+            pitch = -_P.atan2(R[2][0], math.sqrt(R[2][1] * R[2][1] + R[2][2] * R[2][2]))
             vz = -0.5 * p[2] + 0.2 * cfg.speed * ou[k, 2]
             xi = np.array([v, 0.0, vz, -2.0 * roll + 0.2 * ou[k, 3], -2.0 * pitch + 0.2 * ou[k, 4], w])
-        X = X @ G.exp(xi * dt)
+        X = X @ _exp(G, xi * dt)
     return G(params)
 
 
@@ -424,15 +499,15 @@ def simulate(config: SimulationConfig) -> Simulation:
     else:
         truth = _random_walk(cfg, G, t, streams["motion"])
 
-    u = truth[:-1].between(truth[1:]).log()  # (N, DoF): motion over (t_{k-1}, t_k]
+    u = _log(truth[:-1].between(truth[1:]))  # (N, DoF): motion over (t_{k-1}, t_k]
     true_tw = _as_ros_twist(np.concatenate([u[:1], u]) * rate, G)
-    sv, sw = cfg.odom_sigma_v**2, cfg.odom_sigma_w**2
+    sv, sw = cfg.odom_sigma_v * cfg.odom_sigma_v, cfg.odom_sigma_w * cfg.odom_sigma_w
     var = np.array([sv, sv, sv, sw, sw, sw]) if G is SE3 else np.array([sv, sv, 0.0, 0.0, 0.0, sw])
     Sigma = np.diag(var)
     noise = streams["odometry"].standard_normal((n + 1, 6)) * np.sqrt(var)
     twists = true_tw + noise
 
-    steps = G.exp(twists[1:, [0, 1, 5]] * dt if G is SE2 else twists[1:] * dt)
+    steps = _exp(G, twists[1:, [0, 1, 5]] * dt if G is SE2 else twists[1:] * dt)
     dr = np.empty_like(truth.params)
     D = truth[0]
     dr[0] = D.params
@@ -452,11 +527,13 @@ def simulate(config: SimulationConfig) -> Simulation:
 
     readings = []
     step = cfg._ratio(cfg.landmark_rate, "landmark_rate")
-    half_fov = math.radians(cfg.fov) / 2
-    half_vfov = math.radians(cfg.vfov) / 2
+    # |bearing| <= half_fov  <=>  x >= |p_xy| cos(half_fov), and |elevation| <= half_vfov  <=>  |p_xy| >= r cos(half_vfov)
+    cos_half_fov = _P.cos(math.radians(cfg.fov) / 2)
+    cos_half_vfov = _P.cos(math.radians(cfg.vfov) / 2)
     latency = int(round(cfg.landmark_latency * 1e9))
     d = G.dim
     eye = np.eye(d)
+    st = cfg.landmark_sigma
     for tick in range(step, n + 1, step):
         X = truth[tick]
         # Every stream is drawn for all landmarks, visible or not, so runs stay aligned across options.
@@ -466,23 +543,29 @@ def simulate(config: SimulationConfig) -> Simulation:
         published = bool(streams["dropout"].random() >= cfg.dropout)
 
         p = X.inverse().act(positions)
-        r = np.linalg.norm(p, axis=-1)
+        r = _norm(p)
         vis = (r >= cfg.range_min) & (r <= cfg.range_max)
-        if cfg.fov < 360:
-            vis &= np.abs(np.arctan2(p[:, 1], p[:, 0])) <= half_fov
-        if d == 3 and cfg.vfov < 180:
-            vis &= np.abs(np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))) <= half_vfov
+        if cfg.fov < 360 or (d == 3 and cfg.vfov < 180):
+            horizontal = _norm(p[:, :2])
+            if cfg.fov < 360:
+                vis &= p[:, 0] >= horizontal * cos_half_fov
+            if d == 3 and cfg.vfov < 180:
+                vis &= horizontal >= r * cos_half_vfov
         idx = np.flatnonzero(vis)
         pv, rv = p[idx], r[idx]
         uhat = pv / rv[:, None]
-        st2 = cfg.landmark_sigma**2
-        sr2 = (cfg.landmark_sigma * (1 + cfg.landmark_range_factor * rv)) ** 2
-        R = st2 * eye + (sr2 - st2)[:, None, None] * uhat[:, :, None] * uhat[:, None, :]
-        y = pv + np.einsum("kij,kj->ki", np.linalg.cholesky(R), z[idx]) if len(idx) else pv.copy()
+        sr = st * (1 + cfg.landmark_range_factor * rv)
+        R = st * st * eye + (sr * sr - st * st)[:, None, None] * uhat[:, :, None] * uhat[:, None, :]
+        # m = S z with S = σ_t I + (σ_r - σ_t) û ûᵀ, the symmetric square root of R (S² = R as ûᵀû = 1)
+        zi = z[idx]
+        uz = uhat[:, 0] * zi[:, 0] + uhat[:, 1] * zi[:, 1]
+        if d == 3:
+            uz = uz + uhat[:, 2] * zi[:, 2]
+        y = pv + st * zi + ((sr - st) * uz)[:, None] * uhat
         outlier = out_u[idx] < cfg.outliers
         if outlier.any():
             dirs = out_dir[idx][outlier]
-            dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+            dirs /= _norm(dirs)[:, None]
             y[outlier] = pv[outlier] + cfg.outlier_magnitude * dirs
         readings.append(
             LandmarkObservation(

@@ -3,7 +3,11 @@
 
 Starts the node (``python -m localisation.node``) in a subprocess with ``use_sim_time``, on a ROS domain of its
 own and loopback discovery, then plays the bag into it from this process: the raw CDR messages of every topic
-at their log times divided by ``--speed``, with ``/clock``. The node takes its initial pose from the first
+at their log times divided by ``--speed``, with ``/clock``. Nothing is lost on a busy machine, it only gets
+slower: the inputs are reliable with a queue as deep as the bag, and the player waits whenever the node's newest
+pose is more than ``--window`` seconds of bag time behind the message to send (a backlog longer than the node's
+``lag`` would reach it out of order across topics: readings applied before the odometry they need, odometry
+dropped as too late). The node takes its initial pose from the first
 ``/ground_truth`` message, as ``localisation replay`` does by default. While the bag plays, the accuracy of the
 poses received on ``/localisation/pose`` so far is printed every few seconds; at the end come the metrics table
 (``lie_estimation.metrics``), the node's own diagnostics, a comparison with the offline replay of the same bag
@@ -44,9 +48,14 @@ def _parse(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--clock-rate", type=float, default=40.0,
                     help="/clock messages per second of bag time (default: 40, as ros2 bag play --clock)")
     ap.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: one from the pid)")
+    ap.add_argument("--window", type=float, default=0.2,
+                    help="bag seconds the player may run ahead of the node's poses (default: 0.2, below the "
+                         "node's lag of 0.5 s)")
     args = ap.parse_args(argv)
     if not args.speed > 0:
         ap.error("--speed must be > 0")
+    if not args.window > 0:
+        ap.error("--window must be > 0")
     if args.map is None:
         args.map = args.bag.with_name(args.bag.stem + "_map.yaml")
     for p in (args.bag, args.map):
@@ -76,15 +85,20 @@ def _score(poses: list, gt, group) -> tuple:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
+    from lie_estimation import bagio
     from lie_estimation.landmarks import LandmarkMap
 
     landmark_map = LandmarkMap.from_yaml(args.map)
+    with bagio.open_bag(args.bag) as bag:
+        n_messages = sum(1 for _ in bag.raw())
     mode = "se2" if landmark_map.dim == 2 else "se3"
     env = dict(os.environ, ROS_DOMAIN_ID=str(args.domain_id),
                PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     node_cmd = [sys.executable, "-m", "localisation.node", "--ros-args",
                 "-p", "use_sim_time:=true", "-p", f"mode:={mode}", "-p", f"landmark_map_file:={args.map}",
                 "-p", "initial_pose_from_topic:=/ground_truth", "-p", "diagnostics_period:=1.0",
+                # lossless inputs: a busy node falls behind, it must not drop what it has not read yet
+                "-p", "input_qos:=reliable", "-p", f"input_queue_depth:={max(100, n_messages)}",
                 # estimates recomputed after a reading that arrived late (behind newer odometry) are published
                 # again, so the last pose per stamp is the filter's final word, as in the offline replay
                 "-p", "publish_revisions:=true"]
@@ -141,6 +155,7 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
     clock_pub = player.create_publisher(Clock, "/clock", 10)
     rtypes = MessageTypes.rclpy()
     poses: list = []
+    newest = [0]  # stamp of the newest pose received
     diagnostics: list = []
     lock = threading.Lock()
 
@@ -149,6 +164,21 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
         P = from_ros_covariance(r.pose, np.asarray(msg.pose.covariance))
         with lock:
             poses.append((r.stamp_ns, r.pose, P))
+            newest[0] = max(newest[0], r.stamp_ns)
+
+    def wait_for_node(stamp_ns: int, timeout: float = 10.0) -> bool:
+        """Block until the node has published a pose stamped stamp_ns or later; False (a stall) after timeout s
+        without any new pose, or when the node has exited."""
+        seen, deadline = len(poses), time.monotonic() + timeout
+        while newest[0] < stamp_ns:
+            if node.poll() is not None:
+                return False
+            if len(poses) != seen:
+                seen, deadline = len(poses), time.monotonic() + timeout
+            elif time.monotonic() > deadline:
+                return False
+            time.sleep(0.001)
+        return True
 
     player.create_subscription(PoseWithCovarianceStamped, "/localisation/pose", on_pose, reliable)
     player.create_subscription(DiagnosticArray, "/diagnostics", diagnostics.append, 10)
@@ -175,10 +205,23 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
         next_report = start + args.every
         last_clock = None
         clock_step = int(SEC / args.clock_rate)
+        window_ns = int(args.window * SEC)
+        answered = {bagio.ODOM_TOPIC, bagio.LANDMARKS_TOPIC}  # the node publishes a pose for each of these
+        waited, stalls = 0.0, 0
         for topic, stamp, data in msgs:
             delay = start + (stamp - t0) / SEC / args.speed - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
+            if topic in answered and t0 <= stamp - window_ns and newest[0] < stamp - window_ns:
+                w0 = time.monotonic()
+                if not wait_for_node(stamp - window_ns):
+                    stalls += 1
+                    if node.poll() is not None:
+                        print(f"demo: the node exited with status {node.returncode}", file=sys.stderr)
+                        return 1
+                pause = time.monotonic() - w0
+                waited += pause
+                start += pause  # keep the pace from here on instead of catching up in a burst
             if last_clock is None or stamp - last_clock >= clock_step:
                 clock_pub.publish(Clock(clock=time_message(stamp, types=rtypes)))
                 last_clock = stamp
@@ -193,7 +236,12 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
                 if pos is not None:
                     print(f"  bag time {(stamp - t0) / SEC:5.1f} s  poses {n:5d}  ATE so far {pos:.4f} m, "
                           f"{math.degrees(rot):.3f} deg", flush=True)
+        if waited > 0.05 or stalls:
+            print(f"demo: waited {waited:.1f} s for the node to keep up"
+                  + (f", {stalls} stalls (no pose for 10 s)" if stalls else ""), flush=True)
         # Let the last estimates arrive, and one more /diagnostics (its timer runs on the /clock time).
+        last_answered = max(stamp for topic, stamp, _ in msgs if topic in answered)
+        wait_for_node(last_answered)
         n_diag, quiet_n, quiet_since = len(diagnostics), -1, time.monotonic()
         settle_end = time.monotonic() + 3.0
         while time.monotonic() < settle_end:

@@ -5,6 +5,10 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -281,3 +285,100 @@ def test_map_yaml_round_trip(tmp_path, group):
     with pytest.raises(FileExistsError):
         sim.write_map(path)
     sim.write_map(path, overwrite=True)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Portability: the bundled bags are compared byte for byte (test_cli.py), on whatever machine runs the suite
+# ---------------------------------------------------------------------------------------------------------------
+PORTABILITY_CASES = [
+    dict(scenario="circle", group="se2", fov=120.0),
+    dict(scenario="figure8", group="se3", fov=120.0, vfov=90.0, outliers=0.1),
+    dict(scenario="random_walk", group="se2", radius=0.5),  # leaves the radius: the steering branch runs
+    dict(scenario="random_walk", group="se3", radius=0.5, landmark_covariance="sigma", landmark_range_factor=0.0),
+    dict(scenario="figure8", group="se2", odom_dropout=0.1, dropout=0.2),
+    dict(scenario="circle", group="se3", climb=0.1, unmapped=0.2),
+]
+
+
+def _written(tmp_path, name, cfg):
+    sim = simulate(cfg)
+    d = tmp_path / name  # the bag's metadata holds its file name: the same name in another directory
+    d.mkdir()
+    sim.write_bag(d / "run.mcap")
+    sim.write_map(d / "run_map.yaml")
+    return (d / "run.mcap").read_bytes() + (d / "run_map.yaml").read_bytes()
+
+
+# Everything whose last bits may depend on the CPU: numpy picks SIMD loops of these ufuncs by CPU feature
+# (numpy.lib.introspect.opt_func_info), glibc picks FMA/SSE2 builds of the libm functions, OpenBLAS picks kernels.
+_UFUNCS = ("sin", "cos", "tan", "arcsin", "arccos", "arctan", "arctan2", "sinh", "cosh", "tanh", "arcsinh",
+           "arccosh", "arctanh", "exp", "exp2", "expm1", "log", "log2", "log10", "log1p", "cbrt", "power",
+           "float_power", "hypot", "logaddexp", "logaddexp2", "dot", "einsum", "matmul", "inner", "vdot", "tensordot")
+_LINALG = ("cholesky", "eigh", "eigvalsh", "eig", "svd", "qr", "solve", "inv", "det", "slogdet", "norm", "lstsq")
+_LIBM = ("sin", "cos", "tan", "asin", "acos", "atan", "atan2", "sinh", "cosh", "tanh", "asinh", "acosh", "atanh",
+         "exp", "exp2", "expm1", "log", "log2", "log10", "log1p", "pow", "hypot", "cbrt")
+
+
+def _nudged(f):
+    """f with every floating-point result moved by one ulp: another machine's implementation."""
+    def nudge(v):
+        if isinstance(v, tuple):
+            return type(v)(*map(nudge, v)) if hasattr(v, "_fields") else tuple(map(nudge, v))
+        if isinstance(v, float) and not isinstance(v, np.floating):
+            return math.nextafter(v, math.inf)
+        a = np.asarray(v)
+        return np.nextafter(a, np.inf) if a.dtype.kind == "f" else v
+
+    return lambda *args, **kw: nudge(f(*args, **kw))
+
+
+def test_bags_do_not_depend_on_the_machines_math_libraries(tmp_path, monkeypatch):
+    # The bundled bags once differed on a machine without AVX-512: numpy's float64 tan there is libm's, on the
+    # developer's machine SVML's, 1-2 ulp apart on some poses, and dead reckoning carried the difference to every
+    # later message. Here every machine-dependent function answers one ulp off; the bytes must not change.
+    from lie_estimation import _math
+
+    cases = [short(duration=3.0, **kw) for kw in PORTABILITY_CASES]
+    reference = [_written(tmp_path, f"ref{i}", cfg) for i, cfg in enumerate(cases)]
+    for name in _UFUNCS:
+        monkeypatch.setattr(np, name, _nudged(getattr(np, name)))
+    for name in _LINALG:
+        monkeypatch.setattr(np.linalg, name, _nudged(getattr(np.linalg, name)))
+    for name in _LIBM:
+        monkeypatch.setattr(math, name, _nudged(getattr(math, name)))
+    for backend in (_math.SCALAR, _math.VECTOR):
+        for name in ("sin", "cos", "tan", "atan2"):
+            monkeypatch.setattr(backend, name, _nudged(getattr(backend, name)))
+    for i, cfg in enumerate(cases):
+        assert _written(tmp_path, f"nudged{i}", cfg) == reference[i], f"{cfg.scenario} {cfg.group}: bytes differ"
+
+
+_REGENERATE = """
+import hashlib, sys, tempfile
+from pathlib import Path
+from lie_estimation.simulate import SimulationConfig, simulate
+d = Path(tempfile.mkdtemp())
+for i, kw in enumerate(%r):
+    sim = simulate(SimulationConfig(duration=3.0, odom_rate=50.0, landmark_rate=10.0, seed=3, **kw))
+    sim.write_bag(d / f"{i}.mcap")
+    sim.write_map(d / f"{i}.yaml")
+    print(hashlib.sha256((d / f"{i}.mcap").read_bytes() + (d / f"{i}.yaml").read_bytes()).hexdigest())
+"""
+
+
+def test_bags_are_the_same_with_simd_paths_and_blas_kernels_switched_off():
+    # The same check with the real alternatives of this machine: numpy without its dispatched SIMD targets
+    # (on an AVX-512 machine this swaps SVML's tan for libm's), OpenBLAS on its most basic kernels, 1 or 2 threads.
+    from numpy._core._multiarray_umath import __cpu_dispatch__
+
+    repo = Path(__file__).resolve().parent.parent
+    code = _REGENERATE % (PORTABILITY_CASES,)
+    variants = [{}, {"NPY_DISABLE_CPU_FEATURES": " ".join(__cpu_dispatch__), "OPENBLAS_CORETYPE": "Prescott",
+                     "OPENBLAS_NUM_THREADS": "1"}, {"OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}]
+    digests = []
+    for extra in variants:
+        env = dict(os.environ, PYTHONPATH=str(repo), **extra)
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        digests.append(r.stdout.split())
+    assert digests[1] == digests[0] and digests[2] == digests[0]
