@@ -35,6 +35,8 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 SEC = 1_000_000_000
+DOMAIN_IN_USE = 3
+"""Exit status when another process talks on the chosen ROS domain (its messages would reach the node)."""
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
@@ -197,6 +199,13 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
                 print("demo: the node did not come up within 30 s", file=sys.stderr)
                 return 1
             time.sleep(0.05)
+        time.sleep(0.5)  # discovery of anyone else on this domain
+        foreign = {t: n for t in [*pubs, "/localisation/pose"] if (n := player.count_publishers(t)) != 1}
+        foreign.update({t: p.get_subscription_count() for t, p in pubs.items() if p.get_subscription_count() != 1})
+        if foreign:
+            print(f"demo: ROS domain {args.domain_id} is in use by another process ({foreign}: participants per "
+                  "topic, 1 expected); choose another with --domain-id", file=sys.stderr)
+            return DOMAIN_IN_USE
         duration = (msgs[-1][1] - msgs[0][1]) / SEC
         print(f"demo: replaying {args.bag.name} ({len(msgs)} messages, {duration:.0f} s) at ×{args.speed:g}, "
               f"about {duration / args.speed:.0f} s", flush=True)
@@ -257,6 +266,13 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
         executor.shutdown(timeout_sec=1.0)
         player.destroy_node()
         rclpy.shutdown(context=ctx)
+    sent = sum(1 for topic, _, _ in msgs if topic == bagio.ODOM_TOPIC)
+    got = int({kv.key: kv.value for kv in diagnostics[-1].status[0].values}.get("odometry_received", 0)) \
+        if diagnostics else 0
+    if got > sent:
+        print(f"demo: the node received {got} odometry messages, the bag has {sent}: another process published on "
+              f"ROS domain {args.domain_id} during the replay; choose another with --domain-id", file=sys.stderr)
+        return DOMAIN_IN_USE
     return _summary(args, poses, offline, gt, diagnostics, t_offline)
 
 

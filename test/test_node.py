@@ -56,7 +56,7 @@ BAG3, MAP3 = REPO / "bags" / "se3_figure8.mcap", REPO / "bags" / "se3_figure8_ma
 DOMAIN = 1 + (os.getpid() * 37 + 11) % 100
 TYPES = M.MessageTypes.rclpy()
 SEC = 1_000_000_000
-TIMEOUT = 5.0
+TIMEOUT = 30.0  # a bound on each wait, which ends as soon as its condition holds: generous for a loaded machine
 
 
 @pytest.fixture(scope="module")
@@ -824,14 +824,24 @@ def test_repeated_warnings_are_throttled(harness):
 
 
 def test_demo_replays_a_bag_into_the_node_and_scores_it(tmp_path):
-    # `make demo` at ×10 (the default ×4 takes ~20 s): node in a subprocess, bag played with /clock
-    r = _run(["scripts/demo.py", "--speed", "10", "--every", "2", "--output", str(tmp_path),
-              "--domain-id", str(1 + DOMAIN % 100)], timeout=120)
+    # `make demo` at ×10 (the default ×4 takes ~20 s): node in a subprocess, bag played with /clock. On a busy
+    # machine it runs slower (reliable inputs, the player waits for the node), never less accurate: it once lost
+    # messages under load (best-effort inputs) and applied readings ahead of their odometry (ATE 0.12 m, 1.4 m
+    # with four busy loops on two cores). Another test session on the same ROS domain would feed the node its
+    # own bag: the demo refuses (status 3) and we move to another domain.
+    for attempt in range(3):
+        r = _run(["scripts/demo.py", "--speed", "10", "--every", "2", "--output", str(tmp_path),
+                  "--domain-id", str(1 + (DOMAIN + 37 * attempt) % 100)], timeout=900)
+        if r.returncode != 3:
+            break
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert "ATE so far" in r.stdout and "ATE position RMSE" in r.stdout
     ate = float(next(line.split()[3] for line in r.stdout.splitlines() if line.startswith("ATE position RMSE")))
     assert ate < 0.05  # the offline replay of this bag reaches 0.018 m
-    assert "live vs offline" in r.stdout
+    # every message reached the node in an order it could restore: the offline replay's estimates, to rounding
+    line = next(line for line in r.stdout.splitlines() if line.startswith("live vs offline"))
+    assert float(line.split("max difference ")[1].split()[0]) < 1e-9, line
+    assert "no live pose" not in r.stdout and "stalls" not in r.stdout, r.stdout[-2000:]
     assert (tmp_path / "se2_circle_live.png").stat().st_size > 10_000
 
 
