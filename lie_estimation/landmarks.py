@@ -97,7 +97,7 @@ class LandmarkMap:
             ids.append(lid)
             rows.append(tuple(p.tolist()))
         if dim is None:
-            raise ValueError("landmark map: no landmarks (pass dim= for an empty map)")
+            raise ValueError("landmark map: no landmarks, so no dimension (an empty LandmarkMap needs dim=2 or 3)")
         self.frame_id: str = frame_id
         self.dim: int = int(dim)
         self._ids = np.array(ids, dtype=np.int64)
@@ -175,6 +175,9 @@ class LandmarkMap:
             entries = []
         if not isinstance(entries, list):
             raise ValueError(f"{source}: 'landmarks' must be a list, got {type(entries).__name__}")
+        if not entries:  # the constructor would ask for dim=, which a file cannot give
+            raise ValueError(f"{source}: no landmarks (a map needs at least one; its positions give the map's "
+                             "dimension). To run on odometry alone, give no map")
         try:
             return cls(entries, frame_id=data.get("frame_id", "map"))
         except ValueError as e:
@@ -184,17 +187,12 @@ class LandmarkMap:
     @classmethod
     def from_yaml(cls, path: Union[str, Path]) -> "LandmarkMap":
         """Read a map file (schema in the module docstring)."""
-        import yaml  # lazily: the package itself must import with numpy alone
+        from .yamlio import load_yaml  # lazily: the package itself must import with numpy alone
 
         path = Path(path)
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            raise FileNotFoundError(f"landmark map {path}: no such file") from None
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as e:
-            raise ValueError(f"landmark map {path}: not valid YAML ({e})") from None
+        if not path.exists():
+            raise FileNotFoundError(f"landmark map {path}: no such file")
+        data, _ = load_yaml(path, "landmark map")  # one line naming file, line and key on a YAML error
         return cls.from_dict(data, source=f"landmark map {path}")
 
     def to_dict(self) -> dict:

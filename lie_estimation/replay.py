@@ -36,7 +36,9 @@ from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from .trajectory import Trajectory
 
 __all__ = [
-    "ReplayParams", "BagEvents", "FilterRun", "ReplayResult", "read_bag", "run_filter", "replay", "write_output",
+    "ReplayParams", "ParameterValueError", "InputMismatchError", "BagEvents", "FilterRun", "ReplayResult",
+    "read_bag", "run_filter", "replay", "write_output", "choose_group", "rejection_summary",
+    "bag_landmark_dimension", "cloud_dimension",
 ]
 
 Progress = Optional[Callable[[str, float], None]]
@@ -130,47 +132,7 @@ class ReplayParams:
     sensor_pose_tau: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.mode is not None and self.mode not in GROUPS:
-            raise ValueError(f"mode must be 'se2' or 'se3', got {self.mode!r}")
-        if self.noise not in ("sample", "density"):
-            raise ValueError(f"noise must be 'sample' or 'density', got {self.noise!r}")
-        if not (isinstance(self.lag, (int, float)) and math.isfinite(self.lag) and self.lag >= 0):
-            raise ValueError(f"lag must be a number of seconds >= 0, got {self.lag!r}")
-        for name in ("twist_covariance", "twist_variance_floor"):
-            v = getattr(self, name)
-            if v is not None and (len(v) != 6 or not all(math.isfinite(x) and x >= 0 for x in v)):
-                raise ValueError(f"{name} must list 6 variances >= 0 (vx vy vz wx wy wz)")
-        from .calibration import CALIBRATION_NAMES
-
-        nc = len(CALIBRATION_NAMES)
-        for name, sizes, allow_none in (("odometry_calibration", (nc,), True),
-                                        ("odometry_calibration_density", (1, nc), False),
-                                        ("sensor_offset_sigma", (1, 2, 3), True),
-                                        ("sensor_delay_sigma", (1,), True),
-                                        ("range_bias_sigma", (1,), True),
-                                        ("twist_bias_sigma", (1, 3, 6), True),
-                                        ("twist_bias_density", (1, 3, 6), False),
-                                        ("sensor_pose_sigma", (1, 3, 6), True)):
-            v = getattr(self, name)
-            if v is None and allow_none:
-                continue
-            try:
-                a = np.asarray(v, dtype=np.float64).reshape(-1)
-            except (TypeError, ValueError):
-                a = None
-            if a is None or a.size not in sizes or not np.all(np.isfinite(a)) or np.any(a < 0):
-                what = " or ".join(str(n) for n in sizes)
-                extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
-                raise ValueError(f"{name} must be {what} number(s) >= 0{extra}, got {v!r}")
-        tau = self.sensor_pose_tau
-        if isinstance(tau, bool) or not isinstance(tau, (int, float)) or not (math.isfinite(tau) and tau > 0):
-            raise ValueError(f"sensor_pose_tau must be a time constant > 0 [s], got {tau!r}")
-        if self.twist_bias_sigma is not None and self.calibrated:
-            raise ValueError("twist_bias_sigma cannot be combined with the self-calibration keys")
-        if self.stereo_camera is not None:
-            from .stereo import StereoCamera
-
-            StereoCamera.from_mapping(self.stereo_camera)
+        _validate(self)
 
     @property
     def calibrated(self) -> bool:
@@ -180,27 +142,160 @@ class ReplayParams:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "ReplayParams":
-        """Read parameters from a YAML mapping; unknown keys are an error (naming them and the file)."""
-        import yaml
+        """Read parameters from a YAML mapping (:mod:`lie_estimation.yamlio`: safe, YAML 1.2 numbers such as
+        ``1e-4``); every error is one line naming the file, the line and the key (unknown keys included)."""
+        from .yamlio import YAMLInputError, load_yaml
 
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"parameter file not found: {path}")
-        data = yaml.safe_load(path.read_text()) or {}
+        data, lines = load_yaml(path, "parameter file")
+        if data is None:
+            data = {}
         if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of parameter names to values")
-        return cls.from_dict(data, source=str(path))
+            raise YAMLInputError(path, "expected a mapping of parameter names to values")
+        try:
+            return cls.from_dict(data, source=None)
+        except ParameterValueError as e:
+            raise YAMLInputError(path, e.problem if e.name else str(e), lines.get(e.name), e.name) from None
 
     @classmethod
-    def from_dict(cls, data: dict, source: str = "parameters") -> "ReplayParams":
+    def from_dict(cls, data: dict, source: Optional[str] = "parameters") -> "ReplayParams":
+        """From a mapping of field names; raises :class:`ParameterValueError` (a ValueError) naming the key."""
         known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
+        unknown = sorted((k for k in data if k not in known), key=str)
+        prefix = "" if source is None else f"{source}: "
         if unknown:
-            raise ValueError(f"{source}: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+            err = ParameterValueError(
+                str(unknown[0]),
+                f"unknown parameter(s) {', '.join(map(str, unknown))}; known: {', '.join(sorted(known))}")
+            err.args = (prefix + err.problem,)
+            raise err
         try:
             return cls(**data)
+        except ParameterValueError as e:
+            e.args = (prefix + str(e),)
+            raise
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{source}: {e}") from None
+            raise ValueError(f"{prefix}{e}") from None
+
+
+class InputMismatchError(ValueError):
+    """Inputs that do not belong together (a map of another dimension than the bag's clouds, say): a usage error."""
+
+
+class ParameterValueError(ValueError):
+    """A replay parameter with a bad value: ``name`` is the key, ``problem`` what is wrong with it."""
+
+    def __init__(self, name: Optional[str], problem: str) -> None:
+        self.name, self.problem = name, problem
+        super().__init__(f"{name}: {problem}" if name else problem)
+
+
+def _bad(name: str, want: str, value: Any) -> ParameterValueError:
+    return ParameterValueError(name, f"must be {want}, got {value!r}")
+
+
+def _numbers(name: str, value: Any, sizes: tuple, want: str, low: float = -math.inf,
+             strict: bool = False) -> np.ndarray:
+    """``value`` as a flat float array of one of ``sizes``, every entry finite and >= low (> low if strict)."""
+    items = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+    try:
+        obj = np.asarray(items, dtype=object)
+    except ValueError:
+        raise _bad(name, want, value) from None
+    flat = obj.reshape(-1)
+    if obj.ndim != 1 or not all(isinstance(x, (int, float, np.integer, np.floating))
+                                and not isinstance(x, (bool, np.bool_)) for x in flat):
+        raise _bad(name, want, value)
+    a = flat.astype(np.float64)
+    if a.size not in sizes or not np.all(np.isfinite(a)) or np.any(a <= low if strict else a < low):
+        raise _bad(name, want, value)
+    return a
+
+
+def _scalar(name: str, value: Any, want: str, low: float, high: float = math.inf, open_low: bool = False,
+            optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise _bad(name, want, value)
+    v = float(value)
+    if not (math.isfinite(v) and (v > low if open_low else v >= low) and v <= high):
+        raise _bad(name, want, value)
+
+
+def _pose_value(name: str, value: Any, mode: Optional[str], words: tuple = ()) -> None:
+    """A pose parameter: one of ``words``, or [x, y, θ] (SE2) / [x, y, z, qx, qy, qz, qw] (SE3), finite."""
+    if isinstance(value, str) and value in words:
+        return
+    forms = {"se2": (3,), "se3": (7,)}.get(mode or "", (3, 7))
+    want = " or ".join([repr(w) for w in words]
+                       + [f for n, f in ((3, "[x, y, θ]"), (7, "[x, y, z, qx, qy, qz, qw]")) if n in forms])
+    if mode:
+        want += f" (mode {mode})"
+    a = _numbers(name, value, forms, want + ", finite numbers")
+    try:
+        (SE2.from_xytheta(*a) if a.size == 3 else SE3(a))
+    except ValueError as err:
+        raise ParameterValueError(name, f"not a valid pose: {err}") from None
+
+
+def _validate(p: "ReplayParams") -> None:
+    """Every field of ``p`` (types, shapes, finiteness, ranges), with the node's rules where both have the key
+    (``nodes/params.py``); raises :class:`ParameterValueError` naming the first bad one."""
+    from .calibration import CALIBRATION_NAMES
+    from .metrics import ALIGNMENTS
+
+    def choice(name: str, options: tuple, optional: bool = False) -> None:
+        v = getattr(p, name)
+        if not (v is None and optional) and (not isinstance(v, str) or v not in options):
+            raise _bad(name, " or ".join(repr(o) for o in options) + (" or null" if optional else ""), v)
+
+    choice("mode", tuple(GROUPS), optional=True)
+    for name in ("odom_topic", "landmarks_topic", "ground_truth_topic"):
+        v = getattr(p, name)
+        if not isinstance(v, str) or not v.strip() or v.strip() != v:
+            raise _bad(name, "a topic name", v)
+    choice("noise", ("sample", "density"))
+    for name in ("twist_covariance", "twist_variance_floor"):
+        if getattr(p, name) is not None:
+            _numbers(name, getattr(p, name), (6,), "6 variances >= 0 (vx vy vz wx wy wz)", low=0.0)
+    _scalar("gate_probability", p.gate_probability, "a probability in (0, 1] or null (no gate)", 0.0, 1.0,
+            open_low=True, optional=True)
+    _scalar("lag", p.lag, "a number of seconds in [0, 3600]", 0.0, 3600.0)
+    _pose_value("initial_pose", p.initial_pose, p.mode, ("ground_truth", "identity"))
+    sizes = {"se2": (1, 3), "se3": (1, 3, 6)}.get(p.mode or "", (1, 3, 6))
+    _numbers("initial_sigma", p.initial_sigma, sizes,
+             f"{' or '.join(map(str, sizes))} standard deviation(s) > 0 (tangent order)", low=0.0, strict=True)
+    if p.sensor_extrinsic is not None:
+        _pose_value("sensor_extrinsic", p.sensor_extrinsic, p.mode)
+    _scalar("max_dt", p.max_dt, "a number of seconds > 0", 0.0, open_low=True)
+    _scalar("rpe_distance", p.rpe_distance, "a distance > 0 [m]", 0.0, open_low=True)
+    choice("alignment", ALIGNMENTS)
+    nc = len(CALIBRATION_NAMES)
+    for name, sizes, allow_none in (("odometry_calibration", (nc,), True),
+                                    ("odometry_calibration_density", (1, nc), False),
+                                    ("sensor_offset_sigma", (1, 2, 3), True),
+                                    ("sensor_delay_sigma", (1,), True),
+                                    ("range_bias_sigma", (1,), True),
+                                    ("twist_bias_sigma", (1, 3, 6), True),
+                                    ("twist_bias_density", (1, 3, 6), False),
+                                    ("sensor_pose_sigma", (1, 3, 6), True)):
+        v = getattr(p, name)
+        if v is None and allow_none:
+            continue
+        what = " or ".join(str(n) for n in sizes)
+        extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
+        _numbers(name, v, sizes, f"{what} number(s) >= 0{extra}", low=0.0)
+    _scalar("sensor_pose_tau", p.sensor_pose_tau, "a time constant > 0 [s]", 0.0, open_low=True)
+    if p.twist_bias_sigma is not None and p.calibrated:
+        raise ParameterValueError("twist_bias_sigma", "cannot be combined with the self-calibration keys")
+    if p.stereo_camera is not None:
+        from .stereo import StereoCamera
+
+        try:
+            StereoCamera.from_mapping(p.stereo_camera)
+        except (AttributeError, TypeError, ValueError) as err:
+            raise ParameterValueError("stereo_camera", str(err).removeprefix("stereo_camera: ")) from None
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -220,6 +315,10 @@ class BagEvents:
     read_time: float
     stereo: bool = False
     """The landmark clouds are stereo pixel quadruples (points (k, 4))."""
+    truncation: Optional[str] = None
+    """How much of a damaged bag could not be read (:attr:`lie_estimation.bagio.Bag.truncation`), None if whole."""
+    landmarks_read: bool = True
+    """Whether the landmark topic was read (False: no map or no such topic, dead reckoning)."""
 
 
 _POSE = struct.Struct("<7d")
@@ -252,18 +351,69 @@ def _element(group: type, value: Any, what: str) -> Any:
     raise ValueError(f"{what} for {group.__name__} must be {'[x, y, θ]' if group is SE2 else '[x, y, z, qx, qy, qz, qw]'}")
 
 
+def _have(topics: dict) -> str:
+    return ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
+
+
+def cloud_dimension(msg: Any) -> Optional[tuple[int, str]]:
+    """(2 or 3, what says so) of a landmark PointCloud2 (``docs/bag_schema.md``), None when it cannot tell.
+
+    3-D: stereo pixels, an ``elevation`` field (polar), the 3-D covariance fields (``cov_zz``...), or a ``sigma``
+    cloud with a nonzero ``z``; 2-D: polar without elevation, the 2-D covariance fields only (a 2-D cloud carries
+    ``z`` = 0 for RViz), or no ``z`` field. A ``sigma`` cloud whose z are all 0 could be either.
+    """
+    names = {str(f.name) for f in msg.fields}
+    if is_stereo_cloud(msg):
+        return 3, "stereo pixel fields ul, vl, ur, vr"
+    if is_polar_cloud(msg):
+        return (3, "polar fields with elevation") if "elevation" in names else (2, "polar fields without elevation")
+    if "cov_zz" in names:
+        return 3, "3D covariance fields cov_xz, cov_yz, cov_zz"
+    if "cov_xx" in names:
+        return 2, "2D covariance fields cov_xx, cov_xy, cov_yy only"
+    if "z" not in names:
+        return 2, "no z field"
+    z = landmarks_from_cloud(msg, 3).points[:, 2]
+    return (3, "nonzero z") if np.any(z != 0.0) else None
+
+
+def bag_landmark_dimension(path: str | Path, params: ReplayParams) -> Optional[tuple[int, str]]:
+    """The dimension of the bag's landmark clouds (:func:`cloud_dimension` of the first of its first 100 clouds that
+    tells; None: no landmark topic, or none of them tells), with what tells it (for messages)."""
+    with bagio.open_bag(path, quiet=True) as bag:
+        if params.landmarks_topic not in bag.topics:
+            return None
+        for k, raw in enumerate(bag.raw([params.landmarks_topic])):
+            if k >= 100:  # undecided (or malformed, which the replay's counts report) after this many
+                break
+            try:
+                found = cloud_dimension(bag.deserialize(raw.data, raw.msgtype))
+            except (MessageError, ValueError, AttributeError):
+                continue
+            if found is not None:
+                return found
+    return None
+
+
 def read_bag(
-    path: str | Path, landmark_map: LandmarkMap, params: ReplayParams, group: type, progress: Progress = None
+    path: str | Path, landmark_map: Optional[LandmarkMap], params: ReplayParams, group: type,
+    progress: Progress = None
 ) -> BagEvents:
-    """Decode the bag's schema topics into timeline events (odometry, landmarks) and the ground truth."""
+    """Decode the bag's schema topics into timeline events (odometry, landmarks) and the ground truth.
+
+    Without a map (``landmark_map`` None) the landmark topic is not read: the events are odometry alone (dead
+    reckoning). A bag without the landmark topic is read the same way.
+    """
     t0 = time.perf_counter()
     bag = bagio.open_bag(path)
     with bag:
         topics = bag.topics
-        missing = [t for t in (params.odom_topic, params.landmarks_topic) if t not in topics]
-        if missing:
-            have = ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
-            raise ValueError(f"{path}: required topic(s) {', '.join(missing)} not in the bag (it has: {have})")
+        if params.odom_topic not in topics:
+            raise ValueError(f"{path}: required topic {params.odom_topic} not in the bag (it has: {_have(topics)})"
+                             + (f"; {bag.truncation}" if bag.truncation else ""))
+        use_landmarks = landmark_map is not None and params.landmarks_topic in topics
+        if landmark_map is None:
+            landmark_map = LandmarkMap([], dim=group.dim)
         odom_type = topics[params.odom_topic].msgtype
         if odom_type not in (bagio.ODOMETRY, bagio.TWIST_WITH_COVARIANCE_STAMPED, bagio.TWIST_STAMPED):
             raise ValueError(f"{path}: {params.odom_topic} has type {odom_type}, not an odometry or twist message")
@@ -273,8 +423,10 @@ def read_bag(
         decode_twist = bagio.TwistDecoder(odom_type, default_cov)
         gt_topic = params.ground_truth_topic if params.ground_truth_topic in topics else None
         gt_type = topics[gt_topic].msgtype if gt_topic else None
-        wanted = [params.odom_topic, params.landmarks_topic] + ([gt_topic] if gt_topic else [])
-        counts = {"odometry": 0, "landmark_messages": 0, "ground_truth": 0, "malformed": 0}
+        wanted = ([params.odom_topic] + ([params.landmarks_topic] if use_landmarks else [])
+                  + ([gt_topic] if gt_topic else []))
+        counts = {"odometry": 0, "landmark_messages": 0, "ground_truth": 0, "malformed": 0,
+                  "malformed_odometry": 0, "malformed_landmarks": 0, "malformed_ground_truth": 0}
         events: list = []
         gt_stamps: list = []
         gt_params: list = []
@@ -337,6 +489,9 @@ def read_bag(
                     counts["ground_truth"] += 1
             except (MessageError, ValueError):
                 counts["malformed"] += 1
+                counts["malformed_" + ("odometry" if raw.topic == params.odom_topic else
+                                       "landmarks" if raw.topic == params.landmarks_topic else "ground_truth")] += 1
+        truncation = bag.truncation
     ground_truth = None
     if gt_stamps:
         stamps = np.asarray(gt_stamps, dtype=np.int64)
@@ -344,6 +499,7 @@ def read_bag(
         q = np.linalg.norm(p[:, 3:], axis=1)
         good = np.isfinite(p).all(axis=1) & (np.abs(q - 1.0) <= 1e-6)
         counts["malformed"] += int(np.count_nonzero(~good))
+        counts["malformed_ground_truth"] += int(np.count_nonzero(~good))
         counts["ground_truth"] -= int(np.count_nonzero(~good))
         order = np.argsort(stamps[good], kind="stable")
         stamps, p = stamps[good][order], p[good][order]
@@ -356,7 +512,7 @@ def read_bag(
     if stereo and dim != 3:
         raise ValueError(f"{path}: stereo pixel clouds need a 3D map (SE3), the map is {dim}D")
     return BagEvents(events, ground_truth, counts, messages, unknown, frames, polar, time.perf_counter() - t0,
-                     stereo)
+                     stereo, truncation, use_landmarks)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -661,24 +817,106 @@ class ReplayResult:
     dead_reckoning: Optional[Trajectory]
     report: Any
     total_time: float
+    dead_reckoning_only: bool = False
+    """No landmark was used (no map, or no landmark topic in the bag): the estimate is dead reckoning."""
+    notes: list = dataclasses.field(default_factory=list)
+    """Lines the report must show first (dead reckoning, a truncated bag)."""
+    rejections: dict = dataclasses.field(default_factory=dict)
+    """:func:`rejection_summary` of the run."""
+
+
+def choose_group(params: ReplayParams, landmark_map: Optional[LandmarkMap], map_name: Any,
+                 cloud: Optional[tuple[int, str]], topic: str) -> type:
+    """The filter's group from ``mode``, the map and the bag's landmark clouds, which must agree.
+
+    ``cloud`` is :func:`bag_landmark_dimension`'s answer. A 2-D map with 3-D clouds (an SE3 bag) or a 3-D map with
+    2-D clouds is an error naming both; the one exception is an explicit ``mode: se2`` with a 2-D map, which reads
+    the xy block of clouds with 3-D covariance fields (``messages.landmarks_from_cloud``). Without a map or clouds: ``mode``,
+    else SE3 (planar motion stays planar in SE3).
+    """
+    mode_dim = GROUPS[params.mode].dim if params.mode else None
+    if landmark_map is not None:
+        if mode_dim is not None and landmark_map.dim != mode_dim:
+            raise InputMismatchError(f"the map {map_name} is {landmark_map.dim}D but mode {params.mode} needs "
+                             f"{mode_dim}D landmarks")
+        if cloud is not None and cloud[0] != landmark_map.dim and not (mode_dim == 2 and cloud[0] == 3
+                                                                         and "covariance" in cloud[1]):
+            raise InputMismatchError(
+                f"the map {map_name} is {landmark_map.dim}D ({'SE2' if landmark_map.dim == 2 else 'SE3'}) but the "
+                f"bag's {topic} clouds are {cloud[0]}D ({cloud[1]}): use the map the bag was recorded with")
+        return SE2 if landmark_map.dim == 2 else SE3
+    if mode_dim is not None:
+        if cloud is not None and cloud[0] < mode_dim:
+            raise InputMismatchError(f"mode {params.mode} needs 3D landmark clouds but the bag's {topic} clouds are "
+                             f"{cloud[0]}D ({cloud[1]})")
+        return GROUPS[params.mode]
+    if cloud is not None:
+        return SE2 if cloud[0] == 2 else SE3
+    return SE3
+
+
+def rejection_summary(bag: BagEvents, counters: dict) -> dict:
+    """What share of the inputs the run did not use, by reason (``docs/metrics.md``, "Rejected inputs").
+
+    Two fractions, of landmark *readings* (one per landmark in a cloud: gated, invalid, unknown id) and of
+    *messages* (malformed, dropped as too late, invalid odometry), and ``rejected_fraction``, the larger one.
+    ``no_reading_accepted`` is true when landmark readings were offered and none was accepted (always an error).
+    """
+    accepted = int(counters.get("accepted", 0))
+    rejected_readings = {k: int(counters.get(k, 0)) for k in ("gated", "invalid", "unknown_id")}
+    offered = accepted + sum(rejected_readings.values())
+    messages = int(bag.messages)
+    rejected_messages = {"malformed": int(bag.counts.get("malformed", 0)),
+                         "dropped_too_late": int(counters.get("timeline_too_late", 0)),
+                         "invalid_odometry": int(counters.get("timeline_invalid_odometry", 0))}
+    f_readings = sum(rejected_readings.values()) / offered if offered else 0.0
+    f_messages = min(1.0, sum(rejected_messages.values()) / messages) if messages else 0.0
+    landmark_messages = int(bag.counts.get("landmark_messages", 0)) + int(bag.counts.get("malformed_landmarks", 0))
+    return {
+        "landmark_readings": offered,
+        "accepted_readings": accepted,
+        "rejected_readings": rejected_readings,
+        "readings_rejected_fraction": f_readings,
+        "messages": messages,
+        "rejected_messages": rejected_messages,
+        "messages_rejected_fraction": f_messages,
+        "rejected_fraction": max(f_readings, f_messages),
+        "no_reading_accepted": bool(bag.landmarks_read and landmark_messages > 0 and accepted == 0),
+    }
 
 
 def replay(
     bag_path: str | Path,
-    map_path: str | Path | LandmarkMap,
+    map_path: str | Path | LandmarkMap | None,
     params: ReplayParams | None = None,
     progress: Progress = None,
 ) -> ReplayResult:
-    """Read, filter and evaluate one bag; raises FileNotFoundError/ValueError with a clear message on bad input."""
+    """Read, filter and evaluate one bag; raises FileNotFoundError/ValueError with a clear message on bad input.
+
+    ``map_path`` None, or a bag without the landmark topic, is a dead-reckoning replay: the filter runs on the
+    odometry alone (:attr:`ReplayResult.dead_reckoning_only`, said in :attr:`ReplayResult.notes`).
+    """
     from .metrics import evaluate
 
     t0 = time.perf_counter()
     params = params or ReplayParams()
-    landmark_map = map_path if isinstance(map_path, LandmarkMap) else LandmarkMap.from_yaml(map_path)
-    group = GROUPS[params.mode] if params.mode else (SE2 if landmark_map.dim == 2 else SE3)
-    if landmark_map.dim != group.dim:
-        raise ValueError(f"the map is {landmark_map.dim}D but mode {params.mode} needs {group.dim}D landmarks")
+    if map_path is None or isinstance(map_path, LandmarkMap):
+        landmark_map = map_path
+    else:
+        landmark_map = LandmarkMap.from_yaml(map_path)
+    cloud = bag_landmark_dimension(bag_path, params)
+    group = choose_group(params, landmark_map, map_path, cloud, params.landmarks_topic)
     bag = read_bag(bag_path, landmark_map, params, group, progress)
+    notes: list = []
+    if bag.truncation:
+        notes.append(f"warning: {bag.truncation}")
+    if not bag.landmarks_read:
+        why = (f"no {params.landmarks_topic} topic in the bag" if landmark_map is not None
+               else "no landmark map given" + ("" if cloud is None else
+                                               f" ({params.landmarks_topic} is in the bag but not used)"))
+        notes.append(f"dead reckoning: {why}; the estimate is the odometry integrated from the initial pose")
+        if landmark_map is None:
+            landmark_map = LandmarkMap([], dim=group.dim)
     if bag.counts["odometry"] == 0:
         raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
     if bag.unknown_ids:
@@ -706,7 +944,8 @@ def replay(
         alignment=params.alignment, nis=run.nis, dead_reckoning=dr, counters=counters,
         messages=bag.messages, run_time=total,
     )
-    return ReplayResult(params, group, landmark_map, bag, run, dr, report, total)
+    return ReplayResult(params, group, landmark_map, bag, run, dr, report, total, not bag.landmarks_read, notes,
+                        rejection_summary(bag, run.counters))
 
 
 def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:

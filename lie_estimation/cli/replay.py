@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
+from typing import Iterator
 
-from . import COMMANDS, add_result_options, check_inputs
+from . import COMMANDS, CommandError, add_result_options, check_inputs
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -16,23 +18,88 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help=COMMANDS["replay"][1],
         description="Run the error-state Kalman filter over a bag of the localisation schema (docs/bag_schema.md) "
         "as fast as it can, and evaluate it against /ground_truth: ATE, RPE, final error, NEES/NIS consistency, "
-        "gated/dropped/late counts and throughput.",
+        "gated/dropped/late counts and throughput. Without --map (or without a landmark topic in the bag) the "
+        "filter runs on the odometry alone: a dead-reckoning replay, said so in the report.",
+        epilog="exit status: 0 success; 1 an input could not be read (a missing or damaged bag or file); 2 usage "
+        "error (including a parameter or map file's content, and a map that does not fit the bag's clouds); "
+        f"{EXIT_REJECTED} the run finished but rejected more than --max-rejected of its inputs, or accepted no "
+        "landmark reading at all (the report says which, in its first lines; outputs are still written).",
     )
     p.add_argument("bag", type=Path, help="rosbag2 directory (metadata.yaml + .mcap) or a bare .mcap file")
-    p.add_argument("--map", required=True, type=Path, metavar="MAP", help="landmark map YAML")
+    p.add_argument("--map", type=Path, metavar="MAP",
+                   help="landmark map YAML (omit for a dead-reckoning replay on the odometry alone)")
     p.add_argument("--params", type=Path, metavar="YAML",
                    help="filter/evaluation parameters (keys: see lie_estimation.replay.ReplayParams)")
+    p.add_argument("--max-rejected", type=_fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
+                   help="fail (exit status %d) when a larger share of the landmark readings (gated, invalid, "
+                   "unknown id) or of the messages (malformed, too late) was rejected (default %.2f; 1 never "
+                   "fails on the share, a run accepting no reading still does)" % (EXIT_REJECTED,
+                                                                                    DEFAULT_MAX_REJECTED))
     add_result_options(p, "estimated")
     return p
+
+
+EXIT_REJECTED = 3
+"""Exit status of a run that finished but rejected too much of its input (see --max-rejected)."""
+DEFAULT_MAX_REJECTED = 0.5
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}")
+    return v
+
+
+def rejection_verdict(rejections: dict, max_rejected: float) -> list[str]:
+    """The error lines for a run that rejected too much (empty when it is fine); the report prints them first."""
+    lines = []
+    r = rejections
+    if r.get("no_reading_accepted"):
+        lines.append(f"error: no landmark reading accepted ({r['landmark_readings']} offered, rejected: "
+                     + _reasons(r["rejected_readings"]) + "; messages rejected: "
+                     + _reasons(r["rejected_messages"]) + "): the estimate is dead reckoning")
+    elif r.get("rejected_fraction", 0.0) > max_rejected:
+        if r["readings_rejected_fraction"] >= r["messages_rejected_fraction"]:
+            what = (f"{r['readings_rejected_fraction']:.1%} of {r['landmark_readings']} landmark readings "
+                    f"rejected ({_reasons(r['rejected_readings'])})")
+        else:
+            what = (f"{r['messages_rejected_fraction']:.1%} of {r['messages']} messages rejected "
+                    f"({_reasons(r['rejected_messages'])})")
+        lines.append(f"error: {what}, more than --max-rejected {max_rejected:g}: the figures below are not "
+                     "those of the filter on this data")
+    return lines
+
+
+def _reasons(counts: dict) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items() if v) or "none"
+
+
+@contextlib.contextmanager
+def input_errors() -> Iterator[None]:
+    """Inputs a user got wrong (a parameter or map file's content, a map that does not fit the bag) as a usage
+    error: one line, exit status 2."""
+    from lie_estimation.replay import InputMismatchError, ParameterValueError
+    from lie_estimation.yamlio import YAMLInputError
+
+    try:
+        yield
+    except (YAMLInputError, ParameterValueError, InputMismatchError) as err:
+        raise CommandError(" ".join(str(err).split()), status=2) from None
 
 
 def run(args: argparse.Namespace) -> int:
     from lie_estimation.replay import ReplayParams, replay, write_output
 
-    params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
+    with input_errors():
+        params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
     check_inputs(args, args.bag, args.map)
     progress = _Progress() if sys.stderr.isatty() and not args.json else None
-    result = replay(args.bag, args.map, params, progress=progress)
+    with input_errors():
+        result = replay(args.bag, args.map, params, progress=progress)
     if progress:
         progress.done()
     if args.output is not None:
@@ -44,21 +111,32 @@ def run(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from lie_estimation.plots import plot_run
 
+        kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
-                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} ESKF")
+                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} {kind}")
+    errors = rejection_verdict(result.rejections, args.max_rejected)
+    first = errors + result.notes  # what the reader must see before any figure
     calibration = result.run.calibration
     if args.json:
         out = result.report.to_dict()
+        out = {"status": "error" if errors else "ok", "notes": first, "dead_reckoning_only":
+               result.dead_reckoning_only, "rejections": dict(result.rejections, max_rejected=args.max_rejected),
+               **out}
         if calibration is not None:
             out["calibration"] = calibration
         print(json.dumps(out, indent=2))
     else:
+        for line in first:
+            print(line)
         print(result.report.table())
         if calibration is not None:
             print(_calibration_table(calibration))
         for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot")):
             if path is not None:
                 print(f"wrote {what}: {path}")
+    if errors:
+        print(f"localisation replay: {errors[0]}", file=sys.stderr)
+        return EXIT_REJECTED
     return 0
 
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from . import COMMANDS, CommandError, add_result_options, check_inputs
+from .replay import DEFAULT_MAX_REJECTED, EXIT_REJECTED, _fraction, input_errors
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -28,8 +30,30 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--calibrate", action="store_true", help="estimate a constant odometry twist bias as well")
     p.add_argument("--solver", choices=("gn", "lm"), default="lm", help="Gauss-Newton or Levenberg-Marquardt (default)")
     p.add_argument("--max-iterations", type=int, default=100, metavar="N")
+    p.add_argument("--max-rejected", type=_fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
+                   help="fail (exit status %d) when a larger share of the messages was malformed (default %.2f), "
+                   "or when the bag has landmark messages and none could be read" % (EXIT_REJECTED,
+                                                                                   DEFAULT_MAX_REJECTED))
     add_result_options(p, "smoothed")
+    p.epilog = ("exit status: 0 success; 1 an input could not be read; 2 usage error (including a parameter or map "
+                f"file's content, a map that does not fit the bag); {EXIT_REJECTED} the run finished but rejected "
+                "more than --max-rejected of its messages (said in the report's first lines)")
     return p
+
+
+def _verdict(res, max_rejected: float) -> list[str]:
+    """The error lines of a smoothing run that could not use most of its input (printed first)."""
+    c = res.counts
+    landmark_messages = c.get("landmark_messages", 0) + c.get("malformed_landmarks", 0)
+    if landmark_messages and not c.get("landmark_messages", 0):
+        return [f"error: none of the {landmark_messages} landmark messages could be read (all malformed): the "
+                "estimate rests on the odometry alone"]
+    share = c.get("malformed", 0) / res.messages if res.messages else 0.0
+    if share > max_rejected:
+        return [f"error: {share:.1%} of {res.messages} messages malformed (odometry {c.get('malformed_odometry', 0)}"
+                f", landmarks {c.get('malformed_landmarks', 0)}, ground truth "
+                f"{c.get('malformed_ground_truth', 0)}), more than --max-rejected {max_rejected:g}"]
+    return []
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,12 +61,18 @@ def run(args: argparse.Namespace) -> int:
     from lie_estimation.smoothing.bag import smooth_bag
     from lie_estimation.smoothing.solver import SolverOptions
 
-    params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
+    with input_errors():
+        params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
     check_inputs(args, args.bag, args.map)
     if args.map is None and not (args.mode or params.mode):
         raise CommandError("without --map, give --mode se2|se3", status=2)
     opts = SolverOptions(method=args.solver, max_iterations=args.max_iterations)
-    res = smooth_bag(args.bag, args.map, params, calibrate=args.calibrate, options=opts, mode=args.mode)
+    with input_errors():
+        res = smooth_bag(args.bag, args.map, params, calibrate=args.calibrate, options=opts, mode=args.mode)
+    errors = _verdict(res, args.max_rejected)
+    status = EXIT_REJECTED if errors else 0
+    if errors:
+        print(f"localisation smooth: {errors[0]}", file=sys.stderr)
     if args.output is not None:
         _write_output(res, args.bag, args.output)
     if args.tum is not None:
@@ -59,8 +89,11 @@ def run(args: argparse.Namespace) -> int:
         if res.bias is not None:
             d["bias"] = res.bias.tolist()
             d["bias_sigma"] = [float(s) for s in res.bias_covariance.diagonal() ** 0.5]
+        d = {"status": "error" if errors else "ok", "notes": errors, **d}
         print(json.dumps(d, indent=2))
-        return 0
+        return status
+    for line in errors:
+        print(line)
     last = res.solver
     print(f"solver: {'converged' if last.converged else 'stopped'} ({last.reason}) after {len(last.iterations)} "
           f"iterations, chi2 {last.initial_chi2:.6e} -> {last.chi2:.6e}")
@@ -72,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
     for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot")):
         if path is not None:
             print(f"wrote {what}: {path}")
-    return 0
+    return status
 
 
 def _write_output(res, bag_path: Path, out_path: Path) -> None:

@@ -362,18 +362,16 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
 
     t0 = time.perf_counter()
     params = params or ReplayParams()
-    if map_path is None:
-        mode = mode or params.mode
-        if mode not in GROUPS:
-            raise ValueError("without a map, give the mode (se2 or se3)")
-        group = GROUPS[mode]
-        landmark_map = None
-        reader_map = LandmarkMap({}, dim=group.dim)
-    else:
-        landmark_map = map_path if isinstance(map_path, LandmarkMap) else LandmarkMap.from_yaml(map_path)
-        group = GROUPS[mode or params.mode] if (mode or params.mode) else (SE2 if landmark_map.dim == 2 else None)
-        group = group or GROUPS["se3"]
-        reader_map = landmark_map
+    from ..replay import bag_landmark_dimension, choose_group
+
+    if map_path is None and (mode or params.mode) not in GROUPS:
+        raise ValueError("without a map, give the mode (se2 or se3)")
+    landmark_map = None if map_path is None or isinstance(map_path, LandmarkMap) else LandmarkMap.from_yaml(map_path)
+    landmark_map = map_path if isinstance(map_path, LandmarkMap) else landmark_map
+    # the map, the mode and the bag's clouds must agree (an error naming them otherwise)
+    group = choose_group(dataclasses.replace(params, mode=mode or params.mode), landmark_map, map_path,
+                         bag_landmark_dimension(bag_path, params), params.landmarks_topic)
+    reader_map = landmark_map if landmark_map is not None else LandmarkMap({}, dim=group.dim)
     bag = read_bag(bag_path, reader_map, params, group)
     if bag.counts["odometry"] == 0:
         raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
