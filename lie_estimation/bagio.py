@@ -438,9 +438,9 @@ def open_bag(path: str | os.PathLike, quiet: bool = False) -> Bag:
         bag = Bag(p, salvage)
         bag.truncation = (
             f"{p} is incomplete ({' '.join(str(err).split()).rstrip('.')}; a recording that was not closed?): read "
-            f"{salvage.message_count} messages"
-            + (f" ({salvage.partial_messages} from an incomplete chunk)" if salvage.partial_messages else "")
-            + f", {salvage.unread_bytes} of {salvage.size} bytes at the end not read")
+            f"{salvage.message_count} messages; the last {salvage.unread_bytes} of {salvage.size} bytes are an "
+            "incomplete record" + (f" ({salvage.partial_messages} of the messages recovered from it)"
+                                   if salvage.partial_messages else ", not read"))
         key = (str(mcap_file), salvage.size)
         if not quiet and key not in _warned:
             _warned.add(key)

@@ -164,7 +164,9 @@ def test_open_errors_name_the_path(tmp_path):
         B.open_bag(tmp_path / "emptydir")
 
 
-def test_truncated_bag_is_a_value_error(tmp_path):
+def test_truncated_bag_is_read_up_to_the_cut(tmp_path):
+    # a recording killed before it closed has no summary or end magic: its complete records are still read
+    # (the bundled bags' cuts, compressed or not, are in test_inputs.py)
     path = tmp_path / "x.mcap"
     with B.BagWriter(path, compression="none") as w:
         for i in range(200):
@@ -172,9 +174,10 @@ def test_truncated_bag_is_a_value_error(tmp_path):
     data = path.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) // 2])
-    with pytest.raises(ValueError, match="cut.mcap"):
-        with B.open_bag(cut) as bag:
-            list(bag.raw())
+    with B.open_bag(cut) as bag:
+        got = list(bag.raw())
+        assert "cut.mcap is incomplete" in bag.truncation and f"read {len(got)} messages" in bag.truncation
+    assert 90 <= len(got) < 200 and [m.log_time_ns for m in got] == list(range(len(got)))
 
 
 def test_unknown_types_are_taken_from_the_bag(tmp_path):

@@ -118,7 +118,7 @@ def test_clear_errors(tmp_path, capsys):
             w.write_raw(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
     assert main(["replay", str(only_gt), "--map", str(mp)]) == 1
     err = capsys.readouterr().err
-    assert "/odom" in err and "/landmarks" in err and "not in the bag" in err
+    assert "/odom" in err and "not in the bag" in err and "/ground_truth" in err  # names what the bag has
     # a map missing ids the bag observes
     small_map = tmp_path / "small.yaml"
     small_map.write_text("frame_id: map\nlandmarks:\n  - {id: 0, position: [1.0, 2.0]}\n")
@@ -127,7 +127,7 @@ def test_clear_errors(tmp_path, capsys):
     # bad parameters name the key
     params = tmp_path / "p.yaml"
     params.write_text("gate_probabilty: 0.99\n")
-    assert main(["replay", str(bag), "--map", str(mp), "--params", str(params)]) == 1
+    assert main(["replay", str(bag), "--map", str(mp), "--params", str(params)]) == 2
     assert "gate_probabilty" in capsys.readouterr().err
     del sim
 

@@ -5,7 +5,9 @@ returns its ``argparse`` parser) and ``run(args) -> int``. Only the module of th
 so ``localisation --help`` stays fast and never imports rclpy, rosbags or matplotlib; a command whose module is not
 installed is left out of the listing.
 
-Exit status: 0 success, 1 runtime error (missing file, unreadable bag, ...), 2 usage error. Errors a user can
+Exit status: 0 success, 1 runtime error (missing file, unreadable bag, ...), 2 usage error (also a parameter or
+map file's content, inputs that do not fit together), 3 ``replay``/``smooth`` finished but rejected more than
+``--max-rejected`` of their input. Errors a user can
 cause are printed as one line, ``localisation <command>: error: <message>``, without a traceback.
 """
 
