@@ -831,7 +831,7 @@ def choose_group(params: ReplayParams, landmark_map: Optional[LandmarkMap], map_
 
     ``cloud`` is :func:`bag_landmark_dimension`'s answer. A 2-D map with 3-D clouds (an SE3 bag) or a 3-D map with
     2-D clouds is an error naming both; the one exception is an explicit ``mode: se2`` with a 2-D map, which reads
-    the xy block of clouds with 3-D covariance fields (``messages.landmarks_from_cloud``). Without a map or clouds: ``mode``,
+    the x, y of 3-D Cartesian clouds (``messages.landmarks_from_cloud``). Without a map or clouds: ``mode``,
     else SE3 (planar motion stays planar in SE3).
     """
     mode_dim = GROUPS[params.mode].dim if params.mode else None
@@ -839,8 +839,8 @@ def choose_group(params: ReplayParams, landmark_map: Optional[LandmarkMap], map_
         if mode_dim is not None and landmark_map.dim != mode_dim:
             raise InputMismatchError(f"the map {map_name} is {landmark_map.dim}D but mode {params.mode} needs "
                              f"{mode_dim}D landmarks")
-        if cloud is not None and cloud[0] != landmark_map.dim and not (mode_dim == 2 and cloud[0] == 3
-                                                                         and "covariance" in cloud[1]):
+        cartesian = cloud is not None and "polar" not in cloud[1] and "stereo" not in cloud[1]
+        if cloud is not None and cloud[0] != landmark_map.dim and not (mode_dim == 2 and cloud[0] == 3 and cartesian):
             raise InputMismatchError(
                 f"the map {map_name} is {landmark_map.dim}D ({'SE2' if landmark_map.dim == 2 else 'SE3'}) but the "
                 f"bag's {topic} clouds are {cloud[0]}D ({cloud[1]}): use the map the bag was recorded with")
@@ -881,7 +881,9 @@ def rejection_summary(bag: BagEvents, counters: dict) -> dict:
         "rejected_messages": rejected_messages,
         "messages_rejected_fraction": f_messages,
         "rejected_fraction": max(f_readings, f_messages),
-        "no_reading_accepted": bool(bag.landmarks_read and landmark_messages > 0 and accepted == 0),
+        # readings existed (decoded, or in clouds that could not be decoded or came too late) and none was used
+        "no_reading_accepted": bool(bag.landmarks_read and accepted == 0 and landmark_messages > 0 and (
+            offered > 0 or bag.counts.get("malformed_landmarks", 0) > 0 or rejected_messages["dropped_too_late"] > 0)),
     }
 
 
