@@ -186,9 +186,12 @@ class Bag:
         store = self._typestore
         if msgtype not in store.types:
             store = self._register(msgtype)
+        from rosbags.serde import SerdeError
+
         try:
             return store.deserialize_cdr(data, msgtype)
-        except (struct.error, ValueError, IndexError, KeyError, AssertionError) as err:
+        except (SerdeError, struct.error, ValueError, IndexError, KeyError, AssertionError) as err:
+            # SerdeError: rosbags' own (a sequence length past the end of a cut-short message, say)
             raise MessageError("bad_cdr", f"{msgtype}: {err}") from None
 
     def _register(self, msgtype: str) -> Any:

@@ -206,6 +206,20 @@ def test_zero_readings_accepted_is_always_an_error(tmp_path, capsys):
     assert out.startswith("error: no landmark reading accepted"), out[:200]
 
 
+@pytest.mark.parametrize("command", ["replay", "smooth"])
+def test_a_bag_of_unreadable_clouds_fails_in_both_commands(tmp_path, capsys, command):
+    bag = tmp_path / "broken_clouds.mcap"
+    with bagio.open_bag(SE2_BAG) as src, bagio.BagWriter(bag) as w:
+        for raw in src.raw():
+            data = raw.data[:40] if raw.topic == bagio.LANDMARKS_TOPIC else raw.data  # cut short: malformed
+            w.write_raw(raw.topic, raw.log_time_ns, data, raw.msgtype)
+    assert main([command, str(bag), "--map", str(SE2_MAP), "--max-rejected", "1"]) == 3
+    cap = capsys.readouterr()
+    first = cap.out.splitlines()[0]
+    assert first.startswith("error:") and ("no landmark reading accepted" in first or "none of the 600" in first)
+    assert "error:" in cap.err
+
+
 def test_the_bundled_bag_passes_the_default_threshold_and_fails_a_zero_one(capsys):
     assert main(["replay", str(SE2_BAG), "--map", str(SE2_MAP), "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
