@@ -218,7 +218,9 @@ class LandmarkMap:
         data = self.to_dict()
         for entry in data["landmarks"]:
             entry["position"] = _Flow(entry["position"])
-        Path(path).write_text(yaml.dump(data, Dumper=dumper, sort_keys=False, default_flow_style=False))
+        from .atomic import write_text
+
+        write_text(path, yaml.dump(data, Dumper=dumper, sort_keys=False, default_flow_style=False))
 
 
 # ----------------------------------------------------------------------------------------------------------------

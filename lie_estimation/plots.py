@@ -258,6 +258,7 @@ def plot_run(
     sigma: float = 2.0,
     max_dt: float | None = None,
     title: str | None = None,
+    overwrite: bool = True,
 ) -> Path:
     """Save the run figure as a PNG and return its path.
 
@@ -268,9 +269,13 @@ def plot_run(
     (SE3) in degrees with the same bands; (d) NEES per time, log scale, with the expected value DoF, the per-sample
     two-sided 95% χ²(DoF) bounds and, given a ``report``, the mean NEES with its interval. SE3 adds (e) z over time
     and the report table. With an ``"se2"``/``"se3"``/``"translation"`` alignment in ``report`` the estimate is
-    drawn aligned, like the ATE it reports.
+    drawn aligned, like the ATE it reports. The PNG is written next to ``path`` and renamed into place when
+    complete (:mod:`lie_estimation.atomic`); ``overwrite=False`` refuses an existing ``path``.
     """
     fig = build_figure(est, gt, report, dead_reckoning, every, sigma, max_dt, title)
+    from .atomic import atomic_open
+
     path = Path(path)
-    fig.savefig(path, format="png")
+    with atomic_open(path, "wb", overwrite=overwrite) as f:
+        fig.savefig(f, format="png")
     return path

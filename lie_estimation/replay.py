@@ -710,13 +710,24 @@ def replay(
 
 
 def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:
-    """Copy every topic of the input bag and add the estimates on /localisation/pose (PoseWithCovarianceStamped
-    in ``map``), in log-time order; the estimate of each stamp is the final one (after any late data)."""
+    """Copy the input bag with the estimates on /localisation/pose (:func:`write_estimates`)."""
+    write_estimates(bag_path, out_path, result.run.estimates, overwrite=overwrite)
+
+
+def write_estimates(bag_path: str | Path, out_path: str | Path, est: Trajectory, overwrite: bool = True) -> None:
+    """Copy every topic of the input bag and add ``est`` on /localisation/pose (PoseWithCovarianceStamped in
+    ``map``), in log-time order, each estimate logged at its stamp.
+
+    An estimate topic already in the input (a previous result) is replaced, not interleaved with the new one.
+    The input's rosbag2 custom_data, MCAP metadata records and attachments are copied. Written through
+    :class:`bagio.BagWriter`: staged next to ``out_path`` and renamed into place when complete.
+    """
     from .messages import MessageTypes, pose_with_covariance_stamped
 
-    est = result.run.estimates
     types = MessageTypes.rosbags(bagio.typestore())
+    extras = bagio.read_extras(bag_path)
     with bagio.open_bag(bag_path) as src, bagio.BagWriter(out_path, overwrite=overwrite) as out:
+        out.copy_extras(extras)
         out.add_topic(bagio.POSE_TOPIC, bagio.POSE_WITH_COVARIANCE_STAMPED)
         k = 0
 
@@ -728,7 +739,8 @@ def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Pat
                 out.write(bagio.POSE_TOPIC, stamp, msg)
                 k += 1
 
-        for raw in src.raw():
+        kept = [t for t in src.topics if t != bagio.POSE_TOPIC]
+        for raw in src.raw(kept):
             out.write_raw(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
             flush_until(raw.log_time_ns)
         flush_until(np.iinfo(np.int64).max)

@@ -218,7 +218,9 @@ class Simulation:
         p = Path(path)
         if p.exists() and not overwrite:
             raise FileExistsError(f"{p} exists (pass overwrite=True / --force to replace it)")
-        p.write_text(map_yaml(self.map_dict(), self.config), encoding="utf-8")
+        from .atomic import write_text
+
+        write_text(p, map_yaml(self.map_dict(), self.config), overwrite=overwrite)
 
     def write_bag(self, path: str | os.PathLike, overwrite: bool = False, compression: str = "zstd") -> dict[str, int]:
         """Write /odom, /landmarks and /ground_truth; returns the message count per topic."""

@@ -356,20 +356,23 @@ def _parse_stamp(token: str) -> int:
     return int((value * _NS).to_integral_value(rounding=ROUND_HALF_EVEN))
 
 
-def write_tum(path: PathLike, traj: Trajectory, header: bool = True) -> None:
+def write_tum(path: PathLike, traj: Trajectory, header: bool = True, *, overwrite: bool = True) -> None:
     """Write ``timestamp tx ty tz qx qy qz qw`` lines (TUM RGB-D format, readable by evo).
 
     The timestamp is in seconds with 9 decimals (exact nanoseconds); other numbers are written with the shortest
     representation that reads back to the same float64. SE2 poses are written as 3D poses with z = 0 and the
     quaternion of a rotation by θ about z. Covariances are not part of the format. ``header`` adds a first line
-    ``# timestamp tx ty tz qx qy qz qw`` (evo skips ``#`` lines).
+    ``# timestamp tx ty tz qx qy qz qw`` (evo skips ``#`` lines). The file is written next to ``path`` and renamed
+    into place when complete (:mod:`lie_estimation.atomic`); ``overwrite=False`` refuses an existing ``path``.
     """
     traj3 = traj.to_se3()
     p = traj3.poses.params
     lines = ["# timestamp tx ty tz qx qy qz qw\n"] if header else []
     for ns, row in zip(traj3.stamps, p):
         lines.append(_format_stamp(int(ns)) + " " + " ".join(repr(float(v)) for v in row) + "\n")
-    with open(path, "w", encoding="ascii") as f:
+    from .atomic import atomic_open
+
+    with atomic_open(path, "w", encoding="ascii", overwrite=overwrite) as f:
         f.writelines(lines)
 
 

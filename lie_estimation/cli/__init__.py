@@ -5,8 +5,13 @@ returns its ``argparse`` parser) and ``run(args) -> int``. Only the module of th
 so ``localisation --help`` stays fast and never imports rclpy, rosbags or matplotlib; a command whose module is not
 installed is left out of the listing.
 
-Exit status: 0 success, 1 runtime error (missing file, unreadable bag, ...), 2 usage error. Errors a user can
-cause are printed as one line, ``localisation <command>: error: <message>``, without a traceback.
+Exit status: 0 success, 1 runtime error (missing file, unreadable bag, refused or failed output, ...), 2 usage
+error, 130 after SIGINT, 143 after SIGTERM. Errors a user can cause are printed as one line,
+``localisation <command>: error: <message>``, without a traceback.
+
+Outputs: every command lists its output paths in a :class:`lie_estimation.atomic.OutputPlan` and checks them
+before the work starts (:func:`output_plan`); every file is written next to its target and renamed into place
+when complete, so an error, SIGINT or SIGTERM leaves neither a partial output nor a temporary file.
 """
 
 from __future__ import annotations
@@ -14,11 +19,17 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import signal
 import sys
+import threading
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
-__all__ = ["COMMANDS", "CommandError", "main", "build_parser", "add_result_options", "check_inputs"]
+if TYPE_CHECKING:
+    from lie_estimation.atomic import OutputPlan
+
+__all__ = ["COMMANDS", "CommandError", "Terminated", "main", "build_parser", "add_result_options", "check_inputs",
+           "output_plan"]
 
 COMMANDS: dict[str, tuple[str, str]] = {
     # command: (module, one-line summary shown by `localisation --help`)
@@ -40,23 +51,48 @@ class CommandError(Exception):
         self.status = status
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like SIGINT's KeyboardInterrupt so that every ``finally`` (staged outputs) runs."""
+
+
 def add_result_options(p: argparse.ArgumentParser, what: str) -> None:
     """The outputs ``replay`` and ``smooth`` share; ``what`` names the trajectory ("estimated", "smoothed")."""
     p.add_argument("--output", type=Path, metavar="OUT.mcap",
-                   help="write the input topics plus /localisation/pose (PoseWithCovarianceStamped)")
+                   help="write the input topics plus /localisation/pose (PoseWithCovarianceStamped; an estimate "
+                   "topic already in the input is replaced); a .mcap file, or a rosbag2 directory otherwise")
     p.add_argument("--tum", type=Path, metavar="TRAJ.txt", help=f"the {what} trajectory in TUM format (evo)")
     p.add_argument("--plot", type=Path, metavar="FIG.png", help="trajectory, errors with bounds and NEES")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON instead of a table")
-    p.add_argument("--force", action="store_true", help="overwrite --output if it exists")
+    p.add_argument("--force", action="store_true",
+                   help="replace existing outputs (files, or a bag: never a directory of other files)")
+
+
+def output_plan(force: bool, inputs: Sequence[Optional[Path]], outputs: Sequence[tuple[Optional[Path], str, bool]],
+                create_dirs: bool = False) -> "OutputPlan":
+    """Check every output before the work starts; ``outputs`` are (path or None, option, is a bag).
+
+    Raises CommandError (one line naming the option and the path) for an existing output without ``--force``,
+    a directory of other files, an output that is or lies inside an input, a missing or read-only directory.
+    """
+    from lie_estimation.atomic import OutputError, OutputPlan
+
+    plan = OutputPlan(force, inputs)
+    for path, option, bag in outputs:
+        plan.add(path, option, bag=bag)
+    try:
+        plan.check(create_dirs=create_dirs)
+    except OutputError as err:
+        raise CommandError(str(err)) from None
+    return plan
 
 
 def check_inputs(args: argparse.Namespace, bag: Path, landmark_map: Optional[Path]) -> None:
-    """Refuse to overwrite ``--output`` without ``--force``, and name a missing bag or map."""
-    if args.output is not None and args.output.exists() and not args.force:
-        raise CommandError(f"{args.output} exists (use --force to overwrite)")
+    """Name a missing bag or map, then check the outputs of :func:`add_result_options` (:func:`output_plan`)."""
     for path, what in ((bag, "bag"), (landmark_map, "map")):
         if path is not None and not path.exists():
             raise CommandError(f"{what} not found: {path}")
+    output_plan(args.force, [bag, landmark_map, getattr(args, "params", None)],
+                [(args.output, "--output", True), (args.tum, "--tum", False), (args.plot, "--plot", False)])
 
 
 class _Parser(argparse.ArgumentParser):
@@ -119,6 +155,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(exc.code or 0) if isinstance(exc.code, int) else 2
     module = importlib.import_module(args._module)
     prog = f"localisation {args.command}"
+    # The node shuts down on SIGTERM through rclpy; every other command unwinds like on Ctrl-C.
+    restore = _catch_sigterm() if args.command != "node" else None
     try:
         return int(module.run(args) or 0)
     except CommandError as err:
@@ -127,9 +165,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (OSError, ValueError) as err:  # missing files, unreadable bags, bad parameter values
         print(f"{prog}: error: {_one_line(err)}", file=sys.stderr)
         return 1
+    except Terminated:
+        print(f"{prog}: terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         print(f"{prog}: interrupted", file=sys.stderr)
         return 130
+    finally:
+        if restore is not None:
+            restore()
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+def _catch_sigterm():  # type: ignore[no-untyped-def]
+    """Turn SIGTERM into :class:`Terminated` (main thread only); returns what puts the previous handler back."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    return lambda: signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def _one_line(err: BaseException) -> str:

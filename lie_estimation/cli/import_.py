@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from . import COMMANDS, CommandError
+from . import COMMANDS, CommandError, output_plan
 
 DATASETS = ("utias-2d", "utias-stereo")
 
@@ -34,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--stereo", choices=("pixels", "points"), default=None,
                    help="utias-stereo: write triangulated points with first-order covariance (points, the default) "
                    "or the stereo pixels for the native stereo model (pixels); docs/datasets.md compares them")
-    p.add_argument("--force", action="store_true", help="overwrite an existing bag in OUTDIR")
+    p.add_argument("--force", action="store_true",
+                   help="replace the files of an earlier import in OUTDIR (bag, map.yaml, params*.yaml)")
     return p
 
 
@@ -42,27 +43,29 @@ def run(args: argparse.Namespace) -> int:
     if not args.file.is_file():
         raise CommandError(f"dataset file not found: {args.file}")
     if args.dataset == "utias-2d":
-        from lie_estimation.datasets import utias2d
+        from lie_estimation.datasets import utias2d as module
 
         if args.stereo is not None:
             raise CommandError("--stereo applies to utias-stereo only", 2)
         if args.max_range is not None and not args.max_range > 0:
             raise CommandError("--max-range must be > 0", 2)
-        bag = args.outdir / utias2d.BAG_NAME
-        if bag.exists() and not args.force:
-            raise CommandError(f"{bag} exists (use --force to overwrite)")
-        info = utias2d.import_bag(args.file, args.outdir, max_range=args.max_range, cartesian=args.cartesian,
-                                  overwrite=True)
+        options = dict(max_range=args.max_range, cartesian=args.cartesian)
     else:
-        from lie_estimation.datasets import utias_stereo
+        from lie_estimation.datasets import utias_stereo as module
 
         if args.max_range is not None or args.cartesian:
             raise CommandError("--max-range and --cartesian apply to utias-2d only", 2)
-        bag = args.outdir / utias_stereo.BAG_NAME
-        if bag.exists() and not args.force:
-            raise CommandError(f"{bag} exists (use --force to overwrite)")
-        info = utias_stereo.import_bag(args.file, args.outdir, stereo_output=args.stereo or "points",
-                                       overwrite=True)
+        options = dict(stereo_output=args.stereo or "points")
+    names = [(module.BAG_NAME, True), ("map.yaml", False), ("params.yaml", False), (module.CALIBRATED_PARAMS, False)]
+    if args.outdir.exists() and not args.outdir.is_dir():
+        raise CommandError(f"OUTDIR {args.outdir} is not a directory")
+    plan = output_plan(args.force, [args.file], [(args.outdir / n, "", bag) for n, bag in names], create_dirs=True)
+    plan.make_dirs()
+    try:
+        info = module.import_bag(args.file, args.outdir, overwrite=args.force, **options)
+    except BaseException:
+        plan.remove_new_outputs()
+        raise
     print(f"wrote bag: {info['bag']} ({info['steps']} steps, {info['points']} landmark readings) "
           f"in {info['time']:.1f} s")
     print(f"wrote map: {info['map']}")

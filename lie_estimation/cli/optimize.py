@@ -6,7 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
-from . import CommandError
+from . import CommandError, output_plan
 
 SUMMARY = "optimise a g2o pose graph (SE2/SE3) by Gauss-Newton or Levenberg-Marquardt"
 
@@ -21,6 +21,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     )
     p.add_argument("graph", type=Path, metavar="GRAPH.g2o", help="g2o pose graph")
     p.add_argument("--output", type=Path, metavar="OUT.g2o", help="write the optimised graph")
+    p.add_argument("--force", action="store_true", help="replace --output if it exists")
     p.add_argument("--solver", choices=("gn", "lm"), default="lm", help="Gauss-Newton or Levenberg-Marquardt (default)")
     p.add_argument("--init", choices=("file", "odometry", "lago"), default="file",
                    help="initial values: the file's vertices (default), composed odometry, or LAGO")
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(f"graph not found: {args.graph}")
     if args.max_iterations < 0:
         raise CommandError("--max-iterations must be >= 0", status=2)
+    output_plan(args.force, [args.graph], [(args.output, "--output", False)])
     t0 = time.perf_counter()
     pg = read_g2o(args.graph)
     poses = initialize(pg, args.init)
@@ -53,6 +55,9 @@ def run(args: argparse.Namespace) -> int:
           f"{res.time:.3f} s ({res.linear_solver})")
     print(f"final chi2 {res.chi2:.6e}")
     if args.output is not None:
-        write_g2o(args.output, pg, graph.values()[pg.group])
+        from lie_estimation.atomic import atomic_open
+
+        with atomic_open(args.output, "w", encoding="utf-8", overwrite=args.force) as f:
+            write_g2o(f, pg, graph.values()[pg.group])
         print(f"wrote graph: {args.output}")
     return 0

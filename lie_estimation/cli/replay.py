@@ -36,16 +36,17 @@ def run(args: argparse.Namespace) -> int:
     if progress:
         progress.done()
     if args.output is not None:
-        write_output(result, args.bag, args.output)
+        write_output(result, args.bag, args.output, overwrite=args.force)
     if args.tum is not None:
         from lie_estimation.trajectory import write_tum
 
-        write_tum(args.tum, result.run.estimates)
+        write_tum(args.tum, result.run.estimates, overwrite=args.force)
     if args.plot is not None:
         from lie_estimation.plots import plot_run
 
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
-                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} ESKF")
+                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} ESKF",
+                 overwrite=args.force)
     calibration = result.run.calibration
     if args.json:
         out = result.report.to_dict()

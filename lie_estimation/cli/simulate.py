@@ -8,7 +8,7 @@ from pathlib import Path
 
 from lie_estimation.simulate import GROUPS, SCENARIOS, SimulationConfig
 
-from . import COMMANDS, CommandError
+from . import COMMANDS, CommandError, output_plan
 
 _D = SimulationConfig()
 
@@ -118,7 +118,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     p.add_argument("output", metavar="OUT", help="bag to write: a .mcap file, or a rosbag2 directory otherwise")
     p.add_argument("--map", metavar="MAP", help="landmark map YAML to write (default: OUT's stem + _map.yaml)")
-    p.add_argument("--force", action="store_true", help="overwrite OUT and MAP if they exist")
+    p.add_argument("--force", action="store_true",
+                   help="replace OUT and MAP if they exist (OUT only if it is a bag: never a directory of other files)")
     p.add_argument("--compression", choices=("zstd", "none"), default="zstd",
                    help="MCAP chunk compression (default: %(default)s)")
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
@@ -153,11 +154,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(err), status=2) from None
     out = Path(args.output)
     map_path = Path(args.map) if args.map else _default_map(out)
-    for path in (out, map_path):
-        if path.exists() and not args.force:
-            raise CommandError(f"{path} exists (use --force to overwrite)")
-        if not path.parent.is_dir():
-            raise CommandError(f"directory {path.parent} does not exist")
+    output_plan(args.force, [], [(out, "OUT", True), (map_path, "--map", False)])
     sim = simulate(cfg)
     counts = sim.write_bag(out, overwrite=args.force, compression=args.compression)
     sim.write_map(map_path, overwrite=args.force)

@@ -44,16 +44,18 @@ def run(args: argparse.Namespace) -> int:
     opts = SolverOptions(method=args.solver, max_iterations=args.max_iterations)
     res = smooth_bag(args.bag, args.map, params, calibrate=args.calibrate, options=opts, mode=args.mode)
     if args.output is not None:
-        _write_output(res, args.bag, args.output)
+        from lie_estimation.replay import write_estimates
+
+        write_estimates(args.bag, args.output, res.estimates, overwrite=args.force)
     if args.tum is not None:
         from lie_estimation.trajectory import write_tum
 
-        write_tum(args.tum, res.estimates)
+        write_tum(args.tum, res.estimates, overwrite=args.force)
     if args.plot is not None:
         from lie_estimation.plots import plot_run
 
         plot_run(args.plot, res.estimates, res.ground_truth, report=res.report,
-                 title=f"{args.bag.name}: {res.group.__name__} smoother")
+                 title=f"{args.bag.name}: {res.group.__name__} smoother", overwrite=args.force)
     if args.json:
         d = res.report.to_dict()
         if res.bias is not None:
@@ -74,25 +76,3 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {what}: {path}")
     return 0
 
-
-def _write_output(res, bag_path: Path, out_path: Path) -> None:
-    from lie_estimation import bagio
-    from lie_estimation.messages import MessageTypes, pose_with_covariance_stamped
-
-    est = res.estimates
-    types = MessageTypes.rosbags(bagio.typestore())
-    with bagio.open_bag(bag_path) as src, bagio.BagWriter(out_path, overwrite=True) as out:
-        out.add_topic(bagio.POSE_TOPIC, bagio.POSE_WITH_COVARIANCE_STAMPED)
-        k = 0
-        for raw in src.raw():
-            out.write_raw(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
-            while k < len(est) and int(est.stamps[k]) <= raw.log_time_ns:
-                stamp = int(est.stamps[k])
-                out.write(bagio.POSE_TOPIC, stamp,
-                          pose_with_covariance_stamped(est.poses[k], est.covariances[k], stamp, types=types))
-                k += 1
-        while k < len(est):
-            stamp = int(est.stamps[k])
-            out.write(bagio.POSE_TOPIC, stamp,
-                      pose_with_covariance_stamped(est.poses[k], est.covariances[k], stamp, types=types))
-            k += 1

@@ -8,6 +8,7 @@ from typing import Any, Union
 import numpy as np
 
 from .. import bagio
+from ..atomic import write_text
 from ..messages import MessageTypes, header_message
 from ..se2 import SE2
 from ..se3 import SE3
@@ -69,13 +70,13 @@ def _se2_to_se3(S: SE2) -> SE3:
     return SE3(np.array([x, y, 0.0, 0.0, 0.0, np.sin(h), np.cos(h)]))
 
 
-def write_params(path: Union[str, Path], params: dict, header: str) -> None:
-    """A replay parameter YAML (keys of ``replay.ReplayParams`` only) with a comment header."""
+def write_params(path: Union[str, Path], params: dict, header: str, overwrite: bool = True) -> None:
+    """A replay parameter YAML (keys of ``replay.ReplayParams`` only) with a comment header (written atomically)."""
     import yaml
 
     body = yaml.safe_dump(params, sort_keys=False, default_flow_style=None)
     lines = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines())
-    Path(path).write_text(lines + body)
+    write_text(path, lines + body, overwrite=overwrite)
 
 
 def open_writer(path: Path, overwrite: bool) -> bagio.BagWriter:
