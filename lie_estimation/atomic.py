@@ -86,9 +86,7 @@ def is_replaceable_bag(path: PathLike) -> tuple[bool, str]:
         return False, "is a file, not a bag"
     if not p.is_dir():
         return False, "is not a regular file or directory"
-    allowed = _bag_files(p)
-    if allowed is None:
-        return False, "is a directory that is not a rosbag2 bag (no readable metadata.yaml)"
+    allowed = _bag_files(p) or set()  # an empty directory holds nothing to lose
     storage = {n for n in allowed if Path(n).suffix in (".mcap", ".db3")} | {"metadata.yaml"}
     others = sorted(e.name for e in p.iterdir() if e.name not in storage or e.is_symlink() or not e.is_file())
     if others:
@@ -161,8 +159,13 @@ class Staged:
             self.commit()
             return
         self.discard()
-        if isinstance(exc, OSError) and not isinstance(exc, OutputError):
+        if isinstance(exc, OSError) and not isinstance(exc, OutputError) and self._ours(exc):
             raise self._error(exc) from None
+
+    def _ours(self, err: OSError) -> bool:
+        """The error is about the output (no file named, or a staged one), not about something read meanwhile."""
+        names = [n for n in (err.filename, getattr(err, "filename2", None)) if n]
+        return not names or any(Path(os.fsdecode(n)).resolve().is_relative_to(self.dir.resolve()) for n in names)
 
     def _error(self, err: OSError) -> OutputError:
         if isinstance(err, OutputError):
@@ -340,7 +343,8 @@ class OutputPlan:
             raise OutputError(f"{label}: {parent} is not a directory", errno.ENOTDIR)
         if _is_stream(path):
             return
-        if not os.access(parent, os.W_OK | os.X_OK):
+        # effective ids: what the writes will run with (they differ from the real ids under setuid/seteuid)
+        if not os.access(parent, os.W_OK | os.X_OK, effective_ids=os.access in os.supports_effective_ids):
             raise OutputError(f"{label}: directory {parent} is not writable", errno.EACCES)
 
     def make_dirs(self) -> None:

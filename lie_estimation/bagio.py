@@ -296,11 +296,13 @@ class BagWriter:
     def __enter__(self) -> "BagWriter":
         return self
 
-    def __exit__(self, exc_type: Any, *exc: Any) -> None:
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
         if exc_type is None:
             self.close()
-        else:
-            self.abort()
+            return
+        self.abort()
+        if isinstance(exc, OSError) and self._stage._ours(exc):  # a write failed: name the bag, not a temp file
+            raise self._stage._error(exc) from None
 
     def add_topic(self, topic: str, msgtype: str) -> None:
         """Declare a topic; topics are otherwise added on their first write (the order fixes the channel ids)."""
@@ -373,7 +375,8 @@ class BagWriter:
         if self._writer is not None:
             writer, self._writer = self._writer, None
             try:
-                writer.abort()
+                with contextlib.suppress(OSError):  # e.g. the flush of a full disk: it is all discarded anyway
+                    writer.abort()
             finally:
                 self._stage.discard()
 

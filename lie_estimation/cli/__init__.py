@@ -83,7 +83,13 @@ def output_plan(force: bool, inputs: Sequence[Optional[Path]], outputs: Sequence
         plan.check(create_dirs=create_dirs)
     except OutputError as err:
         raise CommandError(str(err)) from None
+    _PLANS.append(plan)
     return plan
+
+
+# The plans of the command running: when it fails, main() removes the outputs it had already completed, so that a
+# failed command leaves the directory as it found it (replaced outputs, given --force, stay replaced).
+_PLANS: list["OutputPlan"] = []
 
 
 def check_inputs(args: argparse.Namespace, bag: Path, landmark_map: Optional[Path]) -> None:
@@ -157,8 +163,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     prog = f"localisation {args.command}"
     # The node shuts down on SIGTERM through rclpy; every other command unwinds like on Ctrl-C.
     restore = _catch_sigterm() if args.command != "node" else None
+    _PLANS.clear()
     try:
-        return int(module.run(args) or 0)
+        try:
+            return int(module.run(args) or 0)
+        except BaseException:
+            while _PLANS:
+                _PLANS.pop().remove_new_outputs()
+            raise
+        finally:
+            _PLANS.clear()
     except CommandError as err:
         print(f"{prog}: error: {err}", file=sys.stderr)
         return err.status

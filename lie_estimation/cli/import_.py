@@ -60,12 +60,8 @@ def run(args: argparse.Namespace) -> int:
     if args.outdir.exists() and not args.outdir.is_dir():
         raise CommandError(f"OUTDIR {args.outdir} is not a directory")
     plan = output_plan(args.force, [args.file], [(args.outdir / n, "", bag) for n, bag in names], create_dirs=True)
-    plan.make_dirs()
-    try:
-        info = module.import_bag(args.file, args.outdir, overwrite=args.force, **options)
-    except BaseException:
-        plan.remove_new_outputs()
-        raise
+    plan.make_dirs()  # removed again if the import fails (cli.main)
+    info = module.import_bag(args.file, args.outdir, overwrite=args.force, **options)
     print(f"wrote bag: {info['bag']} ({info['steps']} steps, {info['points']} landmark readings) "
           f"in {info['time']:.1f} s")
     print(f"wrote map: {info['map']}")
