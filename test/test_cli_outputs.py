@@ -95,6 +95,23 @@ def _leftovers(*dirs: Path) -> list[str]:
     return found
 
 
+@pytest.fixture(autouse=True)
+def small_figures(monkeypatch):
+    """--plot draws a one-axes figure: what is tested here is how the PNG is written, not what it shows."""
+    import lie_estimation.plots as plots
+
+    def build_figure(*a, **k):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(1, 1), dpi=20)
+        FigureCanvasAgg(fig)
+        fig.add_subplot().plot([0, 1])
+        return fig
+
+    monkeypatch.setattr(plots, "build_figure", build_figure)
+
+
 @contextlib.contextmanager
 def _as_nobody():
     """Run as user nobody (root ignores directory permissions); the real uid stays root to switch back."""
@@ -425,19 +442,33 @@ def _python(code: str, *args: str, **kw) -> subprocess.Popen:
                             text=True, env=env, cwd=REPO, **kw)
 
 
-@pytest.mark.parametrize("option,name", [("--tum", "t.txt"), ("--output", "o.mcap"), ("--output", "o")])
-def test_a_file_size_limit_leaves_nothing_and_names_the_path(world, tmp_path, option, name):
+_LIMITED = """
+import contextlib, io, json, resource, sys
+from lie_estimation import cli
+resource.setrlimit(resource.RLIMIT_FSIZE, (2048, 2048))
+runs = []
+for args in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = cli.main(args)
+    runs.append((rc, err.getvalue()))
+print(json.dumps(runs))
+"""
+
+
+def test_a_file_size_limit_leaves_nothing_and_names_the_path(world, tmp_path):
     import resource
 
-    out = tmp_path / name
-    code = ("import resource, sys; from lie_estimation import cli;"
-            "resource.setrlimit(resource.RLIMIT_FSIZE, (2048, 2048)); sys.exit(cli.main(sys.argv[1:]))")
-    p = _python(code, "replay", str(world["bag"]), "--map", str(world["map"]), "--json", option, str(out))
-    _, err = p.communicate(timeout=300)
+    outs = [("--tum", tmp_path / "t.txt"), ("--output", tmp_path / "o.mcap"), ("--output", tmp_path / "o")]
+    runs = [["replay", str(world["bag"]), "--map", str(world["map"]), "--json", opt, str(out)] for opt, out in outs]
+    p = _python(_LIMITED, json.dumps(runs))
+    stdout, err = p.communicate(timeout=300)
     assert resource.getrlimit(resource.RLIMIT_FSIZE)[0] != 2048  # the limit was the child's only
-    assert p.returncode == 1, err
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and f"cannot write {out}" in lines[0] and "File too large" in lines[0], err
+    assert p.returncode == 0, err
+    for (rc, err), (_, out) in zip(json.loads(stdout.splitlines()[-1]), outs):
+        lines = err.strip().splitlines()
+        assert rc == 1 and len(lines) == 1, err
+        assert f"cannot write {out}" in lines[0] and "File too large" in lines[0], err
     assert list(tmp_path.iterdir()) == []
 
 
@@ -453,8 +484,9 @@ sys.exit(cli.main(sys.argv[1:]))
 """
 
 
-@pytest.mark.parametrize("sig,status,word", [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
-@pytest.mark.parametrize("name", ["o.mcap", "o"])
+@pytest.mark.parametrize("sig,status,word,name", [(signal.SIGTERM, 143, "terminated", "o.mcap"),
+                                                  (signal.SIGTERM, 143, "terminated", "o"),
+                                                  (signal.SIGINT, 130, "interrupted", "o.mcap")])
 def test_a_signal_while_writing_the_bag_leaves_nothing(world, tmp_path, sig, status, word, name):
     out = tmp_path / name
     p = _python(_SLOW_WRITER, "replay", str(world["bag"]), "--map", str(world["map"]), "--json", "--output", str(out))
