@@ -396,6 +396,19 @@ def test_outputs_are_checked_before_the_work_starts(world, tmp_path, monkeypatch
     assert taken.read_text() == "precious\n"
 
 
+def test_a_failed_command_removes_the_outputs_it_had_completed(world, tmp_path, capsys):
+    tum, bag = tmp_path / "t.txt", tmp_path / "o.mcap"
+    args = ["replay", str(world["bag"]), "--map", str(world["map"]), "--json", "--output", str(bag), "--tum", str(tum),
+            "--plot", "/dev/full", "--force"]
+    assert cli.main(args) == 1
+    assert "cannot write /dev/full" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    # an output that existed before (replaced with --force) is not deleted
+    tum.write_text("old\n")
+    assert cli.main(args) == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["t.txt"] and tum.read_text().startswith("# timestamp")
+
+
 def test_optimize_output_onto_a_directory_is_one_line(world, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for force in ([], ["--force"]):
