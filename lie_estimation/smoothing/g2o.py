@@ -193,4 +193,6 @@ def write_g2o(path: str | Path | TextIO, pg: PoseGraph, poses: Optional[object] 
     if hasattr(path, "write"):
         path.write(text)
     else:
-        Path(path).write_text(text)
+        from ..atomic import write_text
+
+        write_text(path, text)  # staged and renamed into place
