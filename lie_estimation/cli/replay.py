@@ -103,17 +103,18 @@ def run(args: argparse.Namespace) -> int:
     if progress:
         progress.done()
     if args.output is not None:
-        write_output(result, args.bag, args.output)
+        write_output(result, args.bag, args.output, overwrite=args.force)
     if args.tum is not None:
         from lie_estimation.trajectory import write_tum
 
-        write_tum(args.tum, result.run.estimates)
+        write_tum(args.tum, result.run.estimates, overwrite=args.force)
     if args.plot is not None:
         from lie_estimation.plots import plot_run
 
         kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
-                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} {kind}")
+                 dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} {kind}",
+                 overwrite=args.force)
     errors = rejection_verdict(result.rejections, args.max_rejected)
     first = errors + result.notes  # what the reader must see before any figure
     calibration = result.run.calibration
