@@ -65,4 +65,6 @@ $(VENV)/.stamp-package: $(VENV)/.stamp-deps setup.py setup.cfg Makefile
 	mkdir -p $(SHARE)/ament_index/resource_index/packages $(SHARE)/localisation
 	ln -sfn $(CURDIR)/resource/localisation $(SHARE)/ament_index/resource_index/packages/
 	ln -sfn $(CURDIR)/package.xml $(CURDIR)/config $(CURDIR)/launch $(SHARE)/localisation/
+	mkdir -p $(SHARE)/localisation/maps
+	ln -sfn $(CURDIR)/bags/*_map.yaml $(SHARE)/localisation/maps/
 	touch $@

@@ -21,16 +21,26 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
-  <!-- optional at run time: TF map->odom is broadcast only when tf2_ros is importable -->
-  <exec_depend>tf2_ros</exec_depend>
+  <!-- TF map->odom: the Python module tf2_ros comes from tf2_ros_py in Jazzy (tf2_ros is the C++ package and
+       does not pull it in). Without it the node warns and reports it in /diagnostics (or stops: require_tf). -->
+  <exec_depend>tf2_ros_py</exec_depend>
+  <!-- launch/localisation.launch.py -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- The offline tools (replay, simulate, metrics, plots); rosbags and mcap come from pip (see README). -->
+  <!-- The offline tools (replay, simulate, smooth, metrics, plots). rosbags has a pip rosdep key; qdldl (optional,
+       the smoother falls back to scipy) has none: pip install qdldl (README). -->
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
+  <!-- test/test_bagio.py writes bags with mcap (a dependency of mcap-ros2-support, a pip rosdep key) -->
+  <test_depend>mcap-ros2-support</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -33,6 +33,9 @@ setup(
         (f'share/{PACKAGE}', ['package.xml']),
         (f'share/{PACKAGE}/config', sorted(glob('config/*.yaml'))),
         (f'share/{PACKAGE}/launch', sorted(glob('launch/*.py'))),
+        # The bundled bags' landmark maps: config/localisation.yaml names package://localisation/maps/... so that
+        # the installed node starts from its own parameter file in any working directory.
+        (f'share/{PACKAGE}/maps', sorted(glob('bags/*_map.yaml'))),
         # `ros2 run localisation node` looks for lib/localisation/node (a plain file: see scripts/node).
         (f'lib/{PACKAGE}', ['scripts/node']),
     ],

@@ -3,9 +3,12 @@
 #   localisation node --ros-args --params-file config/localisation.yaml         # pip install
 #   ros2 run localisation node --ros-args --params-file config/localisation.yaml  # colcon build
 #
-# Every value below is the default, except landmark_map_file, which points at the bundled SE(2) bag's map
-# (relative paths are resolved against the working directory: run from the repository root, or give an absolute
-# path). Parameters are read once at start-up; a bad value stops the node with a message naming it.
+# Every value below is the default, except landmark_map_file, which names the bundled SE(2) bag's map as
+# installed (setup.py puts bags/*_map.yaml into share/localisation/maps/), so this file starts the node as it is,
+# from any working directory, in a colcon install, a pip install or this repository's .venv. Map paths may be
+# package://<pkg>/<path> (in that package's share directory), absolute, or relative (to the working directory
+# first, then to share/localisation). Parameters are read once at start-up; a bad value stops the node with a
+# message naming it.
 #
 # Coming from robot_localization (ekf_node)?
 #   frequency: 30.0               -> publish_rate: 30.0 (0, the default here, publishes on every update)
@@ -44,7 +47,7 @@ localisation:
     initial_sigma: [0.05, 0.05, 0.02]  # std devs of the initial error: 1, 3 (se2; se3 spreads rho, rho, theta) or 6
 
     # --- landmark map: a YAML file, or inline ids + flat positions (2 or 3 numbers per id) ---------------------
-    landmark_map_file: bags/se2_circle_map.yaml
+    landmark_map_file: package://localisation/maps/se2_circle_map.yaml   # your map: an absolute path or package://
     landmarks:
       ids: []
       positions: []
@@ -69,11 +72,17 @@ localisation:
     publish_rate: 0.0                  # Hz; 0 = publish on every update, > 0 = timer, predicted to the current time
     max_extrapolation: 1.0             # s: with publish_rate > 0, never predict further than this
     publish_revisions: false           # also publish estimates recomputed after late data
-    publish_tf: true                   # map->odom through tf2_ros (when importable; needs Odometry input)
+    publish_tf: true                   # map->odom through tf2_ros (package tf2_ros_py; needs Odometry input);
+                                       # when it cannot be broadcast: a loud warning and a WARN diagnostic
+    require_tf: false                  # true: with publish_tf, stop instead (exit 2 / failed configure)
     planar_variance: 0.0               # se2: variance written for z, rot_x, rot_y in the ROS covariances
     output_queue_depth: 100
     diagnostics_period: 1.0            # s between /diagnostics messages; 0 = none
+    pose_timeout: 2.0                  # s: diagnostics WARN when no pose was published for this long; 0 = off
+    max_position_sigma: 10.0           # m: diagnostics WARN when the position std dev grows past it; 0 = off
     marker_scale: 0.3                  # m: landmark sphere diameter in ~/landmark_markers
+    map_republish_period: 2.0          # s between republications of ~/landmark_map and ~/landmark_markers, for
+                                       # late VOLATILE subscribers (RViz2's default); 0 = on activation only
 
     # --- node -----------------------------------------------------------------------------------------------
     lifecycle: false                   # true: a managed node that starts unconfigured

@@ -52,6 +52,8 @@ __all__ = [
     "twist_stamped",
     "landmarks_from_cloud",
     "landmark_cloud",
+    "landmark_map_cloud",
+    "MAP_CLOUD_FIELDS",
     "MAX_CLOUD_POINTS",
     "STEREO_FIELDS",
     "STEREO_VARIANCE_FIELDS",
@@ -742,6 +744,37 @@ def landmark_cloud(
             rec[name] = C[:, r, c]
     else:
         rec["sigma"] = s
+    return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
+
+
+MAP_CLOUD_FIELDS = (("x", 0, _FLOAT32), ("y", 4, _FLOAT32), ("z", 8, _FLOAT32), ("id", 12, _UINT32),
+                    ("x64", 16, _FLOAT64), ("y64", 24, _FLOAT64), ("z64", 32, _FLOAT64))
+"""(name, offset, PointField datatype) of :func:`landmark_map_cloud`'s points (point_step 40)."""
+
+
+def landmark_map_cloud(ids: Any, positions: Any, stamp_ns: int, frame_id: str = MAP_FRAME,
+                       types: Any = None) -> Any:
+    """The landmark map as a PointCloud2 that RViz2 draws: ``x y z`` FLOAT32, ``id`` UINT32, and the exact
+    coordinates as ``x64 y64 z64`` FLOAT64 (z = 0 for a 2-D map).
+
+    RViz2's XYZ position transformer accepts FLOAT32 x/y/z only (rviz_default_plugins ``XYZPCTransformer``
+    checks the x field's datatype); float32 keeps ~7 significant digits (0.1 mm at 1 km), so consumers that need
+    the map itself read the FLOAT64 fields.
+    """
+    t = _as_types(types)
+    pos = np.asarray(positions, dtype=np.float64)
+    k = len(pos)
+    if k and (pos.ndim != 2 or pos.shape[1] not in (2, 3)):
+        raise ValueError(f"positions must have shape (k, 2) or (k, 3), got {pos.shape}")
+    names = [n for n, _, _ in MAP_CLOUD_FIELDS]
+    offsets = [o for _, o, _ in MAP_CLOUD_FIELDS]
+    codes = [c for _, _, c in MAP_CLOUD_FIELDS]
+    formats = ["<f4", "<f4", "<f4", "<u4", "<f8", "<f8", "<f8"]
+    rec = np.zeros(k, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": 40}))
+    for i in range(pos.shape[1] if k else 0):
+        rec[_AXES[i]] = pos[:, i]
+        rec[_AXES[i] + "64"] = pos[:, i]
+    rec["id"] = np.asarray(ids, dtype=np.uint32)
     return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
 
 

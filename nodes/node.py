@@ -37,7 +37,7 @@ from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackRet
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from sensor_msgs.msg import PointCloud2, PointField
+from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import ColorRGBA
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -51,6 +51,7 @@ from lie_estimation.messages import (
     MessageTypes,
     header_message,
     is_stereo_cloud,
+    landmark_map_cloud,
     landmarks_from_cloud,
     pose_from_message,
     stereo_landmarks_from_cloud,
@@ -62,6 +63,7 @@ from lie_estimation.timeline import Estimate, LandmarkEvent, OdometryEvent, Time
 
 from . import params as params_module
 from .params import NodeConfig, ParameterError
+from .paths import resolve_file
 
 __all__ = [
     "NODE_NAME",
@@ -204,6 +206,23 @@ def map_to_odom(map_T_base: Any, odom_T_base: SE3) -> SE3:
     return _se3_of(map_T_base) @ odom_T_base.inverse()
 
 
+def _tf_broadcaster_class(cfg: NodeConfig) -> tuple[Optional[type], Optional[str]]:
+    """(tf2_ros.TransformBroadcaster, None) when ``publish_tf`` can be honoured, else (None, why not); (None, None)
+    when it is off."""
+    if not cfg.publish_tf:
+        return None, None
+    if cfg.odom_type != "nav_msgs/msg/Odometry":
+        return None, (f"odom_type is {cfg.odom_type}: TF map->odom needs the pose of nav_msgs/msg/Odometry inputs, "
+                      "so it is NOT broadcast (set publish_tf: false if that is intended)")
+    try:
+        from tf2_ros import TransformBroadcaster
+    except ImportError as err:
+        return None, (f"tf2_ros cannot be imported ({err}): TF map->odom is NOT broadcast, so Nav2 and RViz get "
+                      "no map frame; install ROS 2 package tf2_ros_py (apt ros-jazzy-tf2-ros-py) or set "
+                      "publish_tf: false")
+    return TransformBroadcaster, None
+
+
 class _ForwardToRos(logging.Handler):
     """Sends the library's warnings (e.g. the Timeline's time-jump reset) to the node's ROS logger, throttled per
     message template like the node's own warnings (hostile input must not flood the log)."""
@@ -237,6 +256,7 @@ class Localisation:
         self.received: collections.Counter = collections.Counter()
         self.published = 0
         self.tf_broadcaster: Any = None
+        self.tf_problem: Optional[str] = None  # why publish_tf is not honoured (None when it is, or is off)
         self._entities: list[tuple[Callable, Any]] = []
         self._warned: dict[str, tuple[float, int]] = {}
         self._log_handler: Optional[logging.Handler] = None
@@ -320,6 +340,13 @@ class Localisation:
         gate_threshold(cfg.replay_params.gate_probability, 4 if self._cloud_kind == "stereo" else self._dim)
         self._waiting = bool(cfg.initial_pose_from_topic)
         self._odom_keep_ns = int(round((cfg.replay_params.lag + 1.0) * 1e9))
+        broadcaster_cls, self.tf_problem = _tf_broadcaster_class(cfg)
+        if self.tf_problem is not None and cfg.require_tf:
+            raise ParameterError("require_tf", self.tf_problem)
+        self._no_covariance_warned = False
+        self._last_pose_at: Optional[int] = None  # node clock of the last diagnostics window with a publication
+        self._activated_at: Optional[int] = None
+        self._counters_at_window: dict = {}
 
         if self._log_handler is None:
             self._log_handler = _ForwardToRos(self._warn)
@@ -371,24 +398,19 @@ class Localisation:
         if cfg.publish_rate > 0:
             self._add(node.destroy_timer, node.create_timer(1.0 / cfg.publish_rate, self._on_publish_timer))
 
+        if cfg.map_republish_period > 0:
+            self._add(node.destroy_timer, node.create_timer(cfg.map_republish_period, self._on_map_timer))
+
         self.tf_broadcaster = None
-        if cfg.publish_tf:
-            if cfg.odom_type != "nav_msgs/msg/Odometry":
-                node.get_logger().info(
-                    "TF map->odom is not broadcast: it needs the odometry pose, and odom_type is "
-                    f"{cfg.odom_type}")
-            else:
-                try:
-                    from tf2_ros import TransformBroadcaster
-                except ImportError:
-                    node.get_logger().info(
-                        "tf2_ros is not importable here: TF map->odom is not broadcast (the pose is on ~/pose "
-                        "and ~/odometry)")
-                else:
-                    self.tf_broadcaster = TransformBroadcaster(node)
+        if broadcaster_cls is not None:
+            self.tf_broadcaster = broadcaster_cls(node)
+        elif self.tf_problem is not None:
+            # loud on purpose: without map->odom, Nav2 and RViz have no map frame although the node runs
+            node.get_logger().warning(f"publish_tf is true but {self.tf_problem}")
+        source = resolve_file(cfg.landmark_map_file) if cfg.landmark_map_file else "landmarks.ids/positions"
         node.get_logger().info(
-            f"configured: mode {cfg.mode}, {len(cfg.landmark_map)} landmarks, odometry {cfg.odom_topic} "
-            f"({cfg.odom_type}), landmarks {cfg.landmarks_topic}, lag {cfg.replay_params.lag:g} s"
+            f"configured: mode {cfg.mode}, {len(cfg.landmark_map)} landmarks from {source}, odometry "
+            f"{cfg.odom_topic} ({cfg.odom_type}), landmarks {cfg.landmarks_topic}, lag {cfg.replay_params.lag:g} s"
             + (f", waiting for the initial pose on {cfg.initial_pose_from_topic}" if self._waiting else ""))
 
     def _add(self, destroy: Callable, entity: Any) -> Any:
@@ -398,6 +420,8 @@ class Localisation:
     def activate(self) -> None:
         """Start processing inputs and publishing; sends the (latched) landmark map."""
         self.active = True
+        self._activated_at = self.node.get_clock().now().nanoseconds
+        self._last_pose_at = None
         self._publish_map()
 
     def deactivate(self) -> None:
@@ -448,11 +472,28 @@ class Localisation:
         except MessageError as err:
             self.rejections[err.reason] += 1
             self.rejections[f"{what}_total"] += 1
-            self._warn(f"{what}:{err.reason}", f"rejected a {what} message: {err}")
+            self._window[("rejected", what, err.reason)] += 1
+            if err.reason == "no_covariance":
+                self._warn_no_covariance()
+            else:
+                self._warn(f"{what}:{err.reason}", f"rejected a {what} message: {err}")
         except Exception as err:  # a bug or an input nothing anticipated: keep running, keep the state
             self.rejections["exception"] += 1
             self.rejections[f"{what}_total"] += 1
+            self._window[("rejected", what, "exception")] += 1
             self._warn(f"{what}:exception", f"error handling a {what} message: {type(err).__name__}: {err}")
+
+    def _warn_no_covariance(self) -> None:
+        """One warning per configuration: a driver that never fills in its covariance would otherwise repeat it
+        forever; /diagnostics keeps reporting the rejections (rejected.no_covariance, and the status message)."""
+        if self._no_covariance_warned:
+            return
+        self._no_covariance_warned = True
+        self.node.get_logger().warning(
+            f"odometry on {self.config.odom_topic} has no twist covariance (all zero, as many drivers send, or -1): "
+            "every such message is rejected and no pose is published. Set the parameter twist_covariance to 6 "
+            "variances (vx vy vz wx wy wz), e.g. twist_covariance: [0.01, 0.01, 0.01, 0.01, 0.01, 0.01]. "
+            "(This warning is given once; /diagnostics counts rejected.no_covariance.)")
 
     def _check_stamp(self, stamp_ns: int) -> None:
         if stamp_ns <= 0:
@@ -824,6 +865,15 @@ class Localisation:
         self._pub_markers.publish(landmark_markers(m.ids, m.positions, stamp, cfg.map_frame, cfg.marker_scale,
                                                    self._types))
 
+    def _on_map_timer(self) -> None:
+        # Transient local serves late TRANSIENT_LOCAL subscribers only; RViz2's displays subscribe VOLATILE by
+        # default and would never see a map published once.
+        try:
+            if self.active:
+                self._publish_map()
+        except Exception as err:  # pragma: no cover - defensive
+            self._warn("map", f"error republishing the map: {type(err).__name__}: {err}")
+
     # --- diagnostics ---------------------------------------------------------------------------------------------
     def diagnostics(self) -> DiagnosticStatus:
         """The node's state as one diagnostic_msgs/DiagnosticStatus (also sent on /diagnostics)."""
@@ -866,35 +916,85 @@ class Localisation:
             ("rejected_total", sum(v for k, v in self.rejections.items() if not k.endswith("_total"))),
         ]
         values += [(f"rejected.{k}", v) for k, v in sorted(self.rejections.items())]
-        level, summary = DiagnosticStatus.OK, "localising"
+        problems: list[tuple[int, str]] = []  # (level, text), all of them in the message, worst first
+        cfg = self.config
         if self.timeline is not None:
             P = self.timeline.eskf.P
             X = self.timeline.eskf.X
             finite = bool(np.isfinite(P).all() and np.isfinite(X.params).all())
+            sigma = math.sqrt(max(0.0, float(np.trace(P[:X.dim, :X.dim])))) if finite else float("nan")
             values += [
                 ("covariance_trace", float(np.trace(P))),
-                ("position_sigma_m", float(math.sqrt(max(0.0, float(np.trace(P[:X.dim, :X.dim])))))),
+                ("position_sigma_m", sigma),
                 ("filter_time_s", (self.timeline.time_ns or 0) * 1e-9),
                 ("pending", self.timeline.pending),
                 ("history", self.timeline.history),
             ]
             if not finite:
-                level, summary = DiagnosticStatus.ERROR, "the filter state is not finite"
+                problems.append((DiagnosticStatus.ERROR, "the filter state or covariance is not finite"))
+            elif cfg.max_position_sigma > 0 and sigma > cfg.max_position_sigma:
+                problems.append((DiagnosticStatus.WARN, f"position sigma {sigma:.3g} m > max_position_sigma "
+                                                        f"{cfg.max_position_sigma:g} m"))
         n = self._nis[1]
         values += [
             ("mean_nis", self._nis[0] / n if n else float("nan")),
             ("mean_nis_per_dof", self._nis[0] / self._nis[2] if n else float("nan")),
             ("nis_samples", n),
+            ("tf_broadcast", self.tf_broadcaster is not None),
         ]
-        if level == DiagnosticStatus.OK:
-            if not self.active:
-                level, summary = DiagnosticStatus.WARN, "inactive"
-            elif not self.enabled:
-                level, summary = DiagnosticStatus.WARN, "disabled"
-            elif self._waiting:
-                level, summary = DiagnosticStatus.WARN, "waiting for the initial pose"
-            elif span and window["odometry"] == 0:
-                level, summary = DiagnosticStatus.WARN, "no odometry received"
+        period = f"{span:.3g} s" if span else "period"
+        # Rejections in this window, by input and reason, with their rates: an input that arrives and is all
+        # rejected is an ERROR (nothing is estimated from it), some rejected a WARN.
+        rejected: dict[str, collections.Counter] = {}
+        for key, count in window.items():
+            if isinstance(key, tuple) and key[0] == "rejected":
+                rejected.setdefault(key[1], collections.Counter())[key[2]] += count
+        for what in sorted(rejected):
+            reasons = rejected[what]
+            total = sum(reasons.values())
+            arrived = window[what]
+            values += [(f"rejected_rate_hz.{what}.{r}", c / span if span else float("nan"))
+                       for r, c in sorted(reasons.items())]
+            detail = ", ".join(f"{r} {c / span:.3g}/s" if span else f"{r} {c}" for r, c in reasons.most_common())
+            hint = " (no twist covariance: set twist_covariance)" if "no_covariance" in reasons else ""
+            everything = total >= arrived and what in ("odometry", "landmarks")
+            problems.append((DiagnosticStatus.ERROR if everything else DiagnosticStatus.WARN,
+                             f"{'all ' if everything else ''}{total} of {arrived} {what} messages rejected "
+                             f"in the last {period}: {detail}{hint}"))
+        # Filter-side refusals in this window: readings all gated, unknown ids, data too late, bad odometry.
+        delta = {k: v - self._counters_at_window.get(k, 0) for k, v in c.items()}
+        self._counters_at_window = dict(c)
+        for key, text in (("unknown_id", "landmark ids not in the map"), ("timeline_too_late", "dropped too late"),
+                          ("timeline_invalid_odometry", "invalid odometry"), ("invalid", "invalid landmark readings")):
+            if delta.get(key, 0) > 0:
+                problems.append((DiagnosticStatus.WARN, f"{delta[key]} {text} in the last {period}"))
+        if delta.get("gated", 0) > 0 and delta.get("accepted", 0) <= 0:
+            problems.append((DiagnosticStatus.WARN,
+                             f"every landmark update gated ({delta['gated']}) in the last {period}"))
+        if not self.active:
+            problems.append((DiagnosticStatus.WARN, "inactive"))
+        elif not self.enabled:
+            problems.append((DiagnosticStatus.WARN, "disabled"))
+        elif self._waiting:
+            problems.append((DiagnosticStatus.WARN, "waiting for the initial pose"))
+        else:
+            if span and window["odometry"] == 0:
+                problems.append((DiagnosticStatus.WARN, "no odometry received"))
+            # The last publication is known to the diagnostics period; sim time may jump back (a looping bag).
+            if window["published"]:
+                self._last_pose_at = now
+            since = self._last_pose_at if self._last_pose_at is not None else self._activated_at
+            if since is not None and now < since:
+                self._last_pose_at = since = now
+            silent = (now - since) * 1e-9 if since is not None and now > 0 else 0.0
+            if cfg is not None and cfg.pose_timeout > 0 and silent > cfg.pose_timeout:
+                problems.append((DiagnosticStatus.WARN, f"no pose published for {silent:.3g} s (pose_timeout "
+                                                        f"{cfg.pose_timeout:g} s)"))
+        if self.tf_problem is not None:
+            problems.append((DiagnosticStatus.WARN, f"no TF map->odom: {self.tf_problem}"))
+        problems.sort(key=lambda p: -_rank(p[0]))
+        level = problems[0][0] if problems else DiagnosticStatus.OK
+        summary = "; ".join(text for _, text in problems) if problems else "localising"
         status = DiagnosticStatus(level=level, name=f"{self.node.get_name()}: filter", message=summary,
                                   hardware_id=self.node.get_fully_qualified_name())
         status.values = [KeyValue(key=k, value=_format(v)) for k, v in values]
@@ -910,6 +1010,11 @@ class Localisation:
             self._warn("diagnostics", f"error in the diagnostics timer: {type(err).__name__}: {err}")
 
 
+def _rank(level: Any) -> int:
+    """A DiagnosticStatus level (a one-byte ``bytes`` in rclpy) as a number, OK < WARN < ERROR."""
+    return level[0] if isinstance(level, (bytes, bytearray)) else int(level)
+
+
 def _format(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
@@ -921,26 +1026,6 @@ def _format(v: Any) -> str:
 # --------------------------------------------------------------------------------------------------------------
 # The map as messages
 # --------------------------------------------------------------------------------------------------------------
-def landmark_map_cloud(ids: Sequence[int], positions: np.ndarray, stamp_ns: int, frame_id: str,
-                       types: Optional[MessageTypes] = None) -> Any:
-    """The landmark map as a PointCloud2: x, y, z (FLOAT64; z = 0 for a 2-D map) and id (UINT32) per point."""
-    types = types or MessageTypes.rclpy()
-    pos = np.asarray(positions, dtype=np.float64)
-    k = len(pos)
-    dtype = np.dtype({"names": ["x", "y", "z", "id"], "formats": ["<f8", "<f8", "<f8", "<u4"],
-                      "offsets": [0, 8, 16, 24], "itemsize": 32})
-    rec = np.zeros(k, dtype=dtype)
-    for i, axis in enumerate("xyz"[:pos.shape[1] if k else 0]):
-        rec[axis] = pos[:, i]
-    rec["id"] = np.asarray(ids, dtype=np.uint32)
-    fields = [PointField(name=n, offset=o, datatype=d, count=1)
-              for n, o, d in (("x", 0, PointField.FLOAT64), ("y", 8, PointField.FLOAT64),
-                              ("z", 16, PointField.FLOAT64), ("id", 24, PointField.UINT32))]
-    return PointCloud2(header=header_message(stamp_ns, frame_id, types=types), height=1, width=k, fields=fields,
-                       is_bigendian=False, point_step=32, row_step=32 * k,
-                       data=types.uint8_sequence(rec.view(np.uint8).reshape(-1)), is_dense=True)
-
-
 def landmark_markers(ids: Sequence[int], positions: np.ndarray, stamp_ns: int, frame_id: str, scale: float,
                      types: Optional[MessageTypes] = None) -> MarkerArray:
     """RViz/Foxglove markers: a DELETEALL (so a republished map replaces the old), one sphere list, one label

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
@@ -24,6 +23,8 @@ from lie_estimation.replay import GROUPS, ReplayParams, initial_state
 from lie_estimation.se2 import SE2
 from lie_estimation.se3 import SE3
 from lie_estimation.stereo import CAMERA_KEYS, StereoCamera
+
+from .paths import PackagePathError, resolve_file
 
 __all__ = ["Spec", "PARAMETERS", "ODOM_TYPES", "ParameterError", "NodeConfig", "declare", "read", "defaults"]
 
@@ -84,7 +85,9 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("initial_pose_from_topic", "", "string",
          "geometry_msgs/PoseStamped topic whose first message is the initial pose (inputs are held until it "
          "arrives); empty for none"),
-    Spec("landmark_map_file", "", "string", "landmark map YAML; empty to use landmarks.ids/landmarks.positions"),
+    Spec("landmark_map_file", "", "string",
+         "landmark map YAML: package://<pkg>/<path>, absolute, or relative (to the working directory, then to "
+         "share/localisation); empty to use landmarks.ids/landmarks.positions"),
     Spec("landmarks.ids", [], "int_array", "inline landmark map: the ids"),
     Spec("landmarks.positions", [], "double_array",
          "inline landmark map: positions, flat, 2 (se2) or 3 (se3) numbers per id"),
@@ -122,6 +125,13 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("publish_revisions", False, "bool",
          "also publish estimates recomputed after a late message (stamps may then repeat or go back)"),
     Spec("publish_tf", True, "bool", "broadcast TF map->odom (needs tf2_ros and nav_msgs/Odometry input)"),
+    Spec("require_tf", False, "bool",
+         "with publish_tf: stop (exit 2 / failed configure) when TF map->odom cannot be broadcast, instead of "
+         "running on with a warning and a WARN diagnostic"),
+    Spec("map_republish_period", 2.0, "double",
+         "seconds between republications of ~/landmark_map and ~/landmark_markers (for late VOLATILE "
+         "subscribers such as RViz2's default displays); 0: only once, on activation (still transient local)",
+         low=0.0, high=3600.0),
     Spec("planar_variance", 0.0, "double", "se2: variance of z, rot_x, rot_y in the published ROS covariances",
          low=0.0, high=1e12),
     Spec("input_qos", "sensor_data", "string", "QoS of the inputs: sensor_data (best effort) or reliable",
@@ -130,6 +140,12 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("output_queue_depth", 100, "int", "keep-last depth of the outputs (reliable)", low=1, high=100000),
     Spec("diagnostics_period", 1.0, "double", "seconds between /diagnostics messages; 0 for none",
          low=0.0, high=3600.0),
+    Spec("pose_timeout", 2.0, "double",
+         "diagnostics go WARN when no pose has been published for this many seconds while active; 0 disables",
+         low=0.0, high=3600.0),
+    Spec("max_position_sigma", 10.0, "double",
+         "diagnostics go WARN when the position standard deviation exceeds this (m); 0 disables",
+         low=0.0, high=1e9),
     Spec("max_future_stamp", 1.0, "double",
          "reject inputs stamped more than this many seconds after the node's clock; 0 disables the check",
          low=0.0, high=1e9),
@@ -308,9 +324,10 @@ def _landmark_map(values: dict, group: type) -> LandmarkMap:
     if path and (ids or positions):
         raise ParameterError("landmark_map_file", "give either a map file or landmarks.ids/positions, not both")
     if path:
-        p = Path(path).expanduser()
-        if not p.is_file():
-            raise ParameterError("landmark_map_file", f"no such file: {path}")
+        try:
+            p = resolve_file(path)  # package://, absolute, or relative to the cwd, then to share/localisation
+        except PackagePathError as err:
+            raise ParameterError("landmark_map_file", str(err)) from None
         try:
             m = LandmarkMap.from_yaml(p)
         except (OSError, ValueError) as err:

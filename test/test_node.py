@@ -128,7 +128,9 @@ class Harness:
     serial = 0
 
     def __init__(self, context, lifecycle=False, connect=True, **params):
-        base = dict(mode="se2", landmark_map_file=str(MAP2), max_future_stamp=0.0, diagnostics_period=0.2)
+        # publish_tf off: tf2_ros is not installed here, and its absence (a WARN) is tested on its own
+        base = dict(mode="se2", landmark_map_file=str(MAP2), max_future_stamp=0.0, diagnostics_period=0.2,
+                    publish_tf=False)
         base.update(params)
         self.context = context
         self.node = create_node(lifecycle=lifecycle, context=context,
@@ -339,10 +341,18 @@ def test_config_file_and_docs_list_every_parameter_with_its_default():
     docs = (REPO / "docs" / "node.md").read_text()
     missing = [n for n in names if f"| `{n}` |" not in docs]
     assert not missing
-    # the shipped file is a valid configuration as it stands (run from the repository root)
-    values["landmark_map_file"] = str(REPO / values["landmark_map_file"])
+    # the shipped file is a valid configuration as it stands, in any working directory: its map is the example
+    # map as installed (the dev venv links share/localisation/maps to bags/, as setup.py installs them)
+    assert values["landmark_map_file"] == "package://localisation/maps/se2_circle_map.yaml"
     values.pop("use_sim_time")
-    assert node_params.validate(values).landmark_map.dim == 2
+    cwd = os.getcwd()
+    try:
+        os.chdir("/")
+        cfg = node_params.validate(values)
+    finally:
+        os.chdir(cwd)
+    assert cfg.landmark_map.ids.tolist() == LandmarkMap.from_yaml(MAP2).ids.tolist()
+    assert np.array_equal(cfg.landmark_map.positions, LandmarkMap.from_yaml(MAP2).positions)
 
 
 def _run(args, timeout=60):
@@ -708,7 +718,8 @@ def test_malformed_messages_are_counted_and_the_state_is_kept(harness):
                 "landmarks_gated", "covariance_trace", "mean_nis", "mean_nis_per_dof", "time_jump_resets"):
         assert key in d
     assert float(d["covariance_trace"]) == pytest.approx(np.trace(h.loc.timeline.eskf.P), rel=1e-5)
-    assert status.level == b"\x00" and status.name == "localisation: filter"
+    assert status.name == "localisation: filter"
+    assert status.level != b"\x02", status.message  # rejections in the window are a WARN, never an ERROR here
     # the state is that of the clean messages alone (and of the reading with an unknown id, a valid event)
     u = M.landmarks_from_cloud(unknown, 2)
     clean = list(events[:30]) + [LandmarkEvent(u.stamp_ns, u.ids, u.points, u.covariances)] + list(events[30:len(raw)])
@@ -731,32 +742,177 @@ def test_diagnostics_mean_nis_matches_the_accepted_updates(harness):
     assert float(d["mean_nis_per_dof"]) == pytest.approx(np.mean(d2) / 2, rel=1e-5)
 
 
-def test_landmark_map_is_latched_for_late_subscribers(harness):
-    h = harness()
+class _RosoutLog:
+    """The node's log messages as the peer receives them on /rosout."""
+
+    def __init__(self, h):
+        from rcl_interfaces.msg import Log
+
+        self.messages = []
+        # /rosout is transient local (depth 1000): warnings logged at configure time reach this late subscriber
+        qos = QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        h.peer.create_subscription(Log, "/rosout", self.messages.append, qos)
+
+    def warnings(self, text):
+        return [m.msg for m in self.messages if m.name == "localisation" and m.level == 30 and text in m.msg]
+
+
+def test_all_zero_twist_covariance_warns_once_and_diagnostics_are_not_ok(harness):
+    # A driver that sends an all-zero twist covariance (ROS for "unknown") with twist_covariance unset: every
+    # message is rejected, nothing is published. Diagnostics must say so (ERROR, naming the parameter), and the
+    # log must carry one warning naming twist_covariance, not one per message or per throttle period.
+    # (diagnostics_period 0: the test calls diagnostics() itself, so that its window holds exactly these messages)
+    h = harness(initial_pose=gt_pose_param("se2"), log_throttle_period=0.0, diagnostics_period=0.0)
+    log = _RosoutLog(h)
+    t0 = bag_prefix(BAG2, 0.1)[0][1]
+    h.loc.diagnostics()
+    n = 40
+    for i in range(n):
+        h.send("odometry", odom_msg(t0 + i * 10_000_000, cov=np.zeros((6, 6))))
+    status = h.loc.diagnostics()
+    values = {kv.key: kv.value for kv in status.values}
+    assert status.level == b"\x02", status.message
+    assert f"all {n} of {n} odometry messages rejected" in status.message, status.message
+    assert "no_covariance" in status.message and "twist_covariance" in status.message, status.message
+    assert values["rejected.no_covariance"] == str(n) and float(values["rejected_rate_hz.odometry.no_covariance"]) > 0
+    assert h.loc.published == 0 and values["poses_published"] == "0"
+    h.spin_until(lambda: log.warnings("twist_covariance"), "the warning on /rosout")
+    h.spin_for(0.3)
+    assert len(log.warnings("twist_covariance")) == 1, log.warnings("")
+    assert not log.warnings("rejected a odometry message")
+
+
+def test_twist_covariance_parameter_cures_the_all_zero_covariance(harness):
+    h = harness(initial_pose=gt_pose_param("se2"), twist_covariance=[0.01] * 6, diagnostics_period=0.0)
+    t0 = bag_prefix(BAG2, 0.1)[0][1]
+    h.loc.diagnostics()
+    for i in range(20):
+        h.send("odometry", odom_msg(t0 + i * 10_000_000, cov=np.zeros((6, 6))))
+    status = h.loc.diagnostics()
+    assert status.level == b"\x00" and status.message == "localising", status.message
+    assert h.loc.published == 20 and h.loc.rejections["no_covariance"] == 0
+
+
+def test_some_rejected_landmark_readings_are_a_warning_with_their_rate(harness):
+    h = harness(initial_pose=gt_pose_param("se2"), log_throttle_period=60.0, diagnostics_period=0.0)
+    raw = bag_prefix(BAG2, 1.0)
+    h.loc.diagnostics()
+    bad = 0
+    for topic, stamp, data in raw:
+        what = "odometry" if topic == bagio.ODOM_TOPIC else "landmarks"
+        h.send(what, data)
+        if what == "landmarks":  # after each reading, one in a frame the node cannot use
+            h.send("landmarks", M.landmark_cloud([1], [[1.0, 0.0]], sigma=0.1, stamp_ns=stamp, frame_id="laser",
+                                                 types=TYPES))
+            bad += 1
+    status = h.loc.diagnostics()
+    values = {kv.key: kv.value for kv in status.values}
+    assert bad > 0 and status.level == b"\x01", status.message
+    assert f"{bad} of {2 * bad} landmarks messages rejected" in status.message, status.message
+    assert "wrong_frame" in status.message
+    assert float(values["rejected_rate_hz.landmarks.wrong_frame"]) > 0
+
+
+def test_no_pose_for_pose_timeout_is_a_warning(harness):
+    h = harness(initial_pose=gt_pose_param("se2"), pose_timeout=1.0, diagnostics_period=0.0)
+    h.feed(bag_prefix(BAG2, 0.05))
+    assert h.loc.published > 0
+    h.loc.diagnostics()  # a window with poses in it
+    first = h.loc.diagnostics()
+    assert "no pose published" not in first.message, first.message
+    h.spin_for(1.5)
+    later = h.loc.diagnostics()
+    assert later.level == b"\x01", later.message
+    assert "no pose published for" in later.message and "pose_timeout" in later.message, later.message
+    h2 = harness(initial_pose=gt_pose_param("se2"), pose_timeout=0.0, diagnostics_period=0.0)
+    h2.spin_for(1.2)
+    assert "no pose published" not in h2.loc.diagnostics().message
+
+
+def test_covariance_past_max_position_sigma_warns_and_a_non_finite_one_is_an_error(harness):
+    h = harness(initial_sigma=[1.0, 1.0, 0.1], max_position_sigma=1.2, diagnostics_period=0.0)
+    status = h.loc.diagnostics()
+    assert status.level == b"\x01" and "max_position_sigma" in status.message, status.message
+    h2 = harness(initial_sigma=[1.0, 1.0, 0.1], max_position_sigma=0.0, diagnostics_period=0.0)
+    assert "max_position_sigma" not in h2.loc.diagnostics().message
+    eskf = h2.loc.timeline.eskf
+    eskf._P = np.full_like(eskf.P, np.nan)
+    status = h2.loc.diagnostics()
+    assert status.level == b"\x02" and "not finite" in status.message, status.message
+
+
+def test_publish_tf_without_tf2_ros_warns_and_require_tf_refuses(harness, monkeypatch):
+    monkeypatch.setitem(sys.modules, "tf2_ros", None)  # `import tf2_ros` raises ImportError, as without tf2_ros_py
+    h = harness(publish_tf=True, diagnostics_period=0.0)
+    log = _RosoutLog(h)
+    status = h.loc.diagnostics()
+    values = {kv.key: kv.value for kv in status.values}
+    assert status.level == b"\x01" and "no TF map->odom" in status.message and "tf2_ros_py" in status.message
+    assert values["tf_broadcast"] == "false" and h.loc.tf_broadcaster is None
+    h.spin_until(lambda: log.warnings("publish_tf is true but tf2_ros cannot be imported"), "the warning")
+    with pytest.raises(ParameterError, match="require_tf.*tf2_ros"):
+        harness(publish_tf=True, require_tf=True)
+    with pytest.raises(ParameterError, match="require_tf.*odom_type"):
+        harness(publish_tf=True, require_tf=True, odom_type="TwistWithCovarianceStamped")
+    h2 = harness(publish_tf=False, require_tf=True, diagnostics_period=0.0)  # nothing required when TF is off
+    assert "TF" not in h2.loc.diagnostics().message
+
+
+@pytest.mark.parametrize("durability", [DurabilityPolicy.TRANSIENT_LOCAL, DurabilityPolicy.VOLATILE],
+                         ids=["transient_local", "volatile"])
+def test_landmark_map_reaches_late_subscribers_as_a_cloud_rviz_draws(harness, durability):
+    # RViz2's displays subscribe VOLATILE by default: they get the map only because it is republished
+    # (map_republish_period); TRANSIENT_LOCAL subscribers get the latched copy at once.
+    period = 0.3
+    h = harness(map_republish_period=period)
     h.spin_for(0.2)
     late = Node("late_subscriber", context=h.context)
     h.executor.add_node(late)
     got_cloud, got_markers = [], []
-    latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
-    late.create_subscription(PointCloud2, "/localisation/landmark_map", got_cloud.append, latched)
-    late.create_subscription(MarkerArray, "/localisation/landmark_markers", got_markers.append, latched)
+    qos = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=durability)
+    late.create_subscription(PointCloud2, "/localisation/landmark_map", got_cloud.append, qos)
+    late.create_subscription(MarkerArray, "/localisation/landmark_markers", got_markers.append, qos)
     try:
-        h.spin_until(lambda: got_cloud and got_markers, "the latched map")
+        h.spin_until(lambda: got_cloud and got_markers, "the map")
     finally:
         h.executor.remove_node(late)
         late.destroy_node()
     m = LandmarkMap.from_yaml(MAP2)
     c = got_cloud[0]
     assert c.header.frame_id == "map" and c.width == len(m)
-    rec = np.frombuffer(bytes(c.data), dtype=np.dtype({"names": ["x", "y", "z", "id"],
-                                                       "formats": ["<f8", "<f8", "<f8", "<u4"],
-                                                       "offsets": [0, 8, 16, 24], "itemsize": c.point_step}))
+    fields = {f.name: (f.offset, f.datatype, f.count) for f in c.fields}
+    # rviz_default_plugins' XYZPCTransformer draws a cloud only when x is FLOAT32 (and y, z exist)
+    assert [fields[a][1] for a in "xyz"] == [PointField.FLOAT32] * 3
+    assert [fields[a + "64"][1] for a in "xyz"] == [PointField.FLOAT64] * 3 and fields["id"][1] == PointField.UINT32
+    dtype = np.dtype({"names": list(fields), "offsets": [o for o, _, _ in fields.values()],
+                      "formats": [{PointField.FLOAT32: "<f4", PointField.FLOAT64: "<f8", PointField.UINT32: "<u4"}[d]
+                                  for _, d, _ in fields.values()], "itemsize": c.point_step})
+    rec = np.frombuffer(bytes(c.data), dtype=dtype)
     assert rec["id"].tolist() == m.ids.tolist()
-    assert np.array_equal(np.stack([rec["x"], rec["y"]], axis=1), m.positions) and not rec["z"].any()
+    assert np.array_equal(np.stack([rec["x64"], rec["y64"]], axis=1), m.positions) and not rec["z64"].any()
+    assert np.array_equal(np.stack([rec["x"], rec["y"]], axis=1), m.positions.astype(np.float32))
     spheres = [mk for mk in got_markers[0].markers if mk.ns == "landmarks" and mk.points]
     assert len(spheres) == 1 and len(spheres[0].points) == len(m)
     labels = sorted(int(mk.text) for mk in got_markers[0].markers if mk.ns == "landmark_ids")
     assert labels == sorted(m.ids.tolist())
+
+
+def test_map_is_published_once_with_map_republish_period_zero(harness):
+    h = harness(map_republish_period=0.0)
+    late = Node("late_volatile", context=h.context)
+    h.executor.add_node(late)
+    got = []
+    late.create_subscription(PointCloud2, "/localisation/landmark_map", got.append,
+                             QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                        durability=DurabilityPolicy.VOLATILE))
+    try:
+        h.spin_until(lambda: h.node.count_subscribers("/localisation/landmark_map") > 0, "discovery")
+        h.spin_for(1.0)
+    finally:
+        h.executor.remove_node(late)
+        late.destroy_node()
+    assert not got  # published on activation only, before this subscriber existed
 
 
 def test_inputs_default_to_sensor_data_qos(harness):

@@ -17,9 +17,11 @@ import shutil
 import subprocess
 import sys
 import textwrap
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
@@ -96,6 +98,103 @@ def test_colcon_build_installs_marker_manifest_and_library(tmp_path: Path) -> No
                          capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
     assert run.returncode == 2, run.stdout + run.stderr
     assert 'mode' in run.stderr + run.stdout and 'se4' in run.stderr + run.stdout, run.stdout + run.stderr
+
+    # The installed default configuration starts the node as it is, from a directory that is neither the source
+    # tree nor the install: its map is the installed example map (package://localisation/maps/...).
+    share = prefix / 'share' / PACKAGE
+    for name in ('se2_circle_map.yaml', 'se3_figure8_map.yaml'):
+        assert (share / 'maps' / name).read_bytes() == (REPO / 'bags' / name).read_bytes(), name
+    config = share / 'config' / 'localisation.yaml'
+    assert config.read_bytes() == (REPO / 'config' / 'localisation.yaml').read_bytes()
+    _installed_node_runs_from_its_own_config(install, exe, config, tmp_path / 'elsewhere')
+
+
+def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: Path, cwd: Path) -> None:
+    """Start lib/localisation/node as a user of the colcon install does (the venv's ROS, then the install's
+    setup.bash), with the installed parameter file only; it must stay up, report diagnostics, republish the map
+    for a late VOLATILE subscriber and turn odometry into poses, then exit 0 on SIGINT."""
+    import signal
+
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from nav_msgs.msg import Odometry
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import PointCloud2
+
+    from lie_estimation import messages as M
+
+    cwd.mkdir()
+    domain = 150 + os.getpid() % 80
+    env = {k: v for k, v in os.environ.items() if k not in ('PYTHONPATH', 'AMENT_PREFIX_PATH')}
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', VENV=sys.prefix,
+               INSTALL=str(install), EXE=str(exe), CONFIG=str(config))
+    script = ('. "$VENV/bin/activate" && export AMENT_PREFIX_PATH="$VENV" && . "$INSTALL/setup.bash" && '
+              'exec "$EXE" --ros-args --params-file "$CONFIG"')
+    log = cwd / 'node.log'
+    with open(log, 'w') as out:
+        proc = subprocess.Popen(['bash', '-c', script], cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                stdin=subprocess.DEVNULL)
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        peer = rclpy.create_node('packaging_probe', context=ctx)
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(peer)
+        got: dict[str, list] = {'diag': [], 'map': [], 'pose': []}
+        reliable = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        volatile = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+        peer.create_subscription(DiagnosticArray, '/diagnostics', got['diag'].append, reliable)
+        peer.create_subscription(PointCloud2, '/localisation/landmark_map', got['map'].append, volatile)
+        peer.create_subscription(PoseWithCovarianceStamped, '/localisation/pose', got['pose'].append, reliable)
+        odom = peer.create_publisher(Odometry, '/odom', reliable)
+
+        def spin_until(cond, what, timeout=90.0):
+            deadline = time.monotonic() + timeout
+            while not cond():
+                assert proc.poll() is None, f'the installed node exited ({proc.returncode}) waiting for {what}:\n' \
+                    + log.read_text()
+                assert time.monotonic() < deadline, f'timed out waiting for {what}:\n' + log.read_text()
+                executor.spin_once(timeout_sec=0.05)
+
+        spin_until(lambda: got['diag'] and got['map'], 'diagnostics and the (republished) map')
+        cloud = got['map'][-1]
+        assert cloud.width == 30 and [f.datatype for f in cloud.fields[:3]] == [7, 7, 7]  # FLOAT32 x y z
+        spin_until(lambda: odom.get_subscription_count() > 0, 'the node to subscribe to /odom')
+        cov = np.diag([0.01] * 6)
+        sent = 0
+
+        def send_and_check() -> bool:
+            nonlocal sent
+            stamp = peer.get_clock().now().nanoseconds
+            odom.publish(M.odometry_message(stamp, [0.5, 0, 0, 0, 0, 0.1], cov, types=M.MessageTypes.rclpy()))
+            sent += 1
+            executor.spin_once(timeout_sec=0.05)
+            return len(got['pose']) >= 3
+
+        spin_until(send_and_check, 'poses from odometry')
+        n = len(got['diag'])
+        spin_until(lambda: len(got['diag']) > n + 1, 'diagnostics after the odometry')
+        status = got['diag'][-1].status[0]
+        assert status.name == 'localisation: filter', status
+        assert status.level != b'\x02', status.message  # never ERROR: the shipped config is a working one
+        time.sleep(1.0)
+        assert proc.poll() is None, log.read_text()
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        rclpy.shutdown(context=ctx)
+    text = log.read_text()
+    assert proc.returncode == 0, text
+    assert 'Traceback' not in text, text
+    # the map that was loaded is the installed one, found through package:// in the installed parameter file
+    assert f"{install / PACKAGE / 'share' / PACKAGE / 'maps' / 'se2_circle_map.yaml'}" in text, text
 
 
 def test_ament_index_of_the_dev_venv_finds_the_package() -> None:
@@ -193,24 +292,80 @@ def test_package_xml_is_format3_ament_python_and_matches_setup_version() -> None
     assert re.fullmatch(r'\d+\.\d+\.\d+', setup_version), setup_version
 
 
-def test_every_ros_package_the_nodes_import_is_declared() -> None:
-    # A ROS interface package is one whose import path has .msg/.srv/.action or
-    # whose name is one of the ROS client libraries; each must be an exec_depend,
-    # or `rosdep install` leaves it out of a real ROS deployment.
-    declared = {e.text for e in _package_xml().findall('exec_depend')}
-    needed: set[str] = set()
-    for source in (REPO / 'nodes').rglob('*.py'):
+# What the installed code imports -> the rosdep key that provides it (checked against rosdistro's
+# rosdep/python.yaml and jazzy/distribution.yaml: tf2_ros the Python module is package tf2_ros_py in Jazzy, rosbags
+# is the pip key python3-rosbags-pip). ROS interface packages (*_msgs, *_srvs, ...) are their own keys.
+ROSDEP_KEYS = {
+    'rclpy': 'rclpy',
+    'tf2_ros': 'tf2_ros_py',
+    'launch': 'launch',
+    'launch_ros': 'launch_ros',
+    'ament_index_python': 'ament_index_python',
+    'numpy': 'python3-numpy',
+    'yaml': 'python3-yaml',
+    'scipy': 'python3-scipy',
+    'matplotlib': 'python3-matplotlib',
+    'rosbags': 'python3-rosbags-pip',
+}
+# Imported by installed code but deliberately without a key (README says how to get them).
+NO_ROSDEP_KEY = {'qdldl': 'optional: the smoother falls back to scipy SuperLU without it; no rosdep key exists'}
+OWN = {'lie_estimation', 'localisation'}
+
+
+def _installed_sources() -> list[Path]:
+    """Every Python file setup.py installs: the two packages, the launch files and the ROS executable."""
+    return sorted([*(REPO / 'lie_estimation').rglob('*.py'), *(REPO / 'nodes').rglob('*.py'),
+                   *(REPO / 'launch').glob('*.py'), REPO / 'scripts' / 'node'])
+
+
+def _imported_modules(sources: list[Path]) -> dict[str, set[str]]:
+    """Top-level name of every absolute import -> the files importing it (stdlib and own packages left out)."""
+    found: dict[str, set[str]] = {}
+    for source in sources:
         tree = ast.parse(source.read_text(), filename=str(source))
         for node in ast.walk(tree):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import)
                      else [node.module] if isinstance(node, ast.ImportFrom)
                      and node.module and node.level == 0 else [])
             for name in names:
-                parts = name.split('.')
-                if parts[0] in ('rclpy', 'ament_index_python', 'tf2_ros') or (
-                        len(parts) > 1 and parts[1] in ('msg', 'srv', 'action')):
-                    needed.add(parts[0])
-    assert needed <= declared, sorted(needed - declared)
+                top = name.split('.')[0]
+                if top not in sys.stdlib_module_names and top not in OWN and top != '__future__':
+                    where = source.relative_to(REPO) if source.is_relative_to(REPO) else source
+                    found.setdefault(top, set()).add(Path(where).as_posix())
+    return found
+
+
+def _rosdep_key(module: str) -> str | None:
+    if module in ROSDEP_KEYS:
+        return ROSDEP_KEYS[module]
+    if module.endswith(('_msgs', '_srvs', '_interfaces')):
+        return module
+    return None
+
+
+def test_every_module_the_installed_code_imports_has_its_rosdep_key_declared() -> None:
+    # `rosdep install` reads package.xml only: a module imported by nodes/, launch/ or the library without its
+    # key is missing from a real ROS deployment.
+    root = _package_xml()
+    declared = {e.text for e in root.findall('exec_depend')} | {e.text for e in root.findall('depend')}
+    imported = _imported_modules(_installed_sources())
+    assert {'rclpy', 'launch', 'launch_ros', 'ament_index_python', 'tf2_ros', 'rosbags'} <= set(imported)
+    unknown = {m: sorted(f) for m, f in imported.items() if _rosdep_key(m) is None and m not in NO_ROSDEP_KEY}
+    assert not unknown, f'no rosdep key known for {unknown}: add it to ROSDEP_KEYS (and package.xml)'
+    missing = {_rosdep_key(m): sorted(f) for m, f in imported.items()
+               if m not in NO_ROSDEP_KEY and _rosdep_key(m) not in declared}
+    assert not missing, f'imported but not an exec_depend of package.xml: {missing}'
+    # tf2_ros (C++) does not bring the Python module in Jazzy
+    assert 'tf2_ros' not in declared
+
+
+def test_the_import_scan_sees_launch_files_and_maps_modules_to_keys(tmp_path: Path) -> None:
+    # the scanner itself: imports in a launch file and in a function body are found, stdlib ones are not
+    src = tmp_path / 'x.launch.py'
+    src.write_text('import os\nfrom launch_ros.actions import Node\n'
+                   'def f():\n    import tf2_ros\n    from geometry_msgs.msg import Pose\n')
+    assert {m: _rosdep_key(m) for m in _imported_modules([src])} == {
+        'launch_ros': 'launch_ros', 'tf2_ros': 'tf2_ros_py', 'geometry_msgs': 'geometry_msgs'}
 
 
 # Requirement pins agree with the lock -----------------------------------------------
