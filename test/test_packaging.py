@@ -419,3 +419,103 @@ def test_setup_py_runtime_requirements_are_numpy_and_yaml_only() -> None:
     requires = {_canonical(re.split(r'[<>=!~ ;\[]', r)[0])
                 for r in ast.literal_eval(keywords['install_requires'])}
     assert requires == {'numpy', 'pyyaml'}
+
+
+# (d) the launch file, against stand-ins of launch / launch_ros -----------------------------------------------------
+# launch and launch_ros have no wheels here. The stand-ins record what the launch file builds; the constructor
+# keywords used were checked against the Jazzy sources (ros2/launch and ros2/launch_ros, branch jazzy): Node
+# (ros_arguments), LifecycleNode (name and namespace required), OnStateTransition(target_lifecycle_node,
+# goal_state, entities), ChangeState(lifecycle_node_matcher, transition_id), OpaqueFunction(function), and
+# LaunchContext.launch_configurations (a dict).
+
+class _Recorded:
+    def __init__(self, *args, **kwargs) -> None:
+        self.args, self.kwargs = args, kwargs
+
+
+def _load_launch_file(monkeypatch: pytest.MonkeyPatch, share: Path):
+    import types
+
+    def module(name: str, **attrs) -> types.ModuleType:
+        m = types.ModuleType(name)
+        m.__dict__.update(attrs)
+        monkeypatch.setitem(sys.modules, name, m)
+        return m
+
+    classes = {n: type(n, (_Recorded,), {}) for n in (
+        'DeclareLaunchArgument', 'EmitEvent', 'LogInfo', 'OpaqueFunction', 'RegisterEventHandler', 'Node',
+        'OnStateTransition', 'ChangeState')}
+    classes['LifecycleNode'] = type('LifecycleNode', (classes['Node'],), {})
+    module('launch', LaunchDescription=lambda entities: list(entities))
+    module('launch.actions', **{n: classes[n] for n in (
+        'DeclareLaunchArgument', 'EmitEvent', 'LogInfo', 'OpaqueFunction', 'RegisterEventHandler')})
+    module('launch.events', matches_action=lambda action: ('matches', action))
+    module('launch_ros')
+    module('launch_ros.actions', Node=classes['Node'], LifecycleNode=classes['LifecycleNode'])
+    module('launch_ros.event_handlers', OnStateTransition=classes['OnStateTransition'])
+    module('launch_ros.events')
+    module('launch_ros.events.lifecycle', ChangeState=classes['ChangeState'])
+    module('ament_index_python')
+    module('ament_index_python.packages', get_package_share_directory=lambda pkg: str(share))
+    spec = importlib.util.spec_from_file_location('localisation_launch', REPO / 'launch' / 'localisation.launch.py')
+    launch_module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(launch_module)
+    return launch_module, classes
+
+
+def test_launch_file_arguments_and_the_node_it_starts(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    pytest.importorskip('yaml')
+    Transition = pytest.importorskip('lifecycle_msgs.msg', reason='lifecycle_msgs (a ROS wheel)').Transition
+    launch, cls = _load_launch_file(monkeypatch, tmp_path / 'share')
+    entities = launch.generate_launch_description()
+    declared = {e.args[0]: e.kwargs['default_value'] for e in entities if isinstance(e, cls['DeclareLaunchArgument'])}
+    assert declared == {'params_file': str(tmp_path / 'share' / 'config' / 'localisation.yaml'), 'namespace': '',
+                        'log_level': 'info', 'use_sim_time': '', 'lifecycle': '', 'autostart': 'true'}
+    opaque = entities[-1]
+    assert isinstance(opaque, cls['OpaqueFunction'])
+
+    def run(params_file: Path = REPO / 'config' / 'localisation.yaml', **given: str) -> list:
+        configurations = dict(declared, params_file=str(params_file), **given)
+        return opaque.kwargs['function'](type('Context', (), {'launch_configurations': configurations})())
+
+    # defaults: a plain node, the parameter file alone (its use_sim_time holds), no namespace, log level info
+    (node,) = run()
+    assert type(node) is cls['Node']
+    assert node.kwargs['parameters'] == [str(REPO / 'config' / 'localisation.yaml')]
+    assert node.kwargs['namespace'] == '' and node.kwargs['name'] == 'localisation'
+    assert node.kwargs['ros_arguments'] == ['--log-level', 'info']
+    assert node.kwargs['package'] == 'localisation' and node.kwargs['executable'] == 'node'
+    # given arguments are passed on
+    (node,) = run(use_sim_time='true', namespace='robot1', log_level='DEBUG')
+    assert node.kwargs['parameters'][1:] == [{'use_sim_time': True}]
+    assert node.kwargs['namespace'] == 'robot1' and node.kwargs['ros_arguments'] == ['--log-level', 'debug']
+    (node,) = run(use_sim_time='false')
+    assert node.kwargs['parameters'][1:] == [{'use_sim_time': False}]
+    with pytest.raises(ValueError, match='log_level'):
+        run(log_level='loud')
+    with pytest.raises(ValueError, match='use_sim_time'):
+        run(use_sim_time='maybe')
+
+    # lifecycle: a LifecycleNode, configured on start and activated once inactive
+    def check_autostart(entities: list, node_params_extra: list) -> None:
+        handler, node, configure = entities
+        assert type(node) is cls['LifecycleNode'] and node.kwargs['parameters'][1:] == node_params_extra
+        assert isinstance(configure, cls['EmitEvent'])
+        event = configure.kwargs['event']
+        assert event.kwargs == {'lifecycle_node_matcher': ('matches', node),
+                                'transition_id': Transition.TRANSITION_CONFIGURE}
+        on = handler.args[0]
+        assert isinstance(on, cls['OnStateTransition'])
+        assert on.kwargs['target_lifecycle_node'] is node and on.kwargs['goal_state'] == 'inactive'
+        activate = [e for e in on.kwargs['entities'] if isinstance(e, cls['EmitEvent'])]
+        assert [a.kwargs['event'].kwargs['transition_id'] for a in activate] == [Transition.TRANSITION_ACTIVATE]
+
+    check_autostart(run(lifecycle='true'), [{'lifecycle': True}])
+    # the parameter file's own `lifecycle: true` is honoured when the argument is not given
+    managed = tmp_path / 'managed.yaml'
+    managed.write_text('localisation:\n  ros__parameters:\n    lifecycle: true\n')
+    check_autostart(run(managed), [])
+    (node,) = run(managed, autostart='false')
+    assert type(node) is cls['LifecycleNode']
+    (node,) = run(managed, lifecycle='false')
+    assert type(node) is cls['Node'] and node.kwargs['parameters'][1:] == [{'lifecycle': False}]
