@@ -519,3 +519,45 @@ def test_launch_file_arguments_and_the_node_it_starts(monkeypatch: pytest.Monkey
     assert type(node) is cls['LifecycleNode']
     (node,) = run(managed, lifecycle='false')
     assert type(node) is cls['Node'] and node.kwargs['parameters'][1:] == [{'lifecycle': False}]
+
+
+# (e) map paths as a ROS user writes them ---------------------------------------------------------------------------
+
+def _prefix_with_package(root: Path, package: str, files: dict[str, str]) -> Path:
+    """An ament prefix holding ``package`` (marker file and share/ files), as a colcon install has."""
+    (root / 'share/ament_index/resource_index/packages').mkdir(parents=True, exist_ok=True)
+    (root / 'share/ament_index/resource_index/packages' / package).write_text('')
+    for rel, text in files.items():
+        path = root / 'share' / package / rel
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    return root
+
+
+def test_map_paths_resolve_package_urls_then_cwd_then_the_share_directory(monkeypatch: pytest.MonkeyPatch,
+                                                                           tmp_path: Path) -> None:
+    pytest.importorskip('ament_index_python', reason='ament_index_python (a ROS wheel) is not installed')
+    from localisation.paths import PackagePathError, resolve_file
+    prefix = _prefix_with_package(tmp_path / 'install', 'localisation', {'maps/m.yaml': 'installed'})
+    other = _prefix_with_package(tmp_path / 'other', 'my_robot', {'maps/site.yaml': 'robot'})
+    monkeypatch.setenv('AMENT_PREFIX_PATH', os.pathsep.join([str(prefix), str(other)]))
+    cwd = tmp_path / 'cwd'
+    (cwd / 'maps').mkdir(parents=True)
+    monkeypatch.chdir(cwd)
+    share = prefix / 'share' / 'localisation'
+    assert resolve_file('package://localisation/maps/m.yaml') == share / 'maps' / 'm.yaml'
+    assert resolve_file('package://my_robot/maps/site.yaml') == other / 'share' / 'my_robot' / 'maps' / 'site.yaml'
+    # relative: the share directory when the working directory has no such file ...
+    assert resolve_file('maps/m.yaml') == share / 'maps' / 'm.yaml'
+    # ... and the working directory first when it has one
+    (cwd / 'maps' / 'm.yaml').write_text('local')
+    assert resolve_file('maps/m.yaml').read_text() == 'local'
+    assert resolve_file(str(share / 'maps' / 'm.yaml')) == share / 'maps' / 'm.yaml'
+    for value, words in (('package://nobody/m.yaml', ["package 'nobody' not found", 'AMENT_PREFIX_PATH']),
+                         ('package://localisation/maps/none.yaml', ['no such file', str(share)]),
+                         ('package://localisation', ['package://<package>/<path>']),
+                         ('maps/none.yaml', ['no such file', str(cwd), str(share)]),
+                         (str(tmp_path / 'none.yaml'), ['no such file'])):
+        with pytest.raises(PackagePathError) as err:
+            resolve_file(value)
+        assert all(w in str(err.value) for w in words), (value, str(err.value))
