@@ -113,8 +113,6 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
     """Start lib/localisation/node as a user of the colcon install does (the venv's ROS, then the install's
     setup.bash), with the installed parameter file only; it must stay up, report diagnostics, republish the map
     for a late VOLATILE subscriber and turn odometry into poses, then exit 0 on SIGINT."""
-    import signal
-
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -124,6 +122,7 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
     from sensor_msgs.msg import PointCloud2
 
     from lie_estimation import messages as M
+    from ros_player import stop_process  # test/ros_player.py: SIGINT to the process group, bounded waits
 
     cwd.mkdir()
     domain = 150 + os.getpid() % 80
@@ -135,7 +134,7 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
     log = cwd / 'node.log'
     with open(log, 'w') as out:
         proc = subprocess.Popen(['bash', '-c', script], cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL)
+                                stdin=subprocess.DEVNULL, start_new_session=True)
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
     try:
@@ -182,16 +181,10 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
         time.sleep(1.0)
         assert proc.poll() is None, log.read_text()
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        code = stop_process(proc, timeout=30)
         rclpy.shutdown(context=ctx)
     text = log.read_text()
-    assert proc.returncode == 0, text
+    assert code == 0, text
     assert 'Traceback' not in text, text
     # the map that was loaded is the installed one, found through package:// in the installed parameter file
     assert f"{install / PACKAGE / 'share' / PACKAGE / 'maps' / 'se2_circle_map.yaml'}" in text, text
