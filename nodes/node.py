@@ -55,6 +55,7 @@ from lie_estimation.messages import (
     landmarks_from_cloud,
     pose_from_message,
     stereo_landmarks_from_cloud,
+    time_message,
 )
 from lie_estimation.replay import make_filter
 from lie_estimation.se2 import SE2
@@ -344,6 +345,7 @@ class Localisation:
         if self.tf_problem is not None and cfg.require_tf:
             raise ParameterError("require_tf", self.tf_problem)
         self._no_covariance_warned = False
+        self._map_messages: Optional[tuple] = None  # ~/landmark_map and ~/landmark_markers, built on first use
         self._last_pose_at: Optional[int] = None  # node clock of the last diagnostics window with a publication
         self._activated_at: Optional[int] = None
         self._counters_at_window: dict = {}
@@ -859,11 +861,20 @@ class Localisation:
 
     def _publish_map(self) -> None:
         cfg = self.config
-        m = cfg.landmark_map
         stamp = self.node.get_clock().now().nanoseconds
-        self._pub_map.publish(landmark_map_cloud(m.ids, m.positions, stamp, cfg.map_frame, self._types))
-        self._pub_markers.publish(landmark_markers(m.ids, m.positions, stamp, cfg.map_frame, cfg.marker_scale,
-                                                   self._types))
+        if self._map_messages is None:
+            m = cfg.landmark_map
+            self._map_messages = (
+                landmark_map_cloud(m.ids, m.positions, stamp, cfg.map_frame, self._types),
+                landmark_markers(m.ids, m.positions, stamp, cfg.map_frame, cfg.marker_scale, self._types))
+        cloud, markers = self._map_messages
+        # built once (the markers take milliseconds); a republication only restamps them
+        now = time_message(stamp, self._types)
+        cloud.header.stamp = now
+        for marker in markers.markers:
+            marker.header.stamp = now
+        self._pub_map.publish(cloud)
+        self._pub_markers.publish(markers)
 
     def _on_map_timer(self) -> None:
         # Transient local serves late TRANSIENT_LOCAL subscribers only; RViz2's displays subscribe VOLATILE by
