@@ -219,7 +219,7 @@ def _tf_broadcaster_class(cfg: NodeConfig) -> tuple[Optional[type], Optional[str
         from tf2_ros import TransformBroadcaster
     except ImportError as err:
         return None, (f"tf2_ros cannot be imported ({err}): TF map->odom is NOT broadcast, so Nav2 and RViz get "
-                      "no map frame; install ROS 2 package tf2_ros_py (apt ros-jazzy-tf2-ros-py) or set "
+                      "no map frame. Install ROS 2 package tf2_ros_py (apt ros-jazzy-tf2-ros-py) or set "
                       "publish_tf: false")
     return TransformBroadcaster, None
 

@@ -565,3 +565,28 @@ def test_types_argument_accepts_a_typestore():
     assert msg.__msgtype__ == "geometry_msgs/msg/PoseStamped"
     with pytest.raises(TypeError):
         M.pose_stamped(SE3.identity(), 0, types=42)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the landmark map as a cloud RViz2 draws
+# ---------------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dim", [2, 3])
+def test_landmark_map_cloud_has_float32_xyz_and_the_exact_float64_positions(types, dim):
+    rng = np.random.default_rng(dim)
+    pos = rng.normal(scale=300.0, size=(7, dim))
+    ids = np.array([5, 0, 9, 1, 2**32 - 1, 3, 4])
+    msg = cdr_round_trip(M.landmark_map_cloud(ids, pos, 1_700_000_000_000_000_001, "map", types=types),
+                         "sensor_msgs/msg/PointCloud2")
+    assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
+        (n, o, d, 1) for n, o, d in M.MAP_CLOUD_FIELDS]
+    assert [f.datatype for f in msg.fields[:3]] == [7, 7, 7]  # PointField.FLOAT32: RViz2's XYZ transformer
+    assert msg.point_step == 40 and msg.width == 7 and msg.height == 1 and not msg.is_bigendian
+    assert msg.header.frame_id == "map" and M.stamp_to_ns(msg.header.stamp) == 1_700_000_000_000_000_001
+    rec = np.frombuffer(bytes(msg.data), dtype=np.dtype({
+        "names": ["x", "y", "z", "id", "x64", "y64", "z64"], "offsets": [0, 4, 8, 12, 16, 24, 32],
+        "formats": ["<f4", "<f4", "<f4", "<u4", "<f8", "<f8", "<f8"], "itemsize": 40}))
+    exact = np.zeros((7, 3))
+    exact[:, :dim] = pos
+    assert np.array_equal(np.stack([rec["x64"], rec["y64"], rec["z64"]], axis=1), exact)
+    assert np.array_equal(np.stack([rec["x"], rec["y"], rec["z"]], axis=1), exact.astype(np.float32))
+    assert rec["id"].tolist() == ids.tolist()

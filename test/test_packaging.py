@@ -174,10 +174,16 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
 
         spin_until(send_and_check, 'poses from odometry')
         n = len(got['diag'])
-        spin_until(lambda: len(got['diag']) > n + 1, 'diagnostics after the odometry')
+        # odometry keeps coming for two whole diagnostics periods: the status covers a working node
+        spin_until(lambda: send_and_check() and len(got['diag']) > n + 1, 'diagnostics while odometry arrives')
         status = got['diag'][-1].status[0]
         assert status.name == 'localisation: filter', status
-        assert status.level != b'\x02', status.message  # never ERROR: the shipped config is a working one
+        if importlib.util.find_spec('tf2_ros') is None:  # as here: the one problem is the missing TF
+            assert status.level == b'\x01' and status.message.startswith('no TF map->odom: tf2_ros cannot be '
+                                                                          'imported'), status.message
+            assert ';' not in status.message, status.message
+        else:
+            assert status.level == b'\x00' and status.message == 'localising', status.message
         time.sleep(1.0)
         assert proc.poll() is None, log.read_text()
     finally:
