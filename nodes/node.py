@@ -11,12 +11,26 @@ Run it with ``localisation node --ros-args --params-file config/localisation.yam
 
 from __future__ import annotations
 
+import signal
+import sys
+
+
+def _exit_quietly(signum: int, frame: object) -> None:
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    # `python -m localisation.node`: the imports below take a second or more on a loaded machine; a Ctrl-C meanwhile
+    # ends the process quietly (status 0, as once running) instead of a KeyboardInterrupt traceback. main() puts
+    # Python's handler back before rclpy installs its own.
+    signal.signal(signal.SIGINT, _exit_quietly)
+
 import bisect
 import collections
 import logging
 import math
+import re
 import struct
-import sys
 import time
 from typing import Any, Callable, Optional, Sequence
 
@@ -70,6 +84,7 @@ __all__ = [
     "LocalisationLifecycleNode",
     "ParameterError",
     "create_node",
+    "warn_if_name_taken",
     "map_to_odom",
     "main",
 ]
@@ -971,10 +986,10 @@ def landmark_markers(ids: Sequence[int], positions: np.ndarray, stamp_ns: int, f
 class LocalisationNode(Node):
     """The plain (unmanaged) node: configured and active from construction; raises ParameterError."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, params_files: Sequence[params_module.ParamsFile] = (), **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         try:
-            params_module.declare(self)
+            params_module.declare(self, params_files)
             self.localisation = Localisation(self)
             self.localisation.configure()
             self.localisation.activate()
@@ -994,9 +1009,9 @@ class LocalisationLifecycleNode(LifecycleNode):
     builds the filter, activate starts processing and publishing, deactivate pauses them (state kept),
     cleanup destroys everything."""
 
-    def __init__(self, **kwargs: Any) -> None:
+    def __init__(self, params_files: Sequence[params_module.ParamsFile] = (), **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        params_module.declare(self)
+        params_module.declare(self, params_files)
         self.localisation = Localisation(self)
 
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -1045,16 +1060,60 @@ def _lifecycle_requested(kwargs: dict) -> bool:
     return value
 
 
-def create_node(lifecycle: Optional[bool] = None, **kwargs: Any) -> Node:
+def create_node(lifecycle: Optional[bool] = None, params_files: Sequence[params_module.ParamsFile] = (),
+                **kwargs: Any) -> Node:
     """The localisation node, plain or managed as the ``lifecycle`` parameter says (or as given here).
 
-    ``kwargs`` go to rclpy's Node (``context``, ``parameter_overrides``, ``cli_args``, ...). Raises
-    :class:`ParameterError` for an invalid parameter (the plain node validates at construction, the managed one
-    on configure).
+    ``kwargs`` go to rclpy's Node (``context``, ``parameter_overrides``, ``cli_args``, ...); ``params_files``
+    (from :func:`localisation.params.check_ros_arguments`) only serve the warnings about files that do not apply
+    to the node. Raises :class:`ParameterError` for an invalid parameter (the plain node validates at
+    construction, the managed one on configure), rclpy's own (``use_sim_time``) included. The node warns once
+    when another node of its name runs on the domain (:func:`warn_if_name_taken`).
     """
-    if lifecycle is None:
-        lifecycle = _lifecycle_requested(kwargs)
-    return LocalisationLifecycleNode(**kwargs) if lifecycle else LocalisationNode(**kwargs)
+    from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+
+    try:
+        if lifecycle is None:
+            lifecycle = _lifecycle_requested(kwargs)
+        node = (LocalisationLifecycleNode if lifecycle else LocalisationNode)(params_files=params_files, **kwargs)
+    except (InvalidParameterTypeException, InvalidParameterValueException) as err:
+        raise params_module.rclpy_parameter_error(err) from None
+    warn_if_name_taken(node)
+    return node
+
+
+NAME_CHECK_PERIOD = 2.0
+"""Seconds (steady clock) between the checks for another node of the same name on the domain."""
+
+
+def warn_if_name_taken(node: Node, period: Optional[float] = None) -> Any:
+    """Warn (once) when the ROS graph shows another node with ``node``'s name and namespace: two localisation
+    nodes on one domain both publish ``/localisation/pose`` and both broadcast map->odom.
+
+    Discovery takes a moment, and a second node may start later, so the graph (a local cache: the check is
+    cheap) is read every ``period`` s (default :data:`NAME_CHECK_PERIOD`) of the steady clock (not ROS time,
+    which waits for /clock under use_sim_time) until the warning has been given. Returns the timer.
+    """
+    from rclpy.clock import Clock, ClockType
+
+    period = NAME_CHECK_PERIOD if period is None else period
+
+    def check() -> None:
+        try:
+            mine = (node.get_name(), node.get_namespace())
+            n = sum(1 for entry in node.get_node_names_and_namespaces() if tuple(entry) == mine)
+        except Exception:  # shutting down
+            return
+        if n > 1:
+            timer.cancel()
+            node.get_logger().warning(
+                f"{n} nodes named {node.get_fully_qualified_name()} run on ROS domain {node.context.get_domain_id()}: "
+                f"they publish the same topics ({node.get_fully_qualified_name()}/pose, ...) and TF. Give each its "
+                "own name or namespace (--ros-args -r __node:=NAME or -r __ns:=/NAMESPACE) or domain "
+                "(ROS_DOMAIN_ID)")
+
+    timer = node.create_timer(period, check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+    return timer
 
 
 def _make_executor(node: Node) -> Any:
@@ -1076,22 +1135,42 @@ def _make_executor(node: Node) -> Any:
     return SingleThreadedExecutor(context=node.context)
 
 
+def _one_line(text: str) -> str:
+    """rcl's error text without its source locations (``, at /project/src/parse.c:782``), on one line."""
+    return " ".join(re.sub(r",? at /\S+:\d+", "", text).split())
+
+
 def main(args: Optional[Sequence[str]] = None) -> int:
-    """Run the node until shutdown (Ctrl-C, SIGTERM); exit status 2 for an invalid parameter."""
+    """Run the node until shutdown; the exit status is 0 after SIGINT (Ctrl-C) or SIGTERM, at any moment of
+    start-up too, and 2, with one line on stderr, for an invalid parameter, params file or ROS argument."""
     from rclpy.executors import ExternalShutdownException
     from rclpy.utilities import remove_ros_args
 
-    argv = list(sys.argv if args is None else args)
-    if {"-h", "--help"} & set(remove_ros_args(argv)[1:]):
-        print("usage: localisation node [--ros-args --params-file FILE -p NAME:=VALUE ...]\n\n"
-              "The live ROS 2 localisation node. Parameters, topics and services: docs/node.md; every parameter "
-              "with its default: config/localisation.yaml.")
+    if signal.getsignal(signal.SIGINT) is _exit_quietly:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        argv = list(sys.argv if args is None else args)
+        try:
+            params_files = params_module.check_ros_arguments(argv)
+            if {"-h", "--help"} & set(remove_ros_args(argv)[1:]):
+                print("usage: localisation node [--ros-args --params-file FILE -p NAME:=VALUE ...]\n\n"
+                      "The live ROS 2 localisation node. Parameters, topics and services: docs/node.md; every "
+                      "parameter with its default: config/localisation.yaml.")
+                return 0
+            rclpy.init(args=argv)
+        except params_module.ArgumentError as err:
+            print(f"localisation node: error: {err}", file=sys.stderr)
+            return 2
+        except RuntimeError as err:  # rcl's RCLError: an argument it cannot parse
+            print(f"localisation node: error: invalid ROS arguments: {_one_line(str(err))}", file=sys.stderr)
+            return 2
+    except KeyboardInterrupt:
+        rclpy.try_shutdown()
         return 0
-    rclpy.init(args=argv)
     node = None
     try:
         try:
-            node = create_node()
+            node = create_node(params_files=params_files)
             executor = _make_executor(node)
         except ParameterError as err:
             print(f"localisation node: error: {err}", file=sys.stderr)

@@ -8,12 +8,21 @@ declares them all on a node and :func:`read` turns the values into a validated :
 Parameters are declared with ``dynamic_typing`` so that a YAML ``lag: 1`` (an integer) is accepted for a double
 instead of failing with rclpy's type error; the types are checked here instead, with a message a user can act on.
 All parameters are read-only: the filter is built once from them (use the services to reset or re-enable it).
+
+What a user can get wrong before a value is read is checked here too: :func:`check_ros_arguments` reads every
+``--params-file`` and ``-p`` value before rcl parses them (a missing or unparsable file, or a duplicate key that
+rcl would silently resolve to its last value, is one :class:`ArgumentError` line naming file and line), and
+:func:`declare` warns about every parameter given to the node that it does not have: a typo (with the nearest
+name), a robot_localization key (with this node's equivalent, or that it is not supported), a params file none
+of whose sections applies to the node.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import re
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -25,7 +34,9 @@ from lie_estimation.se2 import SE2
 from lie_estimation.se3 import SE3
 from lie_estimation.stereo import CAMERA_KEYS, StereoCamera
 
-__all__ = ["Spec", "PARAMETERS", "ODOM_TYPES", "ParameterError", "NodeConfig", "declare", "read", "defaults"]
+__all__ = ["Spec", "PARAMETERS", "ODOM_TYPES", "ParameterError", "ArgumentError", "NodeConfig", "declare", "read",
+           "defaults", "ParamsFile", "check_ros_arguments", "unknown_parameters", "robot_localization_advice",
+           "rclpy_parameter_error"]
 
 ODOM_TYPES = {
     "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
@@ -180,9 +191,18 @@ def _descriptor(spec: Spec) -> Any:
     return d
 
 
-def declare(node: Any) -> None:
-    """Declare every parameter of :data:`PARAMETERS` on ``node`` (taking the overrides of its params file)."""
-    from rclpy.exceptions import InvalidParameterValueException, ParameterAlreadyDeclaredException
+def declare(node: Any, params_files: Sequence["ParamsFile"] = ()) -> None:
+    """Declare every parameter of :data:`PARAMETERS` on ``node`` (taking the overrides of its params file), then
+    warn, one line each, about what the node was given and does not use (:func:`unknown_parameters`).
+
+    ``params_files`` are the node's ``--params-file`` files as :func:`check_ros_arguments` read them; a file
+    none of whose sections applies to the node (e.g. robot_localization's ``ekf_filter_node:``) is warned about.
+    """
+    from rclpy.exceptions import (
+        InvalidParameterTypeException,
+        InvalidParameterValueException,
+        ParameterAlreadyDeclaredException,
+    )
 
     for spec in PARAMETERS:
         if node.has_parameter(spec.name):
@@ -191,8 +211,259 @@ def declare(node: Any) -> None:
             node.declare_parameter(spec.name, spec.default, _descriptor(spec))
         except InvalidParameterValueException as err:  # outside the advertised range
             raise ParameterError(spec.name, f"out of range [{spec.low:g}, {spec.high:g}] ({err})") from None
+        except InvalidParameterTypeException as err:  # pragma: no cover - dynamic_typing accepts every type
+            raise rclpy_parameter_error(err) from None
         except ParameterAlreadyDeclaredException:  # pragma: no cover - has_parameter above
             pass
+    log = node.get_logger()
+    fqn = node.get_fully_qualified_name()
+    for f in params_files:
+        if f.sections and not f.sections_for(fqn):
+            log.warning(f"params file {f.path}: no section applies to this node ({fqn}; the file has "
+                        f"{', '.join(sorted(f.sections))}), so none of its parameters is used: name the section "
+                        f"{fqn.rsplit('/', 1)[-1]} (or /**)")
+    for text in unknown_parameters(node):
+        log.warning(text)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Parameters the node does not have
+# ----------------------------------------------------------------------------------------------------------------
+_RL_SENSOR = re.compile(r"(odom|twist|imu|pose)(\d+)(_.+)?")
+
+_RL_KEYS = {
+    # robot_localization's ekf/ukf node parameters (its doc/state_estimation_nodes.rst and params/ekf.yaml)
+    "frequency": "use publish_rate (Hz; 0, the default, publishes on every update)",
+    "sensor_timeout": "not supported: the filter predicts with every odometry message, and publish_rate > 0 "
+                      "with max_extrapolation predicts between them",
+    "two_d_mode": "use mode (two_d_mode: true -> mode: se2, a true SE(2) filter; false -> mode: se3)",
+    "transform_time_offset": "not supported: TF map->odom is stamped with the estimate's own stamp",
+    "transform_timeout": "not needed: odom->base_link is read from the odometry messages, not looked up in TF",
+    "print_diagnostics": "use diagnostics_period (seconds; 0 switches /diagnostics off)",
+    "debug": "not supported: use --ros-args --log-level debug and /diagnostics",
+    "debug_out_file": "not supported: use --ros-args --log-level debug and /diagnostics",
+    "permit_corrected_publication": "use publish_revisions",
+    "publish_acceleration": "not supported: the state has no acceleration",
+    "smooth_lagged_data": "always on: late data within lag seconds is re-applied in stamp order",
+    "history_length": "use lag (seconds)",
+    "reset_on_time_jump": "always on: a backwards time jump resets the filter (time_jump_resets in /diagnostics)",
+    "predict_to_current_time": "use publish_rate > 0 (each pose is predicted to the current ROS time)",
+    "process_noise_covariance": "not supported: the odometry twist covariance is the process noise "
+                                "(twist_covariance fills in a missing one, twist_variance_floor bounds it)",
+    "dynamic_process_noise_covariance": "not supported: the odometry twist covariance is the process noise",
+    "initial_estimate_covariance": "use initial_sigma (standard deviations in tangent order, not variances)",
+    "initial_state": "use initial_pose ([x, y, theta] in mode se2, [x, y, z, qx, qy, qz, qw] in mode se3)",
+    "disabled_at_startup": "use enabled: false (and the ~/enable service)",
+    "use_control": "not supported: no control input; the odometry twist drives the prediction",
+    "stamped_control": "not supported: no control input",
+    "control_timeout": "not supported: no control input",
+    "control_config": "not supported: no control input",
+    "acceleration_limits": "not supported: no control input",
+    "deceleration_limits": "not supported: no control input",
+    "acceleration_gains": "not supported: no control input",
+    "deceleration_gains": "not supported: no control input",
+    "gravitational_acceleration": "not supported: no IMU input",
+    "tf_prefix": "not supported: give the full frame ids (map_frame, odom_frame, base_link_frame)",
+    "base_link_frame_output": "not supported: ~/odometry's child_frame_id is base_link_frame",
+    "alpha": "not applicable: this node is an error-state Kalman filter, not robot_localization's UKF",
+    "beta": "not applicable: this node is an error-state Kalman filter, not robot_localization's UKF",
+    "kappa": "not applicable: this node is an error-state Kalman filter, not robot_localization's UKF",
+}
+
+_RL_SENSOR_SUFFIXES = {
+    "_config": "not needed: the whole body twist is used (mode se2: vx, vy, wz); the pose is never fused",
+    "_differential": "not supported: only the odometry twist is fused (its pose is used for TF only)",
+    "_relative": "not supported: only the odometry twist is fused (its pose is used for TF only)",
+    "_queue_size": "use input_queue_depth",
+    "_nodelay": "not applicable in ROS 2 (QoS: input_qos)",
+    "_rejection_threshold": "use gate_probability (a chi-square probability for the landmark updates, not a "
+                            "Mahalanobis distance)",
+    "_pose_rejection_threshold": "use gate_probability (a chi-square probability for the landmark updates, not a "
+                                 "Mahalanobis distance)",
+    "_twist_rejection_threshold": "not supported: odometry twists are not gated",
+    "_angular_velocity_rejection_threshold": "not supported: no IMU input",
+    "_linear_acceleration_rejection_threshold": "not supported: no IMU input",
+    "_remove_gravitational_acceleration": "not supported: no IMU input",
+    "_pose_use_child_frame": "not supported: the odometry pose is used for TF only",
+}
+
+
+def robot_localization_advice(name: str) -> Optional[str]:
+    """What to use instead of robot_localization's parameter ``name`` (or that it is not supported); None for a
+    name robot_localization does not have."""
+    if name in _RL_KEYS:
+        return _RL_KEYS[name]
+    m = _RL_SENSOR.fullmatch(name)
+    if m is None:
+        return None
+    kind, index, suffix = m.groups()
+    if suffix is not None:
+        return _RL_SENSOR_SUFFIXES.get(suffix)
+    if kind == "odom":
+        return ("use odom_topic (one odometry input: its twist is fused, its pose used for TF only)" if index == "0"
+                else "not supported: one odometry input (odom_topic)")
+    if kind == "twist":
+        return ("use odom_topic with odom_type: geometry_msgs/msg/TwistWithCovarianceStamped" if index == "0"
+                else "not supported: one odometry input (odom_topic)")
+    if kind == "imu":
+        return "not supported yet: no IMU input (the odometry twist drives the prediction)"
+    return ("not supported yet: no absolute pose input; landmark readings (landmarks_topic) correct the "
+            "estimate, ~/set_pose and initialpose_topic re-initialise it")
+
+
+def unknown_parameters(node: Any) -> list[str]:
+    """One warning per parameter given to ``node`` (params file, ``-p``, ``parameter_overrides``) that it has
+    not declared, in name order: robot_localization's keys with their equivalent, others with the nearest
+    parameter name when one is close (a typo)."""
+    overrides = getattr(node, "_parameter_overrides", None)  # rclpy keeps them here; there is no public accessor
+    if not overrides:
+        return []
+    known = sorted(node._parameters) if hasattr(node, "_parameters") else [s.name for s in PARAMETERS]
+    out = []
+    for name in sorted(n for n in overrides if not node.has_parameter(n)):
+        advice = robot_localization_advice(name)
+        if advice is not None:
+            out.append(f"parameter '{name}' is robot_localization's, ignored here: {advice}")
+            continue
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        hint = f" (did you mean '{close[0]}'?)" if close else " (docs/node.md lists the parameters)"
+        out.append(f"unknown parameter '{name}' ignored{hint}")
+    return out
+
+
+def rclpy_parameter_error(err: Exception) -> "ParameterError":
+    """rclpy's InvalidParameterTypeException (e.g. ``use_sim_time: 1``, a parameter rclpy itself declares) as a
+    ParameterError naming the parameter and the types."""
+    m = re.match(r"Trying to set parameter '(.+?)' to '(.*)' of type '(\w+)', expecting type '(?:Type\.)?(\w+)'",
+                 str(err), re.S)
+    if m is None:
+        text = " ".join(str(err).split())
+        name = text.rsplit(": ", 1)[-1] if ": " in text else "?"
+        return ParameterError(name, text)
+    name, value, got, want = m.groups()
+    return ParameterError(name, f"must be of type {want.lower()}, got {value} ({got.lower()})")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Params files and -p values, read before rcl parses them
+# ----------------------------------------------------------------------------------------------------------------
+class ArgumentError(ValueError):
+    """A ROS argument the node cannot start with (a params file missing, unreadable or malformed, a bad ``-p``);
+    the message is one line naming the file (and line) or the argument."""
+
+
+_VALUE_OPTIONS = {"-r", "--remap", "-p", "--param", "--params-file", "-e", "--enclave", "--log-level",
+                  "--log-config-file", "--log-file-name"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamsFile:
+    """A params file as read by :func:`check_ros_arguments`: ``sections`` maps each node name it has a
+    ``ros__parameters`` block for (``/localisation``, ``/**``, ``/ns/*``) to that block's parameter names."""
+
+    path: str
+    sections: dict
+
+    def sections_for(self, fqn: str) -> list[str]:
+        """The section names that apply to the node ``fqn`` (rcl's rule: ``/*`` one name, ``/**`` any)."""
+        return [s for s in self.sections if re.fullmatch(s.replace("/*", r"(/\w+)"), fqn)]
+
+
+def _yaml_error(where: str, err: Exception) -> ArgumentError:
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None) or str(err)
+    at = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark is not None else where
+    return ArgumentError(f"{at}: not valid YAML: {' '.join(str(problem).split())}")
+
+
+def _compose(text: str, where: str) -> Any:
+    import yaml
+
+    try:
+        return yaml.compose(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+    except yaml.YAMLError as err:
+        raise _yaml_error(where, err) from None
+
+
+def _walk(node: Any, where: str, path: tuple, sections: dict, into: Optional[list]) -> None:
+    """Check ``node`` (a composed YAML node) for duplicate keys and collect the parameter names of each
+    ``ros__parameters`` block under its node name."""
+    import yaml
+
+    if not isinstance(node, yaml.MappingNode):  # a parameter's value (inside ros__parameters)
+        if into is not None:
+            into.append(".".join(path))
+        for item in node.value if isinstance(node, yaml.SequenceNode) else ():
+            _walk(item, where, path, sections, None)
+        return
+    seen: dict = {}
+    for key_node, value_node in node.value:
+        key = key_node.value if isinstance(key_node, yaml.ScalarNode) else str(key_node.value)
+        line = key_node.start_mark.line + 1
+        if key in seen:
+            raise ArgumentError(f"{where}:{line}: duplicate key '{key}' (first on line {seen[key]}): rcl would "
+                                "silently use the last value; keep one")
+        seen[key] = line
+        if into is not None:
+            _walk(value_node, where, path + (key,), sections, into)
+        elif key == "ros__parameters":
+            names = sections.setdefault("/" + "/".join(p.strip("/") for p in path).lstrip("/"), [])
+            _walk(value_node, where, (), sections, names)
+        else:
+            _walk(value_node, where, path + (key,), sections, None)
+
+
+def read_params_file(path: str) -> ParamsFile:
+    """Read a ``--params-file`` as rcl would, but fail with one line naming the file (and line) when it is
+    missing, unreadable or not YAML, or when a mapping repeats a key (rcl keeps the last value silently)."""
+    p = Path(path)
+    if not p.exists():
+        raise ArgumentError(f"params file not found: {path}")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
+        raise ArgumentError(f"cannot read params file {path}: {reason}") from None
+    root = _compose(text, path)
+    sections: dict = {}
+    if root is not None:
+        _walk(root, path, (), sections, None)
+    return ParamsFile(path, sections)
+
+
+def _ros_arguments(argv: Sequence[str]) -> list[tuple[str, str]]:
+    """(option, value) of every ``--params-file`` and ``-p``/``--param`` inside ``--ros-args`` blocks."""
+    out, inside, i = [], False, 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--ros-args":
+            inside = True
+        elif a == "--" and inside:
+            inside = False
+        elif inside and a in _VALUE_OPTIONS:
+            if i + 1 < len(argv) and a in ("--params-file", "-p", "--param"):
+                out.append((a, argv[i + 1]))
+            i += 1
+        i += 1
+    return out
+
+
+def check_ros_arguments(argv: Sequence[str]) -> list[ParamsFile]:
+    """Check the ``--params-file`` files and ``-p NAME:=VALUE`` values of ``argv`` before ``rclpy.init`` parses
+    them (rcl's own errors are a traceback-shaped RCLError without the line); returns the files read.
+
+    Raises :class:`ArgumentError` with one line naming the file and line, or the ``-p`` argument.
+    """
+    files = []
+    for option, value in _ros_arguments(argv):
+        if option == "--params-file":
+            files.append(read_params_file(value))
+            continue
+        name, sep, text = value.partition(":=")
+        if not sep or not name:
+            raise ArgumentError(f"{option} {value}: expected NAME:=VALUE")
+        _compose(text, f"{option} {value}")
+    return files
 
 
 # ----------------------------------------------------------------------------------------------------------------

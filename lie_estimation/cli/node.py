@@ -36,7 +36,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "~/pose, ~/odometry, the landmark map and /diagnostics. Parameters come from ROS arguments, e.g. "
         "'localisation node --ros-args --params-file config/localisation.yaml -p use_sim_time:=true' "
         "(every parameter is listed in docs/node.md and config/localisation.yaml).",
-        epilog="Exit status: 0 after a clean shutdown (Ctrl-C, SIGTERM), 2 for an invalid parameter.",
+        epilog="Exit status: 0 after Ctrl-C or SIGTERM (during start-up too), 2 for an invalid parameter, params "
+        "file or ROS argument (one line naming it). Unknown parameters (typos, robot_localization's keys) are "
+        "warned about and ignored.",
     )
     p.add_argument("--lifecycle", action="store_true",
                    help="run as a managed (lifecycle) node, like the parameter lifecycle:=true")
@@ -55,4 +57,6 @@ def run(args: argparse.Namespace) -> int:
             f"the ROS 2 node needs rclpy and the ROS message packages ({err}); install requirements/runtime.txt "
             "or source a ROS 2 Jazzy installation"
         ) from None
+    except KeyboardInterrupt:  # Ctrl-C while rclpy and numpy load: a plain exit, as once the node runs
+        return 0
     return main(["localisation node", *ros_args])
