@@ -48,9 +48,10 @@ clean:
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
-# Runtime, test and build tools; redone only when a requirement file changes.
-$(VENV)/.stamp-deps: $(LOCK) $(REQ)/runtime.txt $(REQ)/test.txt $(REQ)/dev.txt | $(PY)
-	$(PIP_INSTALL) -r $(REQ)/runtime.txt -r $(REQ)/test.txt -r $(REQ)/dev.txt
+# Runtime, test (with the [cluster] extra: the tests run a Dask LocalCluster) and build tools; redone only
+# when a requirement file changes.
+$(VENV)/.stamp-deps: $(LOCK) $(REQ)/runtime.txt $(REQ)/test.txt $(REQ)/cluster.txt $(REQ)/dev.txt | $(PY)
+	$(PIP_INSTALL) -r $(REQ)/runtime.txt -r $(REQ)/test.txt -r $(REQ)/cluster.txt -r $(REQ)/dev.txt
 	touch $@
 
 # Benchmark-only references, on top of the test venv.

@@ -37,6 +37,8 @@ setup(
         (f'lib/{PACKAGE}', ['scripts/node']),
     ],
     install_requires=['numpy', 'pyyaml'],
+    # `localisation evaluate --scheduler` on a Dask cluster; the local process pool needs nothing extra.
+    extras_require={'cluster': ['dask[distributed]']},
     entry_points={
         # One command with subcommands (simulate, replay, ...). No script is named `node`: on the pip platform
         # it would shadow Node.js; the ROS executable for `ros2 run localisation node` is added with the node.

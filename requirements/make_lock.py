@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Regenerate ``requirements/lock.txt`` from the four requirement files.
+"""Regenerate ``requirements/lock.txt`` from the requirement files.
 
 The lock is built from pip's own resolution (``pip install --dry-run
 --ignore-installed --report``), not from ``pip freeze``: freeze lists what
@@ -30,7 +30,7 @@ import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-SOURCES = ('runtime.txt', 'test.txt', 'bench.txt', 'dev.txt')
+SOURCES = ('runtime.txt', 'test.txt', 'cluster.txt', 'bench.txt', 'dev.txt')
 LOCK = HERE / 'lock.txt'
 
 
