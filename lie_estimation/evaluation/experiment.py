@@ -55,6 +55,8 @@ class Source:
     params_file: Optional[str] = None
     simulation: Optional[dict] = None
     """SimulationConfig keyword arguments (with ``seed``), for a simulated bag."""
+    block: Optional[str] = None
+    """The simulator block's name (the seeds of one block form a Monte Carlo set), None for a recorded bag."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -350,7 +352,7 @@ def _simulated(run: dict, where: str, path: Path, base: Path) -> list[Source]:
             raise ExperimentError(f"{path}: {where}.params: not found: {params_file}")
     prefix = run.get("name") or f"sim:{cfg.scenario}-{cfg.group}-{cfg.duration:g}s"
     full = dataclasses.asdict(cfg)
-    return [Source(f"{prefix}-seed{s}", None, None, params_file, {**full, "seed": s}) for s in seeds]
+    return [Source(f"{prefix}-seed{s}", None, None, params_file, {**full, "seed": s}, prefix) for s in seeds]
 
 
 def _parameter_sets(grid: Any, sets: Any, path: Path) -> list[ParameterSet]:

@@ -24,7 +24,7 @@ import numpy as np
 from .experiment import Task
 from .runner import ResultStore, atomic_write
 
-__all__ = ["collect", "summary_rows", "set_statistics", "write_report", "compare", "Comparison",
+__all__ = ["collect", "summary_rows", "set_statistics", "monte_carlo", "write_report", "compare", "Comparison",
            "DEFAULT_RELATIVE_TOLERANCE", "DEFAULT_ABSOLUTE_TOLERANCE"]
 
 DEFAULT_RELATIVE_TOLERANCE = 0.05
@@ -124,6 +124,44 @@ def set_statistics(tasks: Sequence[Task], records: Sequence[Optional[dict]]) -> 
     return out
 
 
+def monte_carlo(tasks: Sequence[Task], records: Sequence[Optional[dict]], probability: float = 0.95) -> list[dict]:
+    """Monte Carlo consistency of each (simulator block, parameter set) with at least two successful seeds.
+
+    NEES: :func:`lie_estimation.metrics.nees_monte_carlo` over the seeds' NEES at the same
+    :data:`~lie_estimation.evaluation.runner.MONTE_CARLO_POINTS` times (the M-run interval at each time, and the
+    grand mean against it). NIS: the seeds' landmark NIS pooled (the innovations of a consistent filter are
+    independent, so the pooled mean of N samples of total dof D lies in χ²⁻¹((1∓p)/2; D)/N).
+    """
+    from scipy.stats import chi2
+
+    from lie_estimation.metrics import nees_monte_carlo
+
+    groups: dict[tuple[str, str], list[dict]] = {}
+    for t, r in zip(tasks, records):
+        if t.source.block is None or r is None or r["status"] != "ok":
+            continue
+        groups.setdefault((t.source.block, t.param_set), []).append(r)
+    out = []
+    for (block, label), recs in groups.items():
+        series = [r.get("nees_series") for r in recs]
+        if len(recs) < 2 or any(s is None for s in series):
+            continue
+        if any(s["stamps_ns"] != series[0]["stamps_ns"] for s in series):
+            raise ValueError(f"{block}: the seeds' NEES are not at the same times (different durations or rates?)")
+        mc = nees_monte_carlo([s["values"] for s in series], series[0]["dof"], probability)
+        row = {"block": block, "params": label, "runs": len(recs), "nees_mean": mc.overall.mean,
+               "nees_lower": mc.lower, "nees_upper": mc.upper, "nees_consistent": bool(mc.overall.consistent),
+               "nees_fraction_inside": mc.fraction_inside, "nees_per_time": [float(v) for v in mc.per_time]}
+        n = sum(r["metrics"].get("nis_n") or 0 for r in recs)
+        if n:
+            total = sum((r["metrics"].get("nis_n") or 0) * (r["metrics"].get("nis_expected") or 0) for r in recs)
+            mean = sum((r["metrics"].get("nis_n") or 0) * (r["metrics"].get("nis_mean") or 0) for r in recs) / n
+            lo, hi = chi2.ppf([(1 - probability) / 2, (1 + probability) / 2], total) / n
+            row.update(nis_mean=mean, nis_lower=float(lo), nis_upper=float(hi), nis_consistent=bool(lo <= mean <= hi))
+        out.append(row)
+    return out
+
+
 def _best_per_bag(tasks: Sequence[Task], records: Sequence[Optional[dict]]) -> list[tuple[str, str, float]]:
     best: dict[str, tuple[str, float]] = {}
     order: list[str] = []
@@ -164,6 +202,17 @@ def _markdown(name: str, tasks: Sequence[Task], records: Sequence[Optional[dict]
               "## Per bag: best parameter set (lowest ATE)", "", "| bag | best params | ATE [m] |", "|---|---|---|"]
     for bag, label, a in _best_per_bag(tasks, records):
         lines.append(f"| {bag} | {label or 'n/a (no successful task)'} | {_g(a)} |")
+    mc = monte_carlo(tasks, records)
+    if mc:
+        lines += ["", "## Monte Carlo consistency (the seeds of each simulator block)", "",
+                  "| block | params | runs | NEES mean | M-run 95% interval | times inside | NIS mean | 95% interval |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for m in mc:
+            nis = (f"{_g(m['nis_mean'])} | [{_g(m['nis_lower'])}, {_g(m['nis_upper'])}]" if "nis_mean" in m
+                   else "n/a | n/a")
+            lines.append(f"| {m['block']} | {m['params']} | {m['runs']} | {_g(m['nees_mean'])} | "
+                         f"[{_g(m['nees_lower'])}, {_g(m['nees_upper'])}] | {100 * m['nees_fraction_inside']:.0f}% | "
+                         f"{nis} |")
     failures = [(t, r) for t, r in zip(tasks, records) if r is not None and r["status"] != "ok"]
     if failures:
         lines += ["", "## Failures", "", "| bag | params | error |", "|---|---|---|"]

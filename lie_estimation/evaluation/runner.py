@@ -80,23 +80,52 @@ def _simulate(simulation: dict, tmp: str) -> tuple[str, str]:
     return bag, lmap
 
 
-def _estimate(task: Task, bag: str, lmap: Optional[str]) -> dict:
+MONTE_CARLO_POINTS = 25
+"""Times (evenly spaced over the ground truth) at which a simulated task keeps its NEES, for the Monte Carlo
+check over the seeds of a simulator block (:func:`lie_estimation.evaluation.report.monte_carlo`)."""
+
+
+def _estimate(task: Task, bag: str, lmap: Optional[str]) -> tuple[dict, Optional[dict]]:
+    """(the report as a dict, the NEES series of a simulated bag or None)."""
     from lie_estimation.replay import ReplayParams
 
     params = ReplayParams.from_dict(task.params, source=f"parameter set {task.param_set}")
     if task.estimator == "replay":
         from lie_estimation.replay import replay
 
-        return replay(bag, lmap, params).report.to_dict()
-    if task.estimator == "smooth":
+        res = replay(bag, lmap, params)
+        est, gt = res.run.estimates, res.bag.ground_truth
+    elif task.estimator == "smooth":
         from lie_estimation.smoothing.bag import smooth_bag
         from lie_estimation.smoothing.solver import SolverOptions
 
         o = task.options
         opts = SolverOptions(method=o.get("solver", "lm"), max_iterations=o.get("max_iterations", 100))
-        return smooth_bag(bag, lmap, params, calibrate=bool(o.get("calibrate", False)), options=opts,
-                          mode=o.get("mode")).report.to_dict()
-    raise ValueError(f"unknown estimator {task.estimator!r}")
+        res = smooth_bag(bag, lmap, params, calibrate=bool(o.get("calibrate", False)), options=opts,
+                         mode=o.get("mode"))
+        est, gt = res.estimates, res.ground_truth
+    else:
+        raise ValueError(f"unknown estimator {task.estimator!r}")
+    series = _nees_series(est, gt, params.max_dt) if task.source.simulation is not None else None
+    return res.report.to_dict(), series
+
+
+def _nees_series(est: Any, gt: Any, max_dt: float) -> Optional[dict]:
+    """NEES at MONTE_CARLO_POINTS ground-truth times (the same times for every seed of a simulator block)."""
+    import numpy as np
+
+    from lie_estimation.metrics import nees
+    from lie_estimation.trajectory import associate
+
+    if gt is None or len(est) == 0:
+        return None
+    a = associate(est, gt, max_dt)
+    if a.est is None or a.est.covariances is None or len(a) < MONTE_CARLO_POINTS:
+        return None
+    values = nees(a.est.poses, a.est.covariances, a.gt.poses)
+    idx = np.unique(np.round(np.linspace(0, len(values) - 1, MONTE_CARLO_POINTS)).astype(int))
+    return {"stamps_ns": [int(s) for s in a.gt.stamps[idx]], "values": [float(v) for v in values[idx]],
+            "dof": int(est.poses.DoF)}
 
 
 def run_task(task: Task) -> dict:
@@ -113,11 +142,11 @@ def run_task(task: Task) -> dict:
         with tempfile.TemporaryDirectory(prefix="localisation-eval-") as tmp:
             if task.source.simulation is not None:
                 bag, lmap = _simulate(task.source.simulation, tmp)
-                report = _estimate(task, bag, lmap)
+                report, series = _estimate(task, bag, lmap)
             else:
                 with _local(task.source.bag, tmp) as bag, _local(task.source.map, tmp) as lmap:
-                    report = _estimate(task, bag, lmap)
-        record.update(status="ok", error=None, metrics=flat_metrics(report), report=report)
+                    report, series = _estimate(task, bag, lmap)
+        record.update(status="ok", error=None, metrics=flat_metrics(report), report=report, nees_series=series)
     except Exception as e:  # noqa: BLE001 - a failing task is a result, recorded with its error
         record.update(status="failed", error=f"{type(e).__name__}: {' '.join(str(e).split())}",
                       traceback=traceback.format_exc(), metrics={}, report=None)
