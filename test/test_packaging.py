@@ -236,7 +236,7 @@ def _pins(path: Path) -> dict[str, str]:
 def test_lock_pins_every_direct_requirement_at_the_same_version() -> None:
     # Catches a requirement file edited without `make lock`.
     lock = _pins(REQUIREMENTS / 'lock.txt')
-    for source in ('runtime.txt', 'test.txt', 'bench.txt', 'dev.txt'):
+    for source in ('runtime.txt', 'test.txt', 'cluster.txt', 'bench.txt', 'dev.txt'):
         for name, version in _pins(REQUIREMENTS / source).items():
             assert lock.get(name) == version, f'{source}: {name}=={version}, lock has {lock.get(name)}'
 

@@ -232,7 +232,15 @@ def _ignore_sigint() -> None:
 
 
 def local_executor(workers: Optional[int] = None) -> cf.ProcessPoolExecutor:
-    """A process pool of ``workers`` processes (default: the core count) that ignore SIGINT."""
+    """A process pool of ``workers`` processes (default: the core count) that ignore SIGINT.
+
+    The estimators' modules (rosbags, scipy, the filter) are imported here first: on Linux the workers are forked
+    and inherit them, instead of each importing them again on its first task.
+    """
+    import lie_estimation.replay  # noqa: F401
+    import lie_estimation.simulate  # noqa: F401
+    import lie_estimation.smoothing.bag  # noqa: F401
+
     return cf.ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1, initializer=_ignore_sigint)
 
 
