@@ -328,6 +328,8 @@ def test_execute_stores_each_record_and_skips_stored_ones(tmp_path):
     assert "RuntimeError: boom" in store.get(tasks[1].key)["error"]
     out = execute(tasks, store, Inline(), task_fn=fake, handle_sigint=False)
     assert out.skipped == 3 and len(calls) == 3
+    out = execute(tasks, store, Inline(), task_fn=fake, handle_sigint=False, retry_failed=True)
+    assert out.skipped == 2 and calls[3:] == [tasks[1].key]  # only the failure runs again
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -36,6 +36,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true",
                    help="use DIR even if it holds something else (results of other experiments are kept; the "
                    "report files are replaced)")
+    p.add_argument("--retry-failed", action="store_true",
+                   help="rerun the tasks whose stored record is a failure (by default a rerun skips them too)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--compare", nargs=2, type=Path, metavar=("DIR_A", "DIR_B"),
                    help="compare two result directories (A the reference); exit 1 if a bag got worse")
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     progress = _Progress() if _interactive() else None
     outcome = None
     try:
-        outcome = execute(tasks, store, executor, progress=progress)
+        outcome = execute(tasks, store, executor, progress=progress, retry_failed=args.retry_failed)
     finally:
         if progress:
             progress.done()

@@ -260,10 +260,12 @@ def dask_executor(address: str) -> tuple[Any, Any]:
 
 
 def execute(tasks: Iterable[Task], store: ResultStore, executor: cf.Executor, progress: Optional[Progress] = None,
-            task_fn: Callable[[Task], dict] = run_task, handle_sigint: bool = True) -> Outcome:
+            task_fn: Callable[[Task], dict] = run_task, handle_sigint: bool = True,
+            retry_failed: bool = False) -> Outcome:
     """Run every task not already in ``store`` on ``executor``, storing each record as it arrives.
 
-    Tasks with the same key run once. The first SIGINT cancels the queued tasks and lets the running ones finish
+    Tasks with the same key run once; with ``retry_failed`` a stored failure counts as not done (a transient
+    error: a filesystem that was unreachable). The first SIGINT cancels the queued tasks and lets the running ones finish
     (and be stored); a second one abandons those too. A broken executor (a worker process killed) stops the run:
     what finished is stored, the rest is counted in ``not_run`` for a rerun to pick up.
     """
@@ -271,7 +273,13 @@ def execute(tasks: Iterable[Task], store: ResultStore, executor: cf.Executor, pr
     unique: dict[str, Task] = {}
     for t in tasks:
         unique.setdefault(t.key, t)
-    todo = [t for t in unique.values() if not store.has(t.key)]
+    def done(t: Task) -> bool:
+        if not retry_failed:
+            return store.has(t.key)
+        r = store.get(t.key)
+        return r is not None and r.get("status") == "ok"
+
+    todo = [t for t in unique.values() if not done(t)]
     out = Outcome(total=len(unique), skipped=len(unique) - len(todo))
     stop = {"n": 0}
 
