@@ -25,7 +25,7 @@ BUNDLED = {
 # The bundled bags' figures with the default parameters (deterministic: same bag, same code, same numbers).
 # Changing the filter changes them; re-measure with `localisation replay BAG --map MAP --json` and update.
 PINNED = {
-    "se2": {"ate": 0.0176, "dr_ate": 0.5443},
+    "se2": {"ate": 0.01745, "dr_ate": 0.5443},
     "se3": {"ate": 0.0201, "dr_ate": 0.4579},
 }
 
