@@ -332,3 +332,10 @@ def test_ctrl_c_during_start_up_is_a_quiet_exit_0(tmp_path, entry, module):
     r = _run([str(script), module, entry, "--ros-args", "--params-file", "config/localisation.yaml"])
     assert "Traceback" not in r.stderr and "KeyboardInterrupt" not in r.stderr, r.stderr
     assert r.returncode == 0, r.stderr
+
+
+def test_the_migration_guide_lists_every_robot_localization_key_the_node_knows():
+    doc = (REPO / "docs" / "node.md").read_text()
+    guide = doc[doc.index("## Migrating from robot_localization"):doc.index("## Parameters")]
+    assert [k for k in node_params._RL_KEYS if f"`{k}`" not in guide] == []
+    assert "`/odometry/filtered`" in guide and "`/localisation/odometry`" in guide
