@@ -9,7 +9,6 @@ child process on that domain, with bounded waits.
 
 from __future__ import annotations
 
-import os
 import re
 import subprocess
 import sys
@@ -29,7 +28,8 @@ from localisation import params as node_params  # noqa: E402
 from localisation.node import ParameterError, create_node, main  # noqa: E402
 from localisation.params import ArgumentError, check_ros_arguments, read_params_file  # noqa: E402
 
-from ros_player import REPO, domain_id_for, node_command, read_log, ros_env, start_process, stop_process, wait_until  # noqa: E402,E501
+from ros_player import (  # noqa: E402
+    REPO, RosSession, domain_id_for, node_command, read_log, ros_env, start_process, stop_process, wait_until)
 
 DOMAIN = domain_id_for(__name__)
 MAP2 = REPO / "bags" / "se2_circle_map.yaml"
@@ -58,11 +58,8 @@ RL_SHARED = ["map_frame", "odom_frame", "base_link_frame", "world_frame", "publi
 
 @pytest.fixture(scope="module")
 def context():
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    yield ctx
-    rclpy.shutdown(context=ctx)
+    with RosSession(DOMAIN, name="test_node_params") as session:  # its own rclpy context on this module's domain
+        yield session.context
 
 
 def _node(context, *extra, cli_args=None, **params):
