@@ -706,8 +706,10 @@ def validate(values: dict) -> NodeConfig:
             sensor_extrinsic=extrinsic,
             stereo_camera=camera,
         )
-    except ValueError as err:  # pragma: no cover - each field is checked above
-        raise ParameterError("mode", str(err)) from None
+    except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
+        name = getattr(err, "name", None)
+        problem = getattr(err, "problem", None) or str(err)
+        raise ParameterError(name if name in SPECS else "mode", problem) from None
     try:
         X0, P0 = initial_state(group, rp, None)
     except ValueError as err:
