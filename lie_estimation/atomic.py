@@ -301,7 +301,8 @@ class OutputPlan:
         seen: list[tuple[Path, str]] = []
         self.existing = [p for p, _, _ in self.outputs if os.path.lexists(p)]
         for path, option, bag in self.outputs:
-            label = f"{option} {path}" if option and not option.isupper() else str(path)
+            # an option is named with its value ("--tum t.txt"); a positional (OUT, OUTDIR) is the path alone
+            label = f"{option} {path}" if option.startswith("-") else str(path)
             for other, other_option in seen:
                 if _same(path, other):
                     raise OutputError(f"{label}: the same path as {other_option}; give each output its own path")
