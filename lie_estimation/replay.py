@@ -51,6 +51,10 @@ GROUPS = {"se2": SE2, "se3": SE3}
 class ReplayParams:
     """Filter and evaluation parameters of a replay (YAML keys are the field names).
 
+    Every field is checked on construction, with the node's rules where the node has the key (``nodes/params.py``):
+    types, shapes, finiteness and ranges; a bad value raises :class:`ParameterValueError` naming the key.
+    :meth:`from_yaml` reads the file with :mod:`lie_estimation.yamlio` (YAML 1.2 numbers such as ``1e-4``).
+
     mode: ``se2`` or ``se3``; default: from the map's dimension.
     odom_topic, landmarks_topic, ground_truth_topic: the schema's topics (``docs/bag_schema.md``).
     noise: how the odometry twist covariance scales with the interval: ``sample`` (the covariance of the

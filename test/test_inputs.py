@@ -300,9 +300,10 @@ def test_replay_of_a_truncated_bag_says_so_first(tmp_path, capsys):
     data = SE2_BAG.read_bytes()
     cut = tmp_path / "killed.mcap"
     cut.write_bytes(data[: int(len(data) * 0.99)])
-    assert main(["replay", str(cut), "--map", str(SE2_MAP)]) == 0
-    first = capsys.readouterr().out.splitlines()[0]
-    assert first.startswith("warning:") and "incomplete" in first and "messages" in first, first
+    for command in ("replay", "smooth"):
+        assert main([command, str(cut), "--map", str(SE2_MAP)]) == 0
+        first = capsys.readouterr().out.splitlines()[0]
+        assert first.startswith("warning:") and "incomplete" in first and "messages" in first, first
     early = tmp_path / "early.mcap"
     early.write_bytes(data[: len(data) // 100])  # nothing complete yet: a clear error, not a traceback
     assert main(["replay", str(early), "--map", str(SE2_MAP)]) == 1

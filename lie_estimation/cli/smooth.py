@@ -70,6 +70,10 @@ def run(args: argparse.Namespace) -> int:
     with input_errors():
         res = smooth_bag(args.bag, args.map, params, calibrate=args.calibrate, options=opts, mode=args.mode)
     errors = _verdict(res, args.max_rejected)
+    from lie_estimation import bagio
+
+    with bagio.open_bag(args.bag, quiet=True) as bag:  # a recording that was not closed: say so first
+        notes = errors + ([f"warning: {bag.truncation}"] if bag.truncation else [])
     status = EXIT_REJECTED if errors else 0
     if errors:
         print(f"localisation smooth: {errors[0]}", file=sys.stderr)
@@ -91,10 +95,10 @@ def run(args: argparse.Namespace) -> int:
         if res.bias is not None:
             d["bias"] = res.bias.tolist()
             d["bias_sigma"] = [float(s) for s in res.bias_covariance.diagonal() ** 0.5]
-        d = {"status": "error" if errors else "ok", "notes": errors, **d}
+        d = {"status": "error" if errors else "ok", "notes": notes, **d}
         print(json.dumps(d, indent=2))
         return status
-    for line in errors:
+    for line in notes:
         print(line)
     last = res.solver
     print(f"solver: {'converged' if last.converged else 'stopped'} ({last.reason}) after {len(last.iterations)} "
