@@ -129,7 +129,7 @@ def test_a_changed_params_file_reruns_only_its_tasks(minimal, tmp_path):
     ("runs: [{bag: 'x*.mcap', map: a_map.yaml}]\n", "runs[0].bag: the glob x*.mcap matches nothing"),
     ("runs: [{bag: a.mcap, map: nomap.yaml}]\n", "runs[0].map: not found"),
     ("runs: [{bag: a.mcap, map: a_map.yaml, prams: p.yaml}]\n", "runs[0]: unknown key(s) prams"),
-    ("runs: [{bag: a.mcap, map: a_map.yaml}]\ngrid: {lag: [-1]}\n", "lag must be a number of seconds >= 0"),
+    ("runs: [{bag: a.mcap, map: a_map.yaml}]\ngrid: {lag: [-1]}\n", "lag: must be a number of seconds in [0, 3600]"),
     ("runs: [{bag: a.mcap, map: a_map.yaml}]\ngrid: {gate: [0.9]}\n", "unknown parameter(s) gate"),
     ("runs: [{bag: a.mcap, map: a_map.yaml}]\ngrid: {lag: 0.5}\n", "grid.lag: expected a non-empty list"),
     ("runs: [{simulate: {scenario: spiral}}]\n", "runs[0].simulate: scenario must be one of"),
@@ -139,6 +139,8 @@ def test_a_changed_params_file_reruns_only_its_tasks(minimal, tmp_path):
     ("runs: [{bag: a.mcap, map: a_map.yaml}, {bag: a.mcap, map: a_map.yaml}]\n", "listed more than once: a.mcap"),
     ("runs: [{bag: a.mcap, map: a_map.yaml}]\nestimator: {name: smooth, solver: cg}\n", "solver must be gn or lm"),
     ("runs: [\n", "not valid YAML"),
+    ("runs: [{bag: a.mcap, map: a_map.yaml}]\nruns: []\n", "line 2 (key runs): duplicate key"),  # yamlio
+    ("params: {lag: !!python/object/apply:os.system [echo]}\nruns: []\n", "line 1 (key params)"),
 ])
 def test_experiment_errors_name_the_file_and_the_entry(tmp_path, text, message):
     _sim(tmp_path / "a.mcap", 0, duration=1.0)

@@ -162,15 +162,21 @@ def _label(values: dict) -> str:
     return ",".join(f"{k}={_fmt_value(values[k])}" for k in sorted(values)) or "default"
 
 
-def _read_params_file(path: str, experiment: Path) -> dict:
-    import yaml
+def _load(path: Path, what: str) -> Any:
+    """The project's one YAML loader (:mod:`lie_estimation.yamlio`: safe, YAML 1.2 numbers, no duplicate keys),
+    its one-line errors (file, line, key) as ExperimentError."""
+    from ..yamlio import YAMLInputError, load_yaml
 
+    try:
+        return load_yaml(path, what)[0]
+    except YAMLInputError as e:
+        raise ExperimentError(str(e)) from None
+
+
+def _read_params_file(path: str, experiment: Path) -> dict:
     if not Path(path).is_file():
         raise ExperimentError(f"{experiment}: params file not found: {path}")
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ExperimentError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
+    data = _load(Path(path), "params file") or {}
     if not isinstance(data, dict):
         raise ExperimentError(f"{path}: expected a mapping of parameter names to values")
     return data
@@ -178,15 +184,10 @@ def _read_params_file(path: str, experiment: Path) -> dict:
 
 def load_experiment(path: str | os.PathLike) -> Experiment:
     """Read and validate an experiment file; raises :class:`ExperimentError` (one line) on any problem."""
-    import yaml
-
     path = Path(path)
     if not path.is_file():
         raise ExperimentError(f"experiment file not found: {path}")
-    try:
-        doc = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as e:
-        raise ExperimentError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from None
+    doc = _load(path, "experiment file")
     if not isinstance(doc, dict):
         raise ExperimentError(f"{path}: expected a mapping with at least 'runs'")
     unknown = sorted(set(doc) - _TOP_KEYS)
