@@ -31,16 +31,16 @@
   <exec_depend>lifecycle_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- The offline tools (replay, simulate, smooth, metrics, plots). rosbags has a pip rosdep key; qdldl (optional,
-       the smoother falls back to scipy) has none: pip install qdldl (README). -->
+  <!-- The offline tools (replay, simulate, smooth, metrics, plots). rosbags and mcap-ros2-support (which brings
+       mcap, and with it lz4 and zstandard) are pip rosdep keys; mpmath (simulate), qdldl, fsspec and dask (optional)
+       have none: pip install them (README). -->
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-hypothesis</test_depend>
-  <!-- test/test_bagio.py writes bags with mcap (a dependency of mcap-ros2-support, a pip rosdep key) -->
-  <test_depend>mcap-ros2-support</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

@@ -305,9 +305,19 @@ ROSDEP_KEYS = {
     'scipy': 'python3-scipy',
     'matplotlib': 'python3-matplotlib',
     'rosbags': 'python3-rosbags-pip',
+    # mcap has no key of its own: the pip key mcap-ros2-support installs it, and mcap requires lz4 and zstandard
+    'mcap': 'mcap-ros2-support',
+    'lz4': 'mcap-ros2-support',
+    'zstandard': 'mcap-ros2-support',
 }
-# Imported by installed code but deliberately without a key (README says how to get them).
-NO_ROSDEP_KEY = {'qdldl': 'optional: the smoother falls back to scipy SuperLU without it; no rosdep key exists'}
+# Imported by installed code (on first use only) but without a key in rosdistro's rosdep/python.yaml (README says
+# how to get them).
+NO_ROSDEP_KEY = {
+    'qdldl': 'optional: the smoother falls back to scipy SuperLU without it',
+    'mpmath': 'localisation simulate (machine-independent sin/cos/exp); pip install mpmath',
+    'fsspec': 'optional: remote (s3://, gs://, ...) bags in localisation evaluate',
+    'dask': 'optional: localisation evaluate --scheduler (pip install localisation[cluster])',
+}
 OWN = {'lie_estimation', 'localisation'}
 
 
