@@ -19,6 +19,15 @@ Targets (from the project's issue):
    PointCloud2 it receives (same input QoS, reliable output like the node's): node p99 <= 2x peer p99.
    Samples of the two alternate, so load from elsewhere hits both alike.
 
+3. Soak (:func:`soak`): 2 kHz odometry + 100 Hz landmark clouds (each at the stamp of an odometry message) for
+   60 s, published by this process into the node (its own process) with each executor, the node's outputs taken
+   by a consumer process that also times each cloud -> corrected pose (the pose with the cloud's stamp; stamps
+   are the wall-clock send times, so receipt - stamp is the latency). Reported: offered and processed rates per
+   topic, the node's RSS after a 2-s warm-up and at the end, latency p50/p99. Target (default executor): zero
+   landmark readings lost (every cloud sent is received, none dropped as too late or rejected) and RSS growth
+   < 5 MiB. Odometry the node could not keep up with is shed (``odometry_coalesced``, or lost in the keep-last
+   queue: offered - received), as docs/node.md says.
+
 The node runs with its defaults (``python -m localisation.node``, wall clock) plus the SE(2) bag's map and a
 0.1 s diagnostics period; the peers are this file run as ``--peer subscriber`` / ``subscriber-events`` / ``republisher`` / ``consumer``.
 Called by ``bench/run.py`` through :func:`run`; ``python bench/bench_node.py`` runs it alone.
@@ -56,6 +65,12 @@ MIXED_SECONDS = 10.0
 LATENCY_SAMPLES = 400
 PACING = 0.001
 LATENCY_WARMUP = 20
+SOAK_SECONDS = 60.0
+SOAK_WARMUP = 2.0
+SOAK_ODOM_RATE = 2000.0
+SOAK_LANDMARK_EVERY = 20  # 100 Hz clouds at 2 kHz odometry
+TARGET_RSS_GROWTH_MIB = 5.0
+SOAK_RESULTS_PATH = BENCH_DIR / "results" / "node_soak.json"
 NS = 1_000_000_000
 
 for _p in (str(REPO), str(REPO / "test")):
@@ -108,6 +123,26 @@ def peer_main(kind: str) -> int:
     elif kind == "republisher":
         echo = node.create_publisher(PointCloud2, "/bare/echo", _output_qos())
         node.create_subscription(PointCloud2, "/bare/landmarks", echo.publish, _input_qos())
+    elif kind == "soak-consumer":
+        # The node's outputs, and the cloud -> corrected pose latency: the last pose bearing a cloud's stamp is
+        # its correction (the odometry prediction at that stamp comes first); written to $SOAK_OUT at exit.
+        from geometry_msgs.msg import PoseWithCovarianceStamped
+
+        last_pose: dict = {}
+        clouds: list = []
+
+        def on_pose(data: bytes) -> None:
+            last_pose[_stamp_of(data)] = time.time_ns()
+
+        node.create_subscription(PoseWithCovarianceStamped, "/localisation/pose", on_pose, _output_qos(), raw=True)
+        node.create_subscription(Odometry, "/localisation/odometry", lambda d: None, _output_qos(), raw=True)
+        node.create_subscription(PointCloud2, "/landmarks", lambda d: clouds.append(_stamp_of(d)), _input_qos(),
+                                 raw=True)
+
+        def dump() -> None:
+            lat = [last_pose[s] - s for s in clouds if s in last_pose]
+            Path(os.environ["SOAK_OUT"]).write_text(json.dumps(
+                {"clouds_seen": len(clouds), "poses_seen": len(last_pose), "latencies_ns": lat}))
     elif kind == "consumer":
         # What a robot stack does with the node's outputs: takes every pose and odometry message.
         from geometry_msgs.msg import PoseWithCovarianceStamped
@@ -117,7 +152,7 @@ def peer_main(kind: str) -> int:
         node.create_subscription(Odometry, "/localisation/odometry", lambda d: None, _output_qos(), raw=True)
     else:
         raise SystemExit(f"unknown peer {kind!r}")
-    if kind in ("subscriber-events", "consumer"):
+    if kind in ("subscriber-events", "consumer", "soak-consumer"):
         from rclpy.experimental import EventsExecutor
 
         executor = EventsExecutor()
@@ -130,6 +165,8 @@ def peer_main(kind: str) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if kind == "soak-consumer":
+            dump()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
@@ -435,8 +472,9 @@ def _table(rows: list[tuple]) -> str:
     return "\n".join(lines)
 
 
-def run(*, write_json: bool = True) -> dict:
-    """Run every measurement, print the table, write ``bench/results/node.json``; returns the results."""
+def run(*, write_json: bool = True, soak: bool = True) -> dict:
+    """Run every measurement, print the tables, write ``bench/results/node.json`` (and ``node_soak.json``);
+    returns the results."""
     from ros_player import RosSession, domain_id_for, node_command, read_log, start_process, stop_process
     from ros_player import wait_until, write_params
 
@@ -545,16 +583,231 @@ def run(*, write_json: bool = True) -> dict:
         RESULTS_PATH.parent.mkdir(parents=True, exist_ok=True)
         RESULTS_PATH.write_text(json.dumps(results, indent=2, default=float) + "\n")
         print(f"wrote {RESULTS_PATH.relative_to(REPO)}")
+    if soak:
+        results["soak"] = run_soak(write_json=write_json)
+    return results
+
+
+def _rss_kib(pid: int) -> int:
+    """VmRSS (KiB) of ``pid`` or of its largest descendant (the ROS wheels may re-exec python in a child)."""
+    def rss(p: int) -> int:
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+        except OSError:
+            pass
+        return 0
+
+    family, best = {pid}, rss(pid)
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int(Path(d, "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            if ppid in family:
+                family.add(int(d.name))
+                best = max(best, rss(int(d.name)))
+    return best
+
+
+def soak(executor: str = "events", seconds: float = SOAK_SECONDS, odom_rate: float = SOAK_ODOM_RATE) -> dict:
+    """One soak of the node (executor ``events`` or ``single_threaded``); returns the figures (see the module
+    docstring, item 3)."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped  # noqa: F401 - type support loaded before timing
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import PointCloud2
+
+    from ros_player import (DiagnosticsCollector, RosSession, domain_id_for, node_command, read_log,
+                            start_process, stop_process, wait_until, write_params)
+
+    domain = domain_id_for(f"bench_soak_{executor}")
+    logs = Path(tempfile.mkdtemp(prefix=f"bench_soak_{executor}."))
+    params = write_params(logs / "params.yaml", mode="se2", landmark_map_file=str(MAP), diagnostics_period=0.5,
+                          executor=executor)
+    consumer_out = logs / "consumer.json"
+    me = [sys.executable, str(Path(__file__).resolve()), "--peer"]
+    procs: dict = {}
+    load_start = os.getloadavg()[0]
+    try:
+        procs["node"] = start_process(node_command(params), domain, logs, "node")
+        procs["consumer"] = start_process(me + ["soak-consumer"], domain, logs, "consumer",
+                                          extra_env={"SOAK_OUT": str(consumer_out)})
+        with RosSession(domain, "bench_soak") as session:
+            n = session.node
+            odom = n.create_publisher(Odometry, "/odom", _input_qos())
+            clouds = n.create_publisher(PointCloud2, "/landmarks", _input_qos())
+            diags = DiagnosticsCollector(n)
+            wait_until(lambda: odom.get_subscription_count() >= 1 and clouds.get_subscription_count() >= 2
+                       and n.count_subscribers("/localisation/pose") >= 1 and diags.count() > 0, 60,
+                       what="the node and the consumer", alive=procs["node"])
+            time.sleep(1.0)  # the reliable outputs' matching, both ways
+            odom_msg, cloud_msg, stamps = _odometry_template(), _landmark_template(), Stamps()
+
+            def values_after(t: float) -> dict:
+                deadline = time.monotonic() + 20
+                while time.monotonic() < deadline:
+                    with diags._lock:
+                        hist = list(diags.history[-5:])
+                    for ts, name, level, message, values in reversed(hist):
+                        if ts > t and name.startswith("localisation"):
+                            return dict(values, _level=level, _message=message)
+                    time.sleep(0.02)
+                raise TimeoutError("no /diagnostics from the node")
+
+            sent = {"odometry": 0, "landmarks": 0}
+
+            def publish(i: int) -> None:
+                stamp = stamps()
+                odom.publish(odom_msg.at(stamp))
+                sent["odometry"] += 1
+                if i % SOAK_LANDMARK_EVERY == SOAK_LANDMARK_EVERY - 1:
+                    clouds.publish(cloud_msg.at(stamp))
+                    sent["landmarks"] += 1
+
+            before = values_after(time.monotonic())
+            warm = int(SOAK_WARMUP * odom_rate)
+            _send_at_rate(publish, odom_rate, warm)
+            rss_start = _rss_kib(procs["node"].pid)
+            # the node's RSS every second, from a thread: a leak grows steadily, a pool warming up does not
+            rss_samples: list = []
+            done = threading.Event()
+
+            def sample() -> None:
+                while not done.wait(1.0):
+                    rss_samples.append(_rss_kib(procs["node"].pid))
+
+            sampler = threading.Thread(target=sample, daemon=True)
+            sampler.start()
+            levels: list = []
+            t_start = time.perf_counter()
+            total = int(seconds * odom_rate)
+            try:
+                _send_at_rate(lambda i: publish(i + warm), odom_rate, total)
+            finally:
+                done.set()
+                sampler.join()
+            elapsed = time.perf_counter() - t_start
+            # every status during the soak (a WARN says the node shed odometry)
+            with diags._lock:
+                levels = [(lv, msg) for ts, name, lv, msg, _ in diags.history if name.startswith("localisation")]
+            # the node has drained when its counters stop moving
+            last = None
+            while True:
+                after = values_after(time.monotonic() + 0.6)
+                key = (after["odometry_received"], after["landmark_messages_received"])
+                if key == last:
+                    break
+                last = key
+            rss_end = _rss_kib(procs["node"].pid)
+            alive = procs["node"].poll() is None
+    finally:
+        codes = {k: stop_process(p, timeout=10) for k, p in procs.items()}
+        node_err = read_log(procs["node"])[1] if "node" in procs else ""
+    consumer = json.loads(consumer_out.read_text()) if consumer_out.is_file() else {"latencies_ns": []}
+
+    def delta(key: str) -> int:
+        return int(float(after.get(key, 0))) - int(float(before.get(key, 0)))
+
+    lat = np.asarray(consumer["latencies_ns"], dtype=np.float64) * 1e-9
+    span = elapsed + SOAK_WARMUP  # counts include the warm-up
+    res = {
+        "executor": executor, "seconds": seconds, "warmup_s": SOAK_WARMUP, "publish_s": elapsed,
+        "sent_odometry": sent["odometry"], "sent_landmarks": sent["landmarks"],
+        "received_odometry": delta("odometry_received"), "received_landmarks": delta("landmark_messages_received"),
+        "odometry_coalesced": delta("odometry_coalesced"), "dropped_too_late": delta("dropped_too_late"),
+        "rejected": delta("rejected_total"), "extrapolated": delta("extrapolated"),
+        "middleware_lost_odometry": delta("odometry_lost"),
+        "middleware_lost_landmarks": delta("landmark_messages_lost"),
+        "accepted_points": delta("landmarks_accepted"), "gated_points": delta("landmarks_gated"),
+        "offered_odometry_hz": sent["odometry"] / span, "offered_landmarks_hz": sent["landmarks"] / span,
+        "rss_start_mib": rss_start / 1024, "rss_end_mib": rss_end / 1024,
+        "rss_growth_mib": (rss_end - rss_start) / 1024,
+        "rss_mid_mib": rss_samples[len(rss_samples) // 2] / 1024 if rss_samples else float("nan"),
+        "rss_samples_mib": [v / 1024 for v in rss_samples],
+        "latency_samples": int(lat.size), "clouds_seen_by_consumer": consumer.get("clouds_seen"),
+        "latency_p50_ms": float(np.percentile(lat, 50) * 1e3) if lat.size else float("nan"),
+        "latency_p99_ms": float(np.percentile(lat, 99) * 1e3) if lat.size else float("nan"),
+        "warn_statuses": sum(1 for lv, _ in levels if lv == 1),
+        "warn_messages": sorted({m for lv, m in levels if lv == 1})[:3],
+        "load_avg_1min_start": load_start, "load_avg_1min_end": os.getloadavg()[0],
+        "node_alive": alive, "node_exit": codes.get("node"), "logs": str(logs),
+    }
+    res["processed_odometry_hz"] = (res["received_odometry"] - res["odometry_coalesced"]) / span
+    res["received_odometry_hz"] = res["received_odometry"] / span
+    res["processed_landmarks_hz"] = (res["received_landmarks"] - res["dropped_too_late"]) / span
+    res["landmarks_lost"] = (res["sent_landmarks"] - res["received_landmarks"]) + res["dropped_too_late"]
+    res["met"] = (res["landmarks_lost"] == 0 and res["rejected"] == 0
+                  and res["rss_growth_mib"] < TARGET_RSS_GROWTH_MIB and alive)
+    if not alive:
+        res["node_stderr_tail"] = node_err[-1500:]
+    return res
+
+
+def soak_table(results: list) -> str:
+    """The soak rows, one per executor."""
+    rows = []
+    for r in results:
+        rows.append((
+            r["executor"],
+            f"{r['offered_odometry_hz']:.0f} / {r['received_odometry_hz']:.0f} / {r['processed_odometry_hz']:.0f}",
+            f"{r['odometry_coalesced']}",
+            f"{r['offered_landmarks_hz']:.1f} / {r['processed_landmarks_hz']:.1f}",
+            f"{r['landmarks_lost']} (too late {r['dropped_too_late']}, reported lost "
+            f"{r['middleware_lost_landmarks']})",
+            f"{r['rss_start_mib']:.1f} -> {r['rss_mid_mib']:.1f} -> {r['rss_end_mib']:.1f} "
+            f"({r['rss_growth_mib']:+.1f})",
+            f"{r['latency_p50_ms']:.2f} / {r['latency_p99_ms']:.2f} ({r['latency_samples']})",
+            f"{r['load_avg_1min_start']:.1f}-{r['load_avg_1min_end']:.1f}",
+            ("met" if r["met"] else "NOT MET") if r["executor"] == "events" else ("ok" if r["met"] else "lost"),
+        ))
+    header = ("executor", "odom Hz offered/taken/predicted", "coalesced", "clouds Hz offered/processed",
+              "clouds lost", "RSS MiB start->mid->end", "cloud->pose ms p50/p99 (n)", "load avg", "target")
+    cells = [header] + rows
+    widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(cells[0], widths)), "  ".join("-" * w for w in widths)]
+    lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
+    return "\n".join(lines)
+
+
+def run_soak(seconds: float = SOAK_SECONDS, executors: tuple = ("events", "single_threaded"),
+             write_json: bool = True) -> list:
+    """The soak with each executor; prints the table and writes ``bench/results/node_soak.json``."""
+    results = []
+    for ex in executors:
+        print(f"bench_node: (3) soak, {SOAK_ODOM_RATE:.0f} Hz odometry + "
+              f"{SOAK_ODOM_RATE / SOAK_LANDMARK_EVERY:.0f} Hz clouds, {seconds:.0f} s, executor {ex} ...", flush=True)
+        results.append(soak(ex, seconds))
+    print(f"bench_node soak: target (events): 0 clouds lost, RSS growth < {TARGET_RSS_GROWTH_MIB} MiB; "
+          f"{os.cpu_count()} cores, {_cpu_model()}")
+    print(soak_table(results))
+    for r in results:
+        if not r["node_alive"]:
+            print(f"WARNING: the node ({r['executor']}) exited; stderr ends:\n{r.get('node_stderr_tail', '')}")
+    if write_json:
+        SOAK_RESULTS_PATH.parent.mkdir(parents=True, exist_ok=True)
+        SOAK_RESULTS_PATH.write_text(json.dumps(results, indent=2, default=float) + "\n")
+        print(f"wrote {SOAK_RESULTS_PATH.relative_to(REPO)}")
     return results
 
 
 def main(argv: Optional[list] = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--peer", choices=("subscriber", "subscriber-events", "republisher", "consumer"), help="run a bare peer (internal)")
+    parser.add_argument("--peer", choices=("subscriber", "subscriber-events", "republisher", "consumer",
+                                            "soak-consumer"), help="run a bare peer (internal)")
+    parser.add_argument("--soak-only", action="store_true", help="run only the soak (3)")
+    parser.add_argument("--soak-seconds", type=float, default=SOAK_SECONDS, help="soak duration (default 60)")
+    parser.add_argument("--executor", action="append", choices=("events", "single_threaded"),
+                        help="soak only this executor (repeatable; default both)")
     args = parser.parse_args(argv)
     if args.peer:
         return peer_main(args.peer)
-    run()
+    if args.soak_only:
+        run_soak(args.soak_seconds, tuple(args.executor or ("events", "single_threaded")),
+                 write_json=args.soak_seconds == SOAK_SECONDS and not args.executor)
+    else:
+        run()
     return 0
 
 

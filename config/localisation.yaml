@@ -66,6 +66,8 @@ localisation:
     initial_pose_from_topic: ""        # PoseStamped topic whose first message is the initial pose; inputs wait for it
     input_qos: sensor_data             # sensor_data (best effort) or reliable
     input_queue_depth: 100
+    landmarks_queue_depth: 1000        # the landmark readings that can wait through a stall (10 s at 100 Hz)
+    coalesce_odometry_after: 20        # more odometry waiting than this (behind): merge runs into one prediction; 0 = never
     max_future_stamp: 1.0              # s: inputs stamped further ahead of the node's clock are rejected; 0 = no check
 
     # --- outputs --------------------------------------------------------------------------------------------

@@ -904,12 +904,12 @@ def replay(
     """
     from .metrics import evaluate
 
-    t0 = time.perf_counter()
     params = params or ReplayParams()
     if map_path is None or isinstance(map_path, LandmarkMap):
         landmark_map = map_path
     else:
         landmark_map = LandmarkMap.from_yaml(map_path)
+    t0 = time.perf_counter()  # after the map: its loading is not part of the messages/s
     cloud = bag_landmark_dimension(bag_path, params)
     group = choose_group(params, landmark_map, map_path, cloud, params.landmarks_topic)
     bag = read_bag(bag_path, landmark_map, params, group, progress)

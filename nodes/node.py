@@ -74,7 +74,7 @@ from lie_estimation.messages import (
 from lie_estimation.replay import make_filter
 from lie_estimation.se2 import SE2
 from lie_estimation.se3 import SE3
-from lie_estimation.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from lie_estimation.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
 
 from . import params as params_module
 from .params import NodeConfig, ParameterError
@@ -96,6 +96,9 @@ NODE_NAME = "localisation"
 
 HELD_LIMIT = 100_000
 """Inputs held while waiting for ``initial_pose_from_topic`` (beyond it the oldest are dropped and counted)."""
+
+TAKE_LIMIT = 10_000
+"""Most messages taken from one input subscription per drain (see ``Localisation._on_input``)."""
 
 _ODOM_CLASSES = {
     "nav_msgs/msg/Odometry": Odometry,
@@ -393,11 +396,24 @@ class Localisation:
         def subscribe(cls: type, topic: str, what: str, handler: Callable, qos: QoSProfile,
                       warn_qos: bool = False) -> Any:
             events = None if warn_qos else SubscriptionEventCallbacks(use_default_callbacks=False)
+            if handler is None:  # a sensor input: also count what the middleware reports lost before the node
+                events = SubscriptionEventCallbacks(message_lost=lambda info: self._on_lost(what, info))
+            callback = ((lambda data: self._on_input(what, data)) if handler is None
+                        else (lambda data: self._guard(what, handler, data)))
             return self._add(node.destroy_subscription, node.create_subscription(
-                cls, topic, lambda data: self._guard(what, handler, data), qos, raw=True, event_callbacks=events))
+                cls, topic, callback, qos, raw=True, event_callbacks=events))
 
-        subscribe(self._odom_cls, cfg.odom_topic, "odometry", self._on_odometry, in_qos, warn_qos=True)
-        subscribe(PointCloud2, cfg.landmarks_topic, "landmarks", self._on_landmarks, in_qos, warn_qos=True)
+        # Both sensor inputs go through _on_input, which takes every message waiting on both subscriptions
+        # and processes them in stamp order: see there for why.
+        self._coalesce_after = int(cfg.coalesce_odometry_after)
+        self._noise = cfg.replay_params.noise
+        self._batch: list = []
+        self._draining = False
+        self._odom_sub = subscribe(self._odom_cls, cfg.odom_topic, "odometry", None, in_qos, warn_qos=True)
+        # the landmark readings get a deep history of their own: they are few, and each one is a correction
+        landmark_qos = _qos(cfg.input_qos == "reliable", cfg.landmarks_queue_depth)
+        self._landmark_sub = subscribe(PointCloud2, cfg.landmarks_topic, "landmarks", None, landmark_qos,
+                                       warn_qos=True)
         pose_qos = _qos(True, 10)
         if cfg.initialpose_topic:
             subscribe(PoseWithCovarianceStamped, cfg.initialpose_topic, "initialpose", self._on_set_pose, pose_qos)
@@ -473,19 +489,19 @@ class Localisation:
         self._warned[key] = (now, 0)
         self.node.get_logger().warning(text + more)
 
-    def _guard(self, what: str, handler: Callable, msg: Any) -> None:
-        """Run one callback; a failure is counted by reason and logged (throttled), never raised: the node and
-        its state survive any message."""
+    def _guard(self, what: str, handler: Callable, msg: Any) -> Any:
+        """Run one callback and return its result (None on failure); a failure is counted by reason and logged
+        (throttled), never raised: the node and its state survive any message."""
         try:
             self.received[what] += 1
             if not self.active:
                 self.ignored["inactive"] += 1
-                return
+                return None
             if not self.enabled and what in ("odometry", "landmarks"):
                 self.ignored["disabled"] += 1
-                return
+                return None
             self._window[what] += 1
-            handler(msg)
+            return handler(msg)
         except MessageError as err:
             self.rejections[err.reason] += 1
             self.rejections[f"{what}_total"] += 1
@@ -522,7 +538,81 @@ class Localisation:
                     "future_stamp", f"stamped {(stamp_ns - now) * 1e-9:.3f} s after the node's clock")
 
     # --- inputs --------------------------------------------------------------------------------------------------
-    def _on_odometry(self, data: bytes) -> None:
+    def _on_input(self, what: str, data: bytes) -> None:
+        """The callback of both sensor subscriptions: this message, then every message waiting on the odometry
+        subscription and then on the landmark one, processed in stamp order (odometry first at equal stamps).
+
+        Why: an executor hands over one message per "ready" event in the order the events came, and rclpy's
+        EventsExecutor queues one event per message *received*, while each event takes the *oldest message
+        still held*. Once the node is behind, the odometry history (keep-last) has dropped the messages whose
+        events are still queued, so each odometry event takes a fresh message, whereas a landmark event, queued
+        behind thousands of odometry events, takes its reading only when the newest odometry is already more than
+        ``lag`` ahead: 73-80 % of the readings were dropped as too late at 2 kHz + 100 Hz. Taking everything
+        that waits, odometry before landmarks, makes the order independent of the executor: a reading left in
+        its queue was published after every odometry taken, so it can never be too late (for a publisher in
+        stamp order). The queued events left behind then find nothing to take, which costs microseconds.
+
+        When more than ``coalesce_odometry_after`` odometry messages waited (the node is behind), runs of
+        consecutive odometry are merged into one prediction (:func:`coalesce_odometry`, counted as
+        ``odometry_coalesced``): odometry is shed, never a landmark correction.
+        """
+        batch = self._batch
+        if self._draining:  # not reached with rclpy's executors (a callback never runs inside another)
+            batch.append((what, data))
+            return
+        self._draining = True
+        try:
+            batch.append((what, data))
+            self._take_waiting(self._odom_sub, "odometry", batch)
+            self._take_waiting(self._landmark_sub, "landmarks", batch)
+            decode = {"odometry": self._on_odometry, "landmarks": self._on_landmarks}
+            events = [e for e in (self._guard(w, decode[w], d) for w, d in batch) if e is not None]
+            batch.clear()
+            if len(events) > 1:
+                events.sort(key=lambda e: (e.stamp_ns, type(e) is LandmarkEvent))  # stable: arrival order after
+                n_odom = sum(1 for e in events if type(e) is OdometryEvent)
+                if self._coalesce_after and n_odom > self._coalesce_after:
+                    events, merged = coalesce_odometry(events, self._last_odom_stamp, self._noise)
+                    if merged:
+                        self.ignored["odometry_coalesced"] += merged
+                        self._window["odometry_coalesced"] += merged
+            for event in events:
+                what = "odometry" if type(event) is OdometryEvent else "landmarks"
+                try:
+                    self._process(event)
+                except Exception as err:  # as _guard: keep running, keep the state
+                    self.rejections["exception"] += 1
+                    self.rejections[f"{what}_total"] += 1
+                    self._window[("rejected", what, "exception")] += 1
+                    self._warn(f"{what}:exception", f"error handling a {what} message: {type(err).__name__}: {err}")
+        finally:
+            batch.clear()
+            self._draining = False
+
+    def _on_lost(self, what: str, info: Any) -> None:
+        """The middleware's "message lost" event (samples that never reached the subscription's queue)."""
+        try:
+            n = int(info.total_count_change)
+            self.ignored[f"{what}_lost"] += n
+            self._warn(f"{what}:lost", f"{n} {what} message(s) lost before reaching the node (middleware)")
+        except Exception:  # pragma: no cover - defensive
+            pass
+
+    @staticmethod
+    def _take_waiting(sub: Any, what: str, out: list) -> None:
+        """Append (what, raw bytes) of the messages waiting on ``sub`` (at most TAKE_LIMIT)."""
+        try:
+            with sub.handle:
+                take, cls = sub.handle.take_message, sub.msg_type
+                for _ in range(TAKE_LIMIT):
+                    m = take(cls, True)
+                    if m is None:
+                        return
+                    out.append((what, m[0]))
+        except Exception:  # a subscription destroyed under us (cleanup): nothing more to take
+            return
+
+    def _on_odometry(self, data: bytes) -> OdometryEvent:
         r = self._decode_twist(data)
         cov = r.covariance
         if cov is None:
@@ -541,9 +631,9 @@ class Localisation:
         if self._last_twist_stamp is None or r.stamp_ns >= self._last_twist_stamp:
             self._last_twist = (r.twist, cov)
             self._last_twist_stamp = r.stamp_ns
-        self._process(OdometryEvent(r.stamp_ns, r.twist, cov))
+        return OdometryEvent(r.stamp_ns, r.twist, cov)
 
-    def _on_landmarks(self, data: bytes) -> None:
+    def _on_landmarks(self, data: bytes) -> LandmarkEvent:
         msg = _deserialize(data, PointCloud2)
         kind = "stereo" if is_stereo_cloud(msg) else "polar" if is_polar_cloud(msg) else "cartesian"
         if kind != self._cloud_kind:
@@ -557,7 +647,7 @@ class Localisation:
                 "wrong_frame", f"cloud in frame {lm.frame_id!r}, not {self.config.base_link_frame!r}: set "
                 "sensor_extrinsic (the base_link -> sensor pose)")
         self._check_stamp(lm.stamp_ns)
-        self._process(LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances))
+        return LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances)
 
     def _process(self, event: Any) -> None:
         if self._waiting:
@@ -928,6 +1018,9 @@ class Localisation:
             ("landmarks_invalid", c.get("invalid", 0)),
             ("late_reapplied", c.get("timeline_rewinds", 0)),
             ("dropped_too_late", c.get("timeline_too_late", 0)),
+            ("odometry_coalesced", self.ignored["odometry_coalesced"]),
+            ("odometry_lost", self.ignored["odometry_lost"]),
+            ("landmark_messages_lost", self.ignored["landmarks_lost"]),
             ("extrapolated", c.get("timeline_extrapolated", 0)),
             ("invalid_odometry", c.get("timeline_invalid_odometry", 0)),
             ("invalid_predictions", c.get("invalid_predictions", 0)),
@@ -1006,6 +1099,9 @@ class Localisation:
         else:
             if span and window["odometry"] == 0:
                 problems.append((DiagnosticStatus.WARN, "no odometry received"))
+            if window["odometry_coalesced"]:
+                problems.append((DiagnosticStatus.WARN, f"behind the inputs: {window['odometry_coalesced']} "
+                                                        f"odometry messages merged into others in the last {period}"))
             # The last publication is known to the diagnostics period; sim time may jump back (a looping bag).
             if window["published"]:
                 self._last_pose_at = now

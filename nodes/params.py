@@ -23,6 +23,7 @@ import dataclasses
 import difflib
 import math
 import re
+import time
 from pathlib import Path
 from typing import Any, Optional, Sequence
 
@@ -148,7 +149,14 @@ PARAMETERS: tuple[Spec, ...] = (
          low=0.0, high=1e12),
     Spec("input_qos", "sensor_data", "string", "QoS of the inputs: sensor_data (best effort) or reliable",
          choices=("sensor_data", "reliable")),
-    Spec("input_queue_depth", 100, "int", "keep-last depth of the input subscriptions", low=1, high=100000),
+    Spec("input_queue_depth", 100, "int", "keep-last depth of the odometry and pose input subscriptions",
+         low=1, high=100000),
+    Spec("landmarks_queue_depth", 1000, "int",
+         "keep-last depth of the landmark subscription: the readings that wait through a stall of the node "
+         "(1000 = 10 s at 100 Hz)", low=1, high=100000),
+    Spec("coalesce_odometry_after", 20, "int",
+         "when more odometry messages than this wait at once (the node is behind), consecutive ones are merged "
+         "into one prediction (odometry is shed, never landmark readings); 0 never merges", low=0, high=100000),
     Spec("output_queue_depth", 100, "int", "keep-last depth of the outputs (reliable)", low=1, high=100000),
     Spec("diagnostics_period", 1.0, "double", "seconds between /diagnostics messages; 0 for none",
          low=0.0, high=3600.0),
@@ -650,7 +658,16 @@ def _pose(name: str, v: Sequence[float], group: type) -> Optional[list]:
 def read(node: Any) -> NodeConfig:
     """The node's parameters, validated; raises :class:`ParameterError` for the first bad one."""
     values = {spec.name: _get(node, spec) for spec in PARAMETERS}
-    return validate(values)
+    path = values.get("landmark_map_file")
+    if not path:
+        return validate(values)
+    # a large map takes a while: say so before and after (with the count and the time)
+    node.get_logger().info(f"loading the landmark map {path} ...")
+    t0 = time.perf_counter()
+    cfg = validate(values)
+    node.get_logger().info(
+        f"landmark map: {len(cfg.landmark_map)} landmarks from {path} in {time.perf_counter() - t0:.2f} s")
+    return cfg
 
 
 def validate(values: dict) -> NodeConfig:

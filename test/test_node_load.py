@@ -1,0 +1,130 @@
+"""The live node under an odometry flood: landmark readings are never the input that is shed.
+
+A burst of 2000 odometry messages (stamps 0.5 ms apart: 1 s of a 2 kHz source) with a cloud at every 20th
+stamp (100 clouds), published as fast as this process can, into the node in its own process, with each
+executor. The burst outruns any node, so the odometry queue overflows (that odometry is shed) while the clouds'
+queue (the default keep-last 100) holds all of them. Before the node took every waiting message in stamp order,
+rclpy's EventsExecutor handed each cloud over only after the odometry had moved more than ``lag`` ahead, and most
+clouds were dropped as too late. Nothing here is timed: a slower machine takes longer, the counters are the same.
+
+Inputs are reliable here (the node's ``input_qos: reliable``) so that the transport cannot lose a cloud; the
+publishers' histories hold the whole burst.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Iterator
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rclpy")
+pytest.importorskip("localisation.node")
+
+from lie_estimation.landmarks import LandmarkMap  # noqa: E402
+from lie_estimation.messages import MessageTypes, landmark_cloud, odometry_message  # noqa: E402
+
+from ros_player import (  # noqa: E402
+    REPO,
+    DiagnosticsCollector,
+    RosSession,
+    as_int,
+    domain_id_for,
+    node_command,
+    read_log,
+    reliable_qos,
+    start_process,
+    stop_process,
+    wait_until,
+    write_params,
+)
+
+DOMAIN = domain_id_for(__name__)
+MAP = REPO / "bags" / "se2_circle_map.yaml"
+N_ODOM, EVERY = 2000, 20
+STEP_NS = 500_000
+POINTS = 5
+DRAIN_TIMEOUT = 180.0  # generous: the machine may be loaded; the result does not depend on it
+
+
+@pytest.fixture(scope="module")
+def session() -> Iterator[RosSession]:
+    with RosSession(DOMAIN, "load_test") as s:
+        yield s
+
+
+def _burst_messages() -> tuple[list, list]:
+    """(odometry bytes, [(index, cloud bytes)]): zero twist from the identity, clouds of the 5 map landmarks
+    nearest the origin at their map positions, so that every point is accepted."""
+    from rclpy.serialization import serialize_message
+
+    types = MessageTypes.rclpy()
+    m = LandmarkMap.from_yaml(MAP)
+    near = np.argsort(np.linalg.norm(m.positions, axis=1))[:POINTS]
+    base = time.time_ns() - 30 * 1_000_000_000  # in the past: never a future stamp
+    cov = np.diag([0.01, 0.01, 0.01, 0.001, 0.001, 0.001])
+    odom, clouds = [], []
+    for i in range(N_ODOM):
+        stamp = base + (i + 1) * STEP_NS
+        odom.append(serialize_message(odometry_message(stamp, np.zeros(6), cov, types=types)))
+        if i % EVERY == EVERY - 1:
+            clouds.append((i, serialize_message(landmark_cloud(m.ids[near], m.positions[near], sigma=0.05,
+                                                               stamp_ns=stamp, types=types))))
+    return odom, clouds
+
+
+@pytest.mark.parametrize("executor", ["events", "single_threaded"])
+def test_an_odometry_flood_sheds_odometry_never_landmark_readings(session, tmp_path, executor):
+    from nav_msgs.msg import Odometry
+    from sensor_msgs.msg import PointCloud2
+
+    params = write_params(tmp_path / "params.yaml", mode="se2", landmark_map_file=str(MAP), executor=executor,
+                          input_qos="reliable", diagnostics_period=0.2, publish_tf=False)
+    node = session.node
+    odom_pub = node.create_publisher(Odometry, "/odom", reliable_qos(N_ODOM))
+    cloud_pub = node.create_publisher(PointCloud2, "/landmarks", reliable_qos(N_ODOM // EVERY))
+    diags = DiagnosticsCollector(node)
+    odom, clouds = _burst_messages()
+    proc = start_process(node_command(params), DOMAIN, tmp_path, f"node_{executor}")
+    try:
+        wait_until(lambda: odom_pub.get_subscription_count() > 0 and cloud_pub.get_subscription_count() > 0
+                   and diags.count() > 0, 60, what="the node", alive=proc)
+        time.sleep(0.5)  # reliable matching both ways
+        k = 0
+        for i, data in enumerate(odom):
+            odom_pub.publish(data)
+            if k < len(clouds) and clouds[k][0] == i:
+                cloud_pub.publish(clouds[k][1])
+                k += 1
+
+        def drained():
+            latest = diags.latest("localisation")
+            if latest is None:
+                return None
+            values = latest[3]
+            return values if as_int(values, "landmark_messages_received") >= len(clouds) else None
+
+        wait_until(drained, DRAIN_TIMEOUT, what="every cloud to reach the node", alive=proc)
+        # the counters of a status produced after the node has processed what it took
+        t = time.monotonic()
+        wait_until(lambda: any(ts > t + 0.3 for ts, *_ in diags.history[-3:]), 30, what="a fresh status",
+                   alive=proc)
+        _, level, message, values = diags.latest("localisation")
+    finally:
+        code = stop_process(proc)
+        node.destroy_publisher(odom_pub)
+        node.destroy_publisher(cloud_pub)
+        node.destroy_subscription(diags.subscription)
+    err = read_log(proc)[1]
+    assert code == 0, err[-2000:]
+    # start-up says when it loads the map, and how long that took (a large map takes a while)
+    before, after = err.find("loading the landmark map"), err.find("landmark map: 30 landmarks from")
+    assert 0 <= before < after, err[:2000]
+    assert as_int(values, "landmark_messages_received") == len(clouds) == N_ODOM // EVERY
+    assert as_int(values, "dropped_too_late") == 0, values
+    assert as_int(values, "rejected_total") == 0, values
+    assert as_int(values, "landmarks_accepted") == POINTS * len(clouds), values
+    received = as_int(values, "odometry_received")
+    assert 0 < received <= N_ODOM
+    assert as_int(values, "odometry_coalesced") < received
