@@ -1,4 +1,4 @@
-"""Evaluation machinery shared by every group: one formula, two back ends.
+"""Evaluation machinery shared by every group: one formula, three back ends.
 
 Each group writes its closed forms once, as *component kernels*: plain functions of the scalar components of their
 arguments that use only arithmetic and the functions of a back end ``m`` (``m.sin``, ``m.guard``, ...). The same
@@ -7,7 +7,10 @@ kernel then runs
 * on Python floats with the :mod:`math` module, for single elements, where a numpy ufunc call (~1 µs each) would
   dominate the cost, and
 * on numpy arrays, one array per component, for batches, in cache-sized chunks so that the temporaries stay in
-  cache and are recycled by the allocator instead of page-faulting fresh memory on every operation.
+  cache and are recycled by the allocator instead of page-faulting fresh memory on every operation, and
+* on Python floats with mpmath's sin, cos, tan and atan2 (:data:`PORTABLE`, :func:`evaluate_portable`), where the
+  last bits must not depend on the machine (the simulator's bags); the other two take those functions from numpy
+  and libm, which choose their implementation by CPU feature.
 
 Keeping a single formula per operation is what keeps the two paths comparable (the tests check that they agree)
 and the code short.
