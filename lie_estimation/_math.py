@@ -8,7 +8,7 @@ kernel then runs
   dominate the cost, and
 * on numpy arrays, one array per component, for batches, in cache-sized chunks so that the temporaries stay in
   cache and are recycled by the allocator instead of page-faulting fresh memory on every operation, and
-* on Python floats with mpmath's sin, cos, tan and atan2 (:data:`PORTABLE`, :func:`evaluate_portable`), where the
+* on Python floats with mpmath's sin, cos, tan, atan2 and exp (:data:`PORTABLE`, :func:`evaluate_portable`), where the
   last bits must not depend on the machine (the simulator's bags); the other two take those functions from numpy
   and libm, which choose their implementation by CPU feature.
 
