@@ -30,7 +30,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["SCALAR", "VECTOR", "PORTABLE", "evaluate", "evaluate_portable", "block_form", "as_array", "as_matrix", "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
+__all__ = ["SCALAR", "VECTOR", "PORTABLE", "evaluate", "evaluate_portable", "block_form", "as_array", "as_matrix",
+           "sincos_half", "sinc_half", "c_cos", "c_sin", "c_cot", "c_quint"]
 
 CHUNK = 8192
 """Elements per chunk in batched evaluation (64 KiB per float64 temporary: stays in L2)."""

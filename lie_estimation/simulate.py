@@ -529,7 +529,7 @@ def simulate(config: SimulationConfig) -> Simulation:
 
     readings = []
     step = cfg._ratio(cfg.landmark_rate, "landmark_rate")
-    # |bearing| <= half_fov  <=>  x >= |p_xy| cos(half_fov), and |elevation| <= half_vfov  <=>  |p_xy| >= r cos(half_vfov)
+    # |bearing| <= half_fov <=> x >= |p_xy| cos(half_fov); |elevation| <= half_vfov <=> |p_xy| >= r cos(half_vfov)
     cos_half_fov = _P.cos(math.radians(cfg.fov) / 2)
     cos_half_vfov = _P.cos(math.radians(cfg.vfov) / 2)
     latency = int(round(cfg.landmark_latency * 1e9))
