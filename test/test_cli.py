@@ -205,3 +205,16 @@ def test_bundled_bags_regenerate_byte_identically(tmp_path, command):
     for original in (command[2], command[command.index("--map") + 1]):
         fresh = tmp_path / Path(original).name
         assert fresh.read_bytes() == (REPO / original).read_bytes(), f"{original} differs from its regeneration"
+
+
+@pytest.mark.parametrize("command, status", [("node", 0), ("replay", 130)])
+def test_ctrl_c_while_the_command_loads_is_one_line(monkeypatch, capsys, command, status):
+    # A SIGINT while the command's modules import (numpy, rclpy: seconds on a cold start) is no traceback:
+    # the node's convention is a quiet exit 0, every other command's "interrupted", 130.
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert cli.main([command]) == status
+    err = capsys.readouterr().err
+    assert err == ("" if command == "node" else f"localisation {command}: interrupted\n")

@@ -159,9 +159,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         parser = build_parser(command)
         args = parser.parse_args(argv)
+        module = importlib.import_module(args._module)
     except SystemExit as exc:  # --help, --version and usage errors, already printed by argparse
         return int(exc.code or 0) if isinstance(exc.code, int) else 2
-    module = importlib.import_module(args._module)
+    except KeyboardInterrupt:
+        # Ctrl-C while the command's modules load: the node's convention is a quiet exit 0 (docs/node.md),
+        # every other command's is "interrupted", 130.
+        if command == "node":
+            return 0
+        print(f"localisation {command}: interrupted" if command else "localisation: interrupted", file=sys.stderr)
+        return 130
     prog = f"localisation {args.command}"
     # The node shuts down on SIGTERM through rclpy; every other command unwinds like on Ctrl-C.
     restore = _catch_sigterm() if args.command != "node" else None
