@@ -101,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
                 "-p", "initial_pose_from_topic:=/ground_truth", "-p", "diagnostics_period:=1.0",
                 # lossless inputs: a busy node falls behind, it must not drop what it has not read yet
                 "-p", "input_qos:=reliable", "-p", f"input_queue_depth:={max(100, n_messages)}",
+                # and it must not shed odometry either: the player waits for it, so being behind is not overload
+                "-p", "coalesce_odometry_after:=0",
                 # estimates recomputed after a reading that arrived late (behind newer odometry) are published
                 # again, so the last pose per stamp is the filter's final word, as in the offline replay
                 "-p", "publish_revisions:=true"]

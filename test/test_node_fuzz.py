@@ -386,6 +386,7 @@ def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
         tmp_path / "params.yaml", mode="se2", landmark_map_file=str(MAP), initial_pose=init, input_qos="reliable",
         input_queue_depth=1000, output_queue_depth=1000, publish_tf=False, diagnostics_period=0.25,
         log_throttle_period=LOG_THROTTLE,
+        coalesce_odometry_after=0,  # the bag is paced by the node's poses and compared with the offline replay
     )
     landmark_map = LandmarkMap.from_yaml(MAP)
     fuzz = Fuzzer(landmark_map, random.Random(20240607))

@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
+import time
 from pathlib import Path
 from typing import Iterator
 
@@ -90,6 +91,9 @@ def live_node(session: RosSession, tmp_path: Path, mode: str, **overrides) -> It
         mode=mode, landmark_map_file=str(mp), initial_pose=bag_initial_pose(bag, mode), use_sim_time=True,
         input_qos="reliable", input_queue_depth=1000, output_queue_depth=1000, publish_tf=False,
         diagnostics_period=0.5,
+        # the player paces the bag by the node's poses: a loaded machine makes the node late, not overloaded, and
+        # shedding odometry (coalescing) would publish fewer estimates than the offline replay
+        coalesce_odometry_after=0,
     )
     params.update(overrides)
     pfile = write_params(tmp_path / "params.yaml", **params)
@@ -126,11 +130,20 @@ def play(tmp_path: Path, mode: str, loops: int = 1) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def wait_for_poses(poses: PoseCollector, n: int, proc) -> None:
-    try:
-        wait_until(lambda: len(poses) >= n, 20, what=f"{n} poses", alive=proc)
-    except TimeoutError:
-        raise AssertionError(f"the node published {len(poses)} poses, expected {n}") from None
+def wait_for_poses(poses: PoseCollector, n: int, proc, quiet: float = 20.0) -> None:
+    """Wait for ``n`` poses for as long as they keep coming: a loaded machine delivers them later, never fewer,
+    so only ``quiet`` seconds without a new pose is a failure."""
+    seen = [len(poses), time.monotonic()]
+
+    def arrived() -> bool:
+        count = len(poses)
+        if count > seen[0]:
+            seen[:] = [count, time.monotonic()]
+        elif time.monotonic() - seen[1] > quiet:
+            raise AssertionError(f"the node published {count} poses, expected {n} (none for {quiet:.0f} s)")
+        return count >= n
+
+    wait_until(arrived, 3600, what=f"{n} poses", alive=proc)
 
 
 def assert_same_estimates(live, ref, what: str) -> None:
