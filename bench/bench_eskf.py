@@ -46,16 +46,17 @@ def _rosbags_read_deserialise(path: Path) -> int:
 
 
 def _replay(path: Path) -> int:
-    from lie_estimation.replay import replay
+    from lie_estimation.pipelines.replay import replay
 
     return replay(path, path.with_name(path.stem + "_map.yaml")).bag.messages
 
 
 def _single_step_costs() -> dict:
     """µs of one rosbags Odometry deserialisation, one SE2 predict and one SE2 landmark update (same run)."""
-    from lie_estimation import SE2, bagio
-    from lie_estimation.eskf import ESKF
-    from lie_estimation.landmarks import LandmarkMap
+    from lie_estimation import SE2
+    from lie_estimation.io import bagio
+    from lie_estimation.filter.eskf import ESKF
+    from lie_estimation.sensors.landmarks import LandmarkMap
 
     bag = bagio.open_bag(BAGS["se2"])
     odom = next(r for r in bag.raw([bagio.ODOM_TOPIC]))

@@ -28,7 +28,7 @@ TARGETS = {"local_speedup": 1.8, "dask_speedup": 1.7, "overhead": 0.05}
 
 
 def _bags(root: Path, n: int, duration: float) -> Path:
-    from lie_estimation.simulate import SimulationConfig, simulate
+    from lie_estimation.pipelines.simulate import SimulationConfig, simulate
 
     (root / "bags").mkdir()
     for s in range(n):
@@ -41,7 +41,7 @@ def _bags(root: Path, n: int, duration: float) -> Path:
 
 
 def _timed_run(tasks, root: Path, name: str, executor) -> float:
-    from lie_estimation.evaluation import ResultStore, execute
+    from lie_estimation.experiments import ResultStore, execute
 
     store = ResultStore(root / name)
     store.create()
@@ -54,9 +54,9 @@ def _timed_run(tasks, root: Path, name: str, executor) -> float:
 
 
 def run(*, write_json: bool = True, quiet: bool = False, bags: int = 20, duration: float = 60.0) -> dict:
-    from lie_estimation.evaluation import load_experiment
-    from lie_estimation.evaluation.runner import dask_executor, local_executor
-    from lie_estimation.replay import replay
+    from lie_estimation.experiments import load_experiment
+    from lie_estimation.experiments.runner import dask_executor, local_executor
+    from lie_estimation.pipelines.replay import replay
 
     root = Path(tempfile.mkdtemp(prefix="bench-evaluate-"))
     result: dict = {"bags": bags, "duration_s": duration, "load_average_before": os.getloadavg()[0]}

@@ -47,7 +47,7 @@ def run(*, write_json: bool = True) -> dict:
     """Time every form, print the table, write ``bench/results/map.json``; returns the results."""
     import yaml
 
-    from lie_estimation.landmarks import LandmarkMap
+    from lie_estimation.sensors.landmarks import LandmarkMap
 
     rng = np.random.default_rng(0)
     ids = rng.choice(2**32 - 1, size=N, replace=False)

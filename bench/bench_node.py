@@ -192,7 +192,7 @@ class StampedTemplate:
 
 
 def _odometry_template() -> StampedTemplate:
-    from lie_estimation.messages import MessageTypes, odometry_message
+    from lie_estimation.io.messages import MessageTypes, odometry_message
 
     cov = np.diag([0.01, 0.01, 0.01, 0.001, 0.001, 0.001])
     return StampedTemplate(odometry_message(1, np.zeros(6), cov, types=MessageTypes.rclpy()))
@@ -201,8 +201,8 @@ def _odometry_template() -> StampedTemplate:
 def _landmark_template(k: int = 5) -> StampedTemplate:
     """A reading of the k map landmarks nearest the origin, where the node's estimate stays (identity initial
     pose, zero twist): every point is accepted, so each message is a full correction."""
-    from lie_estimation.landmarks import LandmarkMap
-    from lie_estimation.messages import MessageTypes, landmark_cloud
+    from lie_estimation.sensors.landmarks import LandmarkMap
+    from lie_estimation.io.messages import MessageTypes, landmark_cloud
 
     m = LandmarkMap.from_yaml(MAP)
     ids, pos = np.asarray(m.ids), np.asarray(m.positions)

@@ -132,9 +132,9 @@ LITW_ATE_TARGET = 0.0305
 
 def _litw_problem():
     """The imported bag, read once per process: (group, events, map, params, X0, P0, extrinsic, ground truth)."""
-    from lie_estimation.landmarks import LandmarkMap
-    from lie_estimation.replay import ReplayParams, _element, initial_state, read_bag
-    from lie_estimation.se2 import SE2
+    from lie_estimation.sensors.landmarks import LandmarkMap
+    from lie_estimation.pipelines.replay import ReplayParams, _element, initial_state, read_bag
+    from lie_estimation.lie.se2 import SE2
 
     bag_path = LITW_DIR / "lost_in_the_woods.mcap"
     if not bag_path.is_file():
@@ -152,7 +152,7 @@ def _litw_problem():
 def _litw_ours(prob, anchors):
     """(graph, stamps, iterations, seconds): graph construction from the decoded messages, then LM."""
     from lie_estimation.smoothing import optimize
-    from lie_estimation.smoothing.bag import build_graph
+    from lie_estimation.pipelines.smooth import build_graph
 
     G, bag, lm, params, X0, P0, S = prob
     t0 = time.perf_counter()
@@ -170,7 +170,7 @@ def _litw_gtsam(prob, anchors):
     import gtsam
     import numpy as np
 
-    from lie_estimation.smoothing.bag import build_graph
+    from lie_estimation.pipelines.smooth import build_graph
     from lie_estimation.smoothing.factors import MotionFactors, PolarLandmarkFactors, PriorFactors
 
     G, bag, lm, params, X0, P0, S = prob
@@ -227,9 +227,9 @@ def _litw_gtsam(prob, anchors):
 def _litw_child(lib: str) -> dict:
     import numpy as np
 
-    from lie_estimation.metrics import evaluate
-    from lie_estimation.smoothing.bag import register_poses
-    from lie_estimation.trajectory import Trajectory
+    from lie_estimation.eval.metrics import evaluate
+    from lie_estimation.pipelines.smooth import register_poses
+    from lie_estimation.eval.trajectory import Trajectory
 
     if lib == "gtsam":
         import gtsam  # noqa: F401 - import cost outside the timing and the memory baseline

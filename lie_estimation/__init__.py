@@ -5,14 +5,14 @@ numbers in docstrings refer to that paper. Conventions (storage, tangent order, 
 mapping to ROS messages) are fixed in ``docs/conventions.md``.
 """
 
-from . import covariance, jacobians
-from .base import LieGroup
-from .bundle import Bundle
-from .rn import Rn
-from .se2 import SE2
-from .se3 import SE3
-from .so2 import SO2
-from .so3 import SO3
+from .lie import covariance, jacobians
+from .lie.base import LieGroup
+from .lie.bundle import Bundle
+from .lie.rn import Rn
+from .lie.se2 import SE2
+from .lie.se3 import SE3
+from .lie.so2 import SO2
+from .lie.so3 import SO3
 
 __all__ = ["LieGroup", "SO2", "SE2", "SO3", "SE3", "Rn", "Bundle", "covariance", "jacobians"]
 __version__ = "0.1.0"

@@ -1,6 +1,6 @@
 """The live ``localisation`` node: the SE(2)/SE(3) ESKF of ``lie_estimation`` behind ROS 2 topics and services.
 
-This module is plumbing only. The filter is ``lie_estimation.replay.make_filter`` (an ESKF inside a Timeline, the
+This module is plumbing only. The filter is ``lie_estimation.pipelines.replay.make_filter`` (an ESKF inside a Timeline, the
 objects ``localisation replay`` uses) fed with the same events built by the same functions as ``replay.read_bag``,
 so the live estimates equal the offline ones on the same bag. Everything a user sees is documented in
 ``docs/node.md``; the parameters are declared and validated in :mod:`localisation.params`.
@@ -56,25 +56,15 @@ from std_msgs.msg import ColorRGBA
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
-from lie_estimation.bagio import TwistDecoder
-from lie_estimation.covariance import to_ros_covariance
-from lie_estimation.datasets.cloud import is_polar_cloud, polar_landmarks_from_cloud
-from lie_estimation.eskf import ESKF, gate_threshold
-from lie_estimation.messages import (
-    MessageError,
-    MessageTypes,
-    header_message,
-    is_stereo_cloud,
-    landmark_map_cloud,
-    landmarks_from_cloud,
-    pose_from_message,
-    stereo_landmarks_from_cloud,
-    time_message,
-)
-from lie_estimation.replay import make_filter
-from lie_estimation.se2 import SE2
-from lie_estimation.se3 import SE3
-from lie_estimation.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
+from lie_estimation.io.bagio import TwistDecoder
+from lie_estimation.lie.covariance import to_ros_covariance
+from lie_estimation.io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
+from lie_estimation.filter.eskf import ESKF, gate_threshold
+from lie_estimation.io.messages import (MessageError, MessageTypes, header_message, is_stereo_cloud, landmark_map_cloud, landmarks_from_cloud, pose_from_message, stereo_landmarks_from_cloud, time_message)
+from lie_estimation.pipelines.replay import make_filter
+from lie_estimation.lie.se2 import SE2
+from lie_estimation.lie.se3 import SE3
+from lie_estimation.filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
 
 from . import params as params_module
 from .params import NodeConfig, ParameterError

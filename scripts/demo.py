@@ -10,7 +10,7 @@ pose is more than ``--window`` seconds of bag time behind the message to send (a
 dropped as too late). The node takes its initial pose from the first
 ``/ground_truth`` message, as ``localisation replay`` does by default. While the bag plays, the accuracy of the
 poses received on ``/localisation/pose`` so far is printed every few seconds; at the end come the metrics table
-(``lie_estimation.metrics``), the node's own diagnostics, a comparison with the offline replay of the same bag
+(``lie_estimation.eval.metrics``), the node's own diagnostics, a comparison with the offline replay of the same bag
 (the same filter: they agree to rounding when every message arrived) and the path of the plot.
 
     python scripts/demo.py [--speed 4] [--bag bags/se2_circle.mcap] [--output build/demo]
@@ -74,8 +74,8 @@ def _stamp_ns(t) -> int:
 
 def _score(poses: list, gt, group) -> tuple:
     """(n, position ATE, rotation ATE) of the poses received so far."""
-    from lie_estimation.metrics import evaluate
-    from lie_estimation.trajectory import Trajectory
+    from lie_estimation.eval.metrics import evaluate
+    from lie_estimation.eval.trajectory import Trajectory
 
     if not poses:
         return 0, None, None
@@ -87,8 +87,8 @@ def _score(poses: list, gt, group) -> tuple:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parse(argv)
-    from lie_estimation import bagio
-    from lie_estimation.landmarks import LandmarkMap
+    from lie_estimation.io import bagio
+    from lie_estimation.sensors.landmarks import LandmarkMap
 
     landmark_map = LandmarkMap.from_yaml(args.map)
     with bagio.open_bag(args.bag) as bag:
@@ -136,10 +136,10 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import PointCloud2
 
-    from lie_estimation import bagio
-    from lie_estimation.covariance import from_ros_covariance
-    from lie_estimation.messages import MessageTypes, pose_from_message, time_message
-    from lie_estimation.replay import ReplayParams, replay
+    from lie_estimation.io import bagio
+    from lie_estimation.lie.covariance import from_ros_covariance
+    from lie_estimation.io.messages import MessageTypes, pose_from_message, time_message
+    from lie_estimation.pipelines.replay import ReplayParams, replay
 
     # The offline run of the same bag gives the ground truth and the reference the live poses must match.
     t_offline = time.perf_counter()
@@ -282,9 +282,9 @@ def _summary(args: argparse.Namespace, poses: list, offline, gt, diagnostics: li
     """The metrics table, the node's diagnostics, the comparison with the offline replay and the plot."""
     import numpy as np
 
-    from lie_estimation.metrics import evaluate
-    from lie_estimation.plots import plot_run
-    from lie_estimation.trajectory import Trajectory
+    from lie_estimation.eval.metrics import evaluate
+    from lie_estimation.eval.plots import plot_run
+    from lie_estimation.eval.trajectory import Trajectory
 
     if not poses:
         print("demo: no pose received from the node", file=sys.stderr)

@@ -17,7 +17,7 @@
   picks a domain id per test session; :func:`start_process` / :func:`stop_process` run a child with bounded
   waits and always kill it.
 
-Only rclpy and the ROS message packages are needed (plus ``lie_estimation.bagio`` to read bags).
+Only rclpy and the ROS message packages are needed (plus ``lie_estimation.io.bagio`` to read bags).
 """
 
 from __future__ import annotations
@@ -267,7 +267,7 @@ class BagPlayer:
     node:
         The rclpy node to create the publishers on.
     bag_path:
-        A bag ``lie_estimation.bagio.open_bag`` reads. Its messages are loaded into memory once.
+        A bag ``lie_estimation.io.bagio.open_bag`` reads. Its messages are loaded into memory once.
     topics:
         Recorded topics to play (default all).
     remap:
@@ -288,7 +288,7 @@ class BagPlayer:
         qos: Any = None,
         clock: bool = True,
     ) -> None:
-        from lie_estimation import bagio
+        from lie_estimation.io import bagio
 
         self.node = node
         remap = dict(remap or {})
@@ -597,7 +597,7 @@ def bag_initial_pose(bag_path: str | os.PathLike, mode: str) -> list[float]:
     """
     import math
 
-    from lie_estimation import bagio
+    from lie_estimation.io import bagio
 
     with bagio.open_bag(bag_path) as bag:
         msg = next(bag.messages([bagio.GROUND_TRUTH_TOPIC])).msg
@@ -612,8 +612,8 @@ def poses_to_trajectory(poses: Poses, mode: str) -> Any:
     """Live poses (one per stamp, sorted) -> a ``lie_estimation`` Trajectory in the filter's group, covariances
     converted back from the ROS convention to the local tangent one."""
     from lie_estimation import SE2, SE3
-    from lie_estimation.covariance import from_ros_covariance
-    from lie_estimation.trajectory import Trajectory
+    from lie_estimation.lie.covariance import from_ros_covariance
+    from lie_estimation.eval.trajectory import Trajectory
 
     X3 = SE3(poses.params)
     if mode == "se2":

@@ -1,4 +1,4 @@
-"""lie_estimation.bagio: reading both bag forms, writing deterministic MCAP, the fast twist decoder."""
+"""lie_estimation.io.bagio: reading both bag forms, writing deterministic MCAP, the fast twist decoder."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation import messages as M
+from lie_estimation.io import messages as M
 
 pytest.importorskip("rosbags")
-from lie_estimation import bagio as B  # noqa: E402
+from lie_estimation.io import bagio as B  # noqa: E402
 
 STORE = B.typestore()
 

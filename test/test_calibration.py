@@ -1,4 +1,4 @@
-"""Online self-calibration (lie_estimation.calibration): Jacobians, recovery of known calibrations, parameters."""
+"""Online self-calibration (lie_estimation.filter.calibration): Jacobians, recovery of known calibrations, parameters."""
 
 import math
 
@@ -6,17 +6,11 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.calibration import (
-    CALIBRATION_NAMES,
-    CalibratedPolarLandmarkModel,
-    OdometryCalibrationModel,
-    calibrated_state,
-    pose_and_covariance,
-)
-from lie_estimation.datasets.polar import BiasedPolarLandmarkModel, PolarLandmarkModel
-from lie_estimation.eskf import BodyTwistModel
-from lie_estimation.landmarks import LandmarkMap
-from lie_estimation.replay import ReplayParams, make_filter
+from lie_estimation.filter.calibration import (CALIBRATION_NAMES, CalibratedPolarLandmarkModel, OdometryCalibrationModel, calibrated_state, pose_and_covariance)
+from lie_estimation.sensors.polar import BiasedPolarLandmarkModel, PolarLandmarkModel
+from lie_estimation.filter.eskf import BodyTwistModel
+from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.pipelines.replay import ReplayParams, make_filter
 
 NC = len(CALIBRATION_NAMES)
 
@@ -66,7 +60,7 @@ def test_zero_calibration_is_the_body_twist_model():
 def test_interval_noise_state_gives_the_sample_covariance_over_partial_intervals():
     # Bundle(pose, calibration, twist error n): an interval predicted in two pieces gets the variance of one error
     # over the whole interval, A Σ Aᵀ Δ² (the sample convention), and n is drawn anew at the next interval
-    from lie_estimation.eskf import ESKF
+    from lie_estimation.filter.eskf import ESKF
 
     X0 = Bundle(SE2.identity(), Rn(np.zeros(NC)), Rn(np.zeros(3)))
     S = np.diag([0.01, 0.0, 0.02])

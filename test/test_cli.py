@@ -28,7 +28,7 @@ def test_help_lists_commands_without_importing_heavy_modules():
         "import sys\n"
         "from lie_estimation.cli import main\n"
         "status = main(['--help'])\n"
-        "heavy = [m for m in ('rclpy', 'rosbags', 'matplotlib', 'scipy', 'yaml', 'lie_estimation.simulate')"
+        "heavy = [m for m in ('rclpy', 'rosbags', 'matplotlib', 'scipy', 'yaml', 'lie_estimation.pipelines.simulate')"
         " if m in sys.modules]\n"
         "print('STATUS', status, 'HEAVY', heavy)\n"
     )
@@ -125,7 +125,7 @@ def test_simulate_help():
 def test_simulate_writes_bag_and_map(tmp_path, capsys):
     pytest.importorskip("rosbags")
     yaml = pytest.importorskip("yaml")
-    from lie_estimation import bagio
+    from lie_estimation.io import bagio
 
     out = tmp_path / "run.mcap"
     args = ["simulate", str(out), "--duration", "3", "--group", "se3", "--scenario", "figure8", "--seed", "5",

@@ -28,8 +28,9 @@ import pytest
 pytest.importorskip("rosbags")
 pytest.importorskip("yaml")
 
-from lie_estimation import bagio, cli  # noqa: E402
-from lie_estimation.atomic import STAGING_SUFFIX, OutputPlan, Staged, is_replaceable_bag  # noqa: E402
+from lie_estimation.io import bagio
+from lie_estimation import cli  # noqa: E402
+from lie_estimation.io.atomic import STAGING_SUFFIX, OutputPlan, Staged, is_replaceable_bag  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 ROOT = os.geteuid() == 0
@@ -98,7 +99,7 @@ def _leftovers(*dirs: Path) -> list[str]:
 @pytest.fixture(autouse=True)
 def small_figures(monkeypatch):
     """--plot draws a one-axes figure: what is tested here is how the PNG is written, not what it shows."""
-    import lie_estimation.plots as plots
+    import lie_estimation.eval.plots as plots
 
     def build_figure(*a, **k):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -233,7 +234,7 @@ def _check_complete(w: dict, kind: str, path: Path, cmd: str) -> None:
                 assert b.topics[bagio.POSE_TOPIC].count > 0
             assert len(list(b.raw())) == b.message_count
     elif kind == "tum":
-        from lie_estimation.trajectory import read_tum
+        from lie_estimation.eval.trajectory import read_tum
 
         assert len(read_tum(path)) > 0
     elif kind == "png":
@@ -244,7 +245,7 @@ def _check_complete(w: dict, kind: str, path: Path, cmd: str) -> None:
 
         assert len(read_g2o(path)) == 6
     elif kind == "yaml":
-        from lie_estimation.landmarks import LandmarkMap
+        from lie_estimation.sensors.landmarks import LandmarkMap
 
         assert len(LandmarkMap.from_yaml(path)) > 0
     elif kind == "import":
@@ -374,8 +375,8 @@ def test_output_replaces_an_earlier_estimate_and_keeps_metadata_and_attachments(
 
 
 def test_outputs_are_checked_before_the_work_starts(world, tmp_path, monkeypatch, capsys):
-    import lie_estimation.replay as replay_mod
-    import lie_estimation.smoothing.bag as smooth_mod
+    import lie_estimation.pipelines.replay as replay_mod
+    import lie_estimation.pipelines.smooth as smooth_mod
     import lie_estimation.smoothing.solver as solver_mod
 
     def never(*a, **k):

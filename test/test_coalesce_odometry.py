@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation.eskf import ESKF
-from lie_estimation.landmarks import LandmarkMap
-from lie_estimation.timeline import LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
+from lie_estimation.filter.eskf import ESKF
+from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
 
 MS = 1_000_000
 C6 = np.diag([0.01, 0.02, 1e-4, 1e-4, 1e-4, 0.005])

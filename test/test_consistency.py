@@ -1,8 +1,8 @@
 """Statistical consistency of the ESKF over seeded Monte Carlo runs, through the experiment runner (NEES, NIS).
 
-The runs are an experiment (``localisation evaluate``'s runner, ``lie_estimation.evaluation``): one simulator
+The runs are an experiment (``localisation evaluate``'s runner, ``lie_estimation.experiments``): one simulator
 block per case, 16 seeds each, every seed simulated and replayed in a worker process, the records stored, and the
-Monte Carlo check computed from the stored records (:func:`lie_estimation.evaluation.report.monte_carlo`) exactly
+Monte Carlo check computed from the stored records (:func:`lie_estimation.experiments.report.monte_carlo`) exactly
 as ``summary.md`` reports it. No loop of its own: the check a user runs on a fleet of seeds is the one tested.
 
 Cases: the paper's constant-twist circle in SE2, the climbing, banking figure-eight in SE3 (6 s each, odometry at
@@ -19,9 +19,9 @@ from __future__ import annotations
 
 import pytest
 
-from lie_estimation.evaluation import ResultStore, execute, load_experiment
-from lie_estimation.evaluation.report import collect, monte_carlo
-from lie_estimation.evaluation.runner import local_executor
+from lie_estimation.experiments import ResultStore, execute, load_experiment
+from lie_estimation.experiments.report import collect, monte_carlo
+from lie_estimation.experiments.runner import local_executor
 
 pytest.importorskip("scipy.stats")
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lie_estimation import SE2, SE3, SO3, covariance as cov
-from lie_estimation.jacobians import right_to_crossed, right_to_left
+from lie_estimation import SE2, SE3, SO3
+from lie_estimation.lie import covariance as cov
+from lie_estimation.lie.jacobians import right_to_crossed, right_to_left
 
 GROUPS = [SE2, SE3]
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, SO3
-from lie_estimation.datasets import evaluate as ev
+from lie_estimation.pipelines import study as ev
 from lie_estimation.datasets import utias2d, utias_stereo
-from lie_estimation.datasets.polar import PolarLandmarkModel
+from lie_estimation.sensors.polar import PolarLandmarkModel
 
 scipy_io = pytest.importorskip("scipy.io")
 
@@ -67,7 +67,7 @@ def test_2d_import_writes_bag_map_params_and_filters(tmp_path):
 def test_2d_cartesian_import_replays_with_the_stock_replay(tmp_path):
     synthetic_2d(tmp_path / "d2.mat")
     out = utias2d.import_bag(tmp_path / "d2.mat", tmp_path / "cart", cartesian=True)
-    from lie_estimation.replay import ReplayParams, replay
+    from lie_estimation.pipelines.replay import ReplayParams, replay
 
     r = replay(out["bag"], out["map"], ReplayParams.from_yaml(out["params"]))
     assert r.report.ate_position < 0.05
@@ -75,7 +75,7 @@ def test_2d_cartesian_import_replays_with_the_stock_replay(tmp_path):
 
 
 def test_2d_import_writes_a_self_calibrating_parameter_file(tmp_path):
-    from lie_estimation.replay import ReplayParams, replay
+    from lie_estimation.pipelines.replay import ReplayParams, replay
 
     synthetic_2d(tmp_path / "d2.mat")
     for cartesian in (False, True):
@@ -168,7 +168,7 @@ def test_cli_import_errors(tmp_path):
 
 
 def test_stereo_pixel_import_replays_with_the_native_model(tmp_path):
-    from lie_estimation.replay import ReplayParams, replay
+    from lie_estimation.pipelines.replay import ReplayParams, replay
 
     synthetic_stereo(tmp_path / "d3.mat")
     out = utias_stereo.import_bag(tmp_path / "d3.mat", tmp_path / "px", stereo_output="pixels")
@@ -197,7 +197,7 @@ needs_stereo = pytest.mark.skipif(not STEREO.is_file(),
 
 @needs_litw
 def test_lost_in_the_woods_import_and_replay(tmp_path):
-    from lie_estimation.replay import ReplayParams, replay
+    from lie_estimation.pipelines.replay import ReplayParams, replay
 
     out = utias2d.import_bag(LITW, tmp_path)
     assert out["steps"] == 12609 and out["points"] == 61086 and out["ground_truth"] == 12278
@@ -234,7 +234,7 @@ def test_stereo_dataset3_replay_pinned(tmp_path, output):
     # docs/datasets.md, "Stereo dataset3": measured ATE 0.0289 m (pixels, native model) and 0.0275 m (points),
     # NEES 23.1 and 22.9 (the reference's disagreement with the camera, not the filter: see there), NIS 0.221 / 4
     # and 0.194 / 3, dead reckoning 1.273 m
-    from lie_estimation.replay import ReplayParams, replay
+    from lie_estimation.pipelines.replay import ReplayParams, replay
 
     out = utias_stereo.import_bag(STEREO, tmp_path, stereo_output=output)
     res = replay(out["bag"], out["map"], ReplayParams.from_yaml(out["params"]))

@@ -6,14 +6,9 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.datasets.cloud import is_polar_cloud, polar_landmark_cloud, polar_landmarks_from_cloud
-from lie_estimation.datasets.polar import (
-    BiasedPolarLandmarkModel,
-    PolarLandmarkModel,
-    cartesian_to_polar,
-    polar_to_cartesian,
-)
-from lie_estimation.messages import MessageError
+from lie_estimation.io.polar_clouds import is_polar_cloud, polar_landmark_cloud, polar_landmarks_from_cloud
+from lie_estimation.sensors.polar import (BiasedPolarLandmarkModel, PolarLandmarkModel, cartesian_to_polar, polar_to_cartesian)
+from lie_estimation.io.messages import MessageError
 
 
 def numeric_jacobian(model, X, b, eps=1e-6):
@@ -83,8 +78,8 @@ def test_bearing_interval_and_innovation_wrap():
 
 
 def test_the_filter_wraps_the_bearing_of_a_landmark_straight_behind():
-    from lie_estimation.eskf import ESKF
-    from lie_estimation.landmarks import LandmarkMap
+    from lie_estimation.filter.eskf import ESKF
+    from lie_estimation.sensors.landmarks import LandmarkMap
 
     # predicted bearing just under +π, measured just over -π: the raw difference is ≈ -2π, the wrapped one 0.02 rad
     f = ESKF(SE2.identity(), np.diag([1e-4, 1e-4, 1e-4]), landmark_model=PolarLandmarkModel())
@@ -112,7 +107,7 @@ def test_biased_model_adds_the_landmarks_bias_and_its_column():
 
 
 def test_eskf_with_polar_model_converges_on_synthetic_readings():
-    from lie_estimation.eskf import ESKF
+    from lie_estimation.filter.eskf import ESKF
 
     rng = np.random.default_rng(0)
     S = SE2.from_xytheta(0.2, 0.0, 0.0)

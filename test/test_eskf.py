@@ -8,15 +8,8 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.eskf import (
-    ESKF,
-    BiasedTwistModel,
-    BodyTwistModel,
-    Correction,
-    gate_threshold,
-    twist_to_tangent,
-)
-from lie_estimation.landmarks import CartesianLandmarkModel, LandmarkMap, observe
+from lie_estimation.filter.eskf import (ESKF, BiasedTwistModel, BodyTwistModel, Correction, gate_threshold, twist_to_tangent)
+from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap, observe
 
 chi2 = pytest.importorskip("scipy.stats").chi2
 
@@ -466,7 +459,7 @@ def test_constructor_checks() -> None:
 def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> None:
     import copy
 
-    from lie_estimation.eskf_se2 import ScalarSE2ESKF
+    from lie_estimation.filter.scalar_se2 import ScalarSE2ESKF
 
     f = ESKF(SE2.from_xytheta(0.2, 0.1, 0.3), np.diag([0.01, 0.01, 0.005]))
     assert type(f) is ScalarSE2ESKF and isinstance(f, ESKF) and f.fast
@@ -576,8 +569,8 @@ def _angles() -> list:
 def test_se2_jacobian_blocks_have_last_row_0_0_1() -> None:
     """The scalar path skips the products with the last row of Ad (eq. 159) and Jr (eq. 163): it must be (0, 0, 1)
     for every input the library's kernels can get, or the shortcut would be wrong."""
-    from lie_estimation import se2 as se2_kernels
-    from lie_estimation._math import SCALAR
+    from lie_estimation.lie import se2 as se2_kernels
+    from lie_estimation.lie.kernels import SCALAR
 
     rng = np.random.default_rng(5)
     for th in _angles():

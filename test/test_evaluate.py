@@ -17,11 +17,11 @@ from pathlib import Path
 import pytest
 
 from lie_estimation.cli import main
-from lie_estimation.evaluation import ExperimentError, ResultStore, execute, load_experiment
-from lie_estimation.evaluation.report import compare
-from lie_estimation.evaluation.runner import local_executor
-from lie_estimation.replay import ReplayParams, replay
-from lie_estimation.simulate import SimulationConfig, simulate
+from lie_estimation.experiments import ExperimentError, ResultStore, execute, load_experiment
+from lie_estimation.experiments.report import compare
+from lie_estimation.experiments.runner import local_executor
+from lie_estimation.pipelines.replay import ReplayParams, replay
+from lie_estimation.pipelines.simulate import SimulationConfig, simulate
 
 REPORT_FILES = ("summary.csv", "summary.md", "summary_params.csv")
 

@@ -638,21 +638,21 @@ def test_bundle_of_batched_components_has_broadcast_shape() -> None:
 # ----- block forms: the batch fast path computes the component kernel's numbers, bit for bit ----------------------
 
 def _kernels_with_block_form() -> list:
-    import lie_estimation.se2 as se2
-    import lie_estimation.se3 as se3
-    import lie_estimation.so3 as so3
+    import lie_estimation.lie.se2 as se2
+    import lie_estimation.lie.se3 as se3
+    import lie_estimation.lie.so3 as so3
 
     found = {id(k): k for mod in (se2, se3, so3) for k in vars(mod).values() if callable(k) and hasattr(k, "block")}
     return sorted(found.values(), key=lambda k: f"{k.__module__}.{k.__name__}")
 
 
 BLOCK_KERNELS = _kernels_with_block_form()
-BLOCK_GROUPS = {"lie_estimation.se2": SE2, "lie_estimation.se3": SE3, "lie_estimation.so3": SO3}
+BLOCK_GROUPS = {"lie_estimation.lie.se2": SE2, "lie_estimation.lie.se3": SE3, "lie_estimation.lie.so3": SO3}
 
 
 def test_the_fast_batch_operations_have_block_forms() -> None:
     names = {f"{k.__module__}.{k.__name__}" for k in BLOCK_KERNELS}
-    assert {"lie_estimation.se2._compose", "lie_estimation.se3._adjoint", "lie_estimation.se3._log"} <= names
+    assert {"lie_estimation.lie.se2._compose", "lie_estimation.lie.se3._adjoint", "lie_estimation.lie.se3._log"} <= names
 
 
 @pytest.mark.parametrize("kernel", BLOCK_KERNELS, ids=lambda k: f"{k.__module__.split('.')[-1]}.{k.__name__}")
@@ -660,7 +660,7 @@ def test_the_fast_batch_operations_have_block_forms() -> None:
 def test_block_form_equals_component_kernel_bit_for_bit(kernel, layout: str) -> None:
     from inspect import signature
 
-    from lie_estimation import _math
+    from lie_estimation.lie import kernels as _math
 
     G = BLOCK_GROUPS[kernel.__module__]
     arity = (len(signature(kernel).parameters) - 1) // G._nparams
@@ -689,8 +689,8 @@ def test_block_form_equals_component_kernel_bit_for_bit(kernel, layout: str) -> 
 
 @pytest.mark.parametrize("kind", ["identity", "near_identity", "random"])
 def test_se2_fused_kernels_equal_their_parts_bit_for_bit(kind: str) -> None:
-    import lie_estimation.se2 as se2
-    from lie_estimation._math import SCALAR
+    import lie_estimation.lie.se2 as se2
+    from lie_estimation.lie.kernels import SCALAR
 
     rng = rng_for("se2 fused kernels", kind)
     for _ in range(50):

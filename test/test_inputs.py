@@ -12,11 +12,11 @@ import pytest
 pytest.importorskip("rosbags")
 pytest.importorskip("scipy")
 
-from lie_estimation import bagio  # noqa: E402
+from lie_estimation.io import bagio  # noqa: E402
 from lie_estimation.cli import main  # noqa: E402
-from lie_estimation.landmarks import LandmarkMap  # noqa: E402
-from lie_estimation.replay import ParameterValueError, ReplayParams, replay  # noqa: E402
-from lie_estimation.yamlio import YAMLInputError, load_yaml  # noqa: E402
+from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
+from lie_estimation.pipelines.replay import ParameterValueError, ReplayParams, replay  # noqa: E402
+from lie_estimation.io.yamlio import YAMLInputError, load_yaml  # noqa: E402
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 SE2_BAG, SE2_MAP = BAGS / "se2_circle.mcap", BAGS / "se2_circle_map.yaml"
@@ -44,8 +44,8 @@ def test_a_map_of_another_dimension_than_the_clouds_is_a_usage_error(command, ba
 def test_an_explicit_mode_se2_still_reads_the_xy_of_3d_clouds(tmp_path):
     # documented in messages.landmarks_from_cloud: asked for explicitly, so not an error
     p = ReplayParams(mode="se2")
-    from lie_estimation.replay import bag_landmark_dimension, choose_group
-    from lie_estimation.se2 import SE2
+    from lie_estimation.pipelines.replay import bag_landmark_dimension, choose_group
+    from lie_estimation.lie.se2 import SE2
 
     m = LandmarkMap.from_yaml(SE2_MAP)
     assert choose_group(p, m, SE2_MAP, bag_landmark_dimension(SE3_BAG, p), "/landmarks") is SE2

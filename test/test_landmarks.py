@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.landmarks import CartesianLandmarkModel, LandmarkMap, observe
+from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap, observe
 
 
 @pytest.fixture

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from lie_estimation import landmarks as L
-from lie_estimation.landmarks import LandmarkMap
+from lie_estimation.sensors import landmarks as L
+from lie_estimation.sensors.landmarks import LandmarkMap
 
 from ros_player import REPO
 
@@ -20,8 +20,8 @@ BUNDLED = [REPO / "bags" / "se2_circle_map.yaml", REPO / "bags" / "se3_figure8_m
 
 
 def _reference(path) -> LandmarkMap:
-    """The map through the project's YAML loader (lie_estimation.yamlio), whatever the file's layout."""
-    from lie_estimation.yamlio import Loader
+    """The map through the project's YAML loader (lie_estimation.io.yamlio), whatever the file's layout."""
+    from lie_estimation.io.yamlio import Loader
 
     return LandmarkMap.from_dict(yaml.load(open(path).read(), Loader=Loader), source=str(path))
 
@@ -37,7 +37,7 @@ def _random_map(dim: int, n: int = 400, seed: int = 0) -> LandmarkMap:
 @pytest.fixture
 def no_pyyaml_parse(monkeypatch):
     """Makes a PyYAML document parse fail: proves a file was read by a fast path."""
-    from lie_estimation import yamlio
+    from lie_estimation.io import yamlio
 
     def refuse(*args, **kwargs):
         raise AssertionError("parsed with PyYAML")
@@ -76,7 +76,7 @@ def test_the_canonical_block_form_skips_pyyaml_and_the_columns_are_read_without_
         assert LandmarkMap.from_yaml(path).dim in (2, 3)
     # the columnar form: PyYAML sees only what is left once the two flow lists are cut out
     m.to_yaml(tmp_path / "c.yaml", columnar=True)
-    from lie_estimation.yamlio import Loader
+    from lie_estimation.io.yamlio import Loader
 
     monkeypatch.setattr(L, "_loader", lambda y: Loader)
     real_load = yaml.load

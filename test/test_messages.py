@@ -1,4 +1,4 @@
-"""lie_estimation.messages: every conversion both ways, on rosbags and rclpy messages, and each malformed input."""
+"""lie_estimation.io.messages: every conversion both ways, on rosbags and rclpy messages, and each malformed input."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, SO3
-from lie_estimation import messages as M
+from lie_estimation.io import messages as M
 
 rosbags_typesys = pytest.importorskip("rosbags.typesys")
 STORE = rosbags_typesys.get_typestore(rosbags_typesys.Stores.ROS2_JAZZY)

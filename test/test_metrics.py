@@ -12,18 +12,8 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation.metrics import (
-    align,
-    ate,
-    chi2_mean_test,
-    evaluate,
-    nees,
-    nees_monte_carlo,
-    nis,
-    pose_errors,
-    rpe,
-)
-from lie_estimation.trajectory import Trajectory
+from lie_estimation.eval.metrics import (align, ate, chi2_mean_test, evaluate, nees, nees_monte_carlo, nis, pose_errors, rpe)
+from lie_estimation.eval.trajectory import Trajectory
 
 REPO = Path(__file__).resolve().parent.parent
 XI = {SE2: [0.3, 0.0, 0.2], SE3: [0.3, 0.0, 0.02, 0.05, -0.03, 0.2]}
@@ -207,7 +197,7 @@ def correlated_chi2(rng, n, dof, rho):
 
 @pytest.mark.parametrize("rho", [0.0, 0.9, 0.97])
 def test_effective_sample_size_of_correlated_samples(rho):
-    from lie_estimation.metrics import effective_sample_size
+    from lie_estimation.eval.metrics import effective_sample_size
 
     rng = np.random.default_rng(int(rho * 100))
     n = 20000
@@ -394,7 +384,7 @@ def test_rpe_with_no_pairs_is_json_null():
 
 def test_importing_the_evaluation_modules_needs_numpy_only():
     code = (
-        "import sys, lie_estimation.metrics, lie_estimation.trajectory, lie_estimation.plots\n"
+        "import sys, lie_estimation.eval.metrics, lie_estimation.eval.trajectory, lie_estimation.eval.plots\n"
         "bad = [m for m in ('scipy', 'matplotlib', 'yaml', 'rosbags') if m in sys.modules]\n"
         "assert not bad, bad\n"
     )

@@ -39,12 +39,12 @@ from visualization_msgs.msg import MarkerArray  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 
 from lie_estimation import SE2, SE3, SO3  # noqa: E402
-from lie_estimation import bagio  # noqa: E402
-from lie_estimation import messages as M  # noqa: E402
-from lie_estimation.covariance import to_ros_covariance  # noqa: E402
-from lie_estimation.landmarks import LandmarkMap  # noqa: E402
-from lie_estimation.replay import ReplayParams, initial_state, make_filter, read_bag  # noqa: E402
-from lie_estimation.timeline import LandmarkEvent, OdometryEvent  # noqa: E402
+from lie_estimation.io import bagio  # noqa: E402
+from lie_estimation.io import messages as M  # noqa: E402
+from lie_estimation.lie.covariance import to_ros_covariance  # noqa: E402
+from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
+from lie_estimation.pipelines.replay import ReplayParams, initial_state, make_filter, read_bag  # noqa: E402
+from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent  # noqa: E402
 
 from localisation import params as node_params  # noqa: E402
 from localisation.node import ParameterError, create_node, map_to_odom  # noqa: E402
@@ -1014,7 +1014,7 @@ def test_twist_variance_floor_is_applied_as_replay_applies_it(harness):
 
 
 def test_clouds_of_the_wrong_frame_or_kind_are_rejected(harness):
-    from lie_estimation.datasets.cloud import polar_landmark_cloud
+    from lie_estimation.io.polar_clouds import polar_landmark_cloud
 
     t = bag_prefix(BAG2, 0.05)[0][1]
     polar = polar_landmark_cloud([1], [[2.0, 0.3]], [0.01, 0.001], stamp_ns=t, types=TYPES)
@@ -1032,7 +1032,7 @@ def test_clouds_of_the_wrong_frame_or_kind_are_rejected(harness):
 
 
 def test_stereo_pixel_clouds_run_the_native_stereo_model(harness):
-    from lie_estimation.stereo import StereoCamera, StereoLandmarkModel
+    from lie_estimation.sensors.stereo import StereoCamera, StereoLandmarkModel
 
     cam = StereoCamera(484.5, 484.5, 320.0, 240.0, 0.24)
     # camera looking along base_link x (optical z forward, x right, y down), 10 cm ahead

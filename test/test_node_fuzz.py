@@ -30,15 +30,10 @@ pytest.importorskip("rosbags")
 pytest.importorskip("localisation.node")
 
 from lie_estimation import SE2  # noqa: E402
-from lie_estimation.landmarks import LandmarkMap  # noqa: E402
-from lie_estimation.messages import (  # noqa: E402
-    MessageTypes,
-    landmark_cloud,
-    odometry_message,
-    pose_with_covariance_stamped,
-)
-from lie_estimation.metrics import evaluate  # noqa: E402
-from lie_estimation.replay import ReplayParams, replay  # noqa: E402
+from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
+from lie_estimation.io.messages import MessageTypes, landmark_cloud, odometry_message, pose_with_covariance_stamped
+from lie_estimation.eval.metrics import evaluate  # noqa: E402
+from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
 
 from ros_player import (  # noqa: E402
     POSE_TOPIC,

@@ -4,7 +4,7 @@ Three processes per test: the node (``python -m localisation.node``, ``use_sim_t
 bag player (``test/ros_player.py``: raw CDR on /odom and /landmarks plus /clock) and this one, which collects
 ``/localisation/pose`` and ``/diagnostics``. The player paces itself by the node's answers (one pose per
 input message, one message in flight), so delivery is lossless and the node sees the bag's order: its
-estimates must then be the offline ones (``lie_estimation.replay.replay``) to 1e-9, stamp by stamp.
+estimates must then be the offline ones (``lie_estimation.pipelines.replay.replay``) to 1e-9, stamp by stamp.
 
 Every test has its own node process, killed in a ``finally``; the module runs on its own ROS domain.
 """
@@ -25,8 +25,8 @@ pytest.importorskip("rclpy")
 pytest.importorskip("rosbags")
 pytest.importorskip("localisation.node")
 
-from lie_estimation.metrics import evaluate  # noqa: E402
-from lie_estimation.replay import ReplayParams, replay  # noqa: E402
+from lie_estimation.eval.metrics import evaluate  # noqa: E402
+from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
 
 from ros_player import (  # noqa: E402
     POSE_TOPIC,

@@ -121,7 +121,7 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
 
-    from lie_estimation import messages as M
+    from lie_estimation.io import messages as M
     from ros_player import stop_process  # test/ros_player.py: SIGINT to the process group, bounded waits
 
     cwd.mkdir()

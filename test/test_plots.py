@@ -14,9 +14,9 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from lie_estimation import SE2, SE3
-from lie_estimation.metrics import evaluate
-from lie_estimation.plots import ELLIPSE_GID, build_figure, covariance_ellipse, plot_run
-from lie_estimation.trajectory import Trajectory
+from lie_estimation.eval.metrics import evaluate
+from lie_estimation.eval.plots import ELLIPSE_GID, build_figure, covariance_ellipse, plot_run
+from lie_estimation.eval.trajectory import Trajectory
 
 REPO = Path(__file__).resolve().parent.parent
 XI = {SE2: [0.5, 0.0, 0.25], SE3: [0.5, 0.0, 0.03, 0.02, -0.01, 0.25]}
@@ -130,8 +130,8 @@ def test_plotting_leaves_pyplot_and_the_backend_alone(tmp_path):
     code = (
         "import sys, numpy as np\n"
         "from lie_estimation import SE2\n"
-        "from lie_estimation.trajectory import Trajectory\n"
-        "from lie_estimation.plots import plot_run\n"
+        "from lie_estimation.eval.trajectory import Trajectory\n"
+        "from lie_estimation.eval.plots import plot_run\n"
         "t = Trajectory(np.arange(5), SE2.from_xytheta(np.arange(5.0), 0.0, 0.0))\n"
         f"plot_run({str(tmp_path / 'x.png')!r}, t, t)\n"
         "assert 'matplotlib.pyplot' not in sys.modules\n"

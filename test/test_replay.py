@@ -11,11 +11,11 @@ import pytest
 pytest.importorskip("rosbags")
 pytest.importorskip("scipy")
 
-from lie_estimation import bagio  # noqa: E402
+from lie_estimation.io import bagio  # noqa: E402
 from lie_estimation.cli import main  # noqa: E402
-from lie_estimation.replay import ReplayParams, replay  # noqa: E402
-from lie_estimation.simulate import SimulationConfig, simulate  # noqa: E402
-from lie_estimation.trajectory import read_tum  # noqa: E402
+from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
+from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa: E402
+from lie_estimation.eval.trajectory import read_tum  # noqa: E402
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 BUNDLED = {

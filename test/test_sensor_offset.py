@@ -1,4 +1,4 @@
-"""The Gauss-Markov sensor-pose offset state (lie_estimation.sensor_offset) and its replay parameters."""
+"""The Gauss-Markov sensor-pose offset state (lie_estimation.filter.sensor_offset) and its replay parameters."""
 
 import math
 
@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.eskf import ESKF, BiasedTwistModel, BodyTwistModel
-from lie_estimation.landmarks import CartesianLandmarkModel, LandmarkMap
-from lie_estimation.replay import ReplayParams, calibration_estimate, make_filter
-from lie_estimation.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel, augment_state
-from lie_estimation.stereo import StereoCamera, StereoLandmarkModel
+from lie_estimation.filter.eskf import ESKF, BiasedTwistModel, BodyTwistModel
+from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap
+from lie_estimation.pipelines.replay import ReplayParams, calibration_estimate, make_filter
+from lie_estimation.filter.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel, augment_state
+from lie_estimation.sensors.stereo import StereoCamera, StereoLandmarkModel
 
 from lie_fixtures import model_jacobian
 

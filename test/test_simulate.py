@@ -1,4 +1,4 @@
-"""lie_estimation.simulate: kinematics, noise statistics, sensor limits, outliers/dropouts, and the written bag."""
+"""lie_estimation.pipelines.simulate: kinematics, noise statistics, sensor limits, outliers/dropouts, and the written bag."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2
-from lie_estimation.simulate import SCENARIOS, SimulationConfig, simulate
+from lie_estimation.pipelines.simulate import SCENARIOS, SimulationConfig, simulate
 
 ALL = [(s, g) for s in SCENARIOS for g in ("se2", "se3")]
 
@@ -205,7 +205,7 @@ def test_invalid_configs_rejected(change):
 @pytest.mark.parametrize("group,cov", [("se2", "full"), ("se3", "full"), ("se2", "sigma")])
 def test_written_bag_holds_the_simulation(tmp_path, group, cov):
     pytest.importorskip("rosbags")
-    from lie_estimation import bagio, messages
+    from lie_estimation.io import bagio, messages
 
     extra = dict(landmark_covariance="sigma", landmark_range_factor=0.0) if cov == "sigma" else {}
     sim = simulate(short(group=group, dropout=0.2, odom_dropout=0.1, landmark_latency=0.015,
@@ -336,7 +336,7 @@ def test_bags_do_not_depend_on_the_machines_math_libraries(tmp_path, monkeypatch
     # The bundled bags once differed on a machine without AVX-512: numpy's float64 tan there is libm's, on the
     # developer's machine SVML's, 1-2 ulp apart on some poses, and dead reckoning carried the difference to every
     # later message. Here every machine-dependent function answers one ulp off; the bytes must not change.
-    from lie_estimation import _math
+    from lie_estimation.lie import kernels as _math
 
     cases = [short(duration=3.0, **kw) for kw in PORTABILITY_CASES]
     reference = [_written(tmp_path, f"ref{i}", cfg) for i, cfg in enumerate(cases)]
@@ -356,7 +356,7 @@ def test_bags_do_not_depend_on_the_machines_math_libraries(tmp_path, monkeypatch
 _REGENERATE = """
 import hashlib, sys, tempfile
 from pathlib import Path
-from lie_estimation.simulate import SimulationConfig, simulate
+from lie_estimation.pipelines.simulate import SimulationConfig, simulate
 d = Path(tempfile.mkdtemp())
 for i, kw in enumerate(%r):
     sim = simulate(SimulationConfig(duration=3.0, odom_rate=50.0, landmark_rate=10.0, seed=3, **kw))

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lie_estimation.landmarks import LandmarkMap
-from lie_estimation.metrics import nees, nees_monte_carlo
-from lie_estimation.replay import ReplayParams, initial_state, read_bag, replay
-from lie_estimation.se2 import SE2
+from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.eval.metrics import nees, nees_monte_carlo
+from lie_estimation.pipelines.replay import ReplayParams, initial_state, read_bag, replay
+from lie_estimation.lie.se2 import SE2
 from lie_estimation.smoothing import optimize
-from lie_estimation.smoothing.bag import build_graph, pose_marginals, register_poses, smooth_bag
-from lie_estimation.timeline import OdometryEvent
+from lie_estimation.pipelines.smooth import build_graph, pose_marginals, register_poses, smooth_bag
+from lie_estimation.filter.timeline import OdometryEvent
 
 BAGS = Path(__file__).resolve().parents[1] / "bags"
 CASES = ["se2_circle", "se3_figure8"]
@@ -89,7 +89,7 @@ def test_registered_poses_ignore_the_odometry():
 
 
 def _monte_carlo_nees(tmp_path, scenario, group, mapless, seeds, duration=10.0):
-    from lie_estimation.simulate import SimulationConfig, simulate
+    from lie_estimation.pipelines.simulate import SimulationConfig, simulate
 
     values = []
     for s in seeds:
@@ -159,7 +159,7 @@ def test_cli_smooth(tmp_path, capsys):
 def test_without_a_map_the_covariances_are_relative_to_the_first_pose():
     # every factor but x0's prior is invariant under a global transformation, so x0 ends exactly at the prior mean
     # and the reported covariances of x1.. are those of the graph with x0 held fixed (the dense inverse), x0's is P0
-    from lie_estimation.smoothing.bag import _anchored_marginals
+    from lie_estimation.pipelines.smooth import _anchored_marginals
     from lie_estimation.smoothing.solver import Linearization
 
     events, lm, X0, P0 = _events_with_bias("se2_circle", np.zeros(3))

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from lie_estimation.replay import ReplayParams
-from lie_estimation.smoothing.bag import smooth_bag
+from lie_estimation.pipelines.replay import ReplayParams
+from lie_estimation.pipelines.smooth import smooth_bag
 
 DATA = Path(os.environ.get("LOCALISATION_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 LITW = DATA / "lost_in_the_woods" / "dataset2.mat"
@@ -56,7 +56,7 @@ def test_utias_stereo_dataset3_smoothed(tmp_path_factory, output):
     # the 3D comparison point of issue 6 (the SE(3) ESKF must be within 1.5x of it): measured ATE 0.0204 m,
     # rotation 0.0444 rad (triangulated points), 0.0206 m and 0.0443 rad (pixels, stereo factors); the ESKF on the
     # same bag: 0.0275 and 0.0289 m (docs/datasets.md)
-    from lie_estimation.replay import replay
+    from lie_estimation.pipelines.replay import replay
 
     bag, lmap, params = _imported(tmp_path_factory, "utias-stereo", STEREO, "utias_stereo_dataset3.mcap",
                                   "--stereo", output)

@@ -6,10 +6,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Rn
-from lie_estimation.smoothing import (
-    BetweenFactors, BiasedMotionFactors, Cauchy, Graph, Huber, LandmarkFactors, MotionFactors, PolarLandmarkFactors,
-    PriorFactors, sqrt_information,
-)
+from lie_estimation.smoothing import (BetweenFactors, BiasedMotionFactors, Cauchy, Graph, Huber, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors, sqrt_information)
 
 GROUPS = [SE2, SE3]
 F = 5  # factors per batch: checks that batching keeps the factors apart
@@ -56,7 +53,7 @@ def _batches(G, rng):
 
 def _polar(G, rng, S):
     """A polar batch whose readings are near the prediction (so that no bearing residual sits at the ±π cut)."""
-    from lie_estimation.datasets.polar import cartesian_to_polar
+    from lie_estimation.sensors.polar import cartesian_to_polar
 
     keys = list(range(F))
     X, b = G.random(rng, (F,)), Rn.of(G.dim)(3 * rng.standard_normal((F, G.dim)))
@@ -150,7 +147,7 @@ def test_graph_checks_keys_and_groups():
 def test_polar_factor_predicts_like_the_filter_model(G):
     # the smoother's polar residual and the ESKF's polar model (written separately, on landmarks.observe) must
     # predict the same (range, bearing[, elevation]) for a sensor offset from the body
-    from lie_estimation.datasets.polar import PolarLandmarkModel
+    from lie_estimation.sensors.polar import PolarLandmarkModel
 
     rng = np.random.default_rng(9)
     S = G.random(rng)

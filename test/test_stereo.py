@@ -1,4 +1,4 @@
-"""The native stereo measurement model (lie_estimation/stereo.py), the stereo pixel PointCloud2 field set, and the
+"""The native stereo measurement model (lie_estimation/sensors/stereo.py), the stereo pixel PointCloud2 field set, and the
 filter and smoother on simulated stereo data (no dataset needed)."""
 
 from __future__ import annotations
@@ -9,23 +9,12 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE3, SO3, Bundle, Rn
-from lie_estimation.eskf import ESKF
-from lie_estimation.landmarks import CartesianLandmarkModel, LandmarkMap
-from lie_estimation.messages import (
-    MessageError,
-    is_stereo_cloud,
-    landmark_cloud,
-    stereo_landmark_cloud,
-    stereo_landmarks_from_cloud,
-)
-from lie_estimation.replay import ReplayParams, make_filter, run_filter
-from lie_estimation.stereo import (
-    StereoCamera,
-    StereoLandmarkModel,
-    stereo_project,
-    triangulate,
-)
-from lie_estimation.timeline import LandmarkEvent, OdometryEvent
+from lie_estimation.filter.eskf import ESKF
+from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap
+from lie_estimation.io.messages import (MessageError, is_stereo_cloud, landmark_cloud, stereo_landmark_cloud, stereo_landmarks_from_cloud)
+from lie_estimation.pipelines.replay import ReplayParams, make_filter, run_filter
+from lie_estimation.sensors.stereo import StereoCamera, StereoLandmarkModel, stereo_project, triangulate
+from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent
 
 from lie_fixtures import model_jacobian
 
@@ -301,7 +290,7 @@ def test_smoother_stereo_factor_matches_the_filter_model():
 
 
 def test_smoother_on_simulated_stereo_pixels():
-    from lie_estimation.smoothing.bag import build_graph, register_poses
+    from lie_estimation.pipelines.smooth import build_graph, register_poses
     from lie_estimation.smoothing.solver import SolverOptions, optimize
 
     X, lm, events = simulate(4, K=150)
@@ -319,7 +308,7 @@ def test_smoother_on_simulated_stereo_pixels():
 
 
 def test_stereo_with_sensor_offset_state_jacobian_and_filter():
-    from lie_estimation.calibration import CalibratedPolarLandmarkModel
+    from lie_estimation.filter.calibration import CalibratedPolarLandmarkModel
 
     rng = np.random.default_rng(8)
     pose = SE3.exp(rng.normal(size=6) * 0.3)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation.eskf import ESKF
-from lie_estimation.landmarks import LandmarkMap, observe
-from lie_estimation.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from lie_estimation.filter.eskf import ESKF
+from lie_estimation.sensors.landmarks import LandmarkMap, observe
+from lie_estimation.filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 
 MS = 1_000_000
 LANDMARKS = LandmarkMap({i: (5 * math.cos(i), 5 * math.sin(i)) for i in range(8)})
@@ -245,7 +245,7 @@ def test_backwards_jump_resets_and_replays_like_the_first_pass(caplog) -> None:
     events = _scenario(6, seconds=1.5)
     tl = _timeline(lag=0.3)
     first = tl.feed(events)
-    with caplog.at_level(logging.WARNING, logger="lie_estimation.timeline"):
+    with caplog.at_level(logging.WARNING, logger="lie_estimation.filter.timeline"):
         second = tl.feed(events)
     assert tl.stats.resets == 1
     assert any("time jumped back" in r.getMessage() and "resetting" in r.getMessage() for r in caplog.records)
@@ -261,7 +261,7 @@ def test_backwards_jump_resets_and_replays_like_the_first_pass(caplog) -> None:
 def test_explicit_reset_logs_the_reason(caplog) -> None:
     tl = _timeline()
     tl.feed(_scenario(7, seconds=0.5))
-    with caplog.at_level(logging.WARNING, logger="lie_estimation.timeline"):
+    with caplog.at_level(logging.WARNING, logger="lie_estimation.filter.timeline"):
         tl.reset("operator asked")
     assert "operator asked" in caplog.text and tl.stats.resets == 1
     np.testing.assert_array_equal(tl.eskf.X.params, SE2.identity().params)

@@ -10,7 +10,7 @@ error (also a parameter or map file's content, inputs that do not fit together),
 but rejected more than ``--max-rejected`` of their input, 130 after SIGINT, 143 after SIGTERM. Errors a user can
 cause are printed as one line, ``localisation <command>: error: <message>``, without a traceback.
 
-Outputs: every command lists its output paths in a :class:`lie_estimation.atomic.OutputPlan` and checks them
+Outputs: every command lists its output paths in a :class:`lie_estimation.io.atomic.OutputPlan` and checks them
 before the work starts (:func:`output_plan`); every file is written next to its target and renamed into place
 when complete, so an error, SIGINT or SIGTERM leaves neither a partial output nor a temporary file.
 """
@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Optional, Sequence
 
 if TYPE_CHECKING:
-    from lie_estimation.atomic import OutputPlan
+    from lie_estimation.io.atomic import OutputPlan
 
 __all__ = ["COMMANDS", "CommandError", "Terminated", "main", "build_parser", "add_result_options", "check_inputs",
            "output_plan"]
@@ -76,7 +76,7 @@ def output_plan(force: bool, inputs: Sequence[Optional[Path]], outputs: Sequence
     Raises CommandError (one line naming the option and the path) for an existing output without ``--force``,
     a directory of other files, an output that is or lies inside an input, a missing or read-only directory.
     """
-    from lie_estimation.atomic import OutputError, OutputPlan
+    from lie_estimation.io.atomic import OutputError, OutputPlan
 
     plan = OutputPlan(force, inputs)
     for path, option, bag in outputs:

@@ -16,7 +16,7 @@ MANIFEST = "experiment.json"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from lie_estimation.evaluation.report import DEFAULT_ABSOLUTE_TOLERANCE, DEFAULT_RELATIVE_TOLERANCE
+    from lie_estimation.experiments.report import DEFAULT_ABSOLUTE_TOLERANCE, DEFAULT_RELATIVE_TOLERANCE
 
     p = sub.add_parser(
         "evaluate",
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is not None:
         raise CommandError("--workers is for the local pool; a Dask cluster has its own workers", status=2)
 
-    from lie_estimation.evaluation.experiment import ExperimentError, load_experiment
+    from lie_estimation.experiments.experiment import ExperimentError, load_experiment
 
     try:
         exp = load_experiment(args.experiment)
@@ -69,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(e), status=2) from None
     out = args.output
     _check_output(out, exp, args.force)
-    from lie_estimation.evaluation.report import write_report
-    from lie_estimation.evaluation.runner import ResultStore, atomic_write, dask_executor, execute, local_executor
+    from lie_estimation.experiments.report import write_report
+    from lie_estimation.experiments.runner import ResultStore, atomic_write, dask_executor, execute, local_executor
 
     store = ResultStore(out)
     store.create()
@@ -169,7 +169,7 @@ class _Progress:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from lie_estimation.evaluation.report import compare
+    from lie_estimation.experiments.report import compare
 
     if args.tolerance < 0 or args.abs_tolerance < 0:
         raise CommandError("--tolerance and --abs-tolerance must be >= 0", status=2)

@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     if res.failed:  # not a solution: nothing is written, and the status says so
         raise CommandError(f"{args.graph}: {res.reason} (iteration {len(res.iterations) + 1})")
     if args.output is not None:
-        from lie_estimation.atomic import atomic_open
+        from lie_estimation.io.atomic import atomic_open
 
         with atomic_open(args.output, "w", encoding="utf-8", overwrite=args.force) as f:
             write_g2o(f, pg, graph.values()[pg.group])

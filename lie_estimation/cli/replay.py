@@ -29,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--map", type=Path, metavar="MAP",
                    help="landmark map YAML (omit for a dead-reckoning replay on the odometry alone)")
     p.add_argument("--params", type=Path, metavar="YAML",
-                   help="filter/evaluation parameters (keys: see lie_estimation.replay.ReplayParams)")
+                   help="filter/evaluation parameters (keys: see lie_estimation.pipelines.replay.ReplayParams)")
     p.add_argument("--max-rejected", type=_fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
                    help="fail (exit status %d) when a larger share of the landmark readings (gated, invalid, "
                    "unknown id) or of the messages (malformed, too late) was rejected (default %.2f; 1 never "
@@ -82,8 +82,8 @@ def _reasons(counts: dict) -> str:
 def input_errors() -> Iterator[None]:
     """Inputs a user got wrong (a parameter or map file's content, a map that does not fit the bag) as a usage
     error: one line, exit status 2."""
-    from lie_estimation.replay import InputMismatchError, ParameterValueError
-    from lie_estimation.yamlio import YAMLInputError
+    from lie_estimation.pipelines.replay import InputMismatchError, ParameterValueError
+    from lie_estimation.io.yamlio import YAMLInputError
 
     try:
         yield
@@ -92,7 +92,7 @@ def input_errors() -> Iterator[None]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lie_estimation.replay import ReplayParams, replay, write_output
+    from lie_estimation.pipelines.replay import ReplayParams, replay, write_output
 
     with input_errors():
         params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
@@ -105,11 +105,11 @@ def run(args: argparse.Namespace) -> int:
     if args.output is not None:
         write_output(result, args.bag, args.output, overwrite=args.force)
     if args.tum is not None:
-        from lie_estimation.trajectory import write_tum
+        from lie_estimation.eval.trajectory import write_tum
 
         write_tum(args.tum, result.run.estimates, overwrite=args.force)
     if args.plot is not None:
-        from lie_estimation.plots import plot_run
+        from lie_estimation.eval.plots import plot_run
 
         kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,

@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from lie_estimation.simulate import GROUPS, SCENARIOS, SimulationConfig
+from lie_estimation.pipelines.simulate import GROUPS, SCENARIOS, SimulationConfig
 
 from . import COMMANDS, CommandError, output_plan
 
@@ -145,7 +145,7 @@ def _default_map(out: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and write the files; returns the exit status."""
-    from lie_estimation.simulate import simulate
+    from lie_estimation.pipelines.simulate import simulate
 
     cfg = config_from_args(args)
     try:

@@ -25,7 +25,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--map", type=Path, metavar="MAP", help="landmark map YAML (omit to estimate the landmarks)")
     p.add_argument("--mode", choices=("se2", "se3"), help="group when there is no map (default: the map's dimension)")
     p.add_argument("--params", type=Path, metavar="YAML",
-                   help="parameters, the file 'replay' takes (keys: lie_estimation.replay.ReplayParams; the "
+                   help="parameters, the file 'replay' takes (keys: lie_estimation.pipelines.replay.ReplayParams; the "
                    "filter-only ones are ignored)")
     p.add_argument("--calibrate", action="store_true", help="estimate a constant odometry twist bias as well")
     p.add_argument("--solver", choices=("gn", "lm"), default="lm", help="Gauss-Newton or Levenberg-Marquardt (default)")
@@ -57,8 +57,8 @@ def _verdict(res, max_rejected: float) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lie_estimation.replay import ReplayParams
-    from lie_estimation.smoothing.bag import smooth_bag
+    from lie_estimation.pipelines.replay import ReplayParams
+    from lie_estimation.pipelines.smooth import smooth_bag
     from lie_estimation.smoothing.solver import SolverOptions
 
     with input_errors():
@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     with input_errors():
         res = smooth_bag(args.bag, args.map, params, calibrate=args.calibrate, options=opts, mode=args.mode)
     errors = _verdict(res, args.max_rejected)
-    from lie_estimation import bagio
+    from lie_estimation.io import bagio
 
     with bagio.open_bag(args.bag, quiet=True) as bag:  # a recording that was not closed: say so first
         notes = errors + ([f"warning: {bag.truncation}"] if bag.truncation else [])
@@ -78,15 +78,15 @@ def run(args: argparse.Namespace) -> int:
     if errors:
         print(f"localisation smooth: {errors[0]}", file=sys.stderr)
     if args.output is not None:
-        from lie_estimation.replay import write_estimates
+        from lie_estimation.pipelines.replay import write_estimates
 
         write_estimates(args.bag, args.output, res.estimates, overwrite=args.force)
     if args.tum is not None:
-        from lie_estimation.trajectory import write_tum
+        from lie_estimation.eval.trajectory import write_tum
 
         write_tum(args.tum, res.estimates, overwrite=args.force)
     if args.plot is not None:
-        from lie_estimation.plots import plot_run
+        from lie_estimation.eval.plots import plot_run
 
         plot_run(args.plot, res.estimates, res.ground_truth, report=res.report,
                  title=f"{args.bag.name}: {res.group.__name__} smoother", overwrite=args.force)

@@ -7,11 +7,11 @@ from typing import Any, Union
 
 import numpy as np
 
-from .. import bagio
-from ..atomic import write_text
-from ..messages import MessageTypes, header_message
-from ..se2 import SE2
-from ..se3 import SE3
+from ..io import bagio
+from ..io.atomic import write_text
+from ..io.messages import MessageTypes, header_message
+from ..lie.se2 import SE2
+from ..lie.se3 import SE3
 
 __all__ = ["TF_STATIC_TOPIC", "TF_MESSAGE", "stamps_ns", "tf_static_message", "write_params", "check_mat"]
 

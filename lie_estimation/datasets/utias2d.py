@@ -29,13 +29,12 @@ from typing import Optional, Union
 
 import numpy as np
 
-from .. import bagio, messages
-from ..landmarks import LandmarkMap
-from ..se2 import SE2
-from .cloud import polar_landmark_cloud
-from .common import (TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message,
-                     write_params)
-from .polar import polar_to_cartesian
+from ..io import bagio, messages
+from ..sensors.landmarks import LandmarkMap
+from ..lie.se2 import SE2
+from ..io.polar_clouds import polar_landmark_cloud
+from .common import TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message, write_params
+from ..sensors.polar import polar_to_cartesian
 
 __all__ = ["Utias2D", "load", "import_bag", "SENSOR_FRAME", "BAG_NAME"]
 

@@ -13,7 +13,7 @@ z forward) camera frame: z = fu·b/(ul - ur), x = (ul - cu)·z/fu, y = (v̄ - cv
 covariance J·diag(y_var)·Jᵀ, J = ∂(x, y, z)/∂(ul, vl, ur, vr) (first order); a disparity below
 ``min_disparity`` pixels (a point too far to triangulate) is dropped. With ``stereo_output="pixels"`` the
 quadruples go into the bag as they are, in the stereo field set, for the native stereo model
-(:mod:`lie_estimation.stereo`).
+(:mod:`lie_estimation.sensors.stereo`).
 """
 
 from __future__ import annotations
@@ -25,12 +25,12 @@ from typing import Optional, Union
 
 import numpy as np
 
-from .. import bagio, messages, stereo
-from ..landmarks import LandmarkMap
-from ..se3 import SE3
-from ..so3 import SO3
-from .common import (TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message,
-                     write_params)
+from ..io import bagio, messages
+from ..sensors import stereo
+from ..sensors.landmarks import LandmarkMap
+from ..lie.se3 import SE3
+from ..lie.so3 import SO3
+from .common import TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message, write_params
 
 __all__ = ["Stereo", "load", "triangulate", "import_bag", "camera_disagreement", "Disagreement", "SENSOR_FRAME",
            "BAG_NAME", "STEREO_OUTPUTS", "CALIBRATED_PARAMS"]
@@ -112,7 +112,7 @@ def triangulate(
     """Points (n, 3) in the left camera's optical frame and their first-order covariances (n, 3, 3).
 
     ``pixels`` (n, 4) are [ul, vl, ur, vr] of a rectified pair, ``pixel_var`` (4,) their independent variances
-    (:func:`lie_estimation.stereo.triangulate` with these intrinsics).
+    (:func:`lie_estimation.sensors.stereo.triangulate` with these intrinsics).
     """
     return stereo.triangulate(pixels, stereo.StereoCamera(fu, fv, cu, cv, baseline), pixel_var)
 
@@ -141,12 +141,12 @@ def camera_disagreement(data: Union[Stereo, str, Path], *, min_landmarks: int = 
     """Fit each frame's body pose to its pixels alone, starting from the ground truth, and describe the offset.
 
     Each frame with at least ``min_landmarks`` landmarks gets a Gauss-Newton fit of e_k (``iterations`` steps of
-    the native stereo model's H, :class:`lie_estimation.stereo.StereoLandmarkModel`). Measured on dataset3
+    the native stereo model's H, :class:`lie_estimation.sensors.stereo.StereoLandmarkModel`). Measured on dataset3
     (``docs/datasets.md``): the fits leave 0.35 px RMS (median), far below the stated pixel σ of 6-11 px, which is
     the scatter about the ground truth; what separates the two is the offset, a body rotation of 1-2 cm / 0.01-0.02
     rad that is common to the frame's landmarks and correlated over about 1.5 s. This is why white, independent
     pixel noise makes the filter over-confident there, and what the Gauss-Markov sensor-pose state
-    (:mod:`lie_estimation.sensor_offset`) represents.
+    (:mod:`lie_estimation.filter.sensor_offset`) represents.
 
     The autocovariance is taken over lags of 1..``max_lag`` frames (at the mean time those lags span: the steps are
     irregular), with the mean removed; τ minimises the summed squared misfit of σ_i²·exp(−Δ/τ) over the axes,
@@ -221,7 +221,7 @@ def import_bag(
 
     ``stereo_output`` ``points`` writes the triangulated Cartesian points (disparities below ``min_disparity`` px
     dropped); ``pixels`` the pixel quadruples in the stereo field set (``docs/bag_schema.md``) and the intrinsics
-    as ``stereo_camera`` in params.yaml, for the native model (:mod:`lie_estimation.stereo`). Measured on dataset3
+    as ``stereo_camera`` in params.yaml, for the native model (:mod:`lie_estimation.sensors.stereo`). Measured on dataset3
     (``docs/datasets.md``), the triangulated points are marginally better (ESKF ATE 0.0275 against 0.0289 m, NEES
     22.9 against 23.1, smoother 0.0204 against 0.0206 m) and faster, hence the default: every disparity of the
     file is ≥ 32 px, where first-order triangulation is adequate.

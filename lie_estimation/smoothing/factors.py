@@ -14,7 +14,7 @@ few numpy calls whatever F is. Residuals, with Log the tangent-space error (eqs.
   sensor's pose in the body frame, identity by default);
 * :class:`PolarLandmarkFactors`: r = polar(S⁻¹·X_i⁻¹·b_k) − y, the same seen as range, bearing (and elevation);
 * :class:`StereoLandmarkFactors`: r = π(S⁻¹·X_i⁻¹·b_k) − y, the same seen as the pixels (ul, vl, ur, vr) of a
-  rectified stereo pair (:mod:`lie_estimation.stereo`, the ESKF's stereo model uses the same π).
+  rectified stereo pair (:mod:`lie_estimation.sensors.stereo`, the ESKF's stereo model uses the same π).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from typing import Any, Hashable, Optional, Sequence
 
 import numpy as np
 
-from ..base import LieGroup
-from ..rn import Rn
+from ..lie.base import LieGroup
+from ..lie.rn import Rn
 from .losses import Loss
 
 __all__ = [
@@ -261,7 +261,7 @@ class PolarLandmarkFactors(FactorBatch):
     range-bearing-elevation (SE3) readings y (F, dim) of landmark b_k, as a laser or radar reports them.
 
     polar(p) = (|p|, atan2(p_y, p_x)[, atan2(p_z, hypot(p_x, p_y))]) is the sensor's own measurement function
-    (:func:`lie_estimation.datasets.polar.cartesian_to_polar`, the ESKF's polar model uses the same), so its noise
+    (:func:`lie_estimation.sensors.polar.cartesian_to_polar`, the ESKF's polar model uses the same), so its noise
     (range and angle variances) is used as given, with no linearised conversion to a Cartesian covariance. Its
     Jacobian multiplies ∂p/∂X, ∂p/∂b from the library's blocks (chain rule). Undefined at the sensor origin.
     """
@@ -269,7 +269,7 @@ class PolarLandmarkFactors(FactorBatch):
     def __init__(self, group: type, pose_keys: Sequence[Hashable], landmark_keys: Sequence[Hashable],
                  measurements: Any, *, information: Any = None, covariance: Any = None, sigma: Any = None,
                  sqrt_info: Any = None, loss: Optional[Loss] = None, extrinsic: Optional[LieGroup] = None) -> None:
-        from ..datasets.polar import wrap_angle
+        from ..sensors.polar import wrap_angle
 
         self.dof = group.dim
         self.groups = (group, Rn.of(group.dim))
@@ -284,14 +284,14 @@ class PolarLandmarkFactors(FactorBatch):
                          _info(F, group.dim, information, covariance, sigma, sqrt_info), loss)
 
     def _residual(self, q: np.ndarray) -> np.ndarray:
-        from ..datasets.polar import wrap_angle
+        from ..sensors.polar import wrap_angle
 
         r = q - self.measurements
         r[:, 1] = wrap_angle(r[:, 1])
         return r
 
     def evaluate(self, args, jacobians=False):
-        from ..datasets.polar import cartesian_to_polar
+        from ..sensors.polar import cartesian_to_polar
 
         X, b = args
         if not jacobians:
@@ -304,10 +304,10 @@ class PolarLandmarkFactors(FactorBatch):
 class StereoLandmarkFactors(FactorBatch):
     """r = π(S⁻¹·X_i⁻¹·b_k) − y: stereo pixel readings y (F, 4) = (ul, vl, ur, vr) of landmark b_k (SE3 only).
 
-    π is the rectified stereo projection of ``camera`` (:func:`lie_estimation.stereo.stereo_project`), S the left
+    π is the rectified stereo projection of ``camera`` (:func:`lie_estimation.sensors.stereo.stereo_project`), S the left
     camera's pose in the body frame. The residual is whitened by the pixel noise as given; its Jacobians are
     ∂π/∂p times ∂p/∂X, ∂p/∂b from the library's blocks (chain rule), as in the ESKF's
-    :class:`~lie_estimation.stereo.StereoLandmarkModel`. A point at z ≤ ``min_depth`` has no projection: its
+    :class:`~lie_estimation.sensors.stereo.StereoLandmarkModel`. A point at z ≤ ``min_depth`` has no projection: its
     residual is NaN, which the solver's step test rejects (a step that would put a landmark behind the camera).
     """
 
@@ -315,7 +315,7 @@ class StereoLandmarkFactors(FactorBatch):
                  measurements: Any, camera: Any, *, information: Any = None, covariance: Any = None,
                  sigma: Any = None, sqrt_info: Any = None, loss: Optional[Loss] = None,
                  extrinsic: Optional[LieGroup] = None, min_depth: float = 1e-3) -> None:
-        from ..stereo import MEASUREMENT_DIM, StereoCamera
+        from ..sensors.stereo import MEASUREMENT_DIM, StereoCamera
 
         if group.dim != 3:
             raise TypeError(f"stereo factors need 3D poses, got {group.__name__}")
@@ -332,7 +332,7 @@ class StereoLandmarkFactors(FactorBatch):
                          _info(F, self.dof, information, covariance, sigma, sqrt_info), loss)
 
     def evaluate(self, args, jacobians=False):
-        from ..stereo import stereo_project
+        from ..sensors.stereo import stereo_project
 
         X, b = args
         if not jacobians:

@@ -16,8 +16,8 @@ from typing import Optional, TextIO
 
 import numpy as np
 
-from ..se2 import SE2
-from ..se3 import SE3
+from ..lie.se2 import SE2
+from ..lie.se3 import SE3
 from .factors import BetweenFactors
 from .graph import Graph
 
@@ -245,6 +245,6 @@ def write_g2o(path: str | Path | TextIO, pg: PoseGraph, poses: Optional[object] 
     if hasattr(path, "write"):
         path.write(text)
     else:
-        from ..atomic import write_text
+        from ..io.atomic import write_text
 
         write_text(path, text)  # staged and renamed into place

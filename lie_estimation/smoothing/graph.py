@@ -12,7 +12,7 @@ from typing import Any, Hashable, Iterable, Sequence
 
 import numpy as np
 
-from ..base import LieGroup
+from ..lie.base import LieGroup
 from .factors import FactorBatch
 
 __all__ = ["Graph"]

@@ -15,9 +15,9 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 
-from ..se2 import SE2
-from ..se3 import SE3
-from ..so3 import SO3
+from ..lie.se2 import SE2
+from ..lie.se3 import SE3
+from ..lie.so3 import SO3
 from .g2o import PoseGraph
 
 __all__ = ["initialize", "odometry_init", "lago_init", "INIT_METHODS"]

@@ -1,0 +1,1 @@
+"""Evaluation of one run: trajectories, metrics (ATE, RPE, NEES), plots."""

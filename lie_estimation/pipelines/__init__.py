@@ -1,0 +1,1 @@
+"""Pipelines over whole bags: replay, smoothing a bag, simulation, the dataset study runner."""

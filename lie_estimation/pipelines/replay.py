@@ -1,0 +1,990 @@
+"""Offline replay: run the ESKF over a bag in the project's schema and evaluate it against ground truth.
+
+The pipeline has three stages, kept apart so that each can be timed and reused:
+
+1. :func:`read_bag` decodes the odometry, landmark and ground-truth topics into events (the I/O; malformed
+   messages are counted, never fatal);
+2. :func:`run_filter` feeds the events, in log-time order, through a :class:`~lie_estimation.filter.timeline.Timeline`
+   around an :class:`~lie_estimation.filter.eskf.ESKF` — the same objects and the same order as the live node;
+3. :func:`replay` adds the dead reckoning and the metrics (:func:`lie_estimation.eval.metrics.evaluate`).
+
+Parameters (:class:`ReplayParams`) come from a YAML file with the keys documented on the class; the command line
+front end is ``localisation replay`` (``lie_estimation/cli/replay.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import struct
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from ..io import bagio
+from ..lie.bundle import Bundle
+from ..filter.eskf import ESKF
+from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
+from ..io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
+from ..io.messages import (MessageError, is_stereo_cloud, landmarks_from_cloud, pose_from_message, stereo_landmarks_from_cloud)
+from ..lie.se2 import SE2
+from ..lie.se3 import SE3
+from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from ..eval.trajectory import Trajectory
+
+__all__ = [
+    "ReplayParams", "ParameterValueError", "InputMismatchError", "BagEvents", "FilterRun", "ReplayResult",
+    "read_bag", "run_filter", "replay", "write_output", "choose_group", "rejection_summary",
+    "bag_landmark_dimension", "cloud_dimension",
+]
+
+Progress = Optional[Callable[[str, float], None]]
+"""Called as progress(stage, fraction done) now and then, for a progress bar."""
+
+GROUPS = {"se2": SE2, "se3": SE3}
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayParams:
+    """Filter and evaluation parameters of a replay (YAML keys are the field names).
+
+    Every field is checked on construction, with the node's rules where the node has the key (``nodes/params.py``):
+    types, shapes, finiteness and ranges; a bad value raises :class:`ParameterValueError` naming the key.
+    :meth:`from_yaml` reads the file with :mod:`lie_estimation.io.yamlio` (YAML 1.2 numbers such as ``1e-4``).
+
+    mode: ``se2`` or ``se3``; default: from the map's dimension.
+    odom_topic, landmarks_topic, ground_truth_topic: the schema's topics (``docs/bag_schema.md``).
+    noise: how the odometry twist covariance scales with the interval: ``sample`` (the covariance of the
+        averaged twist reported per message, as the simulator writes it) or ``density`` (a white-noise PSD).
+        See ``docs/eskf.md``.
+    twist_covariance: diagonal (6 numbers, ROS order vx vy vz wx wy wz) used when a message has none
+        (TwistStamped, or an all-zero covariance).
+    twist_variance_floor: lower bounds (6 numbers, ROS order) for the diagonal of every odometry twist covariance:
+        motion the odometry cannot see but the robot makes (wheel slip sideways, a drive axis a few degrees off)
+        is modelled as noise on those axes instead of being declared impossible by a zero variance.
+    gate_probability: χ² gate of the landmark updates (``null`` disables it).
+    lag: seconds a message may arrive late and still be applied in order.
+    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when the bag has none), ``identity``,
+        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
+    initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for SE3),
+        or one number for all.
+    sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
+        initial_pose), or ``null`` when the clouds are in the body frame.
+    max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
+
+    Self-calibration (``docs/eskf.md``, "Self-calibration"; all off by default). Each one adds states to the filter
+    (a ``Bundle`` state, paper section V-C), estimated online from the odometry and landmark readings alone;
+    the pose and its marginal covariance are what the replay reports.
+
+    odometry_calibration: prior standard deviations of the odometry calibration (c_s, c_α, c_ω, e_x, e_y): speed
+        scale error, crab angle [rad] (drive axis off body x), turn-rate scale error, and the body frame's
+        position [m] relative to the centre of rotation (``lie_estimation.filter.calibration``); 0 fixes an entry at 0.
+        ``null``: off.
+    odometry_calibration_density: random-walk PSD of those five (one number or five; 0: constant).
+    sensor_offset_sigma: prior σ [m] of the error of the sensor's position in ``sensor_extrinsic`` (one number
+        or one per axis): the position is estimated.
+    sensor_delay_sigma: prior σ [s] of the landmark sensor's delay (the reading stamped t was taken at t − τ);
+        τ is estimated, together with the current odometry interval's twist error (``docs/eskf.md``).
+    range_bias_sigma: prior σ [m] of a constant range bias per landmark, estimated. Needs polar clouds.
+
+    twist_bias_sigma: prior standard deviations of a constant additive bias of the odometry twist (one number or
+        6, ROS order vx vy vz wx wy wz; 3 for SE2: vx vy wz), estimated with the pose
+        (:class:`lie_estimation.filter.eskf.BiasedTwistModel`: u = (ṽ − b)·dt); 0 fixes an axis. ``null``: off. Not
+        with the self-calibration keys above.
+    twist_bias_density: random-walk PSD of that bias (one number or one per axis; 0: constant).
+    sensor_pose_sigma: stationary standard deviations of a time-correlated error of the landmark sensor's pose
+        relative to the body (one number or one per axis of the pose tangent, (ρ, θ): 3 for SE2, 6 for SE3; 0
+        switches an axis off), a first-order Gauss-Markov state of time constant ``sensor_pose_tau``
+        (:mod:`lie_estimation.filter.sensor_offset`): the part of the landmark errors common to one reading's landmarks
+        and to successive readings, which white per-landmark noise cannot represent. ``null``: off. Combines
+        with every other key.
+    sensor_pose_tau: that error's time constant [s] (> 0; the correlation over a lag Δ is exp(−Δ/τ)).
+    stereo_camera: the intrinsics ``{fu, fv, cu, cv, baseline}`` ([px], [px], [px], [px], [m]; the entries of
+        ``sensor_msgs/CameraInfo``'s P of a rectified pair) for landmark clouds in the stereo pixel field set
+        (``ul, vl, ur, vr``: ``docs/bag_schema.md``), which the native stereo model
+        (:class:`lie_estimation.sensors.stereo.StereoLandmarkModel`) reads; ``sensor_extrinsic`` is then the left
+        camera's optical frame. Required for such clouds, ignored otherwise.
+    """
+
+    mode: Optional[str] = None
+    odom_topic: str = bagio.ODOM_TOPIC
+    landmarks_topic: str = bagio.LANDMARKS_TOPIC
+    ground_truth_topic: str = bagio.GROUND_TRUTH_TOPIC
+    noise: str = "sample"
+    twist_covariance: Optional[Sequence[float]] = None
+    twist_variance_floor: Optional[Sequence[float]] = None
+    gate_probability: Optional[float] = 0.999
+    lag: float = 0.5
+    initial_pose: Any = "ground_truth"
+    initial_sigma: Any = (0.05, 0.05, 0.02)
+    sensor_extrinsic: Any = None
+    max_dt: float = 0.2
+    rpe_distance: float = 1.0
+    alignment: str = "none"
+    odometry_calibration: Optional[Sequence[float]] = None
+    odometry_calibration_density: Any = 0.0
+    sensor_offset_sigma: Any = None
+    sensor_delay_sigma: Optional[float] = None
+    range_bias_sigma: Optional[float] = None
+    twist_bias_sigma: Any = None
+    twist_bias_density: Any = 0.0
+    stereo_camera: Any = None
+    sensor_pose_sigma: Any = None
+    sensor_pose_tau: float = 1.0
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @property
+    def calibrated(self) -> bool:
+        """Whether any self-calibration state is switched on (the filter's state is then a Bundle)."""
+        return any(v is not None for v in (self.odometry_calibration, self.sensor_offset_sigma,
+                                           self.sensor_delay_sigma, self.range_bias_sigma))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> "ReplayParams":
+        """Read parameters from a YAML mapping (:mod:`lie_estimation.io.yamlio`: safe, YAML 1.2 numbers such as
+        ``1e-4``); every error is one line naming the file, the line and the key (unknown keys included)."""
+        from ..io.yamlio import YAMLInputError, load_yaml
+
+        path = Path(path)
+        data, lines = load_yaml(path, "parameter file")
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise YAMLInputError(path, "expected a mapping of parameter names to values")
+        try:
+            return cls.from_dict(data, source=None)
+        except ParameterValueError as e:
+            raise YAMLInputError(path, e.problem if e.name else str(e), lines.get(e.name), e.name) from None
+
+    @classmethod
+    def from_dict(cls, data: dict, source: Optional[str] = "parameters") -> "ReplayParams":
+        """From a mapping of field names; raises :class:`ParameterValueError` (a ValueError) naming the key."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted((k for k in data if k not in known), key=str)
+        prefix = "" if source is None else f"{source}: "
+        if unknown:
+            err = ParameterValueError(
+                str(unknown[0]),
+                f"unknown parameter(s) {', '.join(map(str, unknown))}; known: {', '.join(sorted(known))}")
+            err.args = (prefix + err.problem,)
+            raise err
+        try:
+            return cls(**data)
+        except ParameterValueError as e:
+            e.args = (prefix + str(e),)
+            raise
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{prefix}{e}") from None
+
+
+class InputMismatchError(ValueError):
+    """Inputs that do not belong together (a map of another dimension than the bag's clouds, say): a usage error."""
+
+
+class ParameterValueError(ValueError):
+    """A replay parameter with a bad value: ``name`` is the key, ``problem`` what is wrong with it."""
+
+    def __init__(self, name: Optional[str], problem: str) -> None:
+        self.name, self.problem = name, problem
+        super().__init__(f"{name}: {problem}" if name else problem)
+
+
+def _bad(name: str, want: str, value: Any) -> ParameterValueError:
+    return ParameterValueError(name, f"must be {want}, got {value!r}")
+
+
+def _numbers(name: str, value: Any, sizes: tuple, want: str, low: float = -math.inf,
+             strict: bool = False) -> np.ndarray:
+    """``value`` as a flat float array of one of ``sizes``, every entry finite and >= low (> low if strict)."""
+    items = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
+    try:
+        obj = np.asarray(items, dtype=object)
+    except ValueError:
+        raise _bad(name, want, value) from None
+    flat = obj.reshape(-1)
+    if obj.ndim != 1 or not all(isinstance(x, (int, float, np.integer, np.floating))
+                                and not isinstance(x, (bool, np.bool_)) for x in flat):
+        raise _bad(name, want, value)
+    a = flat.astype(np.float64)
+    if a.size not in sizes or not np.all(np.isfinite(a)) or np.any(a <= low if strict else a < low):
+        raise _bad(name, want, value)
+    return a
+
+
+def _scalar(name: str, value: Any, want: str, low: float, high: float = math.inf, open_low: bool = False,
+            optional: bool = False) -> None:
+    if value is None and optional:
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise _bad(name, want, value)
+    v = float(value)
+    if not (math.isfinite(v) and (v > low if open_low else v >= low) and v <= high):
+        raise _bad(name, want, value)
+
+
+def _pose_value(name: str, value: Any, mode: Optional[str], words: tuple = ()) -> None:
+    """A pose parameter: one of ``words``, or [x, y, θ] (SE2) / [x, y, z, qx, qy, qz, qw] (SE3), finite."""
+    if isinstance(value, str) and value in words:
+        return
+    forms = {"se2": (3,), "se3": (7,)}.get(mode or "", (3, 7))
+    want = " or ".join([repr(w) for w in words]
+                       + [f for n, f in ((3, "[x, y, θ]"), (7, "[x, y, z, qx, qy, qz, qw]")) if n in forms])
+    if mode:
+        want += f" (mode {mode})"
+    a = _numbers(name, value, forms, want + ", finite numbers")
+    try:
+        (SE2.from_xytheta(*a) if a.size == 3 else SE3(a))
+    except ValueError as err:
+        raise ParameterValueError(name, f"not a valid pose: {err}") from None
+
+
+def _validate(p: "ReplayParams") -> None:
+    """Every field of ``p`` (types, shapes, finiteness, ranges), with the node's rules where both have the key
+    (``nodes/params.py``); raises :class:`ParameterValueError` naming the first bad one."""
+    from ..filter.calibration import CALIBRATION_NAMES
+    from ..eval.metrics import ALIGNMENTS
+
+    def choice(name: str, options: tuple, optional: bool = False) -> None:
+        v = getattr(p, name)
+        if not (v is None and optional) and (not isinstance(v, str) or v not in options):
+            raise _bad(name, " or ".join(repr(o) for o in options) + (" or null" if optional else ""), v)
+
+    choice("mode", tuple(GROUPS), optional=True)
+    for name in ("odom_topic", "landmarks_topic", "ground_truth_topic"):
+        v = getattr(p, name)
+        if not isinstance(v, str) or not v.strip() or v.strip() != v:
+            raise _bad(name, "a topic name", v)
+    choice("noise", ("sample", "density"))
+    for name in ("twist_covariance", "twist_variance_floor"):
+        if getattr(p, name) is not None:
+            _numbers(name, getattr(p, name), (6,), "6 variances >= 0 (vx vy vz wx wy wz)", low=0.0)
+    _scalar("gate_probability", p.gate_probability, "a probability in (0, 1] or null (no gate)", 0.0, 1.0,
+            open_low=True, optional=True)
+    _scalar("lag", p.lag, "a number of seconds in [0, 3600]", 0.0, 3600.0)
+    _pose_value("initial_pose", p.initial_pose, p.mode, ("ground_truth", "identity"))
+    sizes = {"se2": (1, 3), "se3": (1, 3, 6)}.get(p.mode or "", (1, 3, 6))
+    _numbers("initial_sigma", p.initial_sigma, sizes,
+             f"{' or '.join(map(str, sizes))} standard deviation(s) > 0 (tangent order)", low=0.0, strict=True)
+    if p.sensor_extrinsic is not None:
+        _pose_value("sensor_extrinsic", p.sensor_extrinsic, p.mode)
+    _scalar("max_dt", p.max_dt, "a number of seconds > 0", 0.0, open_low=True)
+    _scalar("rpe_distance", p.rpe_distance, "a distance > 0 [m]", 0.0, open_low=True)
+    choice("alignment", ALIGNMENTS)
+    nc = len(CALIBRATION_NAMES)
+    for name, sizes, allow_none in (("odometry_calibration", (nc,), True),
+                                    ("odometry_calibration_density", (1, nc), False),
+                                    ("sensor_offset_sigma", (1, 2, 3), True),
+                                    ("sensor_delay_sigma", (1,), True),
+                                    ("range_bias_sigma", (1,), True),
+                                    ("twist_bias_sigma", (1, 3, 6), True),
+                                    ("twist_bias_density", (1, 3, 6), False),
+                                    ("sensor_pose_sigma", (1, 3, 6), True)):
+        v = getattr(p, name)
+        if v is None and allow_none:
+            continue
+        what = " or ".join(str(n) for n in sizes)
+        extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
+        _numbers(name, v, sizes, f"{what} number(s) >= 0{extra}", low=0.0)
+    _scalar("sensor_pose_tau", p.sensor_pose_tau, "a time constant > 0 [s]", 0.0, open_low=True)
+    if p.twist_bias_sigma is not None and p.calibrated:
+        raise ParameterValueError("twist_bias_sigma", "cannot be combined with the self-calibration keys")
+    if p.stereo_camera is not None:
+        from ..sensors.stereo import StereoCamera
+
+        try:
+            StereoCamera.from_mapping(p.stereo_camera)
+        except (AttributeError, TypeError, ValueError) as err:
+            raise ParameterValueError("stereo_camera", str(err).removeprefix("stereo_camera: ")) from None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 1: the bag
+# ----------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class BagEvents:
+    """What :func:`read_bag` decoded: filter events in log-time order, ground truth, and counts."""
+
+    events: list
+    ground_truth: Optional[Trajectory]
+    counts: dict
+    messages: int
+    unknown_ids: set
+    landmark_frames: set
+    polar: bool
+    read_time: float
+    stereo: bool = False
+    """The landmark clouds are stereo pixel quadruples (points (k, 4))."""
+    truncation: Optional[str] = None
+    """How much of a damaged bag could not be read (:attr:`lie_estimation.io.bagio.Bag.truncation`), None if whole."""
+    landmarks_read: bool = True
+    """Whether the landmark topic was read (False: no map or no such topic, dead reckoning)."""
+
+
+_POSE = struct.Struct("<7d")
+
+
+def _pose_stamped_cdr(data: Any) -> tuple[int, tuple]:
+    """(stamp_ns, (x, y, z, qx, qy, qz, qw)) of a little-endian CDR geometry_msgs/PoseStamped, without a message.
+
+    Layout: 4-byte encapsulation, stamp (2 x uint32), frame_id (uint32 length + bytes), then 7 doubles aligned to
+    8 relative to the payload start. Big-endian or truncated data raise MessageError (the caller falls back to the
+    full deserialiser for anything unusual).
+    """
+    if len(data) < 16 or data[0] != 0 or data[1] != 1:
+        raise MessageError("bad_cdr", "not little-endian plain CDR")
+    sec, nsec, flen = struct.unpack_from("<IIL", data, 4)
+    pos = ((16 + flen - 4 + 7) & ~7) + 4
+    if pos + 56 > len(data):
+        raise MessageError("bad_cdr", "truncated")
+    return sec * 1_000_000_000 + nsec, _POSE.unpack_from(data, pos)
+
+
+def _element(group: type, value: Any, what: str) -> Any:
+    if value is None:
+        return None
+    v = np.asarray(value, dtype=np.float64).reshape(-1)
+    if group is SE2 and v.shape == (3,):
+        return SE2.from_xytheta(*v)
+    if v.shape == (group._nparams,):
+        return group(v)
+    raise ValueError(f"{what} for {group.__name__} must be {'[x, y, θ]' if group is SE2 else '[x, y, z, qx, qy, qz, qw]'}")
+
+
+def _have(topics: dict) -> str:
+    return ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
+
+
+def cloud_dimension(msg: Any) -> Optional[tuple[int, str]]:
+    """(2 or 3, what says so) of a landmark PointCloud2 (``docs/bag_schema.md``), None when it cannot tell.
+
+    3-D: stereo pixels, an ``elevation`` field (polar), the 3-D covariance fields (``cov_zz``...), or a ``sigma``
+    cloud with a nonzero ``z``; 2-D: polar without elevation, the 2-D covariance fields only (a 2-D cloud carries
+    ``z`` = 0 for RViz), or no ``z`` field. A ``sigma`` cloud whose z are all 0 could be either.
+    """
+    names = {str(f.name) for f in msg.fields}
+    if is_stereo_cloud(msg):
+        return 3, "stereo pixel fields ul, vl, ur, vr"
+    if is_polar_cloud(msg):
+        return (3, "polar fields with elevation") if "elevation" in names else (2, "polar fields without elevation")
+    if "cov_zz" in names:
+        return 3, "3D covariance fields cov_xz, cov_yz, cov_zz"
+    if "cov_xx" in names:
+        return 2, "2D covariance fields cov_xx, cov_xy, cov_yy only"
+    if "z" not in names:
+        return 2, "no z field"
+    z = landmarks_from_cloud(msg, 3).points[:, 2]
+    return (3, "nonzero z") if np.any(z != 0.0) else None
+
+
+def bag_landmark_dimension(path: str | Path, params: ReplayParams) -> Optional[tuple[int, str]]:
+    """The dimension of the bag's landmark clouds (:func:`cloud_dimension` of the first of its first 100 clouds that
+    tells; None: no landmark topic, or none of them tells), with what tells it (for messages)."""
+    with bagio.open_bag(path, quiet=True) as bag:
+        if params.landmarks_topic not in bag.topics:
+            return None
+        for k, raw in enumerate(bag.raw([params.landmarks_topic])):
+            if k >= 100:  # undecided (or malformed, which the replay's counts report) after this many
+                break
+            try:
+                found = cloud_dimension(bag.deserialize(raw.data, raw.msgtype))
+            except (MessageError, ValueError, AttributeError):
+                continue
+            if found is not None:
+                return found
+    return None
+
+
+def read_bag(
+    path: str | Path, landmark_map: Optional[LandmarkMap], params: ReplayParams, group: type,
+    progress: Progress = None
+) -> BagEvents:
+    """Decode the bag's schema topics into timeline events (odometry, landmarks) and the ground truth.
+
+    Without a map (``landmark_map`` None) the landmark topic is not read: the events are odometry alone (dead
+    reckoning). A bag without the landmark topic is read the same way.
+    """
+    t0 = time.perf_counter()
+    bag = bagio.open_bag(path)
+    with bag:
+        topics = bag.topics
+        if params.odom_topic not in topics:
+            raise ValueError(f"{path}: required topic {params.odom_topic} not in the bag (it has: {_have(topics)})"
+                             + (f"; {bag.truncation}" if bag.truncation else ""))
+        use_landmarks = landmark_map is not None and params.landmarks_topic in topics
+        if landmark_map is None:
+            landmark_map = LandmarkMap([], dim=group.dim)
+        odom_type = topics[params.odom_topic].msgtype
+        if odom_type not in (bagio.ODOMETRY, bagio.TWIST_WITH_COVARIANCE_STAMPED, bagio.TWIST_STAMPED):
+            raise ValueError(f"{path}: {params.odom_topic} has type {odom_type}, not an odometry or twist message")
+        default_cov = None if params.twist_covariance is None else np.diag(params.twist_covariance)
+        if odom_type == bagio.TWIST_STAMPED and default_cov is None:
+            raise ValueError(f"{params.odom_topic} is TwistStamped (no covariance): set twist_covariance")
+        decode_twist = bagio.TwistDecoder(odom_type, default_cov)
+        gt_topic = params.ground_truth_topic if params.ground_truth_topic in topics else None
+        gt_type = topics[gt_topic].msgtype if gt_topic else None
+        wanted = ([params.odom_topic] + ([params.landmarks_topic] if use_landmarks else [])
+                  + ([gt_topic] if gt_topic else []))
+        counts = {"odometry": 0, "landmark_messages": 0, "ground_truth": 0, "malformed": 0,
+                  "malformed_odometry": 0, "malformed_landmarks": 0, "malformed_ground_truth": 0}
+        events: list = []
+        gt_stamps: list = []
+        gt_params: list = []
+        unknown: set = set()
+        frames: set = set()
+        polar = cartesian = stereo = False
+        floor = None if params.twist_variance_floor is None else np.asarray(params.twist_variance_floor, float)
+        floored: tuple = (None, None)
+        known = set(int(i) for i in landmark_map.ids)
+        messages = 0
+        dim = landmark_map.dim
+        total = max(1, sum(topics[t].count for t in wanted))
+        for raw in bag.raw(wanted):
+            messages += 1
+            if progress is not None and not messages & 1023:
+                progress("reading", messages / total)
+            try:
+                if raw.topic == params.odom_topic:
+                    r = decode_twist(raw.data)
+                    if r.covariance is None:
+                        raise MessageError("no_covariance", "odometry twist without covariance")
+                    cov = r.covariance
+                    if floor is not None:
+                        # the decoder reuses one read-only array while the bytes repeat: floor each array once
+                        if cov is not floored[0]:
+                            c = np.array(cov)
+                            c[np.diag_indices(6)] = np.maximum(np.diag(c), floor)
+                            c.setflags(write=False)
+                            floored = (cov, c)
+                        cov = floored[1]
+                    events.append(OdometryEvent(r.stamp_ns, r.twist, cov))
+                    counts["odometry"] += 1
+                elif raw.topic == params.landmarks_topic:
+                    msg = bag.deserialize(raw.data, raw.msgtype)
+                    if is_stereo_cloud(msg):  # ul, vl, ur, vr field set: docs/bag_schema.md
+                        lm = stereo_landmarks_from_cloud(msg)
+                        stereo = True
+                    elif is_polar_cloud(msg):  # range, bearing(, elevation) field set: docs/bag_schema.md
+                        lm = polar_landmarks_from_cloud(msg, dim)
+                        polar = True
+                    else:
+                        lm = landmarks_from_cloud(msg, dim)
+                        cartesian = True
+                    unknown.update(int(i) for i in lm.ids if int(i) not in known)
+                    frames.add(lm.frame_id)
+                    events.append(LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances))
+                    counts["landmark_messages"] += 1
+                else:
+                    p = None
+                    if gt_type == bagio.POSE_STAMPED:
+                        try:
+                            stamp, p = _pose_stamped_cdr(raw.data)
+                        except MessageError:
+                            pass
+                    if p is None:
+                        r = pose_from_message(bag.deserialize(raw.data, raw.msgtype), SE3)
+                        stamp, p = r.stamp_ns, r.pose.params
+                    gt_stamps.append(stamp)
+                    gt_params.append(p)  # validated below, all at once
+                    counts["ground_truth"] += 1
+            except (MessageError, ValueError):
+                counts["malformed"] += 1
+                counts["malformed_" + ("odometry" if raw.topic == params.odom_topic else
+                                       "landmarks" if raw.topic == params.landmarks_topic else "ground_truth")] += 1
+        truncation = bag.truncation
+    ground_truth = None
+    if gt_stamps:
+        stamps = np.asarray(gt_stamps, dtype=np.int64)
+        p = np.asarray(gt_params, dtype=np.float64)
+        q = np.linalg.norm(p[:, 3:], axis=1)
+        good = np.isfinite(p).all(axis=1) & (np.abs(q - 1.0) <= 1e-6)
+        counts["malformed"] += int(np.count_nonzero(~good))
+        counts["malformed_ground_truth"] += int(np.count_nonzero(~good))
+        counts["ground_truth"] -= int(np.count_nonzero(~good))
+        order = np.argsort(stamps[good], kind="stable")
+        stamps, p = stamps[good][order], p[good][order]
+        keep = np.concatenate([[True], np.diff(stamps) > 0])  # the schema asks for unique stamps; keep the first
+        if keep.any() and len(stamps):
+            traj = Trajectory(stamps[keep], SE3(p[keep]))
+            ground_truth = traj.to_se2() if group is SE2 else traj
+    if polar + cartesian + stereo > 1:
+        raise ValueError(f"{path}: {params.landmarks_topic} mixes landmark field sets (Cartesian, polar, stereo)")
+    if stereo and dim != 3:
+        raise ValueError(f"{path}: stereo pixel clouds need a 3D map (SE3), the map is {dim}D")
+    return BagEvents(events, ground_truth, counts, messages, unknown, frames, polar, time.perf_counter() - t0,
+                     stereo, truncation, use_landmarks)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 2: the filter
+# ----------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class FilterRun:
+    """The estimates of :func:`run_filter` (one per processed event, revisions last) and the counters."""
+
+    estimates: Trajectory
+    nis: tuple
+    counters: dict
+    run_time: float
+    raw: list
+    calibration: Optional[dict] = None
+    """The self-calibration states at the end (:func:`calibration_estimate`), None without them."""
+
+
+def initial_state(group: type, params: ReplayParams, ground_truth: Optional[Trajectory]) -> tuple:
+    """X0 and P0 from the parameters (``initial_pose``, ``initial_sigma``)."""
+    if isinstance(params.initial_pose, str):
+        if params.initial_pose == "ground_truth":
+            X0 = ground_truth.poses[0] if ground_truth is not None and len(ground_truth) else group.identity()
+        elif params.initial_pose == "identity":
+            X0 = group.identity()
+        else:
+            raise ValueError(f"initial_pose must be 'ground_truth', 'identity' or a pose, got {params.initial_pose!r}")
+    else:
+        X0 = _element(group, params.initial_pose, "initial_pose")
+    sigma = np.asarray(params.initial_sigma, dtype=np.float64).reshape(-1)
+    if sigma.size == 1:
+        sigma = np.full(group.DoF, sigma[0])
+    elif group is SE3 and sigma.size == 3:  # (position, position, angle) given for SE2 use: spread to SE3
+        sigma = np.array([sigma[0], sigma[1], sigma[0], sigma[2], sigma[2], sigma[2]])
+    if sigma.shape != (group.DoF,) or not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
+        raise ValueError(f"initial_sigma must hold {group.DoF} positive numbers for {group.__name__}")
+    return X0, np.diag(sigma**2)
+
+
+def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
+                callback: Optional[Callable[[Estimate], None]] = None, *, polar: bool = False,
+                stereo: bool = False) -> Timeline:
+    """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
+
+    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds, ``stereo``
+    the native stereo model for pixel clouds (``params.stereo_camera`` required; its readings have 4 numbers per
+    landmark, the model's ``measurement_dim``). With any
+    self-calibration parameter set (:attr:`ReplayParams.calibrated`) the state is ``Bundle(pose, calibration
+    blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0. ``sensor_pose_sigma`` appends the
+    Gauss-Markov sensor-pose block last, to any of these states (:mod:`lie_estimation.filter.sensor_offset`).
+    """
+    extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
+    process: Any = None
+    stereo_model = None
+    if stereo:
+        from ..sensors.stereo import StereoLandmarkModel
+
+        if polar:
+            raise ValueError("polar and stereo landmark models are exclusive")
+        if params.stereo_camera is None:
+            raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
+                             "baseline} in the parameters (docs/bag_schema.md)")
+        if group is not SE3:
+            raise ValueError("stereo pixel clouds need an SE3 filter (a 3D map)")
+        stereo_model = StereoLandmarkModel(params.stereo_camera, extrinsic)
+    if params.calibrated:
+        X0, P0, process, model = calibrated_filter_parts(group, params, landmark_map, X0, P0, extrinsic, polar,
+                                                         stereo_model)
+    else:
+        if params.twist_bias_sigma is not None:
+            X0, P0, process = _twist_bias_parts(group, params, X0, P0)
+        if stereo_model is not None:
+            model = stereo_model
+        elif polar:
+            from ..sensors.polar import PolarLandmarkModel
+
+            model = PolarLandmarkModel(extrinsic)
+        else:  # None: the filter's default, the Cartesian model in the body frame
+            model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
+    if params.sensor_pose_sigma is not None:
+        X0, P0, process, model = _sensor_pose_parts(group, params, X0, P0, process, model)
+    eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
+    return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
+
+
+def _sensor_pose_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray, process: Any, model: Any) -> tuple:
+    """The state, covariance and models with the Gauss-Markov sensor-pose offset block appended (the pose stays
+    block 0; :mod:`lie_estimation.filter.sensor_offset`)."""
+    from ..filter.eskf import BodyTwistModel
+    from ..filter.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel, augment_state
+
+    sigma = np.asarray(params.sensor_pose_sigma, dtype=np.float64).reshape(-1)
+    if sigma.size not in (1, group.DoF):
+        raise ValueError(f"sensor_pose_sigma must be 1 or {group.DoF} numbers for {group.__name__} (tangent order)")
+    X0, P0, block = augment_state(X0, P0, sigma)
+    process = GaussMarkovOffsetProcess(BodyTwistModel() if process is None else process,
+                                       np.broadcast_to(sigma, (group.DoF,)), float(params.sensor_pose_tau),
+                                       block=block)
+    model = SensorPoseOffsetModel(CartesianLandmarkModel() if model is None else model, block=block)
+    return X0, P0, process, model
+
+
+def _twist_bias_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray) -> tuple:
+    """(Bundle(pose, Rn.of(DoF) twist bias), P0, BiasedTwistModel) from ``twist_bias_sigma`` / ``_density``."""
+    from ..filter.eskf import BiasedTwistModel
+    from ..lie.rn import Rn
+
+    k = group.DoF
+    sig = np.asarray(params.twist_bias_sigma, dtype=np.float64).reshape(-1)
+    dens = np.asarray(params.twist_bias_density, dtype=np.float64).reshape(-1)
+    for name, v in (("twist_bias_sigma", sig), ("twist_bias_density", dens)):
+        if v.size not in (1, k):
+            raise ValueError(f"{name} must be 1 or {k} numbers for {group.__name__}")
+    P = np.zeros((2 * k, 2 * k))
+    P[:k, :k] = P0
+    P[k:, k:] = np.diag(np.broadcast_to(sig, (k,)) ** 2)  # a zero σ keeps that axis at 0 (and its P row at 0)
+    return Bundle(X0, Rn(np.zeros(k))), P, BiasedTwistModel(np.broadcast_to(dens, (k,)).copy())
+
+
+def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
+                            extrinsic: Any, polar: bool, stereo_model: Any = None) -> tuple:
+    """(X0, P0, process model, landmark model) of the self-calibrating filter (``docs/eskf.md``).
+
+    ``stereo_model`` (a :class:`~lie_estimation.sensors.stereo.StereoLandmarkModel`): the readings are stereo pixels, and
+    its projection replaces the polar/Cartesian measurement function of the calibrated model.
+
+    The state is Bundle(pose, Rn.of(5) odometry calibration[, Rn.of(dim) sensor offset][, Rn.of(1) sensor
+    delay, Rn.of(pose DoF) twist error of the current odometry interval][, Rn.of(m) range biases]), with
+    block-diagonal prior covariance from the parameters. The odometry block
+    is always there (zero prior and zero density when ``odometry_calibration`` is null: the plain body-twist model)
+    because the delay needs the motion model's twist.
+    """
+    from ..lie.bundle import Bundle
+    from ..filter.calibration import CALIBRATION_NAMES, CalibratedPolarLandmarkModel, OdometryCalibrationModel
+    from ..sensors.polar import BiasedPolarLandmarkModel
+    from ..lie.rn import Rn
+
+    nc = len(CALIBRATION_NAMES)
+    if (not polar or stereo_model is not None) and params.range_bias_sigma is not None:
+        raise ValueError("range_bias_sigma needs polar landmark clouds (range, bearing fields: docs/bag_schema.md)")
+    cal_sigma = np.zeros(nc) if params.odometry_calibration is None else params.odometry_calibration
+    density = 0.0 if params.odometry_calibration is None else params.odometry_calibration_density
+    blocks: list = [X0, Rn(np.zeros(nc))]
+    sigmas: list = [np.asarray(cal_sigma, dtype=np.float64).reshape(-1)]
+    dim = landmark_map.dim
+    offset_block = delay_block = bias_block = None
+    if params.sensor_offset_sigma is not None:
+        offset_block = len(blocks)
+        blocks.append(Rn(np.zeros(dim)))
+        s = np.asarray(params.sensor_offset_sigma, dtype=np.float64).reshape(-1)
+        if s.size not in (1, dim):
+            raise ValueError(f"sensor_offset_sigma must be 1 or {dim} numbers for a {dim}D map")
+        sigmas.append(np.broadcast_to(s, (dim,)))
+    if params.sensor_delay_sigma is not None:
+        delay_block = len(blocks)
+        blocks.append(Rn(np.zeros(1)))
+        sigmas.append(np.full(1, float(params.sensor_delay_sigma)))
+    noise_block = None
+    if params.sensor_delay_sigma is not None:
+        # the twist error of the current odometry interval, so that the delayed pose's dependence on it is
+        # modelled (docs/eskf.md, "Self-calibration"); its covariance is set at every new interval
+        noise_block = len(blocks)
+        blocks.append(Rn(np.zeros(group.DoF)))
+        sigmas.append(np.zeros(group.DoF))
+    if params.range_bias_sigma is not None:
+        bias_block = len(blocks)
+        blocks.append(Rn(np.zeros(len(landmark_map))))
+        sigmas.append(np.full(len(landmark_map), float(params.range_bias_sigma)))
+    P0 = np.asarray(P0, dtype=np.float64)
+    k = P0.shape[0]
+    extra = np.concatenate(sigmas) ** 2
+    P = np.zeros((k + extra.size, k + extra.size))
+    P[:k, :k] = P0
+    P[k:, k:] = np.diag(extra)
+    process = OdometryCalibrationModel(density, noise_block=noise_block)
+    if polar or stereo_model is not None or offset_block is not None or delay_block is not None:
+        index = BiasedPolarLandmarkModel.index_from_map(landmark_map) if bias_block is not None else None
+        model: Any = CalibratedPolarLandmarkModel(
+            extrinsic, offset_block=offset_block, delay_block=delay_block, motion=process,
+            range_bias_block=bias_block, index=index, polar=polar,
+            projection=None if stereo_model is None else stereo_model.project,
+            measurement_dim=None if stereo_model is None else stereo_model.measurement_dim)
+    else:
+        model = CartesianLandmarkModel(extrinsic)
+    return Bundle(*blocks), P, process, model
+
+
+def calibration_estimate(timeline: Timeline) -> Optional[dict]:
+    """The self-calibration states' final estimates and standard deviations (None for a plain pose state)."""
+    from ..lie.bundle import Bundle
+    from ..filter.calibration import CALIBRATION_NAMES, OdometryCalibrationModel
+    from ..filter.eskf import BiasedTwistModel
+    from ..filter.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel
+
+    eskf = timeline.eskf
+    X, P = eskf.X, eskf.P
+    if not isinstance(X, Bundle):
+        return None
+    process, model = eskf.process_model, eskf.landmark_model
+    names: dict = {}
+    if isinstance(process, GaussMarkovOffsetProcess):
+        names[process.block] = "sensor_pose"
+        process = process.inner
+    if isinstance(model, SensorPoseOffsetModel):
+        model = model.inner
+    if isinstance(process, BiasedTwistModel):
+        names[process.bias_block] = "twist_bias"
+    elif isinstance(process, OdometryCalibrationModel):
+        names[process.calibration_block] = "odometry"
+        for attr, name in (("offset_block", "sensor_offset"), ("delay_block", "sensor_delay"),
+                           ("range_bias_block", "range_bias")):
+            b = getattr(model, attr, None)
+            if b is not None:
+                names[b] = name
+    types = type(X).types
+    offsets = np.cumsum([0] + [t.DoF for t in types])
+    out = {}
+    for b, name in sorted(names.items()):
+        o, n = int(offsets[b]), types[b].DoF
+        value = X.elements[b].params.tolist()
+        sd = np.sqrt(np.maximum(np.diag(P)[o:o + n], 0.0)).tolist()
+        if name == "odometry":
+            out[name] = {c: (v, s) for c, v, s in zip(CALIBRATION_NAMES, value, sd)}
+        else:
+            out[name] = {"value": value, "sigma": sd}
+    return out
+
+
+def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) -> FilterRun:
+    """Feed the events one by one, as a live node receives them, and collect every estimate."""
+    t0 = time.perf_counter()
+    out: list[Estimate] = []
+    add = timeline.add
+    n = max(1, len(events))
+    for i, ev in enumerate(events):
+        out.extend(add(ev))
+        if progress is not None and not i & 1023:
+            progress("filter", i / n)
+    out.extend(timeline.flush())
+    run_time = time.perf_counter() - t0
+    nis_values, nis_dofs = [], []
+    for e in out:
+        if not e.revised:
+            for c in e.corrections:
+                if c.accepted:
+                    nis_values.append(c.d2)
+                    nis_dofs.append(c.dof)
+    stamps = [e.stamp_ns for e in out]
+    group = timeline.eskf.group
+    if issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
+        group = group.types[0]
+        k = group.DoF
+        if out:
+            poses = group(np.stack([e.X.elements[0].params for e in out]))
+            covs = np.stack([e.P[:k, :k] for e in out])
+    elif out:
+        poses = group(np.stack([e.X.params for e in out]))
+        covs = np.stack([e.P for e in out])
+    if out:
+        est = Trajectory.from_sequence(stamps, poses, covs, duplicates="last")
+    else:
+        est = Trajectory(np.zeros(0, dtype=np.int64), group.identity((0,)), np.zeros((0, group.DoF, group.DoF)))
+    counters = dict(timeline.eskf.stats.as_dict())
+    counters.update({f"timeline_{k}": v for k, v in timeline.stats.as_dict().items()})
+    return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out,
+                     calibration_estimate(timeline))
+
+
+def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajectory]:
+    """The odometry twists integrated from X0 with the filter's interval rule (twist at t_k over (t_{k-1}, t_k])."""
+    odo = [e for e in events if isinstance(e, OdometryEvent)]
+    if len(odo) < 2:
+        return None
+    odo.sort(key=lambda e: e.stamp_ns)
+    stamps = np.array([e.stamp_ns for e in odo], dtype=np.int64)
+    tw = np.stack([np.asarray(e.twist, dtype=np.float64) for e in odo])
+    if group is SE2 and tw.shape[1] == 6:
+        tw = tw[:, [0, 1, 5]]
+    dt = np.diff(stamps) * 1e-9
+    # One Exp per step in a batch, then the running product on single elements (tuples: no arrays in the loop).
+    steps = [group._wrap(tuple(r)) for r in group.exp(tw[1:] * dt[:, None]).params.tolist()]
+    X = group._wrap(tuple(X0.params.tolist()))
+    poses = [X]
+    for E in steps:
+        X = X @ E
+        poses.append(X)
+    params = np.array([P._v for P in poses])
+    keep = np.concatenate([[True], np.diff(stamps) > 0])
+    return Trajectory(stamps[keep], group(params[keep]))
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Stage 3: everything together
+# ----------------------------------------------------------------------------------------------------------------
+@dataclasses.dataclass
+class ReplayResult:
+    params: ReplayParams
+    group: type
+    landmark_map: LandmarkMap
+    bag: BagEvents
+    run: FilterRun
+    dead_reckoning: Optional[Trajectory]
+    report: Any
+    total_time: float
+    dead_reckoning_only: bool = False
+    """No landmark was used (no map, or no landmark topic in the bag): the estimate is dead reckoning."""
+    notes: list = dataclasses.field(default_factory=list)
+    """Lines the report must show first (dead reckoning, a truncated bag)."""
+    rejections: dict = dataclasses.field(default_factory=dict)
+    """:func:`rejection_summary` of the run."""
+
+
+def choose_group(params: ReplayParams, landmark_map: Optional[LandmarkMap], map_name: Any,
+                 cloud: Optional[tuple[int, str]], topic: str) -> type:
+    """The filter's group from ``mode``, the map and the bag's landmark clouds, which must agree.
+
+    ``cloud`` is :func:`bag_landmark_dimension`'s answer. A 2-D map with 3-D clouds (an SE3 bag) or a 3-D map with
+    2-D clouds is an error naming both; the one exception is an explicit ``mode: se2`` with a 2-D map, which reads
+    the x, y of 3-D Cartesian clouds (``messages.landmarks_from_cloud``). Without a map or clouds: ``mode``,
+    else SE3 (planar motion stays planar in SE3).
+    """
+    mode_dim = GROUPS[params.mode].dim if params.mode else None
+    if landmark_map is not None:
+        if mode_dim is not None and landmark_map.dim != mode_dim:
+            raise InputMismatchError(f"the map {map_name} is {landmark_map.dim}D but mode {params.mode} needs "
+                             f"{mode_dim}D landmarks")
+        cartesian = cloud is not None and "polar" not in cloud[1] and "stereo" not in cloud[1]
+        if cloud is not None and cloud[0] != landmark_map.dim and not (mode_dim == 2 and cloud[0] == 3 and cartesian):
+            raise InputMismatchError(
+                f"the map {map_name} is {landmark_map.dim}D ({'SE2' if landmark_map.dim == 2 else 'SE3'}) but the "
+                f"bag's {topic} clouds are {cloud[0]}D ({cloud[1]}): use the map the bag was recorded with")
+        return SE2 if landmark_map.dim == 2 else SE3
+    if mode_dim is not None:
+        if cloud is not None and cloud[0] < mode_dim:
+            raise InputMismatchError(f"mode {params.mode} needs 3D landmark clouds but the bag's {topic} clouds are "
+                             f"{cloud[0]}D ({cloud[1]})")
+        return GROUPS[params.mode]
+    if cloud is not None:
+        return SE2 if cloud[0] == 2 else SE3
+    return SE3
+
+
+def rejection_summary(bag: BagEvents, counters: dict) -> dict:
+    """What share of the inputs the run did not use, by reason (``docs/metrics.md``, "Rejected inputs").
+
+    Two fractions, of landmark *readings* (one per landmark in a cloud: gated, invalid, unknown id) and of
+    *messages* (malformed, dropped as too late, invalid odometry), and ``rejected_fraction``, the larger one.
+    ``no_reading_accepted`` is true when landmark readings were offered and none was accepted (always an error).
+    """
+    accepted = int(counters.get("accepted", 0))
+    rejected_readings = {k: int(counters.get(k, 0)) for k in ("gated", "invalid", "unknown_id")}
+    offered = accepted + sum(rejected_readings.values())
+    messages = int(bag.messages)
+    rejected_messages = {"malformed": int(bag.counts.get("malformed", 0)),
+                         "dropped_too_late": int(counters.get("timeline_too_late", 0)),
+                         "invalid_odometry": int(counters.get("timeline_invalid_odometry", 0))}
+    f_readings = sum(rejected_readings.values()) / offered if offered else 0.0
+    f_messages = min(1.0, sum(rejected_messages.values()) / messages) if messages else 0.0
+    landmark_messages = int(bag.counts.get("landmark_messages", 0)) + int(bag.counts.get("malformed_landmarks", 0))
+    return {
+        "landmark_readings": offered,
+        "accepted_readings": accepted,
+        "rejected_readings": rejected_readings,
+        "readings_rejected_fraction": f_readings,
+        "messages": messages,
+        "rejected_messages": rejected_messages,
+        "messages_rejected_fraction": f_messages,
+        "rejected_fraction": max(f_readings, f_messages),
+        # readings existed (decoded, or in clouds that could not be decoded or came too late) and none was used
+        "no_reading_accepted": bool(bag.landmarks_read and accepted == 0 and landmark_messages > 0 and (
+            offered > 0 or bag.counts.get("malformed_landmarks", 0) > 0 or rejected_messages["dropped_too_late"] > 0)),
+    }
+
+
+def replay(
+    bag_path: str | Path,
+    map_path: str | Path | LandmarkMap | None,
+    params: ReplayParams | None = None,
+    progress: Progress = None,
+) -> ReplayResult:
+    """Read, filter and evaluate one bag; raises FileNotFoundError/ValueError with a clear message on bad input.
+
+    ``map_path`` None, or a bag without the landmark topic, is a dead-reckoning replay: the filter runs on the
+    odometry alone (:attr:`ReplayResult.dead_reckoning_only`, said in :attr:`ReplayResult.notes`).
+    """
+    from ..eval.metrics import evaluate
+
+    params = params or ReplayParams()
+    if map_path is None or isinstance(map_path, LandmarkMap):
+        landmark_map = map_path
+    else:
+        landmark_map = LandmarkMap.from_yaml(map_path)
+    t0 = time.perf_counter()  # after the map: its loading is not part of the messages/s
+    cloud = bag_landmark_dimension(bag_path, params)
+    group = choose_group(params, landmark_map, map_path, cloud, params.landmarks_topic)
+    bag = read_bag(bag_path, landmark_map, params, group, progress)
+    notes: list = []
+    if bag.truncation:
+        notes.append(f"warning: {bag.truncation}")
+    if not bag.landmarks_read:
+        why = (f"no {params.landmarks_topic} topic in the bag" if landmark_map is not None
+               else "no landmark map given" + ("" if cloud is None else
+                                               f" ({params.landmarks_topic} is in the bag but not used)"))
+        notes.append(f"dead reckoning: {why}; the estimate is the odometry integrated from the initial pose")
+        if landmark_map is None:
+            landmark_map = LandmarkMap([], dim=group.dim)
+    if bag.counts["odometry"] == 0:
+        raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
+    if bag.unknown_ids:
+        ids = sorted(bag.unknown_ids)
+        shown = ", ".join(map(str, ids[:10])) + (" ..." if len(ids) > 10 else "")
+        raise ValueError(
+            f"the map {map_path} is missing landmark id(s) seen in the bag: {shown} ({len(ids)} in all); "
+            "use the map the bag was recorded with"
+        )
+    sensor_frames = bag.landmark_frames - {bagio.BASE_FRAME, ""}
+    if sensor_frames and params.sensor_extrinsic is None:
+        raise ValueError(
+            f"landmark clouds are in frame(s) {', '.join(sorted(sensor_frames))}, not {bagio.BASE_FRAME}: "
+            "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
+        )
+    X0, P0 = initial_state(group, params, bag.ground_truth)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, polar=bag.polar,
+                                                 stereo=bag.stereo), progress)
+    dr = dead_reckoning(bag.events, X0, group)
+    counters = dict(run.counters)
+    counters["malformed_messages"] = bag.counts["malformed"]
+    total = time.perf_counter() - t0
+    report = evaluate(
+        run.estimates, bag.ground_truth, max_dt=params.max_dt, rpe_distance=params.rpe_distance,
+        alignment=params.alignment, nis=run.nis, dead_reckoning=dr, counters=counters,
+        messages=bag.messages, run_time=total,
+    )
+    return ReplayResult(params, group, landmark_map, bag, run, dr, report, total, not bag.landmarks_read, notes,
+                        rejection_summary(bag, run.counters))
+
+
+def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:
+    """Copy the input bag with the estimates on /localisation/pose (:func:`write_estimates`)."""
+    write_estimates(bag_path, out_path, result.run.estimates, overwrite=overwrite)
+
+
+def write_estimates(bag_path: str | Path, out_path: str | Path, est: Trajectory, overwrite: bool = True) -> None:
+    """Copy every topic of the input bag and add ``est`` on /localisation/pose (PoseWithCovarianceStamped in
+    ``map``), in log-time order, each estimate logged at its stamp.
+
+    An estimate topic already in the input (a previous result) is replaced, not interleaved with the new one.
+    The input's rosbag2 custom_data, MCAP metadata records and attachments are copied. Written through
+    :class:`bagio.BagWriter`: staged next to ``out_path`` and renamed into place when complete.
+    """
+    from ..io.messages import MessageTypes, pose_with_covariance_stamped
+
+    types = MessageTypes.rosbags(bagio.typestore())
+    extras = bagio.read_extras(bag_path)
+    with bagio.open_bag(bag_path) as src, bagio.BagWriter(out_path, overwrite=overwrite) as out:
+        out.copy_extras(extras)
+        out.add_topic(bagio.POSE_TOPIC, bagio.POSE_WITH_COVARIANCE_STAMPED)
+        k = 0
+
+        def flush_until(t: int) -> None:
+            nonlocal k
+            while k < len(est) and int(est.stamps[k]) <= t:
+                stamp = int(est.stamps[k])
+                msg = pose_with_covariance_stamped(est.poses[k], est.covariances[k], stamp, types=types)
+                out.write(bagio.POSE_TOPIC, stamp, msg)
+                k += 1
+
+        kept = [t for t in src.topics if t != bagio.POSE_TOPIC]
+        for raw in src.raw(kept):
+            out.write_raw(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
+            flush_until(raw.log_time_ns)
+        flush_until(np.iinfo(np.int64).max)
