@@ -30,7 +30,8 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from lie_estimation.sensors.landmarks import LandmarkMap
-from lie_estimation.pipelines.replay import GROUPS, ReplayParams, initial_state
+from lie_estimation.lie import GROUPS
+from lie_estimation.pipelines.replay import ReplayParams, initial_state
 from lie_estimation.lie.se2 import SE2
 from lie_estimation.lie.se3 import SE3
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera

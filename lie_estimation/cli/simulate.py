@@ -6,7 +6,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from lie_estimation.pipelines.simulate import GROUPS, SCENARIOS, SimulationConfig
+from lie_estimation.lie import GROUPS
+from lie_estimation.pipelines.simulate import SCENARIOS, SimulationConfig
 
 from . import COMMANDS, CommandError, output_plan
 

@@ -17,6 +17,7 @@ import numpy as np
 from ..lie.base import LieGroup
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
+from ..lie.so2 import wrap_angle
 from .trajectory import DEFAULT_MAX_DT, Trajectory, associate, dead_reckoning
 
 __all__ = [
@@ -54,10 +55,6 @@ def _rmse(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
 def _check_pair(est: LieGroup, gt: LieGroup) -> None:
     if type(est) is not type(gt) or type(est) not in (SE2, SE3):
         raise TypeError(f"need two SE2 or two SE3 batches, got {type(est).__name__} and {type(gt).__name__}")
@@ -79,7 +76,7 @@ def pose_errors(est: LieGroup, gt: LieGroup) -> tuple[np.ndarray, np.ndarray]:
     _check_pair(est, gt)
     dp = est.translation - gt.translation
     if isinstance(est, SE2):
-        dth = _wrap(est.angle - gt.angle)[..., None]
+        dth = wrap_angle(est.angle - gt.angle)[..., None]
     else:
         dth = est.rotation.lminus(gt.rotation)
     return dp, dth

@@ -9,7 +9,15 @@ import numpy as np
 from .kernels import as_array, evaluate
 from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _first_bad_index
 
-__all__ = ["SO2"]
+__all__ = ["SO2", "wrap_angle"]
+
+_TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle(a: ArrayLike, centre: float = 0.0) -> np.ndarray:
+    """Angles mapped into [centre - π, centre + π): the one angle wrap of the library (bearings, heading errors)."""
+    a = np.asarray(a, dtype=np.float64)
+    return centre + np.mod(a - centre + np.pi, _TWO_PI) - np.pi
 
 UNIT_TOLERANCE = 1e-6
 """Parameters whose rotation part is off unit norm by more than this are rejected rather than renormalised."""

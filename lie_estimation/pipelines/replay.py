@@ -24,6 +24,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from ..io import bagio
+from ..lie import GROUPS
 from ..lie.bundle import Bundle
 from ..filter.eskf import ESKF
 from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
@@ -43,7 +44,6 @@ __all__ = [
 Progress = Optional[Callable[[str, float], None]]
 """Called as progress(stage, fraction done) now and then, for a progress bar."""
 
-GROUPS = {"se2": SE2, "se3": SE3}
 
 
 @dataclasses.dataclass(frozen=True)

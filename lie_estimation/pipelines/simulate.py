@@ -50,13 +50,13 @@ import numpy as np
 
 from ..lie.kernels import PORTABLE as _P
 from ..lie.kernels import evaluate_portable
+from ..lie import GROUPS
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 
 __all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
 
 SCENARIOS = ("circle", "figure8", "random_walk")
-GROUPS = {"se2": SE2, "se3": SE3}
 _STREAMS = ("layout", "motion", "odometry", "landmark_noise", "outliers", "dropout", "odom_dropout", "unmapped")
 
 

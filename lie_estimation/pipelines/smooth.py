@@ -31,7 +31,8 @@ import numpy as np
 from ..lie.base import LieGroup
 from ..filter.eskf import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
-from .replay import GROUPS, ReplayParams, _element, initial_state, read_bag
+from ..lie import GROUPS
+from .replay import ReplayParams, _element, initial_state, read_bag
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent

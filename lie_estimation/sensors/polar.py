@@ -29,6 +29,7 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..lie.bundle import Bundle
+from ..lie.so2 import wrap_angle
 from .landmarks import observe, pose_of
 
 __all__ = [
@@ -39,15 +40,6 @@ __all__ = [
     "wrap_angle",
     "check_sensor_geometry",
 ]
-
-_TWO_PI = 2.0 * math.pi
-
-
-def wrap_angle(a: Any, centre: float = 0.0) -> np.ndarray:
-    """Angles mapped into [centre - π, centre + π)."""
-    a = np.asarray(a, dtype=np.float64)
-    return centre + np.mod(a - centre + math.pi, _TWO_PI) - math.pi
-
 
 def cartesian_to_polar(p: Any) -> tuple[np.ndarray, np.ndarray]:
     """(polar (..., n), J (..., n, n)) of points p (..., n) for n = 2 (range, bearing) or 3 (+ elevation).
