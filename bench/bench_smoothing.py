@@ -133,7 +133,8 @@ LITW_ATE_TARGET = 0.0305
 def _litw_problem():
     """The imported bag, read once per process: (group, events, map, params, X0, P0, extrinsic, ground truth)."""
     from lie_estimation.sensors.landmarks import LandmarkMap
-    from lie_estimation.pipelines.replay import ReplayParams, _element, initial_state, read_bag
+    from lie_estimation.filter.params import initial_state, pose_element as _element
+    from lie_estimation.pipelines.replay import ReplayParams, read_bag
     from lie_estimation.lie.se2 import SE2
 
     bag_path = LITW_DIR / "lost_in_the_woods.mcap"

@@ -15,7 +15,6 @@ front end is ``localisation replay`` (``lie_estimation/cli/replay.py``).
 from __future__ import annotations
 
 import dataclasses
-import math
 import struct
 import time
 from pathlib import Path
@@ -27,6 +26,7 @@ from ..io import bagio
 from ..lie import GROUPS
 from ..lie.bundle import Bundle
 from ..filter.eskf import ESKF
+from ..filter.params import ParameterValueError, initial_state, pose_element as _element
 from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
 from ..io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
 from ..io.messages import (MessageError, is_stereo_cloud, landmarks_from_cloud, pose_from_message, stereo_landmarks_from_cloud)
@@ -34,6 +34,7 @@ from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..eval.trajectory import Trajectory
+from .params import InputMismatchError, ReplayParams
 
 __all__ = [
     "ReplayParams", "ParameterValueError", "InputMismatchError", "BagEvents", "FilterRun", "ReplayResult",
@@ -43,262 +44,6 @@ __all__ = [
 
 Progress = Optional[Callable[[str, float], None]]
 """Called as progress(stage, fraction done) now and then, for a progress bar."""
-
-
-
-@dataclasses.dataclass(frozen=True)
-class ReplayParams:
-    """Filter and evaluation parameters of a replay (YAML keys are the field names).
-
-    Every field is checked on construction, with the node's rules where the node has the key (``nodes/params.py``):
-    types, shapes, finiteness and ranges; a bad value raises :class:`ParameterValueError` naming the key.
-    :meth:`from_yaml` reads the file with :mod:`lie_estimation.io.yamlio` (YAML 1.2 numbers such as ``1e-4``).
-
-    mode: ``se2`` or ``se3``; default: from the map's dimension.
-    odom_topic, landmarks_topic, ground_truth_topic: the schema's topics (``docs/bag_schema.md``).
-    noise: how the odometry twist covariance scales with the interval: ``sample`` (the covariance of the
-        averaged twist reported per message, as the simulator writes it) or ``density`` (a white-noise PSD).
-        See ``docs/eskf.md``.
-    twist_covariance: diagonal (6 numbers, ROS order vx vy vz wx wy wz) used when a message has none
-        (TwistStamped, or an all-zero covariance).
-    twist_variance_floor: lower bounds (6 numbers, ROS order) for the diagonal of every odometry twist covariance:
-        motion the odometry cannot see but the robot makes (wheel slip sideways, a drive axis a few degrees off)
-        is modelled as noise on those axes instead of being declared impossible by a zero variance.
-    gate_probability: χ² gate of the landmark updates (``null`` disables it).
-    lag: seconds a message may arrive late and still be applied in order.
-    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when the bag has none), ``identity``,
-        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
-    initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for SE3),
-        or one number for all.
-    sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
-        initial_pose), or ``null`` when the clouds are in the body frame.
-    max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
-
-    Self-calibration (``docs/eskf.md``, "Self-calibration"; all off by default). Each one adds states to the filter
-    (a ``Bundle`` state, paper section V-C), estimated online from the odometry and landmark readings alone;
-    the pose and its marginal covariance are what the replay reports.
-
-    odometry_calibration: prior standard deviations of the odometry calibration (c_s, c_α, c_ω, e_x, e_y): speed
-        scale error, crab angle [rad] (drive axis off body x), turn-rate scale error, and the body frame's
-        position [m] relative to the centre of rotation (``lie_estimation.filter.calibration``); 0 fixes an entry at 0.
-        ``null``: off.
-    odometry_calibration_density: random-walk PSD of those five (one number or five; 0: constant).
-    sensor_offset_sigma: prior σ [m] of the error of the sensor's position in ``sensor_extrinsic`` (one number
-        or one per axis): the position is estimated.
-    sensor_delay_sigma: prior σ [s] of the landmark sensor's delay (the reading stamped t was taken at t − τ);
-        τ is estimated, together with the current odometry interval's twist error (``docs/eskf.md``).
-    range_bias_sigma: prior σ [m] of a constant range bias per landmark, estimated. Needs polar clouds.
-
-    twist_bias_sigma: prior standard deviations of a constant additive bias of the odometry twist (one number or
-        6, ROS order vx vy vz wx wy wz; 3 for SE2: vx vy wz), estimated with the pose
-        (:class:`lie_estimation.filter.eskf.BiasedTwistModel`: u = (ṽ − b)·dt); 0 fixes an axis. ``null``: off. Not
-        with the self-calibration keys above.
-    twist_bias_density: random-walk PSD of that bias (one number or one per axis; 0: constant).
-    sensor_pose_sigma: stationary standard deviations of a time-correlated error of the landmark sensor's pose
-        relative to the body (one number or one per axis of the pose tangent, (ρ, θ): 3 for SE2, 6 for SE3; 0
-        switches an axis off), a first-order Gauss-Markov state of time constant ``sensor_pose_tau``
-        (:mod:`lie_estimation.filter.sensor_offset`): the part of the landmark errors common to one reading's landmarks
-        and to successive readings, which white per-landmark noise cannot represent. ``null``: off. Combines
-        with every other key.
-    sensor_pose_tau: that error's time constant [s] (> 0; the correlation over a lag Δ is exp(−Δ/τ)).
-    stereo_camera: the intrinsics ``{fu, fv, cu, cv, baseline}`` ([px], [px], [px], [px], [m]; the entries of
-        ``sensor_msgs/CameraInfo``'s P of a rectified pair) for landmark clouds in the stereo pixel field set
-        (``ul, vl, ur, vr``: ``docs/bag_schema.md``), which the native stereo model
-        (:class:`lie_estimation.sensors.stereo.StereoLandmarkModel`) reads; ``sensor_extrinsic`` is then the left
-        camera's optical frame. Required for such clouds, ignored otherwise.
-    """
-
-    mode: Optional[str] = None
-    odom_topic: str = bagio.ODOM_TOPIC
-    landmarks_topic: str = bagio.LANDMARKS_TOPIC
-    ground_truth_topic: str = bagio.GROUND_TRUTH_TOPIC
-    noise: str = "sample"
-    twist_covariance: Optional[Sequence[float]] = None
-    twist_variance_floor: Optional[Sequence[float]] = None
-    gate_probability: Optional[float] = 0.999
-    lag: float = 0.5
-    initial_pose: Any = "ground_truth"
-    initial_sigma: Any = (0.05, 0.05, 0.02)
-    sensor_extrinsic: Any = None
-    max_dt: float = 0.2
-    rpe_distance: float = 1.0
-    alignment: str = "none"
-    odometry_calibration: Optional[Sequence[float]] = None
-    odometry_calibration_density: Any = 0.0
-    sensor_offset_sigma: Any = None
-    sensor_delay_sigma: Optional[float] = None
-    range_bias_sigma: Optional[float] = None
-    twist_bias_sigma: Any = None
-    twist_bias_density: Any = 0.0
-    stereo_camera: Any = None
-    sensor_pose_sigma: Any = None
-    sensor_pose_tau: float = 1.0
-
-    def __post_init__(self) -> None:
-        _validate(self)
-
-    @property
-    def calibrated(self) -> bool:
-        """Whether any self-calibration state is switched on (the filter's state is then a Bundle)."""
-        return any(v is not None for v in (self.odometry_calibration, self.sensor_offset_sigma,
-                                           self.sensor_delay_sigma, self.range_bias_sigma))
-
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> "ReplayParams":
-        """Read parameters from a YAML mapping (:mod:`lie_estimation.io.yamlio`: safe, YAML 1.2 numbers such as
-        ``1e-4``); every error is one line naming the file, the line and the key (unknown keys included)."""
-        from ..io.yamlio import YAMLInputError, load_yaml
-
-        path = Path(path)
-        data, lines = load_yaml(path, "parameter file")
-        if data is None:
-            data = {}
-        if not isinstance(data, dict):
-            raise YAMLInputError(path, "expected a mapping of parameter names to values")
-        try:
-            return cls.from_dict(data, source=None)
-        except ParameterValueError as e:
-            raise YAMLInputError(path, e.problem if e.name else str(e), lines.get(e.name), e.name) from None
-
-    @classmethod
-    def from_dict(cls, data: dict, source: Optional[str] = "parameters") -> "ReplayParams":
-        """From a mapping of field names; raises :class:`ParameterValueError` (a ValueError) naming the key."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted((k for k in data if k not in known), key=str)
-        prefix = "" if source is None else f"{source}: "
-        if unknown:
-            err = ParameterValueError(
-                str(unknown[0]),
-                f"unknown parameter(s) {', '.join(map(str, unknown))}; known: {', '.join(sorted(known))}")
-            err.args = (prefix + err.problem,)
-            raise err
-        try:
-            return cls(**data)
-        except ParameterValueError as e:
-            e.args = (prefix + str(e),)
-            raise
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{prefix}{e}") from None
-
-
-class InputMismatchError(ValueError):
-    """Inputs that do not belong together (a map of another dimension than the bag's clouds, say): a usage error."""
-
-
-class ParameterValueError(ValueError):
-    """A replay parameter with a bad value: ``name`` is the key, ``problem`` what is wrong with it."""
-
-    def __init__(self, name: Optional[str], problem: str) -> None:
-        self.name, self.problem = name, problem
-        super().__init__(f"{name}: {problem}" if name else problem)
-
-
-def _bad(name: str, want: str, value: Any) -> ParameterValueError:
-    return ParameterValueError(name, f"must be {want}, got {value!r}")
-
-
-def _numbers(name: str, value: Any, sizes: tuple, want: str, low: float = -math.inf,
-             strict: bool = False) -> np.ndarray:
-    """``value`` as a flat float array of one of ``sizes``, every entry finite and >= low (> low if strict)."""
-    items = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
-    try:
-        obj = np.asarray(items, dtype=object)
-    except ValueError:
-        raise _bad(name, want, value) from None
-    flat = obj.reshape(-1)
-    if obj.ndim != 1 or not all(isinstance(x, (int, float, np.integer, np.floating))
-                                and not isinstance(x, (bool, np.bool_)) for x in flat):
-        raise _bad(name, want, value)
-    a = flat.astype(np.float64)
-    if a.size not in sizes or not np.all(np.isfinite(a)) or np.any(a <= low if strict else a < low):
-        raise _bad(name, want, value)
-    return a
-
-
-def _scalar(name: str, value: Any, want: str, low: float, high: float = math.inf, open_low: bool = False,
-            optional: bool = False) -> None:
-    if value is None and optional:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise _bad(name, want, value)
-    v = float(value)
-    if not (math.isfinite(v) and (v > low if open_low else v >= low) and v <= high):
-        raise _bad(name, want, value)
-
-
-def _pose_value(name: str, value: Any, mode: Optional[str], words: tuple = ()) -> None:
-    """A pose parameter: one of ``words``, or [x, y, θ] (SE2) / [x, y, z, qx, qy, qz, qw] (SE3), finite."""
-    if isinstance(value, str) and value in words:
-        return
-    forms = {"se2": (3,), "se3": (7,)}.get(mode or "", (3, 7))
-    want = " or ".join([repr(w) for w in words]
-                       + [f for n, f in ((3, "[x, y, θ]"), (7, "[x, y, z, qx, qy, qz, qw]")) if n in forms])
-    if mode:
-        want += f" (mode {mode})"
-    a = _numbers(name, value, forms, want + ", finite numbers")
-    try:
-        (SE2.from_xytheta(*a) if a.size == 3 else SE3(a))
-    except ValueError as err:
-        raise ParameterValueError(name, f"not a valid pose: {err}") from None
-
-
-def _validate(p: "ReplayParams") -> None:
-    """Every field of ``p`` (types, shapes, finiteness, ranges), with the node's rules where both have the key
-    (``nodes/params.py``); raises :class:`ParameterValueError` naming the first bad one."""
-    from ..filter.calibration import CALIBRATION_NAMES
-    from ..eval.metrics import ALIGNMENTS
-
-    def choice(name: str, options: tuple, optional: bool = False) -> None:
-        v = getattr(p, name)
-        if not (v is None and optional) and (not isinstance(v, str) or v not in options):
-            raise _bad(name, " or ".join(repr(o) for o in options) + (" or null" if optional else ""), v)
-
-    choice("mode", tuple(GROUPS), optional=True)
-    for name in ("odom_topic", "landmarks_topic", "ground_truth_topic"):
-        v = getattr(p, name)
-        if not isinstance(v, str) or not v.strip() or v.strip() != v:
-            raise _bad(name, "a topic name", v)
-    choice("noise", ("sample", "density"))
-    for name in ("twist_covariance", "twist_variance_floor"):
-        if getattr(p, name) is not None:
-            _numbers(name, getattr(p, name), (6,), "6 variances >= 0 (vx vy vz wx wy wz)", low=0.0)
-    _scalar("gate_probability", p.gate_probability, "a probability in (0, 1] or null (no gate)", 0.0, 1.0,
-            open_low=True, optional=True)
-    _scalar("lag", p.lag, "a number of seconds in [0, 3600]", 0.0, 3600.0)
-    _pose_value("initial_pose", p.initial_pose, p.mode, ("ground_truth", "identity"))
-    sizes = {"se2": (1, 3), "se3": (1, 3, 6)}.get(p.mode or "", (1, 3, 6))
-    _numbers("initial_sigma", p.initial_sigma, sizes,
-             f"{' or '.join(map(str, sizes))} standard deviation(s) > 0 (tangent order)", low=0.0, strict=True)
-    if p.sensor_extrinsic is not None:
-        _pose_value("sensor_extrinsic", p.sensor_extrinsic, p.mode)
-    _scalar("max_dt", p.max_dt, "a number of seconds > 0", 0.0, open_low=True)
-    _scalar("rpe_distance", p.rpe_distance, "a distance > 0 [m]", 0.0, open_low=True)
-    choice("alignment", ALIGNMENTS)
-    nc = len(CALIBRATION_NAMES)
-    for name, sizes, allow_none in (("odometry_calibration", (nc,), True),
-                                    ("odometry_calibration_density", (1, nc), False),
-                                    ("sensor_offset_sigma", (1, 2, 3), True),
-                                    ("sensor_delay_sigma", (1,), True),
-                                    ("range_bias_sigma", (1,), True),
-                                    ("twist_bias_sigma", (1, 3, 6), True),
-                                    ("twist_bias_density", (1, 3, 6), False),
-                                    ("sensor_pose_sigma", (1, 3, 6), True)):
-        v = getattr(p, name)
-        if v is None and allow_none:
-            continue
-        what = " or ".join(str(n) for n in sizes)
-        extra = f" ({', '.join(CALIBRATION_NAMES)})" if nc in sizes else ""
-        _numbers(name, v, sizes, f"{what} number(s) >= 0{extra}", low=0.0)
-    _scalar("sensor_pose_tau", p.sensor_pose_tau, "a time constant > 0 [s]", 0.0, open_low=True)
-    if p.twist_bias_sigma is not None and p.calibrated:
-        raise ParameterValueError("twist_bias_sigma", "cannot be combined with the self-calibration keys")
-    if p.stereo_camera is not None:
-        from ..sensors.stereo import StereoCamera
-
-        try:
-            StereoCamera.from_mapping(p.stereo_camera)
-        except (AttributeError, TypeError, ValueError) as err:
-            raise ParameterValueError("stereo_camera", str(err).removeprefix("stereo_camera: ")) from None
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -341,17 +86,6 @@ def _pose_stamped_cdr(data: Any) -> tuple[int, tuple]:
     if pos + 56 > len(data):
         raise MessageError("bad_cdr", "truncated")
     return sec * 1_000_000_000 + nsec, _POSE.unpack_from(data, pos)
-
-
-def _element(group: type, value: Any, what: str) -> Any:
-    if value is None:
-        return None
-    v = np.asarray(value, dtype=np.float64).reshape(-1)
-    if group is SE2 and v.shape == (3,):
-        return SE2.from_xytheta(*v)
-    if v.shape == (group._nparams,):
-        return group(v)
-    raise ValueError(f"{what} for {group.__name__} must be {'[x, y, θ]' if group is SE2 else '[x, y, z, qx, qy, qz, qw]'}")
 
 
 def _have(topics: dict) -> str:
@@ -532,27 +266,6 @@ class FilterRun:
     raw: list
     calibration: Optional[dict] = None
     """The self-calibration states at the end (:func:`calibration_estimate`), None without them."""
-
-
-def initial_state(group: type, params: ReplayParams, ground_truth: Optional[Trajectory]) -> tuple:
-    """X0 and P0 from the parameters (``initial_pose``, ``initial_sigma``)."""
-    if isinstance(params.initial_pose, str):
-        if params.initial_pose == "ground_truth":
-            X0 = ground_truth.poses[0] if ground_truth is not None and len(ground_truth) else group.identity()
-        elif params.initial_pose == "identity":
-            X0 = group.identity()
-        else:
-            raise ValueError(f"initial_pose must be 'ground_truth', 'identity' or a pose, got {params.initial_pose!r}")
-    else:
-        X0 = _element(group, params.initial_pose, "initial_pose")
-    sigma = np.asarray(params.initial_sigma, dtype=np.float64).reshape(-1)
-    if sigma.size == 1:
-        sigma = np.full(group.DoF, sigma[0])
-    elif group is SE3 and sigma.size == 3:  # (position, position, angle) given for SE2 use: spread to SE3
-        sigma = np.array([sigma[0], sigma[1], sigma[0], sigma[2], sigma[2], sigma[2]])
-    if sigma.shape != (group.DoF,) or not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
-        raise ValueError(f"initial_sigma must hold {group.DoF} positive numbers for {group.__name__}")
-    return X0, np.diag(sigma**2)
 
 
 def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,

@@ -32,7 +32,9 @@ from ..lie.base import LieGroup
 from ..filter.eskf import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
-from .replay import ReplayParams, _element, initial_state, read_bag
+from ..filter.params import initial_state, pose_element as _element
+from .params import ReplayParams
+from .replay import read_bag
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent

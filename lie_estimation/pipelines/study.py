@@ -29,7 +29,9 @@ from ..filter.eskf import BiasedTwistModel, BodyTwistModel, ESKF
 from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
 from ..io.messages import MessageError, landmarks_from_cloud, pose_from_message
 from ..eval.metrics import evaluate
-from .replay import ReplayParams, _element, dead_reckoning, initial_state
+from ..filter.params import initial_state, pose_element as _element
+from .params import ReplayParams
+from .replay import dead_reckoning
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
