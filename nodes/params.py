@@ -1,20 +1,21 @@
-"""Every parameter of the ``localisation`` node, in one place: declaration (with descriptors) and validation.
+"""Every parameter of the ``localisation`` node: declaration (with descriptors) and validation.
 
-:data:`PARAMETERS` lists each parameter once, with its default, type, range and description; :func:`declare`
-declares them all on a node and :func:`read` turns the values into a validated :class:`NodeConfig` or raises
-:class:`ParameterError` naming the parameter and what is wrong with it. ``docs/node.md`` and
-``config/localisation.yaml`` document the same list (a test keeps them in step).
+The table is :data:`PARAMETERS` (``param_specs.py``): each parameter once, with its default, type, range and
+description; the filter's parameters are the library's own fields (:class:`lie_estimation.filter.params.
+FilterParams`), so a value the node refuses, ``localisation replay --params`` refuses with the same words.
+:func:`declare` declares them all on a node and :func:`read` turns the values into a validated
+:class:`NodeConfig` or raises :class:`ParameterError` naming the parameter and what is wrong with it.
+``docs/node.md`` and ``config/localisation.yaml`` document the same list (a test keeps them in step).
 
 Parameters are declared with ``dynamic_typing`` so that a YAML ``lag: 1`` (an integer) is accepted for a double
 instead of failing with rclpy's type error; the types are checked here instead, with a message a user can act on.
 All parameters are read-only: the filter is built once from them (use the services to reset or re-enable it).
 
-What a user can get wrong before a value is read is checked here too: :func:`check_ros_arguments` reads every
-``--params-file`` and ``-p`` value before rcl parses them (a missing or unparsable file, or a duplicate key that
-rcl would silently resolve to its last value, is one :class:`ArgumentError` line naming file and line), and
-:func:`declare` warns about every parameter given to the node that it does not have: a typo (with the nearest
-name), a robot_localization key (with this node's equivalent, or that it is not supported), a params file none
-of whose sections applies to the node.
+What a user can get wrong before a value is read is checked too: :func:`check_ros_arguments`
+(``params_files.py``) reads every ``--params-file`` and ``-p`` value before rcl parses them, and :func:`declare`
+warns about every parameter given to the node that it does not have: a typo (with the nearest name), a
+robot_localization key (with this node's equivalent, or that it is not supported), a params file none of whose
+sections applies to the node.
 """
 
 from __future__ import annotations
@@ -24,33 +25,23 @@ import difflib
 import math
 import re
 import time
-from pathlib import Path
 from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.filter.params import ParameterValueError, check_field, initial_state, pose_value
 from lie_estimation.lie import GROUPS
-from lie_estimation.pipelines.replay import ReplayParams, initial_state
-from lie_estimation.lie.se2 import SE2
-from lie_estimation.lie.se3 import SE3
+from lie_estimation.pipelines.params import ReplayParams
+from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
+from .param_specs import ODOM_TYPES, PARAMETERS, SPECS, Spec
+from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .paths import PackagePathError, resolve_file
 
-__all__ = ["Spec", "PARAMETERS", "ODOM_TYPES", "ParameterError", "ArgumentError", "NodeConfig", "declare", "read",
-           "defaults", "ParamsFile", "check_ros_arguments", "unknown_parameters", "robot_localization_advice",
-           "rclpy_parameter_error"]
-
-ODOM_TYPES = {
-    "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
-    "Odometry": "nav_msgs/msg/Odometry",
-    "geometry_msgs/msg/TwistWithCovarianceStamped": "geometry_msgs/msg/TwistWithCovarianceStamped",
-    "TwistWithCovarianceStamped": "geometry_msgs/msg/TwistWithCovarianceStamped",
-    "geometry_msgs/msg/TwistStamped": "geometry_msgs/msg/TwistStamped",
-    "TwistStamped": "geometry_msgs/msg/TwistStamped",
-}
-"""Accepted values of ``odom_type`` (full ROS names and short ones) -> the full message type name."""
+__all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "ParameterError", "ArgumentError", "NodeConfig", "declare",
+           "read", "validate", "defaults", "descriptor", "ParamsFile", "check_ros_arguments", "read_params_file",
+           "unknown_parameters", "robot_localization_advice", "rclpy_parameter_error"]
 
 
 class ParameterError(ValueError):
@@ -62,129 +53,13 @@ class ParameterError(ValueError):
         super().__init__(f"parameter '{name}': {problem}")
 
 
-@dataclasses.dataclass(frozen=True)
-class Spec:
-    """One parameter: ``kind`` is string, bool, int, double, int_array or double_array; ``low``/``high`` give
-    the advertised range of a number (checked here too), ``choices`` the accepted strings."""
-
-    name: str
-    default: Any
-    kind: str
-    description: str
-    low: Optional[float] = None
-    high: Optional[float] = None
-    choices: tuple = ()
-
-
-PARAMETERS: tuple[Spec, ...] = (
-    Spec("mode", "se2", "string", "filter group: se2 (planar x, y, theta) or se3 (6-DoF); must match the map",
-         choices=("se2", "se3")),
-    Spec("lifecycle", False, "bool", "run as a managed (lifecycle) node, starting unconfigured"),
-    Spec("executor", "events", "string",
-         "executor of `localisation node`: events (rclpy's C++ EventsExecutor: less Python per message) or "
-         "single_threaded (rclpy's SingleThreadedExecutor)", choices=("events", "single_threaded")),
-    Spec("enabled", True, "bool", "process inputs from the start (otherwise wait for ~/enable)"),
-    Spec("map_frame", "map", "string", "frame of the landmark map, of the estimate and of every output"),
-    Spec("odom_frame", "odom", "string", "odometry frame: TF map->odom is broadcast from map_frame to it"),
-    Spec("base_link_frame", "base_link", "string", "body frame: child_frame_id of ~/odometry"),
-    Spec("world_frame", "", "string", "robot_localization compatibility: empty or equal to map_frame"),
-    Spec("odom_topic", "/odom", "string", "odometry input topic"),
-    Spec("odom_type", "nav_msgs/msg/Odometry", "string",
-         "odometry message type: nav_msgs/msg/Odometry, geometry_msgs/msg/TwistWithCovarianceStamped or "
-         "geometry_msgs/msg/TwistStamped", choices=tuple(ODOM_TYPES)),
-    Spec("landmarks_topic", "/landmarks", "string", "landmark readings (sensor_msgs/PointCloud2, docs/bag_schema.md)"),
-    Spec("initialpose_topic", "/initialpose", "string",
-         "geometry_msgs/PoseWithCovarianceStamped that re-initialises the filter (RViz 2D Pose Estimate); "
-         "empty for none"),
-    Spec("initial_pose_from_topic", "", "string",
-         "geometry_msgs/PoseStamped topic whose first message is the initial pose (inputs are held until it "
-         "arrives); empty for none"),
-    Spec("landmark_map_file", "", "string",
-         "landmark map YAML: package://<pkg>/<path>, absolute, or relative (to the working directory, then to "
-         "share/localisation); empty to use landmarks.ids/landmarks.positions"),
-    Spec("landmarks.ids", [], "int_array", "inline landmark map: the ids"),
-    Spec("landmarks.positions", [], "double_array",
-         "inline landmark map: positions, flat, 2 (se2) or 3 (se3) numbers per id"),
-    Spec("initial_pose", [], "double_array",
-         "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity"),
-    Spec("initial_sigma", [0.05, 0.05, 0.02], "double_array",
-         "standard deviations of the initial error in tangent order: 1 number, 3 (se2; for se3 spread as "
-         "rho, rho, theta) or 6 (se3)"),
-    Spec("noise", "sample", "string", "odometry covariance convention: sample (per message) or density (PSD)",
-         choices=("sample", "density")),
-    Spec("twist_covariance", [], "double_array",
-         "6 variances (vx vy vz wx wy wz) used when a message has no covariance; required for TwistStamped"),
-    Spec("twist_variance_floor", [], "double_array",
-         "6 lower bounds (vx vy vz wx wy wz) for the diagonal of every odometry twist covariance; empty for none"),
-    Spec("landmark_model", "cartesian", "string",
-         "landmark clouds: cartesian (x, y, z fields), polar (range, bearing, elevation fields) or stereo "
-         "(ul, vl, ur, vr pixel fields; needs stereo_camera and an SE3 map)",
-         choices=("cartesian", "polar", "stereo")),
-    Spec("stereo_camera", [], "double_array",
-         "fu fv cu cv baseline of the rectified stereo pair (px px px px m) for landmark_model stereo; "
-         "sensor_extrinsic is then the left camera's optical frame"),
-    Spec("gate_probability", 0.999, "double", "chi-square gate of the landmark updates; 1 disables it",
-         low=0.0, high=1.0),
-    Spec("lag", 0.5, "double", "seconds a message may arrive late and still be applied in order",
-         low=0.0, high=3600.0),
-    Spec("sensor_extrinsic", [], "double_array",
-         "base_link->sensor pose of the landmark clouds, same form as initial_pose; empty when they are in "
-         "base_link"),
-    Spec("publish_rate", 0.0, "double",
-         "0: publish every update; > 0: publish at this rate (Hz), predicted to the current ROS time",
-         low=0.0, high=1000.0),
-    Spec("max_extrapolation", 1.0, "double",
-         "publish_rate > 0: longest prediction (s) past the last estimate; staler estimates are not published",
-         low=0.0, high=3600.0),
-    Spec("publish_revisions", False, "bool",
-         "also publish estimates recomputed after a late message (stamps may then repeat or go back)"),
-    Spec("publish_tf", True, "bool", "broadcast TF map->odom (needs tf2_ros and nav_msgs/Odometry input)"),
-    Spec("require_tf", False, "bool",
-         "with publish_tf: stop (exit 2 / failed configure) when TF map->odom cannot be broadcast, instead of "
-         "running on with a warning and a WARN diagnostic"),
-    Spec("map_republish_period", 2.0, "double",
-         "seconds between republications of ~/landmark_map and ~/landmark_markers (for late VOLATILE "
-         "subscribers such as RViz2's default displays); 0: only once, on activation (still transient local)",
-         low=0.0, high=3600.0),
-    Spec("planar_variance", 0.0, "double", "se2: variance of z, rot_x, rot_y in the published ROS covariances",
-         low=0.0, high=1e12),
-    Spec("input_qos", "sensor_data", "string", "QoS of the inputs: sensor_data (best effort) or reliable",
-         choices=("sensor_data", "reliable")),
-    Spec("input_queue_depth", 100, "int", "keep-last depth of the odometry and pose input subscriptions",
-         low=1, high=100000),
-    Spec("landmarks_queue_depth", 1000, "int",
-         "keep-last depth of the landmark subscription: the readings that wait through a stall of the node "
-         "(1000 = 10 s at 100 Hz)", low=1, high=100000),
-    Spec("coalesce_odometry_after", 20, "int",
-         "when more odometry messages than this wait at once (the node is behind), consecutive ones are merged "
-         "into one prediction (odometry is shed, never landmark readings); 0 never merges", low=0, high=100000),
-    Spec("output_queue_depth", 100, "int", "keep-last depth of the outputs (reliable)", low=1, high=100000),
-    Spec("diagnostics_period", 1.0, "double", "seconds between /diagnostics messages; 0 for none",
-         low=0.0, high=3600.0),
-    Spec("pose_timeout", 2.0, "double",
-         "diagnostics go WARN when no pose has been published for this many seconds while active; 0 disables",
-         low=0.0, high=3600.0),
-    Spec("max_position_sigma", 10.0, "double",
-         "diagnostics go WARN when the position standard deviation exceeds this (m); 0 disables",
-         low=0.0, high=1e9),
-    Spec("max_future_stamp", 1.0, "double",
-         "reject inputs stamped more than this many seconds after the node's clock; 0 disables the check",
-         low=0.0, high=1e9),
-    Spec("marker_scale", 0.3, "double", "diameter (m) of the landmark spheres in ~/landmark_markers",
-         low=0.0, high=1000.0),
-    Spec("log_throttle_period", 5.0, "double", "seconds between repeated warnings of one kind",
-         low=0.0, high=3600.0),
-)
-
-SPECS = {s.name: s for s in PARAMETERS}
-
-
 def defaults() -> dict:
     """The default value of every parameter, by name."""
     return {s.name: s.default for s in PARAMETERS}
 
 
-def _descriptor(spec: Spec) -> Any:
+def descriptor(spec: Spec) -> Any:
+    """The rclpy ParameterDescriptor of ``spec`` (read-only, dynamically typed, with its range)."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType
 
     types = {
@@ -217,6 +92,9 @@ def _descriptor(spec: Spec) -> Any:
     return d
 
 
+_descriptor = descriptor  # its former name, which nodes/node.py still uses
+
+
 def declare(node: Any, params_files: Sequence["ParamsFile"] = ()) -> None:
     """Declare every parameter of :data:`PARAMETERS` on ``node`` (taking the overrides of its params file), then
     warn, one line each, about what the node was given and does not use (:func:`unknown_parameters`).
@@ -234,7 +112,7 @@ def declare(node: Any, params_files: Sequence["ParamsFile"] = ()) -> None:
         if node.has_parameter(spec.name):
             continue
         try:
-            node.declare_parameter(spec.name, spec.default, _descriptor(spec))
+            node.declare_parameter(spec.name, spec.default, descriptor(spec))
         except InvalidParameterValueException as err:  # outside the advertised range
             raise ParameterError(spec.name, f"out of range [{spec.low:g}, {spec.high:g}] ({err})") from None
         except InvalidParameterTypeException as err:  # pragma: no cover - dynamic_typing accepts every type
@@ -371,128 +249,6 @@ def rclpy_parameter_error(err: Exception) -> "ParameterError":
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Params files and -p values, read before rcl parses them
-# ----------------------------------------------------------------------------------------------------------------
-class ArgumentError(ValueError):
-    """A ROS argument the node cannot start with (a params file missing, unreadable or malformed, a bad ``-p``);
-    the message is one line naming the file (and line) or the argument."""
-
-
-_VALUE_OPTIONS = {"-r", "--remap", "-p", "--param", "--params-file", "-e", "--enclave", "--log-level",
-                  "--log-config-file", "--log-file-name"}
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamsFile:
-    """A params file as read by :func:`check_ros_arguments`: ``sections`` maps each node name it has a
-    ``ros__parameters`` block for (``/localisation``, ``/**``, ``/ns/*``) to that block's parameter names."""
-
-    path: str
-    sections: dict
-
-    def sections_for(self, fqn: str) -> list[str]:
-        """The section names that apply to the node ``fqn`` (rcl's rule: ``/*`` one name, ``/**`` any)."""
-        return [s for s in self.sections if re.fullmatch(s.replace("/*", r"(/\w+)"), fqn)]
-
-
-def _yaml_error(where: str, err: Exception) -> ArgumentError:
-    mark = getattr(err, "problem_mark", None)
-    problem = getattr(err, "problem", None) or str(err)
-    at = f"{where}:{mark.line + 1}:{mark.column + 1}" if mark is not None else where
-    return ArgumentError(f"{at}: not valid YAML: {' '.join(str(problem).split())}")
-
-
-def _compose(text: str, where: str) -> Any:
-    import yaml
-
-    try:
-        return yaml.compose(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
-    except yaml.YAMLError as err:
-        raise _yaml_error(where, err) from None
-
-
-def _walk(node: Any, where: str, path: tuple, sections: dict, into: Optional[list]) -> None:
-    """Check ``node`` (a composed YAML node) for duplicate keys and collect the parameter names of each
-    ``ros__parameters`` block under its node name."""
-    import yaml
-
-    if not isinstance(node, yaml.MappingNode):  # a parameter's value (inside ros__parameters)
-        if into is not None:
-            into.append(".".join(path))
-        for item in node.value if isinstance(node, yaml.SequenceNode) else ():
-            _walk(item, where, path, sections, None)
-        return
-    seen: dict = {}
-    for key_node, value_node in node.value:
-        key = key_node.value if isinstance(key_node, yaml.ScalarNode) else str(key_node.value)
-        line = key_node.start_mark.line + 1
-        if key in seen:
-            raise ArgumentError(f"{where}:{line}: duplicate key '{key}' (first on line {seen[key]}): rcl would "
-                                "silently use the last value; keep one")
-        seen[key] = line
-        if into is not None:
-            _walk(value_node, where, path + (key,), sections, into)
-        elif key == "ros__parameters":
-            names = sections.setdefault("/" + "/".join(p.strip("/") for p in path).lstrip("/"), [])
-            _walk(value_node, where, (), sections, names)
-        else:
-            _walk(value_node, where, path + (key,), sections, None)
-
-
-def read_params_file(path: str) -> ParamsFile:
-    """Read a ``--params-file`` as rcl would, but fail with one line naming the file (and line) when it is
-    missing, unreadable or not YAML, or when a mapping repeats a key (rcl keeps the last value silently)."""
-    p = Path(path)
-    if not p.exists():
-        raise ArgumentError(f"params file not found: {path}")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as err:
-        reason = err.strerror if isinstance(err, OSError) and err.strerror else str(err)
-        raise ArgumentError(f"cannot read params file {path}: {reason}") from None
-    root = _compose(text, path)
-    sections: dict = {}
-    if root is not None:
-        _walk(root, path, (), sections, None)
-    return ParamsFile(path, sections)
-
-
-def _ros_arguments(argv: Sequence[str]) -> list[tuple[str, str]]:
-    """(option, value) of every ``--params-file`` and ``-p``/``--param`` inside ``--ros-args`` blocks."""
-    out, inside, i = [], False, 0
-    while i < len(argv):
-        a = argv[i]
-        if a == "--ros-args":
-            inside = True
-        elif a == "--" and inside:
-            inside = False
-        elif inside and a in _VALUE_OPTIONS:
-            if i + 1 < len(argv) and a in ("--params-file", "-p", "--param"):
-                out.append((a, argv[i + 1]))
-            i += 1
-        i += 1
-    return out
-
-
-def check_ros_arguments(argv: Sequence[str]) -> list[ParamsFile]:
-    """Check the ``--params-file`` files and ``-p NAME:=VALUE`` values of ``argv`` before ``rclpy.init`` parses
-    them (rcl's own errors are a traceback-shaped RCLError without the line); returns the files read.
-
-    Raises :class:`ArgumentError` with one line naming the file and line, or the ``-p`` argument.
-    """
-    files = []
-    for option, value in _ros_arguments(argv):
-        if option == "--params-file":
-            files.append(read_params_file(value))
-            continue
-        name, sep, text = value.partition(":=")
-        if not sep or not name:
-            raise ArgumentError(f"{option} {value}: expected NAME:=VALUE")
-        _compose(text, f"{option} {value}")
-    return files
-
-
-# ----------------------------------------------------------------------------------------------------------------
 # Values
 # ----------------------------------------------------------------------------------------------------------------
 def _number(name: str, v: Any) -> float:
@@ -537,6 +293,8 @@ def _coerce(spec: Spec, v: Any) -> Any:
 def _get(node: Any, spec: Spec) -> Any:
     value = node.get_parameter(spec.name).value
     v = _coerce(spec, spec.default if value is None and spec.kind != "string" else value)
+    if spec.shared:  # a FilterParams field: its own rule checks the value (validate), in the library's words
+        return v
     if spec.choices and v not in spec.choices:
         raise ParameterError(spec.name, f"must be one of {', '.join(spec.choices)}; got {v!r}")
     if spec.low is not None and spec.kind in ("int", "double") and not spec.low <= v <= spec.high:
@@ -585,6 +343,14 @@ def _topic(values: dict, name: str, required: bool) -> None:
         raise ParameterError(name, f"{v!r} is not a valid topic name ({' '.join(str(err).split())})") from None
 
 
+def _check(name: str, value: Any, mode: str) -> None:
+    """The FilterParams field ``name``'s own rule on ``value`` (the library's form), as a ParameterError."""
+    try:
+        check_field(name, value, mode)
+    except ParameterValueError as err:
+        raise ParameterError(name, err.problem) from None
+
+
 def _stereo_camera(values: dict, landmark_map: LandmarkMap) -> Optional[dict]:
     """``stereo_camera`` as ReplayParams takes it, checked; None unless ``landmark_model`` is stereo."""
     if values["landmark_model"] != "stereo":
@@ -594,10 +360,9 @@ def _stereo_camera(values: dict, landmark_map: LandmarkMap) -> Optional[dict]:
         raise ParameterError("stereo_camera", f"landmark_model stereo needs {' '.join(CAMERA_KEYS)}, got {cam!r}")
     if landmark_map.dim != 3:
         raise ParameterError("landmark_model", "stereo needs a 3D landmark map (mode se3)")
-    try:
-        return StereoCamera.from_mapping(dict(zip(CAMERA_KEYS, cam))).to_dict()
-    except ValueError as err:
-        raise ParameterError("stereo_camera", str(err).removeprefix("stereo_camera: ")) from None
+    camera = dict(zip(CAMERA_KEYS, cam))
+    _check("stereo_camera", camera, values["mode"])
+    return StereoCamera.from_mapping(camera).to_dict()
 
 
 def _landmark_map(values: dict, group: type) -> LandmarkMap:
@@ -640,22 +405,6 @@ def _landmark_map(values: dict, group: type) -> LandmarkMap:
     return m
 
 
-def _pose(name: str, v: Sequence[float], group: type) -> Optional[list]:
-    if not v:
-        return None
-    want = 3 if group is SE2 else 7
-    if len(v) != want:
-        form = "[x, y, theta]" if group is SE2 else "[x, y, z, qx, qy, qz, qw]"
-        raise ParameterError(name, f"must be {form} ({want} numbers) in mode {'se2' if group is SE2 else 'se3'}, "
-                                   f"got {len(v)} numbers")
-    if group is SE3:
-        try:
-            SE3(np.asarray(v, dtype=np.float64))
-        except ValueError as err:
-            raise ParameterError(name, f"not a valid pose ({err})") from None
-    return list(v)
-
-
 def read(node: Any) -> NodeConfig:
     """The node's parameters, validated; raises :class:`ParameterError` for the first bad one."""
     values = {spec.name: _get(node, spec) for spec in PARAMETERS}
@@ -674,7 +423,9 @@ def read(node: Any) -> NodeConfig:
 def validate(values: dict) -> NodeConfig:
     """Validate a full set of parameter values (see :func:`read`); also usable without a node."""
     values = dict(values)
-    group = GROUPS[values["mode"]]
+    mode = values["mode"]
+    _check("mode", mode, mode)
+    group = GROUPS[mode]
     for name in ("map_frame", "odom_frame", "base_link_frame"):
         _frame(values, name)
     if values["world_frame"] and values["world_frame"] != values["map_frame"]:
@@ -689,26 +440,30 @@ def validate(values: dict) -> NodeConfig:
                            ("initial_pose_from_topic", False)):
         _topic(values, name, required)
     odom_type = ODOM_TYPES[values["odom_type"]]
-    tc = values["twist_covariance"]
-    if tc and (len(tc) != 6 or min(tc) < 0):
-        raise ParameterError("twist_covariance", f"must be 6 variances >= 0 (vx vy vz wx wy wz), got {tc!r}")
-    floor = values["twist_variance_floor"]
-    if floor and (len(floor) != 6 or min(floor) < 0):
-        raise ParameterError("twist_variance_floor", f"must be 6 variances >= 0 (vx vy vz wx wy wz), got {floor!r}")
+    tc, floor = values["twist_covariance"], values["twist_variance_floor"]
+    # an empty array is the library's None (not given); the rules see the values as the user wrote them
+    for name in ("noise", "lag", "twist_covariance", "twist_variance_floor"):
+        _check(name, values[name] if values[name] != [] else None, mode)
     if odom_type == "geometry_msgs/msg/TwistStamped" and not tc:
         raise ParameterError("twist_covariance", "odom_type TwistStamped carries no covariance: set 6 variances")
     gate = values["gate_probability"]
-    if not 0.0 < gate <= 1.0:
-        raise ParameterError("gate_probability", f"must be in (0, 1] (1 disables the gate), got {gate!r}")
+    _check("gate_probability", gate, mode)
     if values["marker_scale"] <= 0.0:
         raise ParameterError("marker_scale", f"must be > 0, got {values['marker_scale']!r}")
     landmark_map = _landmark_map(values, group)
     camera = _stereo_camera(values, landmark_map)
-    initial_pose = _pose("initial_pose", values["initial_pose"], group)
-    extrinsic = _pose("sensor_extrinsic", values["sensor_extrinsic"], group)
+    initial_pose = values["initial_pose"] or None
+    if initial_pose is not None:  # the node's form has no ground_truth/identity words: [] is the identity
+        try:
+            pose_value("initial_pose", initial_pose, mode)
+        except ParameterValueError as err:
+            raise ParameterError("initial_pose", err.problem) from None
+    extrinsic = values["sensor_extrinsic"] or None
+    _check("sensor_extrinsic", extrinsic, mode)
     sigma = values["initial_sigma"]
     if not sigma:
         raise ParameterError("initial_sigma", "must list 1, 3 or 6 standard deviations")
+    _check("initial_sigma", sigma, mode)
     try:
         rp = ReplayParams(
             mode=values["mode"],
@@ -719,9 +474,9 @@ def validate(values: dict) -> NodeConfig:
             twist_variance_floor=tuple(floor) if floor else None,
             gate_probability=gate,
             lag=values["lag"],
-            initial_pose=initial_pose if initial_pose is not None else "identity",
+            initial_pose=list(initial_pose) if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
-            sensor_extrinsic=extrinsic,
+            sensor_extrinsic=None if extrinsic is None else list(extrinsic),
             stereo_camera=camera,
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
@@ -735,3 +490,4 @@ def validate(values: dict) -> NodeConfig:
         raise ParameterError(name, str(err).removeprefix(f"{name} ")) from None
     default_cov = np.diag(tc) if tc else None
     return NodeConfig(values, group, rp, landmark_map, X0, P0, odom_type, default_cov)
+

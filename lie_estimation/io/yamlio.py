@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any, Optional, Union
+from typing import Any, NamedTuple, Optional, Union
 
 import yaml
 
-__all__ = ["Loader", "YAMLInputError", "load_yaml", "located"]
+__all__ = ["Loader", "YAMLInputError", "YAMLError", "DuplicateKey", "load_yaml", "located", "compose",
+           "first_duplicate_key"]
 
 try:  # libyaml: the same safe constructors, a C parser (maps can be large)
     _Base: type = yaml.CSafeLoader
@@ -143,18 +144,50 @@ def _construct(loader: Any, node: Any, path: Path, line: int, key: Optional[str]
 
 
 def _check_duplicates(node: Any, path: Path, key: Optional[str]) -> None:
-    """Refuse duplicate keys in nested mappings too (by their scalar text; enough for input files)."""
-    stack = [node]
-    while stack:
-        n = stack.pop()
-        if isinstance(n, yaml.MappingNode):
-            seen: dict = {}
-            for k, v in n.value:
-                if isinstance(k, yaml.ScalarNode):
-                    if k.value in seen:
-                        raise YAMLInputError(path, f"duplicate key {k.value!r} (first on line {seen[k.value]})",
-                                             k.start_mark.line + 1, key)
-                    seen[k.value] = k.start_mark.line + 1
-                stack.append(v)
-        elif isinstance(n, yaml.SequenceNode):
-            stack.extend(n.value)
+    """Refuse duplicate keys in nested mappings too."""
+    dup = first_duplicate_key(node)
+    if dup is not None:
+        raise YAMLInputError(path, f"duplicate key {dup.key!r} (first on line {dup.first_line})", dup.line, key)
+
+
+class DuplicateKey(NamedTuple):
+    """A key repeated in one mapping: its text and the 1-based lines of the repetition and of the first one."""
+
+    key: str
+    line: int
+    first_line: int
+
+
+def first_duplicate_key(node: Any) -> Optional[DuplicateKey]:
+    """The first key, in document order, that a mapping of the composed tree ``node`` repeats; None if none does.
+
+    YAML forbids duplicates, but PyYAML (and rcl) silently keep the last value. Keys compare by their text (a
+    non-scalar key by the text of its node's value); a mapping's keys are checked up to each value, then the value.
+    """
+    if isinstance(node, yaml.MappingNode):
+        seen: dict = {}
+        for k, v in node.value:
+            text = k.value if isinstance(k, yaml.ScalarNode) else str(k.value)
+            line = k.start_mark.line + 1
+            if text in seen:
+                return DuplicateKey(text, line, seen[text])
+            seen[text] = line
+            dup = first_duplicate_key(v)
+            if dup is not None:
+                return dup
+    elif isinstance(node, yaml.SequenceNode):
+        for item in node.value:
+            dup = first_duplicate_key(item)
+            if dup is not None:
+                return dup
+    return None
+
+
+def compose(text: str) -> Any:
+    """The composed node tree of the YAML ``text`` (None for an empty document), safely, with :class:`Loader`;
+    a syntax error raises :class:`YAMLError` (PyYAML's, with ``problem_mark``)."""
+    return yaml.compose(text, Loader=Loader)
+
+
+YAMLError = yaml.YAMLError
+"""PyYAML's error type (for callers that format syntax errors their own way)."""

@@ -1,0 +1,62 @@
+"""The parameters of a replay or smoothing run: :class:`ReplayParams` = the filter's (:class:`FilterParams`) + the
+bag's topics + the evaluation, flat (the ``--params`` YAML keys are the field names, all in one mapping).
+
+The filter fields, their defaults, rules and doc lines are :mod:`lie_estimation.filter.params`' table; this module
+adds the fields only a run over a bag has, in the same form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, ClassVar, Optional
+
+from ..eval.metrics import ALIGNMENTS
+from ..filter.params import FilterParams, ParameterValueError, bad, param_field, scalar
+from ..io import bagio
+
+__all__ = ["ReplayParams", "ParameterValueError", "InputMismatchError"]
+
+
+class InputMismatchError(ValueError):
+    """Inputs that do not belong together (a map of another dimension than the bag's clouds, say): a usage error."""
+
+
+def _topic(name: str, value: Any, mode: Optional[str]) -> None:
+    if not isinstance(value, str) or not value.strip() or value.strip() != value:
+        raise bad(name, "a topic name", value)
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayParams(FilterParams):
+    """Filter and evaluation parameters of a replay (YAML keys are the field names).
+
+    The filter's fields are :class:`~lie_estimation.filter.params.FilterParams`' (see there); every field is
+    checked on construction, by the same rules as the node's parameters of the same name, and a bad value raises
+    :class:`ParameterValueError` naming the key. :meth:`from_yaml` reads the file with
+    :mod:`lie_estimation.io.yamlio` (YAML 1.2 numbers such as ``1e-4``).
+
+    odom_topic, landmarks_topic, ground_truth_topic: the schema's topics (``docs/bag_schema.md``).
+    max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
+    """
+
+    odom_topic: str = param_field(bagio.ODOM_TOPIC, _topic, "odometry topic of the bag")
+    landmarks_topic: str = param_field(bagio.LANDMARKS_TOPIC, _topic, "landmark readings topic of the bag")
+    ground_truth_topic: str = param_field(bagio.GROUND_TRUTH_TOPIC, _topic, "ground-truth poses topic of the bag")
+    max_dt: float = param_field(0.2, lambda n, v, m: scalar(n, v, "a number of seconds > 0", 0.0, open_low=True),
+                           "evaluation: longest gap (s) between an estimate and its ground-truth pose")
+    rpe_distance: float = param_field(1.0, lambda n, v, m: scalar(n, v, "a distance > 0 [m]", 0.0, open_low=True),
+                                 "evaluation: distance (m) of the relative pose error pairs")
+    alignment: str = param_field("none", None, "evaluation: alignment of the estimate to the ground truth before the "
+                                 "errors", choices=ALIGNMENTS)
+
+    CHECK_ORDER: ClassVar[tuple] = (
+        "mode", "odom_topic", "landmarks_topic", "ground_truth_topic", "noise", "twist_covariance",
+        "twist_variance_floor", "gate_probability", "lag", "initial_pose", "initial_sigma", "sensor_extrinsic",
+        "max_dt", "rpe_distance", "alignment", "odometry_calibration", "odometry_calibration_density",
+        "sensor_offset_sigma", "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
+        "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera")
+    """The order the fields were always checked in (the first bad one is reported)."""
+
+    def filter_params(self) -> FilterParams:
+        """The filter's part alone."""
+        return FilterParams(**{f.name: getattr(self, f.name) for f in dataclasses.fields(FilterParams)})
