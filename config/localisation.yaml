@@ -33,7 +33,7 @@
 #   enable / toggle services      -> ~/enable (std_srvs/SetBool); ~/reset (std_srvs/Trigger)
 localisation:
   ros__parameters:
-    # --- filter ---------------------------------------------------------------------------------------------
+    # --- filter (the fields of FilterParams: the same keys, rules and messages as replay's --params) ---------
     mode: se2                       # se2 (planar x, y, theta) or se3 (6-DoF); must match the map's dimension
     noise: sample                   # odometry covariance convention: sample (per message) or density (PSD)
     twist_covariance: []            # 6 variances (vx vy vz wx wy wz) for messages without one; TwistStamped needs it

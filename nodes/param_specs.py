@@ -13,7 +13,7 @@ from typing import Any, Optional
 
 from lie_estimation.filter.params import FilterParams, schema
 
-__all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "filter_spec", "node_form"]
+__all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
 
 ODOM_TYPES = {
     "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
@@ -153,3 +153,9 @@ PARAMETERS: tuple[Spec, ...] = (
 
 SPECS = {s.name: s for s in PARAMETERS}
 """The specs by name."""
+
+NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "sensor_offset_sigma",
+                       "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
+                       "sensor_pose_sigma", "sensor_pose_tau")
+"""The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
+prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

@@ -27,8 +27,8 @@ from ..lie.se3 import SE3
 from ..sensors.stereo import StereoCamera
 from .calibration import CALIBRATION_NAMES
 
-__all__ = ["FilterParams", "ParameterValueError", "FieldRule", "param_field", "schema", "check_field", "validate", "bad", "numbers",
-           "scalar", "choice", "pose_value", "pose_element", "initial_state"]
+__all__ = ["FilterParams", "ParameterValueError", "FieldRule", "param_field", "schema", "check_field", "validate",
+           "bad", "numbers", "scalar", "choice", "pose_value", "pose_element", "initial_state"]
 
 Rule = Callable[[str, Any, Optional[str]], None]
 """A field's check: ``rule(name, value, mode)`` raises :class:`ParameterValueError`; ``mode`` (se2, se3 or None:
