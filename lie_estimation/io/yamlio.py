@@ -9,6 +9,9 @@ keys (YAML forbids them; PyYAML would silently keep the last). It never construc
 :func:`load_yaml` turns every failure into a :class:`YAMLInputError` (a ValueError) of one line naming the
 file, the line and, when known, the top-level key; :func:`key_lines` gives the line of each top-level key so that
 a caller validating the values can name the line too (:func:`located`).
+
+The live node's ``--params-file`` reader (``nodes/params_files.py``) uses the same parser (:func:`compose`) and the
+same duplicate-key check (:func:`first_duplicate_key`), with rcl's ``FILE:LINE`` messages.
 """
 
 from __future__ import annotations
