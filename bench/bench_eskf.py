@@ -55,7 +55,7 @@ def _single_step_costs() -> dict:
     """µs of one rosbags Odometry deserialisation, one SE2 predict and one SE2 landmark update (same run)."""
     from lie_estimation import SE2
     from lie_estimation.io import bagio
-    from lie_estimation.filter.eskf import ESKF
+    from lie_estimation.filter.factory import make_eskf
     from lie_estimation.sensors.landmarks import LandmarkMap
 
     bag = bagio.open_bag(BAGS["se2"])
@@ -68,7 +68,7 @@ def _single_step_costs() -> dict:
     cov_reused = cov.copy()
     cov_reused.setflags(write=False)
     ids, pts, covs = np.array([1], dtype=np.uint32), np.array([[2.9, 1.1]]), np.array([[[0.01, 0.0], [0.0, 0.01]]])
-    f = ESKF(SE2.identity(), np.eye(3) * 0.01, gate_probability=None)
+    f = make_eskf(SE2.identity(), np.eye(3) * 0.01, gate_probability=None)
     state = f.save_state()
 
     def step(c: np.ndarray) -> Callable[[], None]:

@@ -202,7 +202,8 @@ def _landmark_template(k: int = 5) -> StampedTemplate:
     """A reading of the k map landmarks nearest the origin, where the node's estimate stays (identity initial
     pose, zero twist): every point is accepted, so each message is a full correction."""
     from lie_estimation.sensors.landmarks import LandmarkMap
-    from lie_estimation.io.messages import MessageTypes, landmark_cloud
+    from lie_estimation.io.clouds import landmark_cloud
+    from lie_estimation.io.messages import MessageTypes
 
     m = LandmarkMap.from_yaml(MAP)
     ids, pos = np.asarray(m.ids), np.asarray(m.positions)

@@ -58,10 +58,13 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from lie_estimation.io.bagio import TwistDecoder
 from lie_estimation.lie.covariance import to_ros_covariance
-from lie_estimation.io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
 from lie_estimation.filter.eskf import ESKF, gate_threshold
-from lie_estimation.io.messages import (MessageError, MessageTypes, header_message, is_stereo_cloud, landmark_map_cloud, landmarks_from_cloud, pose_from_message, stereo_landmarks_from_cloud, time_message)
-from lie_estimation.pipelines.replay import make_filter
+from lie_estimation.io.clouds import landmark_map_cloud, landmarks_from_cloud
+from lie_estimation.io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
+from lie_estimation.io.stereo_clouds import is_stereo_cloud, stereo_landmarks_from_cloud
+from lie_estimation.io.messages import MessageError, MessageTypes, header_message, pose_from_message, time_message
+from lie_estimation.filter.assembly import make_filter
+from lie_estimation.filter.factory import make_eskf
 from lie_estimation.lie.se2 import SE2
 from lie_estimation.lie.se3 import SE3
 from lie_estimation.filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
@@ -305,8 +308,7 @@ class Localisation:
             self._counter_base.update(self.timeline.eskf.stats.as_dict())
             self._counter_base.update({f"timeline_{k}": v for k, v in self.timeline.stats.as_dict().items()})
         cfg = self.config
-        self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
-                                    polar=cfg.landmark_model == "polar", stereo=cfg.landmark_model == "stereo")
+        self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0, model=cfg.landmark_model)
         self._latest = None
         self._last_published = None
         self._last_odom_stamp: Optional[int] = None  # newest odometry given to this Timeline
@@ -896,7 +898,7 @@ class Localisation:
             X, P = latest.X, latest.P
             if dt > 0 and self._last_twist is not None:
                 # A scratch filter: the prediction to now must not change the real one's state.
-                scratch = ESKF(X, P, gate_probability=None)
+                scratch = make_eskf(X, P, gate_probability=None)
                 scratch.predict_twist(self._last_twist[0], self._last_twist[1], dt,
                                       noise=self.config.noise, interval=dt)
                 X, P = scratch.X, scratch.P

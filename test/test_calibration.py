@@ -1,4 +1,5 @@
-"""Online self-calibration (lie_estimation.filter.calibration): Jacobians, recovery of known calibrations, parameters."""
+"""Online self-calibration (lie_estimation.filter.calibration, sensors.calibrated): Jacobians, recovery of known
+calibrations, parameters."""
 
 import math
 
@@ -6,11 +7,14 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.filter.calibration import (CALIBRATION_NAMES, CalibratedPolarLandmarkModel, OdometryCalibrationModel, calibrated_state, pose_and_covariance)
+from lie_estimation.filter.calibration import (CALIBRATION_NAMES, OdometryCalibrationModel, calibrated_state,
+                                               pose_and_covariance)
+from lie_estimation.sensors.calibrated import CalibratedPolarLandmarkModel
 from lie_estimation.sensors.polar import BiasedPolarLandmarkModel, PolarLandmarkModel
-from lie_estimation.filter.eskf import BodyTwistModel
+from lie_estimation.filter.process import BodyTwistModel
 from lie_estimation.sensors.landmarks import LandmarkMap
-from lie_estimation.pipelines.replay import ReplayParams, make_filter
+from lie_estimation.filter.assembly import make_filter
+from lie_estimation.pipelines.replay import ReplayParams
 
 NC = len(CALIBRATION_NAMES)
 
@@ -60,18 +64,18 @@ def test_zero_calibration_is_the_body_twist_model():
 def test_interval_noise_state_gives_the_sample_covariance_over_partial_intervals():
     # Bundle(pose, calibration, twist error n): an interval predicted in two pieces gets the variance of one error
     # over the whole interval, A Σ Aᵀ Δ² (the sample convention), and n is drawn anew at the next interval
-    from lie_estimation.filter.eskf import ESKF
+    from lie_estimation.filter.factory import make_eskf
 
     X0 = Bundle(SE2.identity(), Rn(np.zeros(NC)), Rn(np.zeros(3)))
     S = np.diag([0.01, 0.0, 0.02])
     twist = np.array([0.4, 0.0, 0.3])
     for pieces in ((0.1,), (0.03, 0.07)):
-        f = ESKF(X0, np.zeros((11, 11)), process_model=OdometryCalibrationModel(noise_block=2))
+        f = make_eskf(X0, np.zeros((11, 11)), process_model=OdometryCalibrationModel(noise_block=2))
         for dt in pieces:
             assert f.predict_twist(twist, S, dt, noise="sample", interval=0.1)
         P = f.P
         # first order: the pose's covariance is Jr-rotated, compare the total in the tangent at the end
-        plain = ESKF(SE2.identity(), np.zeros((3, 3)))
+        plain = make_eskf(SE2.identity(), np.zeros((3, 3)))
         plain.predict_twist(twist, S, 0.1, noise="sample", interval=0.1)
         np.testing.assert_allclose(P[:3, :3], plain.P, rtol=0.02, atol=1e-12)
         np.testing.assert_allclose(P[8:, 8:], S, atol=1e-15)  # the interval's error, Var = Σ
@@ -182,7 +186,7 @@ def _simulate(rng, *, crab=0.0, scale=0.0, turn=0.0, lever=(0.0, 0.0), delay=0.0
 
 
 def _run(sim, params, X0):
-    tl = make_filter(SE2, params, sim["lm"], X0, np.diag([0.05, 0.05, 0.02]) ** 2, polar=True)
+    tl = make_filter(SE2, params, sim["lm"], X0, np.diag([0.05, 0.05, 0.02]) ** 2, model="polar")
     v_sd, om_sd, r_sd, b_sd = sim["sd"]
     cov = np.diag([v_sd**2, 0.0, 0.0, 0.0, 0.0, om_sd**2])
     errors = []
@@ -254,10 +258,10 @@ def test_replay_params_validate_the_calibration_fields():
             ReplayParams.from_dict(bad)
     lm = LandmarkMap({1: [1.0, 0.0]})
     with pytest.raises(ValueError, match="polar"):
-        make_filter(SE2, ReplayParams(range_bias_sigma=0.1), lm, SE2.identity(), np.eye(3) * 0.01, polar=False)
+        make_filter(SE2, ReplayParams(range_bias_sigma=0.1), lm, SE2.identity(), np.eye(3) * 0.01, model="cartesian")
     # Cartesian clouds get the same offset and delay states in the Cartesian model
     tl = make_filter(SE2, ReplayParams(sensor_delay_sigma=0.1, sensor_offset_sigma=0.01), lm, SE2.identity(),
-                     np.eye(3) * 0.01, polar=False)
+                     np.eye(3) * 0.01, model="cartesian")
     assert tl.eskf.X.DoF == 3 + NC + 2 + 1 + 3 and not tl.eskf.landmark_model.polar  # + the interval's twist error
     # a Cartesian bag can still calibrate its odometry
     tl = make_filter(SE2, ReplayParams(odometry_calibration=[0.1] * 5), lm, SE2.identity(), np.eye(3) * 0.01)
@@ -266,7 +270,7 @@ def test_replay_params_validate_the_calibration_fields():
 
 def test_default_parameters_build_todays_filter():
     lm = LandmarkMap({1: [1.0, 0.0]})
-    tl = make_filter(SE2, ReplayParams(), lm, SE2.identity(), np.eye(3) * 0.01, polar=True)
+    tl = make_filter(SE2, ReplayParams(), lm, SE2.identity(), np.eye(3) * 0.01, model="polar")
     assert type(tl.eskf.X) is SE2 and tl.eskf.fast
     assert isinstance(tl.eskf.landmark_model, PolarLandmarkModel)
     assert not isinstance(tl.eskf.landmark_model, BiasedPolarLandmarkModel)

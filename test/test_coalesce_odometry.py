@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation.filter.eskf import ESKF
+from lie_estimation.filter.factory import make_eskf
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent, Timeline, coalesce_odometry
 
@@ -26,7 +26,7 @@ def _odometry(twists, start=0, step=MS // 2, jitter=None):
 
 def _run(group, events, noise):
     P0 = np.eye(group.DoF) * 0.01
-    tl = Timeline(ESKF(group.identity(), P0), LANDMARKS if group is SE2 else None, lag=10.0, noise=noise)
+    tl = Timeline(make_eskf(group.identity(), P0), LANDMARKS if group is SE2 else None, lag=10.0, noise=noise)
     tl.feed(events)
     return tl.eskf.X.params, tl.eskf.P
 

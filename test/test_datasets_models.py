@@ -7,7 +7,8 @@ import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
 from lie_estimation.io.polar_clouds import is_polar_cloud, polar_landmark_cloud, polar_landmarks_from_cloud
-from lie_estimation.sensors.polar import (BiasedPolarLandmarkModel, PolarLandmarkModel, cartesian_to_polar, polar_to_cartesian)
+from lie_estimation.sensors.polar import (BiasedPolarLandmarkModel, PolarLandmarkModel, cartesian_to_polar,
+                                          polar_to_cartesian)
 from lie_estimation.io.messages import MessageError
 
 
@@ -78,11 +79,11 @@ def test_bearing_interval_and_innovation_wrap():
 
 
 def test_the_filter_wraps_the_bearing_of_a_landmark_straight_behind():
-    from lie_estimation.filter.eskf import ESKF
+    from lie_estimation.filter.factory import make_eskf
     from lie_estimation.sensors.landmarks import LandmarkMap
 
     # predicted bearing just under +π, measured just over -π: the raw difference is ≈ -2π, the wrapped one 0.02 rad
-    f = ESKF(SE2.identity(), np.diag([1e-4, 1e-4, 1e-4]), landmark_model=PolarLandmarkModel())
+    f = make_eskf(SE2.identity(), np.diag([1e-4, 1e-4, 1e-4]), landmark_model=PolarLandmarkModel())
     lm = LandmarkMap({1: [-2.0, 0.02]})
     measured = np.array([[2.0, -math.pi + 0.01]])
     c = f.correct_landmarks([1], measured, np.diag([1e-4, 1e-2]), lm)[0]
@@ -107,14 +108,14 @@ def test_biased_model_adds_the_landmarks_bias_and_its_column():
 
 
 def test_eskf_with_polar_model_converges_on_synthetic_readings():
-    from lie_estimation.filter.eskf import ESKF
+    from lie_estimation.filter.factory import make_eskf
 
     rng = np.random.default_rng(0)
     S = SE2.from_xytheta(0.2, 0.0, 0.0)
     truth = SE2.from_xytheta(1.0, -0.5, 0.4)
     marks = rng.uniform(-5, 5, size=(8, 2))
     R = np.diag([0.03**2, 0.02**2])
-    f = ESKF(SE2.from_xytheta(1.2, -0.3, 0.3), np.diag([0.3, 0.3, 0.2]) ** 2, landmark_model=PolarLandmarkModel(S),
+    f = make_eskf(SE2.from_xytheta(1.2, -0.3, 0.3), np.diag([0.3, 0.3, 0.2]) ** 2, landmark_model=PolarLandmarkModel(S),
              gate_probability=None)
     model = PolarLandmarkModel(S)
     for _ in range(20):

@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.filter.eskf import (ESKF, BiasedTwistModel, BodyTwistModel, Correction, gate_threshold, twist_to_tangent)
-from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap, observe
+from lie_estimation.filter.eskf import ESKF, Correction, gate_threshold
+from lie_estimation.filter.factory import make_eskf
+from lie_estimation.filter.process import BiasedTwistModel, BodyTwistModel, twist_to_tangent
+from lie_estimation.sensors.cartesian import CartesianLandmarkModel, observe
+from lie_estimation.sensors.landmarks import LandmarkMap
 
 chi2 = pytest.importorskip("scipy.stats").chi2
 
@@ -28,7 +31,7 @@ def _manif_example(G, u_nom, landmarks: LandmarkMap, seed: int, fast: bool = Tru
     sigma_u, sigma_y = 0.1, 0.01
     U = sigma_u**2 * np.eye(G.DoF)
     X_true = G.identity()
-    f = ESKF(G.identity(), np.zeros((G.DoF, G.DoF)), fast=fast)
+    f = make_eskf(G.identity(), np.zeros((G.DoF, G.DoF)), fast=fast)
     X_dr = G.identity()
     ids = landmarks.ids
     for _ in range(10):
@@ -73,7 +76,7 @@ def test_predict_is_eq_99_100_with_library_jacobians(G, fast: bool) -> None:
     B = rng.normal(size=(G.DoF, G.DoF))
     W = B @ B.T * 0.001
     u = rng.normal(size=G.DoF) * 0.3
-    f = ESKF(X0, P0, fast=fast)
+    f = make_eskf(X0, P0, fast=fast)
     assert f.predict(u, W)
     Xn, F, Gu = X0.rplus(u, jacobians=True)
     np.testing.assert_allclose(F, X0.__class__.exp(u).inverse().adjoint(), atol=1e-12)
@@ -92,13 +95,13 @@ def test_ros_twist_uses_x_y_and_yaw_rate_for_se2() -> None:
     np.testing.assert_array_equal(v, [0.7, -0.1, 0.4])
     np.testing.assert_array_equal(S, [[0.01, 0, 0.001], [0, 0.02, 0], [0.001, 0, 0.03]])
     for fast in (True, False):
-        a = ESKF(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
-        b = ESKF(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
+        a = make_eskf(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
+        b = make_eskf(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
         a.predict_twist(ros, C6, 0.1)
         b.predict_twist(v, S, 0.1)
-        c = ESKF(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
+        c = make_eskf(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
         c.predict_twist(ros, C6.ravel(), 0.1)  # 36 row-major entries, as in the message
-        d = ESKF(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
+        d = make_eskf(SE2.identity(), np.eye(3) * 1e-3, fast=fast)
         d.predict_twist(ros, S, 0.1)  # mixed: ROS twist, tangent covariance
         np.testing.assert_array_equal(a.X.params, b.X.params)
         for other in (b, c, d):
@@ -121,11 +124,11 @@ def test_noise_scaling_without_motion(noise: str, fast: bool) -> None:
     S[0, 1] = S[1, 0] = 0.005
     P0 = np.eye(3) * 1e-3
     dt = 0.2
-    whole = ESKF(SE2.identity(), P0, fast=fast)
+    whole = make_eskf(SE2.identity(), P0, fast=fast)
     whole.predict_twist(np.zeros(3), S, dt, noise=noise)
     expected = P0 + S * (dt if noise == "density" else dt * dt)
     np.testing.assert_allclose(whole.P, expected, rtol=1e-14)
-    halves = ESKF(SE2.identity(), P0, fast=fast)
+    halves = make_eskf(SE2.identity(), P0, fast=fast)
     halves.predict_twist(np.zeros(3), S, dt / 2, noise=noise, interval=dt)
     halves.predict_twist(np.zeros(3), S, dt / 2, noise=noise, interval=dt)
     np.testing.assert_allclose(halves.P, expected, rtol=1e-14)
@@ -158,8 +161,8 @@ def test_twist_noise_convention_matches_monte_carlo(G, twist, S, noise: str) -> 
     X0 = G.random(rng)
     X_true = X0.rplus(np.zeros((n_mc, G.DoF)))  # n_mc copies of X0
     chol = np.linalg.cholesky(S)
-    f = ESKF(X0, np.zeros((G.DoF, G.DoF)))
-    other = ESKF(X0, np.zeros((G.DoF, G.DoF)))
+    f = make_eskf(X0, np.zeros((G.DoF, G.DoF)))
+    other = make_eskf(X0, np.zeros((G.DoF, G.DoF)))
     for _ in range(steps):
         if noise == "density":
             for _ in range(sub):
@@ -187,7 +190,7 @@ def test_correct_on_rn_is_the_textbook_kalman_filter() -> None:
     x = rng.normal(size=n)
     A = rng.normal(size=(n, n))
     P = A @ A.T
-    f = ESKF(Rn(x), P, gate_probability=None)
+    f = make_eskf(Rn(x), P, gate_probability=None)
     for _ in range(20):
         H = rng.normal(size=(m, n))
         Rm = np.diag(rng.uniform(0.1, 1.0, m))
@@ -210,8 +213,8 @@ def test_landmark_update_equals_generic_correct_with_chain_rule_H(G, landmarks, 
     rng = np.random.default_rng(9)
     X0 = G.random(rng)
     P0 = np.diag(rng.uniform(0.01, 0.05, G.DoF))
-    f = ESKF(X0, P0, fast=fast)
-    ref = ESKF(X0, P0, fast=False)
+    f = make_eskf(X0, P0, fast=fast)
+    ref = make_eskf(X0, P0, fast=False)
     b = landmarks.positions[1]
     y_true, _ = observe(X0.rplus(rng.normal(size=G.DoF) * 0.05), b)
     Rm = np.eye(G.dim) * 1e-3
@@ -231,8 +234,8 @@ def test_scalar_se2_path_agrees_with_generic_path() -> None:
     P0 = np.diag([0.02, 0.03, 0.01])
     S = SE2.from_xytheta(0.2, 0.05, 0.1)
     lm = LandmarkMap({i: rng.uniform(-5, 5, 2) for i in range(8)})
-    fa = ESKF(X0, P0, landmark_model=CartesianLandmarkModel(extrinsic=S))
-    ge = ESKF(X0, P0, landmark_model=CartesianLandmarkModel(extrinsic=S), fast=False)
+    fa = make_eskf(X0, P0, landmark_model=CartesianLandmarkModel(extrinsic=S))
+    ge = make_eskf(X0, P0, landmark_model=CartesianLandmarkModel(extrinsic=S), fast=False)
     assert fa.fast and not ge.fast
     X_true = X0
     C6 = np.diag([0.02, 0.01, 1e3, 1e3, 1e3, 0.02])
@@ -272,7 +275,7 @@ def test_extrinsic_is_applied() -> None:
     """A sensor mounted 0.5 m ahead, turned 90°: the reading in its frame must be interpreted through S."""
     S = SE2.from_xytheta(0.5, 0.0, math.pi / 2)
     for fast in (True, False):
-        f = ESKF(SE2.identity(), np.diag([0.1, 0.1, 0.01]), fast=fast,
+        f = make_eskf(SE2.identity(), np.diag([0.1, 0.1, 0.01]), fast=fast,
                  landmark_model=CartesianLandmarkModel(extrinsic=S))
         # landmark 0 at (2, 0) is 1.5 m ahead of the sensor, i.e. at -x... in the sensor's rotated frame: (0, -1.5)
         r = f.correct_landmarks([0], [[0.0, -1.5]], 0.01, SE2_LANDMARKS)[0]
@@ -286,7 +289,7 @@ def test_joseph_form_keeps_P_symmetric_psd(G, landmarks, fast: bool) -> None:
     """Thousands of updates, many with a nearly exact sensor (R = 1e-12 I), from a poorly scaled P."""
     rng = np.random.default_rng(5)
     P0 = np.diag([1e2, 1e-4, 1e-2, 1.0, 1e-3, 10.0][: G.DoF])
-    f = ESKF(SE2.identity() if G is SE2 else SE3.identity(), P0, gate_probability=None, fast=fast)
+    f = make_eskf(SE2.identity() if G is SE2 else SE3.identity(), P0, gate_probability=None, fast=fast)
     X_true = f.X
     W = np.eye(G.DoF) * 1e-6
     n_updates = 0
@@ -314,7 +317,7 @@ def test_joseph_form_keeps_P_symmetric_psd(G, landmarks, fast: bool) -> None:
 def test_gate_rejects_a_ten_sigma_outlier(fast: bool) -> None:
     X0 = SE2.from_xytheta(0.2, 0.1, 0.3)
     P0 = np.diag([0.01, 0.01, 0.005])
-    f = ESKF(X0, P0, fast=fast)
+    f = make_eskf(X0, P0, fast=fast)
     b = SE2_LANDMARKS.positions[0]
     y_pred, H = observe(X0, b)
     Rm = np.eye(2) * 1e-4
@@ -332,7 +335,7 @@ def test_gate_rejects_a_ten_sigma_outlier(fast: bool) -> None:
     inside = y_pred + 0.99 * math.sqrt(g * w[0]) * V[:, 0]
     assert f.correct_landmarks([0], inside[None], Rm, SE2_LANDMARKS)[0].accepted
     # gating off: the outlier is taken
-    f2 = ESKF(X0, P0, gate_probability=None, fast=fast)
+    f2 = make_eskf(X0, P0, gate_probability=None, fast=fast)
     assert f2.correct_landmarks([0], outlier[None], Rm, SE2_LANDMARKS)[0].accepted
     # a gate probability changed on a filter that has gated before applies from the next update on
     f.restore_state(before)
@@ -345,7 +348,7 @@ def test_gate_rejects_a_ten_sigma_outlier(fast: bool) -> None:
 
 @pytest.mark.parametrize("fast", [True, False])
 def test_unknown_ids_are_counted_and_skipped(fast: bool) -> None:
-    f = ESKF(SE2.identity(), np.eye(3) * 0.01, fast=fast)
+    f = make_eskf(SE2.identity(), np.eye(3) * 0.01, fast=fast)
     before = f.save_state()
     res = f.correct_landmarks([7, 8], [[1.0, 1.0], [2.0, 2.0]], 0.1, SE2_LANDMARKS)
     assert [r.reason for r in res] == ["unknown_id", "unknown_id"] and [r.id for r in res] == [7, 8]
@@ -369,7 +372,7 @@ def test_unknown_ids_are_counted_and_skipped(fast: bool) -> None:
     ],
 )
 def test_invalid_measurements_are_counted_and_leave_the_state(fast: bool, point, cov) -> None:
-    f = ESKF(SE2.from_xytheta(0.1, 0.0, 0.0), np.eye(3) * 0.01, fast=fast)
+    f = make_eskf(SE2.from_xytheta(0.1, 0.0, 0.0), np.eye(3) * 0.01, fast=fast)
     before = f.save_state()
     X_before, P_before = f.X.params.copy(), f.P.copy()
     r = f.correct_landmarks([0], [point], cov, SE2_LANDMARKS)[0]
@@ -382,14 +385,14 @@ def test_invalid_measurements_are_counted_and_leave_the_state(fast: bool, point,
 
 def test_singular_innovation_covariance_is_invalid() -> None:
     for fast in (True, False):
-        f = ESKF(SE2.identity(), np.zeros((3, 3)), fast=fast)
+        f = make_eskf(SE2.identity(), np.zeros((3, 3)), fast=fast)
         r = f.correct_landmarks([0], [[2.0, 0.0]], 0.0, SE2_LANDMARKS)[0]  # Z = 0
         assert r.reason == "invalid" and f.stats.invalid == 1
         np.testing.assert_array_equal(f.P, 0.0)
 
 
 def test_generic_correct_rejects_bad_input() -> None:
-    f = ESKF(SE3.identity(), np.eye(6) * 0.01)
+    f = make_eskf(SE3.identity(), np.eye(6) * 0.01)
     H = np.hstack([np.eye(3), np.zeros((3, 3))])
     assert f.correct([np.nan, 0, 0], np.zeros(3), H, np.eye(3)).reason == "invalid"
     H_inf = H.copy()
@@ -404,7 +407,7 @@ def test_generic_correct_rejects_bad_input() -> None:
 
 @pytest.mark.parametrize("fast", [True, False])
 def test_invalid_prediction_is_counted_and_leaves_the_state(fast: bool) -> None:
-    f = ESKF(SE2.identity(), np.eye(3) * 0.01, fast=fast)
+    f = make_eskf(SE2.identity(), np.eye(3) * 0.01, fast=fast)
     before = f.save_state()
     assert not f.predict([np.nan, 0, 0], np.eye(3))
     assert not f.predict([0.1, 0, 0], -np.eye(3))
@@ -421,7 +424,7 @@ def test_invalid_prediction_is_counted_and_leaves_the_state(fast: bool) -> None:
 @pytest.mark.parametrize("fast", [True, False])
 def test_save_restore_and_reset_are_exact(fast: bool) -> None:
     X0, P0 = SE2.from_xytheta(1.0, 2.0, 0.5), np.diag([0.1, 0.2, 0.05])
-    f = ESKF(X0, P0, fast=fast)
+    f = make_eskf(X0, P0, fast=fast)
     f.predict_twist([0.5, 0.0, 0.2], np.eye(3) * 0.01, 0.1)
     s = f.save_state()
     X1, P1 = f.X.params.copy(), f.P.copy()
@@ -445,15 +448,15 @@ def test_save_restore_and_reset_are_exact(fast: bool) -> None:
 
 def test_constructor_checks() -> None:
     with pytest.raises(ValueError, match="shape"):
-        ESKF(SE2.identity(), np.eye(2))
+        make_eskf(SE2.identity(), np.eye(2))
     with pytest.raises(ValueError, match="semi-definite"):
-        ESKF(SE2.identity(), -np.eye(3))
+        make_eskf(SE2.identity(), -np.eye(3))
     with pytest.raises(TypeError, match="single"):
-        ESKF(SE2.identity((2,)), np.eye(3))
+        make_eskf(SE2.identity((2,)), np.eye(3))
     with pytest.raises(ValueError, match="gate_probability"):
-        ESKF(SE2.identity(), np.eye(3), gate_probability=1.5)
-    assert not ESKF(SE2.identity(), np.eye(3), fast=False).fast
-    assert not ESKF(SE3.identity(), np.eye(6)).fast
+        make_eskf(SE2.identity(), np.eye(3), gate_probability=1.5)
+    assert not make_eskf(SE2.identity(), np.eye(3), fast=False).fast
+    assert not make_eskf(SE3.identity(), np.eye(6)).fast
 
 
 def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> None:
@@ -461,10 +464,10 @@ def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> 
 
     from lie_estimation.filter.scalar_se2 import ScalarSE2ESKF
 
-    f = ESKF(SE2.from_xytheta(0.2, 0.1, 0.3), np.diag([0.01, 0.01, 0.005]))
+    f = make_eskf(SE2.from_xytheta(0.2, 0.1, 0.3), np.diag([0.01, 0.01, 0.005]))
     assert type(f) is ScalarSE2ESKF and isinstance(f, ESKF) and f.fast
-    assert type(ESKF(SE2.identity(), np.eye(3), fast=False)) is ESKF
-    assert type(ESKF(SE3.identity(), np.eye(6))) is ESKF
+    assert type(make_eskf(SE2.identity(), np.eye(3), fast=False)) is ESKF
+    assert type(make_eskf(SE3.identity(), np.eye(6))) is ESKF
     f.predict_twist([0.5, 0.0, 0.1], np.eye(3) * 1e-3, 0.1)
     g = copy.deepcopy(f)
     assert type(g) is ScalarSE2ESKF and g.save_state() == f.save_state()
@@ -472,7 +475,7 @@ def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> 
     class Custom(BodyTwistModel):
         pass
 
-    generic = ESKF(f.X, f.P, fast=False)
+    generic = make_eskf(f.X, f.P, fast=False)
     for h in (f, generic):
         h.process_model = Custom()
         assert h.predict_twist([0.5, 0.0, 0.1], np.eye(3) * 1e-3, 0.1)
@@ -492,9 +495,9 @@ def test_bundle_state_recovers_a_constant_odometry_bias(noise: str) -> None:
     S = np.diag([0.02, 0.02, 0.01]) * (1.0 if noise == "sample" else dt)
     model = BiasedTwistModel(bias_density=1e-8)
     P0 = np.diag([1e-4, 1e-4, 1e-4, 0.1, 0.1, 0.1])
-    f = ESKF(B(SE2.identity(), Rn(np.zeros(3))), P0, process_model=model,
+    f = make_eskf(B(SE2.identity(), Rn(np.zeros(3))), P0, process_model=model,
              landmark_model=CartesianLandmarkModel(pose_block=0))
-    plain = ESKF(SE2.identity(), P0[:3, :3])  # the same data, ignoring the bias
+    plain = make_eskf(SE2.identity(), P0[:3, :3])  # the same data, ignoring the bias
     lm = LandmarkMap({i: (4 * math.cos(i), 4 * math.sin(i)) for i in range(6)})
     X_true = SE2.identity()
     chol = np.linalg.cholesky(S)
@@ -605,7 +608,7 @@ def test_scalar_prediction_is_the_full_sandwich_bit_for_bit() -> None:
         A, B = rng.normal(size=(3, 3)), rng.normal(size=(3, 3))
         P0, W = A @ A.T * 0.01, B @ B.T * 0.02
         u = np.array([*rng.normal(size=2), th])
-        f = ESKF(X0, P0)
+        f = make_eskf(X0, P0)
         assert f.predict(u, W)
         _, F, G = X0.rplus(u, jacobians=True)
         ref = _full_sandwich(F, 0.5 * (P0 + P0.T), G, 0.5 * (W + W.T))
@@ -622,7 +625,7 @@ def test_cached_twist_covariance_follows_dt_and_keeps_rejecting() -> None:
     frozen = cov.copy()
     frozen.setflags(write=False)
     twist = np.array([1.0, 0.1, 0.0, 0.0, 0.0, 0.3])
-    a, b = ESKF(SE2.identity(), np.eye(3) * 0.01), ESKF(SE2.identity(), np.eye(3) * 0.01)
+    a, b = make_eskf(SE2.identity(), np.eye(3) * 0.01), make_eskf(SE2.identity(), np.eye(3) * 0.01)
     for dt, noise, interval in [(0.01, "sample", None), (0.01, "sample", None), (0.02, "sample", None),
                                 (0.02, "density", None), (0.02, "sample", 0.1), (0.0, "density", None)]:
         assert a.predict_twist(twist, frozen, dt, noise=noise, interval=interval)
@@ -649,7 +652,7 @@ def test_scalar_corrections_are_correction_records() -> None:
     pts[1] += 3.0
     out = {}
     for fast in (True, False):
-        f = ESKF(X0, np.eye(3) * 1e-3, fast=fast)
+        f = make_eskf(X0, np.eye(3) * 1e-3, fast=fast)
         out[fast] = f.correct_landmarks(ids, pts, np.array([[1e-4, 0.0], [0.0, 1e-4]]), lm)
     for r, g in zip(out[True], out[False]):
         assert type(r) is Correction and r._fields == g._fields
@@ -675,7 +678,7 @@ def test_per_landmark_covariances_are_checked_like_the_generic_path(cov, valid: 
     covs = np.array([cov, [[1e-4, 0.0], [0.0, 1e-4]]])  # (k, 2, 2): the first one is under test
     reasons = {}
     for fast in (True, False):
-        f = ESKF(X0, np.eye(3) * 1e-3, fast=fast)
+        f = make_eskf(X0, np.eye(3) * 1e-3, fast=fast)
         reasons[fast] = [r.reason for r in f.correct_landmarks([1, 1], [y, y], covs, SE2_LANDMARKS)]
     assert reasons[True] == reasons[False]
     assert reasons[True][0] == ("accepted" if valid else "invalid") and reasons[True][1] == "accepted"

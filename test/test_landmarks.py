@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap, observe
+from lie_estimation.sensors.cartesian import CartesianLandmarkModel, observe
+from lie_estimation.sensors.landmarks import LandmarkMap
 
 
 @pytest.fixture

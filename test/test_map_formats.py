@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from lie_estimation.sensors import landmarks as L
+from lie_estimation.io import map_files as M
 from lie_estimation.sensors.landmarks import LandmarkMap
 
 from ros_player import REPO
@@ -41,7 +41,7 @@ def no_pyyaml_parse(monkeypatch):
 
     def refuse(*args, **kwargs):
         raise AssertionError("parsed with PyYAML")
-    monkeypatch.setattr(L, "_loader", refuse)
+    monkeypatch.setattr(M, "_loader", refuse)
     monkeypatch.setattr(yamlio, "load_yaml", refuse)
 
 
@@ -55,7 +55,7 @@ def test_every_form_reads_back_the_same_map_as_pyyaml(tmp_path, dim):
     # the one-line flow form of the bundled maps
     flow = tmp_path / "f.yaml"
     flow.write_text("# a comment line\nframe_id: world_map\nlandmarks:\n" + "".join(
-        f"- {{id: {i}, position: [{', '.join(L._yaml_float(v) for v in p)}]}}\n"
+        f"- {{id: {i}, position: [{', '.join(M.yaml_float(v) for v in p)}]}}\n"
         for i, p in zip(m.ids.tolist(), m.positions.tolist())))
     for path in (block, columnar, flow):
         assert _reference(path) == m, path
@@ -78,7 +78,7 @@ def test_the_canonical_block_form_skips_pyyaml_and_the_columns_are_read_without_
     m.to_yaml(tmp_path / "c.yaml", columnar=True)
     from lie_estimation.io.yamlio import Loader
 
-    monkeypatch.setattr(L, "_loader", lambda y: Loader)
+    monkeypatch.setattr(M, "_loader", lambda y: Loader)
     real_load = yaml.load
     texts = []
     yaml.load, saved = (lambda text, Loader: texts.append(text) or real_load(text, Loader=Loader)), yaml.load

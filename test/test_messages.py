@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, SO3
+from lie_estimation.io import clouds
 from lie_estimation.io import messages as M
 
 rosbags_typesys = pytest.importorskip("rosbags.typesys")
@@ -305,9 +306,9 @@ def random_landmarks(rng, k, dim):
 def test_cloud_round_trip_full_covariance(types, dim, k):
     rng = np.random.default_rng(10 + k + dim)
     ids, pts, covs = random_landmarks(rng, k, dim)
-    msg = M.landmark_cloud(ids, pts, covs, stamp_ns=77, frame_id="camera", types=types)
+    msg = clouds.landmark_cloud(ids, pts, covs, stamp_ns=77, frame_id="camera", types=types)
     assert msg.width == k and msg.height == 1
-    r = M.landmarks_from_cloud(cdr_round_trip(msg, "sensor_msgs/msg/PointCloud2"), dim)
+    r = clouds.landmarks_from_cloud(cdr_round_trip(msg, "sensor_msgs/msg/PointCloud2"), dim)
     assert (r.stamp_ns, r.frame_id) == (77, "camera")
     assert r.ids.dtype == np.uint32 and r.points.shape == (k, dim) and r.covariances.shape == (k, dim, dim)
     np.testing.assert_array_equal(r.ids, ids)
@@ -320,9 +321,9 @@ def test_cloud_round_trip_sigma_and_float32(types, dim):
     rng = np.random.default_rng(20 + dim)
     ids, pts, _ = random_landmarks(rng, 9, dim)
     sigma = rng.uniform(0.01, 0.5, 9)
-    msg = M.landmark_cloud(ids, pts, sigma=sigma, stamp_ns=1, types=types, point_datatype="float32")
+    msg = clouds.landmark_cloud(ids, pts, sigma=sigma, stamp_ns=1, types=types, point_datatype="float32")
     assert {f.name: f.datatype for f in msg.fields}["x"] == 7
-    r = M.landmarks_from_cloud(cdr_round_trip(msg, "sensor_msgs/msg/PointCloud2"), dim)
+    r = clouds.landmarks_from_cloud(cdr_round_trip(msg, "sensor_msgs/msg/PointCloud2"), dim)
     np.testing.assert_array_equal(r.ids, ids)
     np.testing.assert_array_equal(r.points, pts.astype(np.float32))
     s32 = sigma.astype(np.float32).astype(np.float64)
@@ -330,12 +331,12 @@ def test_cloud_round_trip_sigma_and_float32(types, dim):
 
 
 def test_scalar_sigma_broadcasts():
-    r = M.landmarks_from_cloud(M.landmark_cloud([1, 2], np.ones((2, 2)), sigma=0.1, stamp_ns=0), 2)
+    r = clouds.landmarks_from_cloud(clouds.landmark_cloud([1, 2], np.ones((2, 2)), sigma=0.1, stamp_ns=0), 2)
     np.testing.assert_allclose(r.covariances, np.broadcast_to(0.01 * np.eye(2), (2, 2, 2)))
 
 
 def test_2d_points_written_with_zero_z():
-    msg = M.landmark_cloud([1], [[3.0, 4.0]], [np.eye(2)], stamp_ns=0)
+    msg = clouds.landmark_cloud([1], [[3.0, 4.0]], [np.eye(2)], stamp_ns=0)
     r3 = np.frombuffer(bytes(msg.data), dtype="<f8", count=3)
     np.testing.assert_array_equal(r3, [3.0, 4.0, 0.0])
 
@@ -343,7 +344,7 @@ def test_2d_points_written_with_zero_z():
 def test_3d_covariance_cloud_reads_as_2d():
     rng = np.random.default_rng(30)
     ids, pts, covs = random_landmarks(rng, 5, 3)
-    r = M.landmarks_from_cloud(M.landmark_cloud(ids, pts, covs, stamp_ns=0), 2)
+    r = clouds.landmarks_from_cloud(clouds.landmark_cloud(ids, pts, covs, stamp_ns=0), 2)
     np.testing.assert_array_equal(r.points, pts[:, :2])
     np.testing.assert_array_equal(r.covariances, covs[:, :2, :2])
 
@@ -379,7 +380,7 @@ def test_cloud_decoded_by_field_offsets(types):
     rec["intensity"] = np.nan  # unused fields are not validated
     fields = [("id", 0, 6, 1), ("intensity", 4, 7, 1), ("z", 8, 8, 1), ("y", 16, 8, 1), ("x", 24, 8, 1),
               ("sigma", 36, 7, 1)]
-    r = M.landmarks_from_cloud(hand_cloud(types, rec, fields, 48), 3)
+    r = clouds.landmarks_from_cloud(hand_cloud(types, rec, fields, 48), 3)
     np.testing.assert_array_equal(r.ids, [5, 9, 4_000_000_000])
     np.testing.assert_array_equal(r.points, [[1, 4, 7], [2, 5, 8], [3, 6, 9]])
     np.testing.assert_array_equal(r.covariances[:, 0, 0], [0.25, 0.0625, 0.015625])
@@ -387,28 +388,28 @@ def test_cloud_decoded_by_field_offsets(types):
 
 
 def test_organised_cloud_is_flattened(types):
-    msg = M.landmark_cloud(np.arange(6), np.arange(12.0).reshape(6, 2), sigma=0.1, stamp_ns=0, types=types)
+    msg = clouds.landmark_cloud(np.arange(6), np.arange(12.0).reshape(6, 2), sigma=0.1, stamp_ns=0, types=types)
     msg.height, msg.width = 2, 3
     msg.row_step = 3 * msg.point_step
-    r = M.landmarks_from_cloud(msg, 2)
+    r = clouds.landmarks_from_cloud(msg, 2)
     np.testing.assert_array_equal(r.points, np.arange(12.0).reshape(6, 2))
 
 
 def test_cloud_accepts_bytes_and_lists_for_data():
-    msg = M.landmark_cloud([1, 2], [[1.0, 2.0], [3.0, 4.0]], sigma=0.1, stamp_ns=0)
+    msg = clouds.landmark_cloud([1, 2], [[1.0, 2.0], [3.0, 4.0]], sigma=0.1, stamp_ns=0)
     raw = bytes(msg.data)
     for data in (raw, list(raw), bytearray(raw), memoryview(raw)):
         m = copy.copy(msg)
         m.data = data
-        np.testing.assert_array_equal(M.landmarks_from_cloud(m, 2).points, [[1, 2], [3, 4]])
+        np.testing.assert_array_equal(clouds.landmarks_from_cloud(m, 2).points, [[1, 2], [3, 4]])
 
 
 def _base_cloud(dim=2, k=3, sigma=False):
     rng = np.random.default_rng(40)
     ids, pts, covs = random_landmarks(rng, k, dim)
     if sigma:
-        return M.landmark_cloud(ids, pts, sigma=0.1, stamp_ns=0)
-    return M.landmark_cloud(ids, pts, covs, stamp_ns=0)
+        return clouds.landmark_cloud(ids, pts, sigma=0.1, stamp_ns=0)
+    return clouds.landmark_cloud(ids, pts, covs, stamp_ns=0)
 
 
 def _field(msg, name):
@@ -466,7 +467,7 @@ def test_malformed_cloud_rejected_with_reason(case):
     mutate, reason = MALFORMED[case]
     mutate(msg)
     with pytest.raises(M.MessageError) as e:
-        M.landmarks_from_cloud(msg, 2)
+        clouds.landmarks_from_cloud(msg, 2)
     assert e.value.reason == reason, str(e.value)
     assert reason in M.REASONS
 
@@ -476,36 +477,36 @@ def test_bad_sigma_rejected(sigma):
     msg = _base_cloud(sigma=True)
     _set_values(msg, "sigma", [0.1, sigma, 0.1])
     with pytest.raises(M.MessageError) as e:
-        M.landmarks_from_cloud(msg, 2)
+        clouds.landmarks_from_cloud(msg, 2)
     assert e.value.reason == "bad_variance"
 
 
 def test_missing_z_and_3d_covariance_for_se3():
     msg = _base_cloud(dim=2)  # has z, but only the three planar cov fields
     with pytest.raises(M.MessageError) as e:
-        M.landmarks_from_cloud(msg, 3)
+        clouds.landmarks_from_cloud(msg, 3)
     assert e.value.reason == "missing_field" and "cov_zz" in str(e.value)
     msg = _base_cloud(dim=3)
     _drop(msg, "z")
     with pytest.raises(M.MessageError) as e:
-        M.landmarks_from_cloud(msg, 3)
+        clouds.landmarks_from_cloud(msg, 3)
     assert e.value.reason == "missing_field"
 
 
 def test_3d_covariance_with_positive_minors_but_negative_determinant():
     C = np.array([[1.0, 0.9, 0.9], [0.9, 1.0, -0.9], [0.9, -0.9, 1.0]])
     assert C[0, 0] > 0 and np.linalg.det(C[:2, :2]) > 0 and np.linalg.det(C) < 0
-    msg = M.landmark_cloud([1], [[1.0, 2.0, 3.0]], [C], stamp_ns=0, validate=False)
+    msg = clouds.landmark_cloud([1], [[1.0, 2.0, 3.0]], [C], stamp_ns=0, validate=False)
     with pytest.raises(M.MessageError) as e:
-        M.landmarks_from_cloud(msg, 3)
+        clouds.landmarks_from_cloud(msg, 3)
     assert e.value.reason == "not_psd"
 
 
 def test_too_many_points_limit_is_a_parameter():
     msg = _base_cloud(k=5)
-    assert len(M.landmarks_from_cloud(msg, 2, max_points=5).ids) == 5
+    assert len(clouds.landmarks_from_cloud(msg, 2, max_points=5).ids) == 5
     with pytest.raises(M.MessageError) as e:
-        M.landmarks_from_cloud(msg, 2, max_points=4)
+        clouds.landmarks_from_cloud(msg, 2, max_points=4)
     assert e.value.reason == "too_many_points"
 
 
@@ -532,7 +533,7 @@ def test_random_corruption_only_raises_message_error():
         else:
             msg.width = int(rng.integers(0, 10))
         try:
-            M.landmarks_from_cloud(msg, 3)
+            clouds.landmarks_from_cloud(msg, 3)
             ok += 1
         except M.MessageError as e:
             assert e.reason in M.REASONS
@@ -542,17 +543,17 @@ def test_random_corruption_only_raises_message_error():
 
 def test_landmark_cloud_checks_inputs():
     with pytest.raises(ValueError):
-        M.landmark_cloud([1, 2], np.zeros((2, 4)), sigma=0.1, stamp_ns=0)
+        clouds.landmark_cloud([1, 2], np.zeros((2, 4)), sigma=0.1, stamp_ns=0)
     with pytest.raises(ValueError):
-        M.landmark_cloud([1], np.zeros((2, 2)), sigma=0.1, stamp_ns=0)
+        clouds.landmark_cloud([1], np.zeros((2, 2)), sigma=0.1, stamp_ns=0)
     with pytest.raises(ValueError):
-        M.landmark_cloud([1], np.zeros((1, 2)), stamp_ns=0)  # neither covariances nor sigma
+        clouds.landmark_cloud([1], np.zeros((1, 2)), stamp_ns=0)  # neither covariances nor sigma
     with pytest.raises(ValueError):
-        M.landmark_cloud([1], [[np.nan, 0.0]], sigma=0.1, stamp_ns=0)
+        clouds.landmark_cloud([1], [[np.nan, 0.0]], sigma=0.1, stamp_ns=0)
     with pytest.raises(ValueError):
-        M.landmark_cloud([1], [[0.0, 0.0]], [[[1.0, 2.0], [2.0, 1.0]]], stamp_ns=0)
+        clouds.landmark_cloud([1], [[0.0, 0.0]], [[[1.0, 2.0], [2.0, 1.0]]], stamp_ns=0)
     with pytest.raises(ValueError):
-        M.landmark_cloud([-1], [[0.0, 0.0]], sigma=0.1, stamp_ns=0)
+        clouds.landmark_cloud([-1], [[0.0, 0.0]], sigma=0.1, stamp_ns=0)
 
 
 def test_message_error_is_a_value_error_with_reason():
@@ -575,10 +576,10 @@ def test_landmark_map_cloud_has_float32_xyz_and_the_exact_float64_positions(type
     rng = np.random.default_rng(dim)
     pos = rng.normal(scale=300.0, size=(7, dim))
     ids = np.array([5, 0, 9, 1, 2**32 - 1, 3, 4])
-    msg = cdr_round_trip(M.landmark_map_cloud(ids, pos, 1_700_000_000_000_000_001, "map", types=types),
+    msg = cdr_round_trip(clouds.landmark_map_cloud(ids, pos, 1_700_000_000_000_000_001, "map", types=types),
                          "sensor_msgs/msg/PointCloud2")
     assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
-        (n, o, d, 1) for n, o, d in M.MAP_CLOUD_FIELDS]
+        (n, o, d, 1) for n, o, d in clouds.MAP_CLOUD_FIELDS]
     assert [f.datatype for f in msg.fields[:3]] == [7, 7, 7]  # PointField.FLOAT32: RViz2's XYZ transformer
     assert msg.point_step == 40 and msg.width == 7 and msg.height == 1 and not msg.is_bigendian
     assert msg.header.frame_id == "map" and M.stamp_to_ns(msg.header.stamp) == 1_700_000_000_000_000_001

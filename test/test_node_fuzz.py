@@ -31,7 +31,8 @@ pytest.importorskip("localisation.node")
 
 from lie_estimation import SE2  # noqa: E402
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
-from lie_estimation.io.messages import MessageTypes, landmark_cloud, odometry_message, pose_with_covariance_stamped
+from lie_estimation.io.clouds import landmark_cloud
+from lie_estimation.io.messages import MessageTypes, odometry_message, pose_with_covariance_stamped
 from lie_estimation.eval.metrics import evaluate  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
 

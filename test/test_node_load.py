@@ -23,7 +23,8 @@ pytest.importorskip("rclpy")
 pytest.importorskip("localisation.node")
 
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
-from lie_estimation.io.messages import MessageTypes, landmark_cloud, odometry_message  # noqa: E402
+from lie_estimation.io.clouds import landmark_cloud  # noqa: E402
+from lie_estimation.io.messages import MessageTypes, odometry_message  # noqa: E402
 
 from ros_player import (  # noqa: E402
     REPO,

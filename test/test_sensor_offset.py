@@ -6,10 +6,14 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Bundle, Rn
-from lie_estimation.filter.eskf import ESKF, BiasedTwistModel, BodyTwistModel
-from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap
-from lie_estimation.pipelines.replay import ReplayParams, calibration_estimate, make_filter
-from lie_estimation.filter.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel, augment_state
+from lie_estimation.filter.factory import make_eskf
+from lie_estimation.filter.process import BiasedTwistModel, BodyTwistModel
+from lie_estimation.sensors.cartesian import CartesianLandmarkModel
+from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.filter.assembly import calibration_estimate, make_filter
+from lie_estimation.pipelines.replay import ReplayParams
+from lie_estimation.filter.sensor_offset import GaussMarkovOffsetProcess, augment_state
+from lie_estimation.sensors.sensor_offset import SensorPoseOffsetModel
 from lie_estimation.sensors.stereo import StereoCamera, StereoLandmarkModel
 
 from lie_fixtures import model_jacobian
@@ -52,7 +56,7 @@ def test_gauss_markov_block_keeps_its_stationary_variance_and_decays_its_mean():
     X0, P0, block = augment_state(SE2.identity(), np.eye(3) * 1e-4, sigma)
     assert block == 1 and P0.shape == (6, 6)
     proc = GaussMarkovOffsetProcess(BodyTwistModel(), sigma, 0.5, block=block)
-    f = ESKF(X0, P0, process_model=proc)
+    f = make_eskf(X0, P0, process_model=proc)
     f._put(Bundle(f.X.elements[0], Rn(np.array([0.0, 0.1, -0.1]))), f.P)
     dt = 0.05
     for _ in range(40):  # 2 s = 4 τ

@@ -205,7 +205,7 @@ def test_invalid_configs_rejected(change):
 @pytest.mark.parametrize("group,cov", [("se2", "full"), ("se3", "full"), ("se2", "sigma")])
 def test_written_bag_holds_the_simulation(tmp_path, group, cov):
     pytest.importorskip("rosbags")
-    from lie_estimation.io import bagio, messages
+    from lie_estimation.io import bagio, clouds, messages
 
     extra = dict(landmark_covariance="sigma", landmark_range_factor=0.0) if cov == "sigma" else {}
     sim = simulate(short(group=group, dropout=0.2, odom_dropout=0.1, landmark_latency=0.015,
@@ -230,7 +230,7 @@ def test_written_bag_holds_the_simulation(tmp_path, group, cov):
                 odom[r.stamp_ns] = (r, messages.pose_from_message(m, G))
                 assert raw.log_time_ns == r.stamp_ns
             elif raw.topic == bagio.LANDMARKS_TOPIC:
-                lm = messages.landmarks_from_cloud(m, G.dim)
+                lm = clouds.landmarks_from_cloud(m, G.dim)
                 assert raw.log_time_ns == lm.stamp_ns + 15_000_000
                 # the odometry message of the same tick (unless dropped) came first
                 assert (lm.stamp_ns in odom) == (lm.stamp_ns in published_odom)

@@ -1,5 +1,5 @@
-"""The native stereo measurement model (lie_estimation/sensors/stereo.py), the stereo pixel PointCloud2 field set, and the
-filter and smoother on simulated stereo data (no dataset needed)."""
+"""The native stereo measurement model (lie_estimation/sensors/stereo.py), the stereo pixel PointCloud2 field set,
+and the filter and smoother on simulated stereo data (no dataset needed)."""
 
 from __future__ import annotations
 
@@ -9,10 +9,14 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE3, SO3, Bundle, Rn
-from lie_estimation.filter.eskf import ESKF
-from lie_estimation.sensors.landmarks import CartesianLandmarkModel, LandmarkMap
-from lie_estimation.io.messages import (MessageError, is_stereo_cloud, landmark_cloud, stereo_landmark_cloud, stereo_landmarks_from_cloud)
-from lie_estimation.pipelines.replay import ReplayParams, make_filter, run_filter
+from lie_estimation.filter.factory import make_eskf
+from lie_estimation.sensors.cartesian import CartesianLandmarkModel
+from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.io.clouds import landmark_cloud
+from lie_estimation.io.stereo_clouds import is_stereo_cloud, stereo_landmark_cloud, stereo_landmarks_from_cloud
+from lie_estimation.io.messages import MessageError
+from lie_estimation.filter.assembly import make_filter
+from lie_estimation.pipelines.replay import ReplayParams, run_filter
 from lie_estimation.sensors.stereo import StereoCamera, StereoLandmarkModel, stereo_project, triangulate
 from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent
 
@@ -102,7 +106,7 @@ def test_points_behind_the_camera_are_counted_rejections_not_crashes():
     m.predict(X, on_plane)
     assert m.rejections["behind_camera"] == 2
     # the filter counts it as an invalid correction and leaves the state alone
-    eskf = ESKF(X, np.eye(6) * 0.01, landmark_model=m)
+    eskf = make_eskf(X, np.eye(6) * 0.01, landmark_model=m)
     lm = LandmarkMap({1: behind.tolist(), 2: ((X @ S).act(np.array([0.2, 0.1, 2.0]))).tolist()})
     ok_px = pixels_of(np.array([0.2, 0.1, 2.0]))
     out = eskf.correct_landmarks([1, 2], np.array([ok_px, ok_px]), np.diag([4.0] * 4), lm)  # 4 numbers each
@@ -117,7 +121,7 @@ def test_generic_correct_path_uses_the_model_unchanged():
     m = StereoLandmarkModel(CAM, S)
     y = m.predict(X_true, b)[0]
     X0 = X_true + np.array([0.01, -0.01, 0.0, 0.0, 0.005, 0.0])
-    eskf = ESKF(X0, np.eye(6) * 1e-4, landmark_model=m)
+    eskf = make_eskf(X0, np.eye(6) * 1e-4, landmark_model=m)
     c = eskf.correct(y, *m.predict(X0, b), np.eye(4))
     assert c.accepted and c.dof == 4
     # the innovation shrinks: the update moved the projection towards the measurement
@@ -233,7 +237,7 @@ def run(X, lm, events, stereo=True, **params):
                 e = LandmarkEvent(e.stamp_ns, e.ids[good], q[good], C[good])
             out.append(e)
         events = out
-    tl = make_filter(SE3, p, lm, X[0], np.eye(6) * 1e-6, stereo=stereo)
+    tl = make_filter(SE3, p, lm, X[0], np.eye(6) * 1e-6, model="stereo" if stereo else "cartesian")
     r = run_filter(events, tl)
     est = r.estimates.poses
     truth = SE3(np.stack([x.params for x in X]))
@@ -308,7 +312,7 @@ def test_smoother_on_simulated_stereo_pixels():
 
 
 def test_stereo_with_sensor_offset_state_jacobian_and_filter():
-    from lie_estimation.filter.calibration import CalibratedPolarLandmarkModel
+    from lie_estimation.sensors.calibrated import CalibratedPolarLandmarkModel
 
     rng = np.random.default_rng(8)
     pose = SE3.exp(rng.normal(size=6) * 0.3)

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation.filter.eskf import ESKF
-from lie_estimation.sensors.landmarks import LandmarkMap, observe
+from lie_estimation.filter.factory import make_eskf
+from lie_estimation.sensors.cartesian import observe
+from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 
 MS = 1_000_000
@@ -43,7 +44,7 @@ def _scenario(seed: int = 0, seconds: float = 3.0) -> list:
 
 
 def _timeline(lag: float = 0.5, **kw) -> Timeline:
-    return Timeline(ESKF(SE2.identity(), P0), LANDMARKS, lag=lag, **kw)
+    return Timeline(make_eskf(SE2.identity(), P0), LANDMARKS, lag=lag, **kw)
 
 
 def _same(a: Estimate, b: Estimate) -> bool:
@@ -78,7 +79,7 @@ def test_in_order_processing_is_the_documented_interval_arithmetic(noise: str) -
     events = _scenario(1)
     tl = _timeline(noise=noise)
     out = tl.feed(events)
-    f = ESKF(SE2.identity(), P0)
+    f = make_eskf(SE2.identity(), P0)
     ref = []
     t = t_odom = None
     odometry = [e for e in events if isinstance(e, OdometryEvent)]
@@ -134,7 +135,7 @@ def test_readings_before_the_first_odometry_are_applied_at_rest() -> None:
     y = observe(X0.rplus([0.05, -0.03, 0.01]), LANDMARKS.positions[:3])[0]
     out = tl.add_landmarks(-50 * MS, [0, 1, 2], y, 0.02)
     assert len(out) == 1 and out[0].stamp_ns == -50 * MS
-    f = ESKF(SE2.identity(), P0)
+    f = make_eskf(SE2.identity(), P0)
     f.correct_landmarks([0, 1, 2], y, 0.02, LANDMARKS)
     np.testing.assert_array_equal(tl.eskf.X.params, f.X.params)
     # the first odometry sets the clock without moving: its interval starts before the data
@@ -152,7 +153,7 @@ def test_flush_extrapolates_the_last_twist() -> None:
     assert tl.add_landmarks(30 * MS, [0], [[4.9, 0.0]], 0.05) == []
     out = tl.flush()
     assert len(out) == 1 and out[0].stamp_ns == 30 * MS and tl.stats.extrapolated == 1
-    f = ESKF(SE2.identity(), P0)
+    f = make_eskf(SE2.identity(), P0)
     f.predict_twist([1, 0, 0, 0, 0, 0.2], C6, 0.02)
     f.predict_twist([1, 0, 0, 0, 0, 0.2], C6, 0.01)
     f.correct_landmarks([0], [[4.9, 0.0]], 0.05, LANDMARKS)
@@ -325,15 +326,15 @@ def test_input_checks() -> None:
     with pytest.raises(TypeError):
         tl.add(("odometry", 0))
     with pytest.raises(ValueError, match="landmark_map"):
-        Timeline(ESKF(SE2.identity(), P0)).add_landmarks(0, [1], [[1.0, 2.0]], 0.1)
+        Timeline(make_eskf(SE2.identity(), P0)).add_landmarks(0, [1], [[1.0, 2.0]], 0.1)
     with pytest.raises(ValueError, match="lag"):
-        Timeline(ESKF(SE2.identity(), P0), lag=-1)
+        Timeline(make_eskf(SE2.identity(), P0), lag=-1)
     assert tl.history == 0  # nothing malformed got in
 
 
 def test_se3_timeline() -> None:
     lm = LandmarkMap({i: (3 * math.cos(i), 3 * math.sin(i), 0.5 * (i % 3 - 1)) for i in range(6)})
-    tl = Timeline(ESKF(SE3.identity(), np.eye(6) * 1e-3), lm, lag=0.3)
+    tl = Timeline(make_eskf(SE3.identity(), np.eye(6) * 1e-3), lm, lag=0.3)
     X = SE3.identity()
     twist = np.array([0.5, 0.0, 0.05, 0.0, 0.02, 0.3])
     C = np.eye(6) * 1e-3

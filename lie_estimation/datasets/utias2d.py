@@ -32,6 +32,7 @@ import numpy as np
 from ..io import bagio, messages
 from ..sensors.landmarks import LandmarkMap
 from ..lie.se2 import SE2
+from ..io.clouds import landmark_cloud
 from ..io.polar_clouds import polar_landmark_cloud
 from .common import TF_MESSAGE, TF_STATIC_TOPIC, check_mat, start_import, tf_static_message, write_params
 from ..sensors.polar import polar_to_cartesian
@@ -166,7 +167,7 @@ def import_bag(
             if cartesian:
                 p, J = polar_to_cartesian(polar)
                 C = J @ R_polar @ np.swapaxes(J, -1, -2)
-                msg = messages.landmark_cloud(ids, p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME, types=types)
+                msg = landmark_cloud(ids, p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME, types=types)
             else:
                 msg = polar_landmark_cloud(ids, polar, (data.r_var, data.b_var), stamp_ns=stamp,
                                            frame_id=SENSOR_FRAME, types=types)

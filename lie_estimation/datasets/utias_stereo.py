@@ -25,7 +25,7 @@ from typing import Optional, Union
 
 import numpy as np
 
-from ..io import bagio, messages
+from ..io import bagio, clouds, messages, stereo_clouds
 from ..sensors import stereo
 from ..sensors.landmarks import LandmarkMap
 from ..lie.se3 import SE3
@@ -221,7 +221,8 @@ def import_bag(
 
     ``stereo_output`` ``points`` writes the triangulated Cartesian points (disparities below ``min_disparity`` px
     dropped); ``pixels`` the pixel quadruples in the stereo field set (``docs/bag_schema.md``) and the intrinsics
-    as ``stereo_camera`` in params.yaml, for the native model (:mod:`lie_estimation.sensors.stereo`). Measured on dataset3
+    as ``stereo_camera`` in params.yaml, for the native model (:mod:`lie_estimation.sensors.stereo`).
+    Measured on dataset3
     (``docs/datasets.md``), the triangulated points are marginally better (ESKF ATE 0.0275 against 0.0289 m, NEES
     22.9 against 23.1, smoother 0.0204 against 0.0206 m) and faster, hence the default: every disparity of the
     file is ≥ 32 px, where first-order triangulation is adequate.
@@ -257,14 +258,14 @@ def import_bag(
             seen = (px != -1.0).all(axis=1)
             if pixels_out:  # the native model needs no disparity cut: a far point is just a small disparity
                 idx = np.flatnonzero(seen)
-                cloud = messages.stereo_landmark_cloud(ids_all[idx], px[idx], data.y_var, stamp_ns=stamp,
+                cloud = stereo_clouds.stereo_landmark_cloud(ids_all[idx], px[idx], data.y_var, stamp_ns=stamp,
                                                        frame_id=SENSOR_FRAME, types=types)
             else:
                 good = seen & (px[:, 0] - px[:, 2] >= min_disparity)
                 dropped += int(np.count_nonzero(seen & ~good))
                 idx = np.flatnonzero(good)
                 p, C = stereo.triangulate(px[idx], data.camera, data.y_var)
-                cloud = messages.landmark_cloud(ids_all[idx], p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME,
+                cloud = clouds.landmark_cloud(ids_all[idx], p, C, stamp_ns=stamp, frame_id=SENSOR_FRAME,
                                                 types=types)
             n_points += len(idx)
             w.write(bagio.LANDMARKS_TOPIC, stamp, cloud)

@@ -1,4 +1,4 @@
-"""The scalar implementation of the ESKF for a plain SE2 state: what ``ESKF(X0, P0)`` builds when X0 is an SE2.
+"""The scalar implementation of the ESKF for a plain SE2 state: what ``make_eskf(X0, P0)`` builds for an SE2 X0.
 
 Same filter, same interface and the same numbers to rounding as the generic :class:`~lie_estimation.filter.eskf.ESKF`
 (``test/test_eskf.py`` checks it): it calls the library's SE2 formulas on Python floats and keeps the 3x3 Kalman
@@ -19,9 +19,12 @@ import numpy as np
 from ..lie import se2 as _se2
 from ..lie.kernels import SCALAR as _M
 from ..lie.base import LieGroup
-from .eskf import (ESKF, BodyTwistModel, Correction, FilterState, NOISE_MODELS, _isfinite, _landmark_inputs, _new_tuple, _psd3, _readonly, _sym3, twist_to_tangent)
-from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
 from ..lie.se2 import SE2
+from ..sensors.cartesian import CartesianLandmarkModel
+from ..sensors.landmarks import LandmarkMap
+from .eskf import ESKF, Correction, FilterState
+from .linalg import isfinite, landmark_inputs, new_tuple, psd3, readonly, sym3
+from .process import NOISE_MODELS, BodyTwistModel, twist_to_tangent
 
 __all__ = ["ScalarSE2ESKF"]
 
@@ -35,11 +38,11 @@ def _sym3_from_array(P: np.ndarray) -> tuple:
 
 
 def _scaled_psd3(w: Optional[tuple], s: float) -> Optional[tuple]:
-    """W = Σ·s (upper triangles) if that is symmetric PSD (:func:`_psd3`), else None; None stays None."""
+    """W = Σ·s (upper triangles) if that is symmetric PSD (:func:`psd3`), else None; None stays None."""
     if w is None:
         return None
     w = (w[0] * s, w[1] * s, w[2] * s, w[3] * s, w[4] * s, w[5] * s)
-    return w if _psd3(w) else None
+    return w if psd3(w) else None
 
 
 _NO_COVARIANCE = object()
@@ -74,7 +77,7 @@ class ScalarSE2ESKF(ESKF):
     def P(self) -> np.ndarray:
         """The covariance (3, 3) of the local error X ⊖ X̂, read-only."""
         if self._P is None:
-            self._P = _readonly(_sym3_to_array(self._p))
+            self._P = readonly(_sym3_to_array(self._p))
         return self._P
 
     def _put(self, X: LieGroup, P: np.ndarray) -> None:
@@ -88,7 +91,7 @@ class ScalarSE2ESKF(ESKF):
 
     def state_estimate(self, state: FilterState) -> tuple[LieGroup, np.ndarray]:
         """The estimate X̂ and covariance P (read-only) held by a snapshot of this filter."""
-        return SE2._wrap(state.x), _readonly(_sym3_to_array(state.p))
+        return SE2._wrap(state.x), readonly(_sym3_to_array(state.p))
 
     def restore_state(self, state: FilterState) -> None:
         """Return exactly (bit for bit) to a snapshot of this filter."""
@@ -97,8 +100,8 @@ class ScalarSE2ESKF(ESKF):
         self.stats.load(state.stats)
 
     def predict(self, u: Any, W: Any, *, du_dx: Any = None) -> bool:
-        """:meth:`ESKF.predict <lie_estimation.filter.eskf.ESKF.predict>` (scalar with the plain body-twist process model,
-        which predict_twist then applies with dt = 1 s; generic otherwise, and with ``du_dx``)."""
+        """:meth:`ESKF.predict <lie_estimation.filter.eskf.ESKF.predict>` (scalar with the plain body-twist process
+        model, which predict_twist then applies with dt = 1 s; generic otherwise, and with ``du_dx``)."""
         if du_dx is not None or type(self.process_model) is not BodyTwistModel:
             return super().predict(u, W, du_dx=du_dx)
         u = np.asarray(u, dtype=np.float64)
@@ -114,7 +117,7 @@ class ScalarSE2ESKF(ESKF):
         if type(self.process_model) is not BodyTwistModel:
             return super().predict_twist(twist, cov, dt, noise=noise, interval=interval)
         dt = float(dt)
-        if not dt >= 0.0 or not _isfinite(dt):
+        if not dt >= 0.0 or not isfinite(dt):
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
         if noise == "density":
             sc = dt
@@ -140,7 +143,7 @@ class ScalarSE2ESKF(ESKF):
             else:  # mixed forms (ROS twist with a 3x3 covariance, ...) or wrong shapes: the general conversion
                 v, S = twist_to_tangent(SE2, twist, cov)
                 (v0, v1, v2), c = v.tolist(), S.ravel().tolist()
-            w = _sym3(c)
+            w = sym3(c)
             ws = _scaled_psd3(w, sc)
             # Odometry covariances rarely change, and a read-only array (the bag decoder returns one, reused while
             # the bytes do not change) cannot change behind our back: keep its checked, scaled conversion (W for
@@ -148,7 +151,7 @@ class ScalarSE2ESKF(ESKF):
             if type(cov) is np.ndarray and not cov.flags.writeable and len(t) == 6 and len(c) == 9:
                 self._cov_cache = (cov, w, sc, ws)
         u0, u1, u2 = v0 * dt, v1 * dt, v2 * dt
-        if ws is None or not _isfinite(u0 + u1 + u2):  # any inf or NaN makes the sum so
+        if ws is None or not isfinite(u0 + u1 + u2):  # any inf or NaN makes the sum so
             self.stats.invalid_predictions += 1
             return False
         # Eqs. (99-100): X̂ ← X̂∘Exp(u), P ← F P Fᵀ + G W Gᵀ with F = Ad_{Exp(u)}⁻¹, G = Jr(u) from the library's
@@ -215,11 +218,11 @@ class ScalarSE2ESKF(ESKF):
             sx, sy, sc, ss = S.params.tolist()
         if (type(covs) is np.ndarray and type(points) is np.ndarray and type(ids) is np.ndarray and ids.ndim == 1
                 and points.shape == (len(ids), 2) and covs.shape == (len(ids), 2, 2)):
-            # what the decoders hand out, one covariance per landmark: _landmark_inputs' first case, without its
+            # what the decoders hand out, one covariance per landmark: landmark_inputs' first case, without its
             # conversions and checks of other forms (a third of the update of a single landmark)
             ids, pts, covs = ids.tolist(), points.tolist(), covs.tolist()
         else:
-            ids, pts, covs = _landmark_inputs(ids, points, covs, 2, True)  # covariances unchecked: done below
+            ids, pts, covs = landmark_inputs(ids, points, covs, 2, True)  # covariances unchecked: done below
         stats = self.stats
         gate = self._gates.get(2) or self._gate(2)
         # LandmarkMap.get without its method call
@@ -230,7 +233,7 @@ class ScalarSE2ESKF(ESKF):
             b = get(lid)
             if b is None:
                 stats.unknown_id += 1
-                out.append(_new_tuple(Correction, (False, "unknown_id", math.nan, 2, lid)))
+                out.append(new_tuple(Correction, (False, "unknown_id", math.nan, 2, lid)))
                 continue
             if r is not None:
                 # R finite, symmetric to rounding and PSD (the test of _psd), here rather than in a call per entry
@@ -245,7 +248,7 @@ class ScalarSE2ESKF(ESKF):
                     r = None
             if r is None or not isfinite(y0 + y1):
                 stats.invalid += 1
-                out.append(_new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
+                out.append(new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
                 continue
             if S is not None:
                 y0, y1 = sx + sc * y0 - ss * y1, sy + ss * y0 + sc * y1
@@ -282,7 +285,7 @@ class ScalarSE2ESKF(ESKF):
             det = z00 * z11 - z01 * z01
             if not (z00 > 0.0 and det > 0.0 and isfinite(det)):
                 stats.invalid += 1
-                out.append(_new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
+                out.append(new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
                 continue
             i00, i01, i11 = z11 / det, -z01 / det, z00 / det
             v0, v1 = y0 - e0, y1 - e1
@@ -290,7 +293,7 @@ class ScalarSE2ESKF(ESKF):
             d2 = v0 * w0 + v1 * w1
             if d2 > gate:
                 stats.gated += 1
-                out.append(_new_tuple(Correction, (False, "gated", d2, 2, lid)))
+                out.append(new_tuple(Correction, (False, "gated", d2, 2, lid)))
                 continue
             # K = M Z⁻¹, δx = K z = M (Z⁻¹ z)
             k00, k01 = m00 * i00 + m01 * i01, m00 * i01 + m01 * i11
@@ -315,12 +318,12 @@ class ScalarSE2ESKF(ESKF):
             n22 = p22 - (k20 * m20 + k21 * m21) + (l20 * k20 + l21 * k21)
             if not isfinite(d0 + d1 + d2x + n00 + n01 + n02 + n11 + n12 + n22):  # any inf or NaN makes the sum so
                 stats.invalid += 1
-                out.append(_new_tuple(Correction, (False, "invalid", d2, 2, lid)))
+                out.append(new_tuple(Correction, (False, "invalid", d2, 2, lid)))
                 continue
             t0, t1, t2, t3 = _se2_exp(_M, d0, d1, d2x)
             self._x = _se2_compose(_M, x0, x1, x2, x3, t0, t1, t2, t3)
             self._p = (n00, n01, n02, n11, n12, n22)
             self._X = self._P = None
             stats.accepted += 1
-            out.append(_new_tuple(Correction, (True, "accepted", d2, 2, lid)))
+            out.append(new_tuple(Correction, (True, "accepted", d2, 2, lid)))
         return out

@@ -29,7 +29,8 @@ In the process, u_e = (a − 1)·e with ∂u_e/∂δe = (a − 1)·I, so that th
 (e is Euclidean) and W_e = σ²·(1 − a²)·I.
 
 Both wrappers take an inner model (the process model and the landmark model the filter would have without the
-offset) and add the block; ``lie_estimation.pipelines.replay.make_filter`` builds them from ``sensor_pose_sigma`` and
+offset) and add the block; the landmark half, :class:`~lie_estimation.sensors.sensor_offset.SensorPoseOffsetModel`, is
+in ``sensors/``; ``lie_estimation.filter.assembly.make_filter`` builds both from ``sensor_pose_sigma`` and
 ``sensor_pose_tau``. This module needs numpy only (no ROS).
 """
 
@@ -42,14 +43,11 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..lie.bundle import Bundle
-from .eskf import Increment
+from ..sensors.sensor_offset import SensorPoseOffsetModel, offsets_of
+from .process import Increment, register_process_model
 from ..lie.rn import Rn
 
-__all__ = ["GaussMarkovOffsetProcess", "SensorPoseOffsetModel", "augment_state"]
-
-
-def _offsets(X: LieGroup) -> np.ndarray:
-    return np.cumsum([0] + [t.DoF for t in type(X).types])
+__all__ = ["GaussMarkovOffsetProcess", "SensorPoseOffsetModel", "augment_state"]  # the model: re-exported
 
 
 def _check_sigma(sigma: Any, k: int) -> np.ndarray:
@@ -80,11 +78,12 @@ def augment_state(X0: LieGroup, P0: Any, sigma: Any, pose_block: int = 0) -> tup
     return Bundle(*elements, Rn(np.zeros(k))), P, len(elements)
 
 
+@register_process_model("sensor_pose_offset")
 class GaussMarkovOffsetProcess:
     """The inner process model, plus the Gauss-Markov dynamics of the offset block (module docstring).
 
-    ``inner`` has the :class:`~lie_estimation.filter.eskf.ProcessModel` interface and sees the whole state (it leaves the
-    offset block alone: zero increment, zero noise). ``sigma`` (one number or the pose DoF) and ``tau`` [s, > 0]
+    ``inner`` has the :class:`~lie_estimation.filter.process.ProcessModel` interface and sees the whole state (it
+    leaves the offset block alone: zero increment, zero noise). ``sigma`` (one number or the pose DoF) and ``tau`` [s, > 0]
     are the offset's stationary σ and time constant; ``block`` its index in the Bundle state.
     """
 
@@ -102,7 +101,7 @@ class GaussMarkovOffsetProcess:
         self, X: LieGroup, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
     ) -> Increment:
         inc = self.inner.increment(X, twist, cov, dt, noise=noise, interval=interval)
-        o = int(_offsets(X)[self.block])
+        o = int(offsets_of(X)[self.block])
         e = X.elements[self.block].params
         k = e.shape[0]
         s = self.sigma if self.sigma.size == k else _check_sigma(self.sigma, k)  # checked in __init__
@@ -117,44 +116,6 @@ class GaussMarkovOffsetProcess:
 
     def __getattr__(self, name: str) -> Any:
         # what other models read from the motion model (last_twist, noise_block, ...) is the inner model's
-        if name == "inner":
-            raise AttributeError(name)
-        return getattr(self.inner, name)
-
-
-class SensorPoseOffsetModel:
-    """The inner landmark model, seeing the pose through the offset: Y = X·Exp(e) (module docstring).
-
-    ``inner`` has the landmark-model interface (``predict(X, b) -> (ŷ, H)`` over the whole state) and takes the pose
-    from block ``pose_block`` of the Bundle state; ``block`` is the offset's index. ``innovation`` and
-    ``measurement_dim`` are the inner model's.
-    """
-
-    def __init__(self, inner: Any, *, block: int, pose_block: int = 0) -> None:
-        self.inner = inner
-        self.block = int(block)
-        self.pose_block = int(pose_block)
-
-    def predict(self, X: LieGroup, b: Any) -> tuple[np.ndarray, np.ndarray]:
-        """(ŷ, H (m, X.DoF)) of the landmark at ``b`` for the state X (a Bundle with the offset block)."""
-        if not isinstance(X, Bundle):
-            raise TypeError("SensorPoseOffsetModel needs a Bundle state (pose, ..., Rn offset)")
-        elements = list(X.elements)
-        pose = elements[self.pose_block]
-        e = elements[self.block].params
-        E, Je = type(pose).exp(e, jacobians=True)
-        elements[self.pose_block] = pose @ E
-        y, H = self.inner.predict(type(X)(*elements), b)
-        offsets = _offsets(X)
-        po, k = int(offsets[self.pose_block]), pose.DoF
-        o = int(offsets[self.block])
-        HY = H[..., po:po + k]
-        H = np.array(H, dtype=np.float64)
-        H[..., o:o + k] = HY @ Je
-        H[..., po:po + k] = HY @ E.inverse().adjoint()
-        return y, H
-
-    def __getattr__(self, name: str) -> Any:
         if name == "inner":
             raise AttributeError(name)
         return getattr(self.inner, name)

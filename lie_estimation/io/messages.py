@@ -35,7 +35,7 @@ __all__ = [
     "MessageTypes",
     "TwistReading",
     "PoseReading",
-    "LandmarkReading",
+    "as_types",
     "stamp_to_ns",
     "time_message",
     "header_message",
@@ -50,16 +50,7 @@ __all__ = [
     "odometry_message",
     "twist_with_covariance_stamped",
     "twist_stamped",
-    "landmarks_from_cloud",
-    "landmark_cloud",
-    "landmark_map_cloud",
-    "MAP_CLOUD_FIELDS",
     "MAX_CLOUD_POINTS",
-    "STEREO_FIELDS",
-    "STEREO_VARIANCE_FIELDS",
-    "is_stereo_cloud",
-    "stereo_landmarks_from_cloud",
-    "stereo_landmark_cloud",
 ]
 
 MAP_FRAME = "map"
@@ -168,7 +159,8 @@ def _jazzy_typestore() -> Any:
 _DEFAULT_TYPES: list[MessageTypes] = []
 
 
-def _as_types(types: Any) -> MessageTypes:
+def as_types(types: Any) -> MessageTypes:
+    """``types`` as :class:`MessageTypes`: itself, a rosbags Typestore's classes, or (None) the Jazzy store's."""
     if isinstance(types, MessageTypes):
         return types
     if types is None:
@@ -196,12 +188,12 @@ def time_message(stamp_ns: int, types: Any = None) -> Any:
     sec, nanosec = divmod(int(stamp_ns), _NS)
     if not -(2**31) <= sec < 2**31:
         raise MessageError("bad_stamp", f"{stamp_ns} ns does not fit builtin_interfaces/Time")
-    return _as_types(types)["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+    return as_types(types)["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
 
 
 def header_message(stamp_ns: int, frame_id: str, types: Any = None) -> Any:
     """std_msgs/Header with the given stamp and frame."""
-    t = _as_types(types)
+    t = as_types(types)
     return t["std_msgs/msg/Header"](stamp=time_message(stamp_ns, t), frame_id=frame_id)
 
 
@@ -369,7 +361,7 @@ def _pose_params(X: SE2 | SE3) -> tuple[float, ...]:
 
 def pose_message(X: SE2 | SE3, types: Any = None) -> Any:
     """SE2/SE3 -> geometry_msgs/Pose (an SE2 becomes z = 0 and a yaw-only quaternion)."""
-    t = _as_types(types)
+    t = as_types(types)
     x, y, z, qx, qy, qz, qw = _pose_params(X)
     return t["geometry_msgs/msg/Pose"](
         position=t["geometry_msgs/msg/Point"](x=x, y=y, z=z),
@@ -386,7 +378,7 @@ def _ros_covariance_36(X: SE2 | SE3, P: Any, planar_variance: float) -> np.ndarr
 
 def pose_stamped(X: SE2 | SE3, stamp_ns: int, frame_id: str = MAP_FRAME, types: Any = None) -> Any:
     """SE2/SE3 -> geometry_msgs/PoseStamped."""
-    t = _as_types(types)
+    t = as_types(types)
     return t["geometry_msgs/msg/PoseStamped"](header=header_message(stamp_ns, frame_id, t), pose=pose_message(X, t))
 
 
@@ -397,7 +389,7 @@ def pose_with_covariance_stamped(
 
     ``planar_variance`` fills z, rot_x, rot_y of an SE2 estimate (see ``covariance.to_ros_covariance``).
     """
-    t = _as_types(types)
+    t = as_types(types)
     return t["geometry_msgs/msg/PoseWithCovarianceStamped"](
         header=header_message(stamp_ns, frame_id, t),
         pose=t["geometry_msgs/msg/PoseWithCovariance"](
@@ -439,7 +431,7 @@ def odometry_message(
 
     Without a pose the identity is written; without covariances zeros (ROS for "not filled in").
     """
-    t = _as_types(types)
+    t = as_types(types)
     tw, tc = _twist_parts(twist, twist_covariance)
     X = SE3.identity() if pose is None else pose
     pc = np.zeros(36) if pose_covariance is None else _ros_covariance_36(X, pose_covariance, planar_variance)
@@ -455,7 +447,7 @@ def twist_with_covariance_stamped(
     stamp_ns: int, twist: Any, covariance: Any = None, frame_id: str = BASE_FRAME, types: Any = None
 ) -> Any:
     """geometry_msgs/TwistWithCovarianceStamped from a 6-vector twist and its covariance."""
-    t = _as_types(types)
+    t = as_types(types)
     tw, tc = _twist_parts(twist, covariance)
     return t["geometry_msgs/msg/TwistWithCovarianceStamped"](
         header=header_message(stamp_ns, frame_id, t),
@@ -465,7 +457,7 @@ def twist_with_covariance_stamped(
 
 def twist_stamped(stamp_ns: int, twist: Any, frame_id: str = BASE_FRAME, types: Any = None) -> Any:
     """geometry_msgs/TwistStamped from a 6-vector twist."""
-    t = _as_types(types)
+    t = as_types(types)
     tw, _ = _twist_parts(twist, None)
     return t["geometry_msgs/msg/TwistStamped"](header=header_message(stamp_ns, frame_id, t), twist=_twist(tw, t))
 
@@ -473,429 +465,3 @@ def twist_stamped(stamp_ns: int, twist: Any, frame_id: str = BASE_FRAME, types: 
 # ---------------------------------------------------------------------------------------------------------------
 # Landmark clouds
 # ---------------------------------------------------------------------------------------------------------------
-class LandmarkReading(NamedTuple):
-    """One landmark sensor reading: ``ids`` (k,) uint32, ``points`` (k, dim), ``covariances`` (k, dim, dim)."""
-
-    stamp_ns: int
-    frame_id: str
-    ids: np.ndarray
-    points: np.ndarray
-    covariances: np.ndarray
-
-
-# sensor_msgs/PointField datatype -> numpy little-endian format
-_FORMATS = {1: "i1", 2: "u1", 3: "<i2", 4: "<u2", 5: "<i4", 6: "<u4", 7: "<f4", 8: "<f8"}
-_FLOAT32, _FLOAT64, _UINT32 = 7, 8, 6
-_AXES = ("x", "y", "z")
-_COV_FIELDS = {
-    2: ("cov_xx", "cov_xy", "cov_yy"),
-    3: ("cov_xx", "cov_xy", "cov_xz", "cov_yy", "cov_yz", "cov_zz"),
-}
-# (row, col) of each covariance field, upper triangle
-_COV_INDEX = {
-    2: ((0, 0), (0, 1), (1, 1)),
-    3: ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2)),
-}
-
-
-def _buffer(data: Any) -> memoryview:
-    try:
-        view = memoryview(data)
-    except TypeError:  # a list of ints (rclpy accepts those)
-        return memoryview(np.asarray(data, dtype=np.uint8))
-    if view.ndim != 1 or view.itemsize != 1:
-        view = view.cast("B")
-    return view
-
-
-_MAX_VARIANCE = 1e100  # beyond this a product of two variances could overflow; no sensor reports such values
-
-
-def _check_definite(C: np.ndarray) -> None:
-    """Raise unless each (k, n, n) symmetric matrix is positive definite (leading minors, Sylvester's criterion)."""
-    flat = C.reshape(len(C), -1)
-    d = flat[:, :: C.shape[-1] + 1]
-    if not math.isfinite(flat.sum()) or d.min() <= 0.0 or np.abs(flat).max() > _MAX_VARIANCE:
-        raise MessageError("bad_variance", "zero, negative, huge or non-finite variance")
-    a, b, e = flat[:, 0], flat[:, 1], flat[:, C.shape[-1] + 1]
-    m2 = a * e - b * b
-    ok = m2 > 0.0
-    if C.shape[-1] == 3:
-        c, f, i = flat[:, 2], flat[:, 5], flat[:, 8]
-        ok &= a * (e * i - f * f) - b * (b * i - f * c) + c * (b * f - e * c) > 0.0
-    if not ok.all():
-        raise MessageError("not_psd", f"point {int(np.argmin(ok))} has a covariance that is not positive definite")
-
-
-def landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_POINTS) -> LandmarkReading:
-    """sensor_msgs/PointCloud2 of the landmark schema -> :class:`LandmarkReading` with points of size ``dim``.
-
-    Fields: ``x, y`` (and ``z`` when dim is 3) FLOAT64 or FLOAT32, ``id`` UINT32, and either the upper-triangle
-    covariance fields (``cov_xx, cov_xy, cov_yy``; for dim 3 ``cov_xx, cov_xy, cov_xz, cov_yy, cov_yz, cov_zz``)
-    FLOAT64, or ``sigma`` (FLOAT64/FLOAT32, isotropic standard deviation). A cloud carrying the 3D covariance
-    fields is also a valid 2D cloud (its xy block is used). Anything else raises :class:`MessageError`.
-    """
-    if dim not in (2, 3):
-        raise ValueError(f"dim must be 2 or 3, got {dim}")
-    try:
-        return _decode_cloud(msg, dim, max_points)
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
-        raise MessageError("malformed", str(err)) from None
-
-
-class _Layout(NamedTuple):
-    dtype: np.dtype
-    full: bool  # cov_* fields, else sigma
-
-
-# A bag uses one or two layouts; validating and building the dtype once per layout halves the decoding time.
-_LAYOUTS: dict[tuple, _Layout] = {}
-
-
-def cloud_fields(key_fields: tuple) -> dict[str, tuple[int, int, int]]:
-    """PointCloud2 fields as ``{name: (offset, datatype, count)}``; a name given twice is a MessageError."""
-    fields: dict[str, tuple[int, int, int]] = {}
-    for name, offset, datatype, count in key_fields:
-        name = str(name)
-        if name in fields:
-            raise MessageError("duplicate_field", name)
-        fields[name] = (int(offset), int(datatype), int(count))
-    return fields
-
-
-def records_dtype(fields: dict, wanted: Sequence[str], point_step: int, datatypes: Callable[[str], tuple]) -> np.dtype:
-    """The numpy record type reading ``wanted`` fields from points of ``point_step`` bytes, after the checks every
-    landmark field set shares: each field present, of a datatype in ``datatypes(name)``, scalar, inside the point,
-    and no two overlapping. Raises MessageError naming the field."""
-    layout = []
-    for name in wanted:
-        if name not in fields:
-            raise MessageError("missing_field", name)
-        offset, datatype, count = fields[name]
-        if datatype not in datatypes(name):
-            raise MessageError("bad_datatype", f"{name} has datatype {datatype}")
-        if count != 1:
-            raise MessageError("bad_count", f"{name} has count {count}")
-        size = int(_FORMATS[datatype][-1])
-        if offset < 0 or offset + size > point_step:
-            raise MessageError("point_step", f"{name} at offset {offset} does not fit point_step {point_step}")
-        layout.append((offset, size, name, _FORMATS[datatype]))
-    layout.sort()
-    for (o1, s1, n1, _), (o2, _, n2, _) in zip(layout, layout[1:]):
-        if o1 + s1 > o2:
-            raise MessageError("field_overlap", f"{n1} and {n2}")
-    return np.dtype(
-        {
-            "names": [n for _, _, n, _ in layout],
-            "formats": [f for _, _, _, f in layout],
-            "offsets": [o for o, _, _, _ in layout],
-            "itemsize": point_step,
-        }
-    )
-
-
-def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
-    fields = cloud_fields(key_fields)
-    wanted = list(_AXES[:dim]) + ["id"]
-    cov_names = _COV_FIELDS[dim]
-    full = all(n in fields for n in cov_names)
-    if full:
-        wanted += cov_names
-    elif "sigma" in fields:
-        wanted.append("sigma")
-    else:
-        missing = [n for n in cov_names if n not in fields]
-        raise MessageError("missing_field", f"{', '.join(missing)} (or sigma)")
-    allowed = {"id": (_UINT32,), "sigma": (_FLOAT64, _FLOAT32)}
-
-    def datatypes(name: str) -> tuple:
-        return allowed.get(name, (_FLOAT64, _FLOAT32) if name in _AXES else (_FLOAT64,))
-
-    return _Layout(records_dtype(fields, wanted, point_step, datatypes), full)
-
-
-def cloud_records(msg: Any, dim: int, max_points: int, layout_of: Callable, cache: dict) -> tuple:
-    """The checks every landmark field set shares: endianness, counts, row_step, data length.
-
-    ``layout_of(dim, point_step, fields)`` builds the numpy record layout of a field set (raising MessageError for
-    missing or mistyped fields); layouts are kept in ``cache`` by (dim, point_step, fields). Returns (stamp_ns,
-    frame_id, records, layout).
-    """
-    stamp = stamp_to_ns(msg.header.stamp)
-    frame = str(msg.header.frame_id)
-    if msg.is_bigendian:
-        raise MessageError("big_endian")
-    height, width = int(msg.height), int(msg.width)
-    point_step, row_step = int(msg.point_step), int(msg.row_step)
-    k = height * width
-    if k > max_points:
-        raise MessageError("too_many_points", f"{width}x{height} > {max_points}")
-    key = (dim, point_step, tuple((f.name, f.offset, f.datatype, f.count) for f in msg.fields))
-    layout = cache.get(key)
-    if layout is None:
-        layout = layout_of(dim, point_step, key[2])
-        if len(cache) < 256:
-            cache[key] = layout
-    if row_step != width * point_step:
-        raise MessageError("row_step", f"row_step {row_step} != width {width} * point_step {point_step}")
-    buf = _buffer(msg.data)
-    if buf.nbytes != height * row_step:
-        raise MessageError("data_length", f"{buf.nbytes} bytes, expected {height} * {row_step}")
-    return stamp, frame, np.frombuffer(buf, dtype=layout.dtype, count=k), layout
-
-
-def _decode_cloud(msg: Any, dim: int, max_points: int) -> LandmarkReading:
-    stamp, frame, rec, layout = cloud_records(msg, dim, max_points, _layout, _LAYOUTS)
-    k = len(rec)
-    points = np.empty((k, dim))
-    for i, axis in enumerate(_AXES[:dim]):
-        points[:, i] = rec[axis]
-    if not math.isfinite(points.sum()):
-        raise MessageError("nonfinite_point")
-    ids = rec["id"].astype(np.uint32)
-    if layout.full:
-        C = np.empty((k, dim, dim))
-        for name, (r, c) in zip(_COV_FIELDS[dim], _COV_INDEX[dim]):
-            C[:, r, c] = C[:, c, r] = rec[name]
-        if k:
-            _check_definite(C)
-    else:
-        sigma = rec["sigma"].astype(np.float64)
-        if not (np.isfinite(sigma) & (sigma > 0.0)).all():
-            raise MessageError("bad_variance", "sigma must be finite and positive")
-        C = (sigma * sigma)[:, None, None] * np.eye(dim)
-    return LandmarkReading(stamp, frame, ids, points, C)
-
-
-def landmark_cloud(
-    ids: Any,
-    points: Any,
-    covariances: Any = None,
-    *,
-    sigma: Any = None,
-    stamp_ns: int,
-    frame_id: str = BASE_FRAME,
-    types: Any = None,
-    point_datatype: str = "float64",
-    validate: bool = True,
-) -> Any:
-    """Build a landmark sensor_msgs/PointCloud2 (one row, little-endian, dense).
-
-    ``points`` (k, 2) or (k, 3) (z = 0 for 2D), ``ids`` (k,), and either ``covariances`` (k, dim, dim), written as
-    the upper-triangle ``cov_*`` fields, or ``sigma`` (scalar or (k,)), written as the ``sigma`` field.
-    ``point_datatype`` 'float32' writes x, y, z as FLOAT32 (sigma too). ``validate=False`` skips the value
-    checks so tests can build malformed clouds; shapes are always checked.
-    """
-    t = _as_types(types)
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
-        raise ValueError(f"points must have shape (k, 2) or (k, 3), got {pts.shape}")
-    k, dim = pts.shape
-    ids = np.asarray(ids)
-    if ids.shape != (k,):
-        raise ValueError(f"ids must have shape ({k},), got {ids.shape}")
-    if validate and ((ids < 0).any() or (ids > np.iinfo(np.uint32).max).any()):
-        raise ValueError("ids must fit uint32")
-    if (covariances is None) == (sigma is None):
-        raise ValueError("give exactly one of covariances and sigma")
-    if point_datatype not in ("float64", "float32"):
-        raise ValueError(f"point_datatype must be 'float64' or 'float32', got {point_datatype!r}")
-    fsize, fcode, ffmt = (8, _FLOAT64, "<f8") if point_datatype == "float64" else (4, _FLOAT32, "<f4")
-
-    names, formats, offsets, codes = [], [], [], []
-
-    def add(name: str, fmt: str, code: int, size: int, at: int) -> int:
-        names.append(name)
-        formats.append(fmt)
-        offsets.append(at)
-        codes.append(code)
-        return at + size
-
-    off = 0
-    for axis in _AXES:
-        off = add(axis, ffmt, fcode, fsize, off)
-    off = (off + 7) // 8 * 8
-    if covariances is not None:
-        C = np.asarray(covariances, dtype=np.float64)
-        if C.shape != (k, dim, dim):
-            raise ValueError(f"covariances must have shape ({k}, {dim}, {dim}), got {C.shape}")
-        if validate and k:
-            _check_definite(C)
-        for name in _COV_FIELDS[dim]:
-            off = add(name, "<f8", _FLOAT64, 8, off)
-    else:
-        s = np.broadcast_to(np.asarray(sigma, dtype=np.float64), (k,))
-        if validate and not (np.isfinite(s) & (s > 0.0)).all():
-            raise ValueError("sigma must be finite and positive")
-        off = add("sigma", ffmt, fcode, fsize, off)
-    off = add("id", "<u4", _UINT32, 4, off)
-    point_step = (off + 7) // 8 * 8
-    if validate and not np.isfinite(pts).all():
-        raise ValueError("points must be finite")
-
-    rec = np.zeros(k, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}))
-    for i in range(dim):
-        rec[_AXES[i]] = pts[:, i]
-    rec["id"] = ids
-    if covariances is not None:
-        for name, (r, c) in zip(_COV_FIELDS[dim], _COV_INDEX[dim]):
-            rec[name] = C[:, r, c]
-    else:
-        rec["sigma"] = s
-    return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
-
-
-MAP_CLOUD_FIELDS = (("x", 0, _FLOAT32), ("y", 4, _FLOAT32), ("z", 8, _FLOAT32), ("id", 12, _UINT32),
-                    ("x64", 16, _FLOAT64), ("y64", 24, _FLOAT64), ("z64", 32, _FLOAT64))
-"""(name, offset, PointField datatype) of :func:`landmark_map_cloud`'s points (point_step 40)."""
-
-
-def landmark_map_cloud(ids: Any, positions: Any, stamp_ns: int, frame_id: str = MAP_FRAME,
-                       types: Any = None) -> Any:
-    """The landmark map as a PointCloud2 that RViz2 draws: ``x y z`` FLOAT32, ``id`` UINT32, and the exact
-    coordinates as ``x64 y64 z64`` FLOAT64 (z = 0 for a 2-D map).
-
-    RViz2's XYZ position transformer accepts FLOAT32 x/y/z only (rviz_default_plugins ``XYZPCTransformer``
-    checks the x field's datatype); float32 keeps ~7 significant digits (0.1 mm at 1 km), so consumers that need
-    the map itself read the FLOAT64 fields.
-    """
-    t = _as_types(types)
-    pos = np.asarray(positions, dtype=np.float64)
-    k = len(pos)
-    if k and (pos.ndim != 2 or pos.shape[1] not in (2, 3)):
-        raise ValueError(f"positions must have shape (k, 2) or (k, 3), got {pos.shape}")
-    names = [n for n, _, _ in MAP_CLOUD_FIELDS]
-    offsets = [o for _, o, _ in MAP_CLOUD_FIELDS]
-    codes = [c for _, _, c in MAP_CLOUD_FIELDS]
-    formats = ["<f4", "<f4", "<f4", "<u4", "<f8", "<f8", "<f8"]
-    rec = np.zeros(k, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": 40}))
-    for i in range(pos.shape[1] if k else 0):
-        rec[_AXES[i]] = pos[:, i]
-        rec[_AXES[i] + "64"] = pos[:, i]
-    rec["id"] = np.asarray(ids, dtype=np.uint32)
-    return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
-
-
-def cloud_message(rec: np.ndarray, names: list, offsets: list, codes: list, stamp_ns: int, frame_id: str,
-                  t: "MessageTypes") -> Any:
-    """A one-row, little-endian, dense PointCloud2 holding the records ``rec`` (fields named, placed and typed by
-    ``names``, ``offsets``, ``codes``), for every landmark field set."""
-    k = len(rec)
-    point_step = rec.dtype.itemsize
-    PF = t["sensor_msgs/msg/PointField"]
-    fields = [PF(name=n, offset=o, datatype=c, count=1) for n, o, c in zip(names, offsets, codes)]
-    return t["sensor_msgs/msg/PointCloud2"](
-        header=header_message(stamp_ns, frame_id, t),
-        height=1,
-        width=k,
-        fields=fields,
-        is_bigendian=False,
-        point_step=point_step,
-        row_step=point_step * k,
-        data=t.uint8_sequence(rec.view(np.uint8).reshape(-1) if k else np.zeros(0, np.uint8)),
-        is_dense=True,
-    )
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Stereo pixel field set
-# ---------------------------------------------------------------------------------------------------------------
-STEREO_FIELDS = ("ul", "vl", "ur", "vr")
-"""The pixel coordinates of a landmark in the left and right images of a rectified pair (``docs/bag_schema.md``)."""
-STEREO_VARIANCE_FIELDS = ("var_ul", "var_vl", "var_ur", "var_vr")
-
-_STEREO_DIM = 4
-_STEREO_LAYOUTS: dict[tuple, Any] = {}
-
-
-def is_stereo_cloud(msg: Any) -> bool:
-    """Whether a PointCloud2 carries the stereo pixel field set (``ul`` and ``ur``)."""
-    names = {str(f.name) for f in msg.fields}
-    return "ul" in names and "ur" in names
-
-
-def _stereo_datatypes(name: str) -> tuple:
-    return (_UINT32,) if name == "id" else (_FLOAT64,) if name.startswith("var_") else (_FLOAT64, _FLOAT32)
-
-
-def _stereo_layout(dim: int, point_step: int, key_fields: tuple) -> np.dtype:
-    fields = cloud_fields(key_fields)
-    wanted = list(STEREO_FIELDS) + ["id"] + list(STEREO_VARIANCE_FIELDS)
-    missing = [n for n in wanted if n not in fields]
-    if missing:  # all of them named at once
-        raise MessageError("missing_field", ", ".join(missing))
-    return records_dtype(fields, wanted, point_step, _stereo_datatypes)
-
-
-class _StereoLayout(NamedTuple):
-    dtype: np.dtype
-
-
-def stereo_landmarks_from_cloud(msg: Any, max_points: int = MAX_CLOUD_POINTS) -> LandmarkReading:
-    """A stereo pixel PointCloud2 -> :class:`LandmarkReading` with ``points`` (k, 4) = (ul, vl, ur, vr) [px] and
-    ``covariances`` (k, 4, 4) the diagonal of the variances [px²].
-
-    Fields: ``ul, vl, ur, vr`` FLOAT64 (FLOAT32 accepted), ``id`` UINT32, ``var_ul, var_vl, var_ur, var_vr``
-    FLOAT64; the layout checks of the other field sets. A measured disparity ul − ur ≤ 0 is *not* an error (pixel
-    noise makes it so for a far point; the model predicts from the state). Raises :class:`MessageError` with the
-    reason codes of :func:`landmarks_from_cloud` (``nonfinite_point``, ``bad_variance``, ...).
-    """
-    try:
-        stamp, frame, rec, _ = cloud_records(
-            msg, _STEREO_DIM, max_points, lambda d, s, f: _StereoLayout(_stereo_layout(d, s, f)),
-            _STEREO_LAYOUTS)
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
-        raise MessageError("malformed", str(err)) from None
-    k = len(rec)
-    points = np.empty((k, 4))
-    var = np.empty((k, 4))
-    for i, (name, vname) in enumerate(zip(STEREO_FIELDS, STEREO_VARIANCE_FIELDS)):
-        points[:, i] = rec[name]
-        var[:, i] = rec[vname]
-    if not math.isfinite(points.sum()):
-        raise MessageError("nonfinite_point", "a pixel coordinate is NaN or Inf")
-    bad = ~((var > 0.0) & (var <= _MAX_VARIANCE)).all(axis=1)  # NaN fails both comparisons
-    if bad.any():
-        raise MessageError("bad_variance", f"point {int(np.argmax(bad))}: a pixel variance is zero, negative, huge "
-                           "or not finite")
-    return LandmarkReading(stamp, frame, rec["id"].astype(np.uint32), points, var[:, :, None] * np.eye(4))
-
-
-def stereo_landmark_cloud(ids: Any, pixels: Any, variances: Any, *, stamp_ns: int, frame_id: str = BASE_FRAME,
-                          types: Any = None, validate: bool = True) -> Any:
-    """Build a stereo pixel PointCloud2 (one row, little-endian, dense, FLOAT64 values).
-
-    ``pixels`` (k, 4) (ul, vl, ur, vr), ``ids`` (k,), ``variances`` (4,) for all points or (k, 4).
-    ``validate=False`` skips the value checks so tests can build malformed clouds; shapes are always checked.
-    """
-    t = _as_types(types)
-    m = np.asarray(pixels, dtype=np.float64)
-    if m.ndim != 2 or m.shape[1] != 4:
-        raise ValueError(f"pixels must have shape (k, 4), got {m.shape}")
-    k = len(m)
-    ids = np.asarray(ids)
-    if ids.shape != (k,):
-        raise ValueError(f"ids must have shape ({k},), got {ids.shape}")
-    var = np.broadcast_to(np.asarray(variances, dtype=np.float64), (k, 4))
-    if validate:
-        if k and ((ids < 0).any() or (ids > np.iinfo(np.uint32).max).any()):
-            raise ValueError("ids must fit uint32")
-        if not np.isfinite(m).all():
-            raise ValueError("pixels must be finite")
-        if k and not (np.isfinite(var).all() and (var > 0.0).all()):
-            raise ValueError("variances must be finite and positive")
-    names = list(STEREO_FIELDS) + list(STEREO_VARIANCE_FIELDS) + ["id"]
-    offsets = [8 * i for i in range(len(names))]
-    formats = ["<f8"] * 8 + ["<u4"]
-    codes = [_FLOAT64] * 8 + [_UINT32]
-    point_step = 8 * len(names)
-    rec = np.zeros(k, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}))
-    for i, (name, vname) in enumerate(zip(STEREO_FIELDS, STEREO_VARIANCE_FIELDS)):
-        rec[name] = m[:, i]
-        rec[vname] = var[:, i]
-    rec["id"] = ids
-    return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)

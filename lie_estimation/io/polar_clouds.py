@@ -13,27 +13,29 @@ An alternative to the Cartesian ``x, y, z`` fields of ``docs/bag_schema.md`` for
 
 A cloud with the 3D fields is also a valid 2D cloud (range and bearing are used; the caller must know that the
 landmarks lie in the sensor's plane). Every ``count`` is 1, little-endian, dense layout, extra fields ignored,
-as for the Cartesian set. Errors raise :class:`lie_estimation.io.messages.MessageError` with the reason codes of the
-Cartesian decoder (``missing_field``, ``bad_datatype``, ``bad_count``, ``point_step``, ``field_overlap``,
-``big_endian``, ``row_step``, ``data_length``, ``too_many_points``, ``nonfinite_point``, ``bad_variance``) plus
-``bad_range`` (a range that is not > 0) and ``bad_elevation`` (outside [-π/2, π/2]).
+as for the Cartesian set; the layout checks and the variance cap are those of :mod:`lie_estimation.io.clouds`.
+Errors raise :class:`lie_estimation.io.messages.MessageError` with the reason codes of the Cartesian decoder plus
+``bad_range`` (a range that is not > 0) and ``bad_elevation`` (outside [-π/2, π/2]). Registered as the field set
+``polar``.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
-from .messages import (BASE_FRAME, MAX_CLOUD_POINTS, LandmarkReading, MessageError, _FLOAT32, _FLOAT64, _UINT32, _as_types, cloud_fields, cloud_message, cloud_records, records_dtype)
+from .clouds import (FLOAT64, MAX_VARIANCE, UINT32, LandmarkReading, RecordLayout, cloud_message, cloud_records,
+                     register_field_set, value_variance_dtype)
+from .messages import BASE_FRAME, MAX_CLOUD_POINTS, MessageError, as_types
 
 __all__ = ["POLAR_FIELDS", "VARIANCE_FIELDS", "is_polar_cloud", "polar_landmarks_from_cloud", "polar_landmark_cloud"]
 
 POLAR_FIELDS = {2: ("range", "bearing"), 3: ("range", "bearing", "elevation")}
-VARIANCE_FIELDS = {2: ("var_range", "var_bearing"), 3: ("var_range", "var_bearing", "var_elevation")}
 
-_MAX_VARIANCE = 1e100
+
+VARIANCE_FIELDS = {2: ("var_range", "var_bearing"), 3: ("var_range", "var_bearing", "var_elevation")}
 
 
 def is_polar_cloud(msg: Any) -> bool:
@@ -42,28 +44,15 @@ def is_polar_cloud(msg: Any) -> bool:
     return "range" in names and "bearing" in names
 
 
-class _Layout(NamedTuple):
-    dtype: np.dtype
+_POLAR_LAYOUTS: dict[tuple, RecordLayout] = {}
 
 
-_LAYOUTS: dict[tuple, _Layout] = {}
-
-
-def _datatypes(name: str) -> tuple:
-    return (_UINT32,) if name == "id" else (_FLOAT64,) if name.startswith("var_") else (_FLOAT64, _FLOAT32)
-
-
-def _layout(dim: int, point_step: int, key_fields: tuple) -> _Layout:
-    fields = cloud_fields(key_fields)
-    wanted = list(POLAR_FIELDS[dim]) + ["id"] + list(VARIANCE_FIELDS[dim])
-    missing = [n for n in wanted if n not in fields]
-    if missing:  # all of them named at once, not only the first
-        raise MessageError("missing_field", ", ".join(missing))
-    return _Layout(records_dtype(fields, wanted, point_step, _datatypes))
+def _polar_layout(dim: int, point_step: int, key_fields: tuple) -> RecordLayout:
+    return RecordLayout(value_variance_dtype(point_step, key_fields, POLAR_FIELDS[dim], VARIANCE_FIELDS[dim]))
 
 
 def polar_landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_POINTS) -> LandmarkReading:
-    """A polar landmark PointCloud2 -> :class:`~lie_estimation.io.messages.LandmarkReading`.
+    """A polar landmark PointCloud2 -> :class:`LandmarkReading`.
 
     ``points`` (k, dim) hold (range, bearing[, elevation]) and ``covariances`` (k, dim, dim) the diagonal of the
     variances. Raises :class:`~lie_estimation.io.messages.MessageError` for a cloud that breaks the schema.
@@ -71,15 +60,15 @@ def polar_landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_P
     if dim not in (2, 3):
         raise ValueError(f"dim must be 2 or 3, got {dim}")
     try:
-        return _decode(msg, dim, max_points)
+        return _decode_polar(msg, dim, max_points)
     except MessageError:
         raise
     except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
         raise MessageError("malformed", str(err)) from None
 
 
-def _decode(msg: Any, dim: int, max_points: int) -> LandmarkReading:
-    stamp, frame, rec, layout = cloud_records(msg, dim, max_points, _layout, _LAYOUTS)
+def _decode_polar(msg: Any, dim: int, max_points: int) -> LandmarkReading:
+    stamp, frame, rec, layout = cloud_records(msg, dim, max_points, _polar_layout, _POLAR_LAYOUTS)
     k = len(rec)
     points = np.empty((k, dim))
     for i, name in enumerate(POLAR_FIELDS[dim]):
@@ -93,7 +82,7 @@ def _decode(msg: Any, dim: int, max_points: int) -> LandmarkReading:
     var = np.empty((k, dim))
     for i, name in enumerate(VARIANCE_FIELDS[dim]):
         var[:, i] = rec[name]
-    if k and not (np.isfinite(var).all() and (var > 0.0).all() and (var <= _MAX_VARIANCE).all()):
+    if k and not (np.isfinite(var).all() and (var > 0.0).all() and (var <= MAX_VARIANCE).all()):
         raise MessageError("bad_variance", "zero, negative, huge or non-finite variance")
     C = np.zeros((k, dim, dim))
     idx = np.arange(dim)
@@ -116,7 +105,7 @@ def polar_landmark_cloud(
     ``measurements`` (k, 2) (range, bearing) or (k, 3) (+ elevation), ``ids`` (k,), ``variances`` (dim,) for all
     points or (k, dim). ``validate=False`` skips the value checks so tests can build malformed clouds.
     """
-    t = _as_types(types)
+    t = as_types(types)
     m = np.asarray(measurements, dtype=np.float64)
     if m.ndim != 2 or m.shape[1] not in (2, 3):
         raise ValueError(f"measurements must have shape (k, 2) or (k, 3), got {m.shape}")
@@ -139,7 +128,7 @@ def polar_landmark_cloud(
     names = list(POLAR_FIELDS[dim]) + list(VARIANCE_FIELDS[dim]) + ["id"]
     offsets = [8 * i for i in range(len(names))]
     formats = ["<f8"] * (2 * dim) + ["<u4"]
-    codes = [_FLOAT64] * (2 * dim) + [_UINT32]
+    codes = [FLOAT64] * (2 * dim) + [UINT32]
     point_step = 8 * len(names)
     rec = np.zeros(k, dtype=np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}))
     for i, name in enumerate(POLAR_FIELDS[dim]):
@@ -148,3 +137,6 @@ def polar_landmark_cloud(
         rec[name] = var[:, i]
     rec["id"] = ids
     return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
+
+
+register_field_set("polar", polar_landmarks_from_cloud, is_polar_cloud)

@@ -25,11 +25,13 @@ import numpy as np
 from ..io import bagio
 from ..lie import GROUPS
 from ..lie.bundle import Bundle
-from ..filter.eskf import ESKF
+from ..filter.assembly import calibration_estimate, make_filter
 from ..filter.params import ParameterValueError, initial_state, pose_element as _element
-from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
+from ..sensors.landmarks import LandmarkMap
+from ..io.clouds import landmarks_from_cloud
 from ..io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
-from ..io.messages import (MessageError, is_stereo_cloud, landmarks_from_cloud, pose_from_message, stereo_landmarks_from_cloud)
+from ..io.stereo_clouds import is_stereo_cloud, stereo_landmarks_from_cloud
+from ..io.messages import MessageError, pose_from_message
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
@@ -268,195 +270,6 @@ class FilterRun:
     """The self-calibration states at the end (:func:`calibration_estimate`), None without them."""
 
 
-def make_filter(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
-                callback: Optional[Callable[[Estimate], None]] = None, *, polar: bool = False,
-                stereo: bool = False) -> Timeline:
-    """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
-
-    ``polar`` selects the native range-bearing(-elevation) measurement model for polar landmark clouds, ``stereo``
-    the native stereo model for pixel clouds (``params.stereo_camera`` required; its readings have 4 numbers per
-    landmark, the model's ``measurement_dim``). With any
-    self-calibration parameter set (:attr:`ReplayParams.calibrated`) the state is ``Bundle(pose, calibration
-    blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0. ``sensor_pose_sigma`` appends the
-    Gauss-Markov sensor-pose block last, to any of these states (:mod:`lie_estimation.filter.sensor_offset`).
-    """
-    extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
-    process: Any = None
-    stereo_model = None
-    if stereo:
-        from ..sensors.stereo import StereoLandmarkModel
-
-        if polar:
-            raise ValueError("polar and stereo landmark models are exclusive")
-        if params.stereo_camera is None:
-            raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
-                             "baseline} in the parameters (docs/bag_schema.md)")
-        if group is not SE3:
-            raise ValueError("stereo pixel clouds need an SE3 filter (a 3D map)")
-        stereo_model = StereoLandmarkModel(params.stereo_camera, extrinsic)
-    if params.calibrated:
-        X0, P0, process, model = calibrated_filter_parts(group, params, landmark_map, X0, P0, extrinsic, polar,
-                                                         stereo_model)
-    else:
-        if params.twist_bias_sigma is not None:
-            X0, P0, process = _twist_bias_parts(group, params, X0, P0)
-        if stereo_model is not None:
-            model = stereo_model
-        elif polar:
-            from ..sensors.polar import PolarLandmarkModel
-
-            model = PolarLandmarkModel(extrinsic)
-        else:  # None: the filter's default, the Cartesian model in the body frame
-            model = CartesianLandmarkModel(extrinsic) if extrinsic is not None else None
-    if params.sensor_pose_sigma is not None:
-        X0, P0, process, model = _sensor_pose_parts(group, params, X0, P0, process, model)
-    eskf = ESKF(X0, P0, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
-    return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
-
-
-def _sensor_pose_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray, process: Any, model: Any) -> tuple:
-    """The state, covariance and models with the Gauss-Markov sensor-pose offset block appended (the pose stays
-    block 0; :mod:`lie_estimation.filter.sensor_offset`)."""
-    from ..filter.eskf import BodyTwistModel
-    from ..filter.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel, augment_state
-
-    sigma = np.asarray(params.sensor_pose_sigma, dtype=np.float64).reshape(-1)
-    if sigma.size not in (1, group.DoF):
-        raise ValueError(f"sensor_pose_sigma must be 1 or {group.DoF} numbers for {group.__name__} (tangent order)")
-    X0, P0, block = augment_state(X0, P0, sigma)
-    process = GaussMarkovOffsetProcess(BodyTwistModel() if process is None else process,
-                                       np.broadcast_to(sigma, (group.DoF,)), float(params.sensor_pose_tau),
-                                       block=block)
-    model = SensorPoseOffsetModel(CartesianLandmarkModel() if model is None else model, block=block)
-    return X0, P0, process, model
-
-
-def _twist_bias_parts(group: type, params: ReplayParams, X0: Any, P0: np.ndarray) -> tuple:
-    """(Bundle(pose, Rn.of(DoF) twist bias), P0, BiasedTwistModel) from ``twist_bias_sigma`` / ``_density``."""
-    from ..filter.eskf import BiasedTwistModel
-    from ..lie.rn import Rn
-
-    k = group.DoF
-    sig = np.asarray(params.twist_bias_sigma, dtype=np.float64).reshape(-1)
-    dens = np.asarray(params.twist_bias_density, dtype=np.float64).reshape(-1)
-    for name, v in (("twist_bias_sigma", sig), ("twist_bias_density", dens)):
-        if v.size not in (1, k):
-            raise ValueError(f"{name} must be 1 or {k} numbers for {group.__name__}")
-    P = np.zeros((2 * k, 2 * k))
-    P[:k, :k] = P0
-    P[k:, k:] = np.diag(np.broadcast_to(sig, (k,)) ** 2)  # a zero σ keeps that axis at 0 (and its P row at 0)
-    return Bundle(X0, Rn(np.zeros(k))), P, BiasedTwistModel(np.broadcast_to(dens, (k,)).copy())
-
-
-def calibrated_filter_parts(group: type, params: ReplayParams, landmark_map: LandmarkMap, X0: Any, P0: np.ndarray,
-                            extrinsic: Any, polar: bool, stereo_model: Any = None) -> tuple:
-    """(X0, P0, process model, landmark model) of the self-calibrating filter (``docs/eskf.md``).
-
-    ``stereo_model`` (a :class:`~lie_estimation.sensors.stereo.StereoLandmarkModel`): the readings are stereo pixels, and
-    its projection replaces the polar/Cartesian measurement function of the calibrated model.
-
-    The state is Bundle(pose, Rn.of(5) odometry calibration[, Rn.of(dim) sensor offset][, Rn.of(1) sensor
-    delay, Rn.of(pose DoF) twist error of the current odometry interval][, Rn.of(m) range biases]), with
-    block-diagonal prior covariance from the parameters. The odometry block
-    is always there (zero prior and zero density when ``odometry_calibration`` is null: the plain body-twist model)
-    because the delay needs the motion model's twist.
-    """
-    from ..lie.bundle import Bundle
-    from ..filter.calibration import CALIBRATION_NAMES, CalibratedPolarLandmarkModel, OdometryCalibrationModel
-    from ..sensors.polar import BiasedPolarLandmarkModel
-    from ..lie.rn import Rn
-
-    nc = len(CALIBRATION_NAMES)
-    if (not polar or stereo_model is not None) and params.range_bias_sigma is not None:
-        raise ValueError("range_bias_sigma needs polar landmark clouds (range, bearing fields: docs/bag_schema.md)")
-    cal_sigma = np.zeros(nc) if params.odometry_calibration is None else params.odometry_calibration
-    density = 0.0 if params.odometry_calibration is None else params.odometry_calibration_density
-    blocks: list = [X0, Rn(np.zeros(nc))]
-    sigmas: list = [np.asarray(cal_sigma, dtype=np.float64).reshape(-1)]
-    dim = landmark_map.dim
-    offset_block = delay_block = bias_block = None
-    if params.sensor_offset_sigma is not None:
-        offset_block = len(blocks)
-        blocks.append(Rn(np.zeros(dim)))
-        s = np.asarray(params.sensor_offset_sigma, dtype=np.float64).reshape(-1)
-        if s.size not in (1, dim):
-            raise ValueError(f"sensor_offset_sigma must be 1 or {dim} numbers for a {dim}D map")
-        sigmas.append(np.broadcast_to(s, (dim,)))
-    if params.sensor_delay_sigma is not None:
-        delay_block = len(blocks)
-        blocks.append(Rn(np.zeros(1)))
-        sigmas.append(np.full(1, float(params.sensor_delay_sigma)))
-    noise_block = None
-    if params.sensor_delay_sigma is not None:
-        # the twist error of the current odometry interval, so that the delayed pose's dependence on it is
-        # modelled (docs/eskf.md, "Self-calibration"); its covariance is set at every new interval
-        noise_block = len(blocks)
-        blocks.append(Rn(np.zeros(group.DoF)))
-        sigmas.append(np.zeros(group.DoF))
-    if params.range_bias_sigma is not None:
-        bias_block = len(blocks)
-        blocks.append(Rn(np.zeros(len(landmark_map))))
-        sigmas.append(np.full(len(landmark_map), float(params.range_bias_sigma)))
-    P0 = np.asarray(P0, dtype=np.float64)
-    k = P0.shape[0]
-    extra = np.concatenate(sigmas) ** 2
-    P = np.zeros((k + extra.size, k + extra.size))
-    P[:k, :k] = P0
-    P[k:, k:] = np.diag(extra)
-    process = OdometryCalibrationModel(density, noise_block=noise_block)
-    if polar or stereo_model is not None or offset_block is not None or delay_block is not None:
-        index = BiasedPolarLandmarkModel.index_from_map(landmark_map) if bias_block is not None else None
-        model: Any = CalibratedPolarLandmarkModel(
-            extrinsic, offset_block=offset_block, delay_block=delay_block, motion=process,
-            range_bias_block=bias_block, index=index, polar=polar,
-            projection=None if stereo_model is None else stereo_model.project,
-            measurement_dim=None if stereo_model is None else stereo_model.measurement_dim)
-    else:
-        model = CartesianLandmarkModel(extrinsic)
-    return Bundle(*blocks), P, process, model
-
-
-def calibration_estimate(timeline: Timeline) -> Optional[dict]:
-    """The self-calibration states' final estimates and standard deviations (None for a plain pose state)."""
-    from ..lie.bundle import Bundle
-    from ..filter.calibration import CALIBRATION_NAMES, OdometryCalibrationModel
-    from ..filter.eskf import BiasedTwistModel
-    from ..filter.sensor_offset import GaussMarkovOffsetProcess, SensorPoseOffsetModel
-
-    eskf = timeline.eskf
-    X, P = eskf.X, eskf.P
-    if not isinstance(X, Bundle):
-        return None
-    process, model = eskf.process_model, eskf.landmark_model
-    names: dict = {}
-    if isinstance(process, GaussMarkovOffsetProcess):
-        names[process.block] = "sensor_pose"
-        process = process.inner
-    if isinstance(model, SensorPoseOffsetModel):
-        model = model.inner
-    if isinstance(process, BiasedTwistModel):
-        names[process.bias_block] = "twist_bias"
-    elif isinstance(process, OdometryCalibrationModel):
-        names[process.calibration_block] = "odometry"
-        for attr, name in (("offset_block", "sensor_offset"), ("delay_block", "sensor_delay"),
-                           ("range_bias_block", "range_bias")):
-            b = getattr(model, attr, None)
-            if b is not None:
-                names[b] = name
-    types = type(X).types
-    offsets = np.cumsum([0] + [t.DoF for t in types])
-    out = {}
-    for b, name in sorted(names.items()):
-        o, n = int(offsets[b]), types[b].DoF
-        value = X.elements[b].params.tolist()
-        sd = np.sqrt(np.maximum(np.diag(P)[o:o + n], 0.0)).tolist()
-        if name == "odometry":
-            out[name] = {c: (v, s) for c, v, s in zip(CALIBRATION_NAMES, value, sd)}
-        else:
-            out[name] = {"value": value, "sigma": sd}
-    return out
-
-
 def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) -> FilterRun:
     """Feed the events one by one, as a live node receives them, and collect every estimate."""
     t0 = time.perf_counter()
@@ -651,8 +464,8 @@ def replay(
             "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, polar=bag.polar,
-                                                 stereo=bag.stereo), progress)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=(
+        "stereo" if bag.stereo else "polar" if bag.polar else "cartesian")), progress)
     dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]

@@ -236,7 +236,7 @@ class Simulation:
 
     def write_bag(self, path: str | os.PathLike, overwrite: bool = False, compression: str = "zstd") -> dict[str, int]:
         """Write /odom, /landmarks and /ground_truth; returns the message count per topic."""
-        from ..io import bagio, messages
+        from ..io import bagio, clouds, messages
 
         store = bagio.typestore()
         types = messages.MessageTypes.rosbags(store)
@@ -264,9 +264,9 @@ class Simulation:
             if not r.published:
                 continue
             if cfg.landmark_covariance == "full":
-                msg = messages.landmark_cloud(r.ids, r.points, r.covariances, stamp_ns=r.stamp_ns, types=types)
+                msg = clouds.landmark_cloud(r.ids, r.points, r.covariances, stamp_ns=r.stamp_ns, types=types)
             else:
-                msg = messages.landmark_cloud(
+                msg = clouds.landmark_cloud(
                     r.ids, r.points, sigma=cfg.landmark_sigma, stamp_ns=r.stamp_ns, types=types
                 )
             data = ser(msg, bagio.POINT_CLOUD2)

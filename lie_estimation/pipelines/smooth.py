@@ -29,12 +29,15 @@ from typing import Any, Optional
 import numpy as np
 
 from ..lie.base import LieGroup
-from ..filter.eskf import twist_to_tangent
+from ..filter.assembly import make_filter
+from ..filter.process import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
 from ..filter.params import initial_state, pose_element as _element
+from ..sensors.polar import polar_to_cartesian
+from ..sensors.stereo import StereoCamera, triangulate
 from .params import ReplayParams
-from .replay import read_bag
+from .replay import read_bag, run_filter
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent
@@ -200,11 +203,7 @@ def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
 def _sensor_points(ys: np.ndarray, C: np.ndarray, polar: bool, stereo: Any) -> tuple[np.ndarray, np.ndarray]:
     """Readings (k, m) with covariances (k, m, m) as sensor-frame points (k, dim) with first-order covariances:
     polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are."""
-    from ..sensors.polar import polar_to_cartesian
-
     if stereo is not None:
-        from ..sensors.stereo import StereoCamera, triangulate
-
         return triangulate(ys, StereoCamera.from_mapping(stereo), np.diagonal(C, axis1=-2, axis2=-1))
     if polar:
         q, J = polar_to_cartesian(ys)
@@ -387,8 +386,6 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
         if params.stereo_camera is None:
             raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
                              "baseline} in the parameters (--params; docs/bag_schema.md)")
-        from ..sensors.stereo import StereoCamera
-
         stereo = StereoCamera.from_mapping(params.stereo_camera)
     X0, P0 = initial_state(group, params, bag.ground_truth)
     initial = anchors = None
@@ -399,9 +396,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
         anchors = register_poses(group, bag.events, landmark_map, extrinsic, bag.polar, stereo=stereo)
         if len(anchors) < 2:
             # with a map the filter's estimate is a far better start than dead reckoning
-            from .replay import make_filter, run_filter
-
-            eskf = make_filter(group, params, landmark_map, X0, P0, polar=bag.polar, stereo=bag.stereo)
+            eskf = make_filter(group, params, landmark_map, X0, P0,
+                               model="stereo" if bag.stereo else "polar" if bag.polar else "cartesian")
             initial = run_filter(bag.events, eskf).estimates
     graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial,
                                       extrinsic=extrinsic, polar=bag.polar, anchors=anchors, stereo=stereo)

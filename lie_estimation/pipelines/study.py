@@ -25,11 +25,16 @@ import numpy as np
 
 from ..io import bagio
 from ..lie.bundle import Bundle
-from ..filter.eskf import BiasedTwistModel, BodyTwistModel, ESKF
-from ..sensors.landmarks import CartesianLandmarkModel, LandmarkMap
-from ..io.messages import MessageError, landmarks_from_cloud, pose_from_message
+from ..filter.factory import make_eskf
+from ..filter.params import initial_state, pose_element
+from ..filter.process import BiasedTwistModel, BodyTwistModel
+from ..sensors.cartesian import CartesianLandmarkModel
+from ..sensors.landmarks import LandmarkMap
+from ..io.clouds import landmarks_from_cloud
+from ..io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
+from ..io.messages import MessageError, pose_from_message
 from ..eval.metrics import evaluate
-from ..filter.params import initial_state, pose_element as _element
+from ..eval.plots import plot_run
 from .params import ReplayParams
 from .replay import dead_reckoning
 from ..lie.rn import Rn
@@ -37,7 +42,6 @@ from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..filter.timeline import LandmarkEvent, OdometryEvent, Timeline
 from ..eval.trajectory import Trajectory
-from ..io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
 from ..sensors.polar import BiasedPolarLandmarkModel, PolarLandmarkModel
 
 __all__ = ["DatasetEvents", "Variant", "read_events", "run", "main"]
@@ -139,7 +143,7 @@ class Variant:
 def _build(group: type, params: ReplayParams, lmap: LandmarkMap, X0: Any, P0: np.ndarray, polar: bool,
            variant: Variant) -> tuple[Timeline, int]:
     """The ESKF in its Timeline for ``variant``; returns it and the pose's DoF (the first block)."""
-    S = _element(group, params.sensor_extrinsic, "sensor_extrinsic")
+    S = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic")
     blocks, covs = [X0], [P0]
     odom_block = lm_block = bb_block = None
     if variant.odom_bias_sigma is not None:
@@ -178,7 +182,7 @@ def _build(group: type, params: ReplayParams, lmap: LandmarkMap, X0: Any, P0: np
         process: Any = BiasedTwistModel(variant.odom_bias_density, pose_block=0, bias_block=odom_block)
     else:
         process = BodyTwistModel(0)
-    eskf = ESKF(X, P, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
+    eskf = make_eskf(X, P, gate_probability=params.gate_probability, landmark_model=model, process_model=process)
     return Timeline(eskf, lmap, lag=params.lag, noise=params.noise), group.DoF
 
 
@@ -301,8 +305,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 a.landmark_scale, a.lateral_sigma)
     res = run(a.outdir, variant=v, max_range=a.max_range)
     if a.plot is not None:
-        from ..eval.plots import plot_run
-
         plot_run(a.plot, res["estimate"], res["ground_truth"], report=res["report"],
                  dead_reckoning=res["dead_reckoning"], title=f"{a.outdir.name}: ESKF ({res['model']} model)")
     if a.json:

@@ -1,4 +1,4 @@
-"""Known landmarks: the map (id -> position, YAML file) and the Cartesian measurement model y = (X·S)⁻¹·b.
+"""Known landmarks: the map (id -> position) in the frame ``map``, and its files.
 
 The map file is the project's schema (``docs/eskf.md``)::
 
@@ -17,207 +17,27 @@ with 2-D positions for SE(2) and 3-D ones for SE(3), all of one dimension. Large
 and an ``.npz`` file (arrays ``ids`` (n,), ``positions`` (n, dim), optional ``frame_id``), chosen by its suffix.
 :meth:`LandmarkMap.from_file` reads any of them (:meth:`from_yaml` too). A file in the canonical form that
 :meth:`to_yaml` writes (one ``- {id: N, position: [x, y]}`` per line, plain decimal numbers), or a columnar one, is
-read without building YAML nodes; anything else goes through PyYAML (libyaml's CSafeLoader when available). Every
-path gives the same map. PyYAML is imported only when a file is read or written, so this module imports with
-numpy alone.
+read without building YAML nodes (the readers are in :mod:`lie_estimation.io.map_files`); anything else goes through
+PyYAML (libyaml's CSafeLoader when available). Every path gives the same map. PyYAML is imported only when a file
+is read or written, so this module imports with numpy alone.
 
-The measurement model is paper eq. (95), y = X⁻¹·b + n, optionally through a static sensor extrinsic S (the
-sensor's pose in the body frame): y = (X·S)⁻¹·b. Its Jacobian with respect to the local error of X is the chain
-rule of the library's right Jacobians (paper eqs. 41a, 62, 65, 77),
-H = J^{Y⁻¹·b}_{Y⁻¹} · J^{Y⁻¹}_{Y} · J^{X·S}_{X} with Y = X·S, never a formula written out per group.
+The Cartesian measurement model y = (X·S)⁻¹·b (paper eq. 95) is in :mod:`lie_estimation.sensors.cartesian`; its
+names are re-exported here for the deprecated ``lie_estimation.landmarks``.
 """
 
 from __future__ import annotations
 
 import gc
-import re
-import warnings
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Optional, Union
 
 import numpy as np
 
-from ..lie.base import LieGroup
-from ..lie.bundle import Bundle
+from ..io.atomic import write_text
+from ..io.map_files import MAX_ID, entry_columns, map_yaml_text, parse_map_text, read_npz_arrays, write_npz_arrays
+from .cartesian import CartesianLandmarkModel, observe  # re-exported for lie_estimation.landmarks (deprecated)
 
-__all__ = ["LandmarkMap", "CartesianLandmarkModel", "observe"]
-
-_MAX_ID = 2**32 - 1
-"""Ids travel as UINT32 in the landmark PointCloud2 (``docs/eskf.md``)."""
-
-
-# Plain decimal numbers only: every one reads as the same float in YAML 1.1 (PyYAML) and in Python; anything
-# else (hex, octal, 1_000, .inf, a tag, a comment) leaves the file to PyYAML.
-_NUM = r"-?(?:0|[1-9][0-9]*)(?:\.[0-9]+(?:[eE][-+][0-9]+)?)?"  # YAML 1.1: an exponent needs the "." and a sign
-_ID = r"(?:0|[1-9][0-9]*)"
-_POSITION = rf"position: \[({_NUM}), ({_NUM})(?:, ({_NUM}))?\][ \t]*"
-_BLOCK_LINE = re.compile(rf"- \{{id: ({_ID}), {_POSITION}\}}[ \t]*")  # - {id: 1, position: [x, y]}
-_ID_LINE = re.compile(rf"- id: ({_ID})[ \t]*")                          # - id: 1
-_POSITION_LINE = re.compile(rf"  {_POSITION}")                          #   position: [x, y]
-_BODY = {  # a whole landmark list in one of the two layouts
-    "- id: ": re.compile(rf"(?:- id: {_ID}\n  position: \[{_NUM}, {_NUM}(?:, {_NUM})?\]\n)*"),
-    "- {id: ": re.compile(rf"(?:- \{{id: {_ID}, position: \[{_NUM}, {_NUM}(?:, {_NUM})?\]\}}\n)*"),
-}
-_HEADER_LINE = re.compile(r"(frame_id|landmarks):[ \t]*([A-Za-z_][A-Za-z0-9_/]*)?[ \t]*")
-_YAML_WORDS = {"null", "true", "false", "yes", "no", "on", "off"}  # plain scalars PyYAML does not read as str
-# A flat list of numbers: these characters only, and no number with a leading zero (017 is octal in YAML 1.1).
-_NUMBER_CHARS = re.compile(r"[0-9eE.,+\- \t\r\n]*")
-
-
-def _row(x: str, y: str, z: Optional[str]) -> tuple:
-    return (float(x), float(y)) if z is None else (float(x), float(y), float(z))
-
-
-def _fast_block(text: str, bulk: bool = True) -> Optional[dict]:
-    """The parsed structure of a map in a canonical block form (``- {id: N, position: [x, y]}`` per line, or
-    ``- id: N`` then ``  position: [x, y]``, as :meth:`LandmarkMap.to_yaml` writes), or None if the text is not
-    exactly that."""
-    frame_id = None
-    seen_landmarks = False
-    ids: list = []
-    rows: list = []
-    at = text.find("\nlandmarks:\n")
-    if at >= 0 and bulk:  # most files: the whole list in one of the two layouts, numbers as to_yaml writes them
-        columns = _canonical_entries(text[at + len("\nlandmarks:\n"):])
-        if columns is not None:
-            head = _fast_block(text[:at + len("\nlandmarks:\n")] + "- {id: 0, position: [0.0, 0.0]}\n", False)
-            if head is None:
-                return None
-            return {"frame_id": head["frame_id"], "_ids": columns[0], "_rows": columns[1]}
-    lines = iter(text.splitlines())
-    for line in lines:
-        if not line or line.startswith("#") or line.isspace():
-            continue
-        if seen_landmarks and line.startswith("- "):
-            m = _BLOCK_LINE.fullmatch(line)
-            if m is not None:
-                lid, x, y, z = m.groups()
-            else:
-                m = _ID_LINE.fullmatch(line)
-                p = _POSITION_LINE.fullmatch(next(lines, ""))
-                if m is None or p is None:
-                    return None
-                (lid,), (x, y, z) = m.groups(), p.groups()
-            ids.append(int(lid))
-            rows.append(_row(x, y, z))
-            continue
-        m = _HEADER_LINE.fullmatch(line)
-        if m is None:
-            return None
-        key, value = m.groups()
-        if key == "frame_id":
-            if frame_id is not None or value is None or value.lower() in _YAML_WORDS:
-                return None
-            frame_id = value
-        else:
-            if seen_landmarks or value is not None:
-                return None
-            seen_landmarks = True
-    if not seen_landmarks or not ids:
-        return None
-    return {"frame_id": frame_id or "map", "_ids": ids, "_rows": rows}
-
-
-def _canonical_entries(body: str) -> Optional[tuple[list, list]]:
-    """(ids, rows) of a landmark list written as ``to_yaml`` (or ``localisation simulate``) writes it: every entry
-    in one of the two layouts, every number a plain decimal that YAML 1.1 reads as the same int or float as
-    Python does (checked by one regular expression over the whole list), or None. The numbers are then read in
-    bulk."""
-    if body.startswith("- id: "):
-        key, n = "- id: ", body.count("- id: ")
-        flat = body.replace("- id: ", "").replace("\n  position: [", ",").replace("]\n", ",")
-    elif body.startswith("- {id: "):
-        key, n = "- {id: ", body.count("- {id: ")
-        flat = body.replace("- {id: ", "").replace(", position: [", ",").replace("]}\n", ",")
-    else:
-        return None
-    if _BODY[key].fullmatch(body) is None:
-        return None
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        try:
-            values = np.fromstring(flat, dtype=np.float64, sep=",")
-        except (DeprecationWarning, ValueError):  # pragma: no cover - the expression admits numbers only
-            return None
-    if n == 0 or values.shape[0] not in (3 * n, 4 * n):  # mixed dimensions: the line reader says where
-        return None
-    table = values.reshape(n, -1)
-    # ids are exact in float64 up to 2^53; larger ones are refused later as outside UINT32 either way
-    return table[:, 0].astype(np.int64).tolist(), list(map(tuple, table[:, 1:].tolist()))
-
-
-def _flow_list(text: str, key: str) -> Optional[tuple[int, int, str]]:
-    """(start, end, inside) of the one top-level ``key: [...]`` in ``text``, or None."""
-    head = f"{key}:"
-    at = 0 if text.startswith(head) else text.find("\n" + head)
-    if at < 0 or text.find("\n" + head, at + 1) >= 0:
-        return None
-    start = at if at == 0 else at + 1
-    open_ = text.find("[", start)
-    if open_ < 0 or text[start + len(head):open_].strip():
-        return None
-    close = text.find("]", open_)
-    if close < 0:
-        return None
-    return start, close + 1, text[open_ + 1:close]
-
-
-def _numbers(inner: str, dtype: type) -> Optional[np.ndarray]:
-    """The comma-separated numbers of a flow list's inside, or None if it is anything but plain numbers."""
-    if _NUMBER_CHARS.fullmatch(inner) is None:
-        return None
-    if not inner.strip():
-        return np.zeros(0, dtype)
-    raw = np.frombuffer(inner.encode("ascii"), np.uint8)
-    digit = (raw >= 48) & (raw <= 57)
-    e = (raw == 101) | (raw == 69)
-    starts = np.ones(raw.shape[0], dtype=bool)  # a "0" here begins a number: not after a digit, ".", "e", "E"
-    starts[1:] = ~(digit[:-1] | (raw[:-1] == 46) | e[:-1])
-    starts[2:] &= ~(((raw[1:-1] == 43) | (raw[1:-1] == 45)) & e[:-2])  # nor the exponent's digits: 1e-05
-    if ((raw[:-1] == 48) & digit[1:] & starts[:-1]).any():  # 017: octal in YAML 1.1
-        return None
-    n = inner.count(",") + (0 if inner.rstrip().endswith(",") else 1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # fromstring warns, and stops, at the first token it cannot read
-        try:
-            values = np.fromstring(inner, dtype=dtype, sep=",")
-        except (DeprecationWarning, ValueError):
-            return None
-    return values if values.shape[0] == n else None
-
-
-def _fast_columnar(text: str) -> Optional[dict]:
-    """The parsed structure of a columnar map whose ids/positions are flow lists of plain numbers, or None."""
-    found = {key: _flow_list(text, key) for key in ("ids", "positions")}
-    if None in found.values():
-        return None
-    ids = _numbers(found["ids"][2], np.int64)
-    positions = _numbers(found["positions"][2], np.float64)
-    if ids is None or positions is None:
-        return None
-    import yaml
-
-    rest = text
-    for start, end, _ in sorted(found.values(), reverse=True):
-        rest = rest[:start] + rest[end:]
-    try:
-        data = yaml.load(rest, Loader=_loader(yaml))
-    except yaml.YAMLError:
-        return None
-    if data is None:
-        data = {}
-    if not isinstance(data, dict) or "ids" in data or "positions" in data:
-        return None
-    data = dict(data)
-    data["ids"], data["positions"] = ids, positions
-    return data
-
-
-def _loader(yaml: Any) -> Any:
-    from ..io.yamlio import Loader  # the project's one loader: CSafeLoader when available, no duplicate keys
-
-    return Loader
-
+__all__ = ["LandmarkMap", "CartesianLandmarkModel", "observe"]  # the model names: for the deprecated alias
 
 def _describe(entry: Any) -> str:
     text = repr(entry)
@@ -264,8 +84,8 @@ class LandmarkMap:
             if isinstance(lid, (bool, np.bool_)) or not isinstance(lid, (int, np.integer)):
                 raise ValueError(f"{where}: id must be an integer, got {lid!r}")
             lid = int(lid)
-            if not 0 <= lid <= _MAX_ID:
-                raise ValueError(f"{where}: id {lid} is outside 0..{_MAX_ID} (UINT32)")
+            if not 0 <= lid <= MAX_ID:
+                raise ValueError(f"{where}: id {lid} is outside 0..{MAX_ID} (UINT32)")
             if lid in first:
                 raise ValueError(f"{where}: duplicate id {lid} (first at entry {first[lid]})")
             try:
@@ -325,7 +145,7 @@ class LandmarkMap:
                 f"landmark map: {n} ids need positions of shape ({n}, 2) or ({n}, 3), or {2 * n} or {3 * n} "
                 f"numbers flat; got shape {pos_a.shape}")
         ok = (ids_a.dtype.kind in "iu" and pos_a.dtype.kind in "iuf"
-              and bool((ids_a >= 0).all()) and bool((ids_a <= _MAX_ID).all()))
+              and bool((ids_a >= 0).all()) and bool((ids_a <= MAX_ID).all()))
         if ok:
             pos_f = np.array(pos_a, dtype=np.float64)  # a copy: the map's own, read-only
             ok = bool(np.isfinite(pos_f).all())
@@ -405,7 +225,7 @@ class LandmarkMap:
         """From the parsed YAML structure ``{"frame_id": ..., "landmarks": [...]}`` (frame_id defaults to map)."""
         if not isinstance(data, Mapping):
             raise ValueError(f"{source}: expected a mapping with 'frame_id' and 'landmarks', got {type(data).__name__}")
-        if "_ids" in data:  # from _fast_block: already checked for form, the values still are
+        if "_ids" in data:  # from io.map_files.fast_block: already checked for form, the values still are
             ids, rows = data["_ids"], data["_rows"]
             try:
                 if len({len(r) for r in rows}) != 1:  # mixed dimensions: the constructor says where
@@ -428,7 +248,7 @@ class LandmarkMap:
                              "dimension). To run on odometry alone, give no map")
         frame_id = data.get("frame_id", "map")
         try:
-            fast = _entry_columns(entries)
+            fast = entry_columns(entries)
             if fast is not None:
                 return cls.from_arrays(*fast, frame_id=frame_id)
             return cls(entries, frame_id=frame_id)
@@ -478,15 +298,7 @@ class LandmarkMap:
             text = path.read_text()
         except FileNotFoundError:
             raise FileNotFoundError(f"landmark map {path}: no such file") from None
-        source = f"landmark map {path}"
-        data = _fast_block(text)
-        if data is None and "positions:" in text:
-            data = _fast_columnar(text)
-        if data is None:  # lazily: the package itself must import with numpy alone
-            from ..io.yamlio import load_yaml
-
-            data, _ = load_yaml(path, "landmark map")  # one line naming file, line and key on a YAML error
-        return cls.from_dict(data, source=source)
+        return cls.from_dict(parse_map_text(text, path), source=f"landmark map {path}")
 
     @classmethod
     def from_npz(cls, path: Union[str, Path]) -> "LandmarkMap":
@@ -494,19 +306,7 @@ class LandmarkMap:
         (a 0-d string array); no pickled objects are loaded."""
         path = Path(path)
         source = f"landmark map {path}"
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                arrays = {name: z[name] for name in z.files}
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{source}: no such file") from None
-        except (OSError, EOFError, ValueError) as e:  # not a zip, truncated, a pickled object array, ...
-            raise ValueError(f"{source}: not a readable .npz file ({e})") from None
-        missing = [k for k in ("ids", "positions") if k not in arrays]
-        if missing:
-            raise ValueError(f"{source}: missing array {missing[0]!r} (needs ids, positions)")
-        extra = sorted(set(arrays) - {"ids", "positions", "frame_id"})
-        if extra:
-            raise ValueError(f"{source}: unexpected array(s) {', '.join(map(repr, extra))}")
+        arrays = read_npz_arrays(path, source)
         ids, positions = arrays["ids"], arrays["positions"]
         frame_id = str(arrays["frame_id"]) if "frame_id" in arrays else "map"
         if ids.dtype.kind not in "iu":
@@ -520,10 +320,7 @@ class LandmarkMap:
 
     def to_npz(self, path: Union[str, Path]) -> None:
         """Write the map as an ``.npz`` (read back by :meth:`from_npz`/:meth:`from_file`: the same map)."""
-        from ..io.atomic import atomic_open
-
-        with atomic_open(path, "wb") as f:
-            np.savez(f, ids=self._ids, positions=self._positions, frame_id=np.array(self.frame_id))
+        write_npz_arrays(path, ids=self._ids, positions=self._positions, frame_id=np.array(self.frame_id))
 
     def to_dict(self) -> dict:
         """The YAML structure of this map."""
@@ -539,105 +336,4 @@ class LandmarkMap:
         The block form is the layout PyYAML's dumper gives (``- id: N`` / ``  position: [x, y]``), written out
         directly: dumping 10⁵ entries through PyYAML takes longer than reading them.
         """
-        import yaml
-
-        frame = yaml.safe_dump(self.frame_id, default_flow_style=True).splitlines()[0]
-        ids = self._ids.tolist()
-        if columnar:
-            nums = ", ".join(map(_yaml_float, self._positions.reshape(-1).tolist()))
-            text = f"frame_id: {frame}\nids: [{', '.join(map(str, ids))}]\npositions: [{nums}]\n"
-        else:
-            text = f"frame_id: {frame}\nlandmarks:\n" + "".join(
-                f"- id: {lid}\n  position: [{', '.join(map(_yaml_float, row))}]\n"
-                for lid, row in zip(ids, self._positions.tolist()))
-        from ..io.atomic import write_text
-
-        write_text(path, text)
-
-
-def _yaml_float(v: float) -> str:
-    """Shortest round-trip text of a finite float that YAML 1.1 also reads as a float (as PyYAML writes it:
-    1e-05 -> 1.0e-05)."""
-    text = repr(v)
-    if "." not in text and "e" in text:
-        mantissa, exponent = text.split("e")
-        text = f"{mantissa}.0e{exponent}"
-    return text
-
-
-def _entry_columns(entries: list) -> Optional[tuple]:
-    """(ids, positions) of YAML entries that are all exactly ``{id: int, position: [numbers]}`` of one length,
-    else None (the constructor then checks them one by one)."""
-    ids: list = []
-    rows: list = []
-    try:
-        for e in entries:
-            if type(e) is not dict or len(e) != 2:
-                return None
-            lid, pos = e["id"], e["position"]
-            if type(lid) is not int or type(pos) is not list:
-                return None
-            ids.append(lid)
-            rows.append(pos)
-    except KeyError:
-        return None
-    if not ids or len({len(r) for r in rows}) != 1:
-        return None
-    for r in rows:
-        for v in r:
-            if type(v) is not float and type(v) is not int:
-                return None
-    return ids, rows
-
-
-# ----------------------------------------------------------------------------------------------------------------
-# Measurement model
-# ----------------------------------------------------------------------------------------------------------------
-def pose_of(X: LieGroup, block: int) -> tuple[LieGroup, int]:
-    """The pose block of a state (a Bundle's element ``block``, or X itself) and its tangent offset."""
-    if isinstance(X, Bundle):
-        elements = X.elements
-        if not 0 <= block < len(elements):
-            raise ValueError(f"pose_block {block} out of range for {type(X).__name__}")
-        return elements[block], sum(t.DoF for t in type(X).types[:block])
-    return X, 0
-
-
-def observe(X: LieGroup, b: Any, extrinsic: Optional[LieGroup] = None) -> tuple[np.ndarray, np.ndarray]:
-    """y = (X·S)⁻¹·b and H = ∂y/∂δx (local error of X), for a pose X (SE2/SE3) and points b (..., dim).
-
-    Batches broadcast as in the library (one pose, many landmarks: y (k, dim), H (k, dim, DoF)).
-    """
-    Y, J_Y_X = (X, None) if extrinsic is None else X.compose(extrinsic, jacobians=True)[:2]
-    Yi, J_Yi_Y = Y.inverse(jacobians=True)
-    y, J_y_Yi, _ = Yi.act(b, jacobians=True)
-    H = J_y_Yi @ J_Yi_Y
-    if J_Y_X is not None:
-        H = H @ J_Y_X
-    return y, H
-
-
-class CartesianLandmarkModel:
-    """The measurement of a known landmark's position in the sensor frame, y = (X·S)⁻¹·b + n (eq. 95).
-
-    ``extrinsic`` is the sensor's pose S in the body frame (None: the sensor is the body frame). For a Bundle
-    state (pose with bias, say) the pose is block ``pose_block`` and H has zeros in the other blocks' columns.
-    """
-
-    def __init__(self, extrinsic: Optional[LieGroup] = None, pose_block: int = 0) -> None:
-        if extrinsic is not None and (not isinstance(extrinsic, LieGroup) or extrinsic.shape != ()):
-            raise TypeError("extrinsic must be a single group element (the sensor pose in the body frame)")
-        self.extrinsic = extrinsic
-        self.pose_block = int(pose_block)
-
-    def predict(self, X: LieGroup, b: Any) -> tuple[np.ndarray, np.ndarray]:
-        """(ŷ, H): the expected measurement of the landmark at ``b`` and its Jacobian (dim, X.DoF)."""
-        pose, offset = pose_of(X, self.pose_block)
-        if self.extrinsic is not None and type(self.extrinsic) is not type(pose):
-            raise TypeError(f"extrinsic is a {type(self.extrinsic).__name__}, the pose a {type(pose).__name__}")
-        y, Hp = observe(pose, b, self.extrinsic)
-        if pose is X:
-            return y, Hp
-        H = np.zeros(Hp.shape[:-1] + (X.DoF,))
-        H[..., offset:offset + pose.DoF] = Hp
-        return y, H
+        write_text(path, map_yaml_text(self.frame_id, self._ids.tolist(), self._positions, columnar))

@@ -16,8 +16,8 @@ Conventions (sensor frame, x forward, y left, z up, as ROS sensor frames):
 
 Angle wrapping. The model reports the predicted bearing in the half-open interval [c - π, c + π) around
 ``bearing_centre`` c, and :meth:`PolarLandmarkModel.normalise` puts measured bearings in the same interval;
-:meth:`PolarLandmarkModel.innovation`, which the ESKF calls when a model has it, wraps the bearing difference to
-[-π, π), so a landmark straight behind the sensor (a 360° scanner) is handled too.
+:meth:`PolarLandmarkModel.innovation`, which the ESKF calls (the LandmarkModel protocol), wraps the bearing
+difference to [-π, π), so a landmark straight behind the sensor (a 360° scanner) is handled too.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ import numpy as np
 from ..lie.base import LieGroup
 from ..lie.bundle import Bundle
 from ..lie.so2 import wrap_angle
-from .landmarks import observe, pose_of
+from .base import LandmarkModelBase, register_landmark_model
+from .cartesian import observe, pose_of
 
 __all__ = [
     "PolarLandmarkModel",
@@ -111,19 +112,28 @@ def check_sensor_geometry(extrinsic: Optional[LieGroup], bearing_centre: float) 
     return extrinsic, float(bearing_centre)
 
 
-class PolarLandmarkModel:
+@register_landmark_model("polar")
+class PolarLandmarkModel(LandmarkModelBase):
     """y = polar((X·S)⁻¹·b) + n, with H = J_polar · ∂p/∂δx (``predict`` is the ESKF's landmark-model interface).
 
     ``extrinsic`` is the sensor pose S in the body frame (None: the body frame); ``pose_block`` selects the pose
     in a Bundle state (H has zeros in the other blocks' columns); ``bearing_centre`` places the cut of the
-    bearing interval (module docstring).
+    bearing interval (module docstring). Readings arrive in the ``polar`` field set (range, bearing[, elevation]).
     """
+
+    field_set = "polar"
 
     def __init__(
         self, extrinsic: Optional[LieGroup] = None, pose_block: int = 0, bearing_centre: float = 0.0
     ) -> None:
         self.extrinsic, self.bearing_centre = check_sensor_geometry(extrinsic, bearing_centre)
         self.pose_block = int(pose_block)
+
+    @classmethod
+    def from_params(cls, group: type, params: Any, landmark_map: Any, extrinsic: Optional[LieGroup]
+                    ) -> "PolarLandmarkModel":
+        """The model in the sensor frame ``extrinsic`` for the filter assembly."""
+        return cls(extrinsic)
 
     def _cartesian(self, X: LieGroup, b: Any) -> tuple[np.ndarray, np.ndarray, int]:
         pose, offset = pose_of(X, self.pose_block)
@@ -157,6 +167,7 @@ class PolarLandmarkModel:
         return z
 
 
+@register_landmark_model("biased_polar")
 class BiasedPolarLandmarkModel(PolarLandmarkModel):
     """The polar model with a constant range bias per landmark, estimated as part of the state (paper V-C).
 
@@ -181,6 +192,8 @@ class BiasedPolarLandmarkModel(PolarLandmarkModel):
         self.index = {tuple(float(v) for v in k): int(i) for k, i in index.items()}
         self.bias_block = int(bias_block)
         self.bearing_bias_block = None if bearing_bias_block is None else int(bearing_bias_block)
+
+    from_params = LandmarkModelBase.from_params  # an augmentation: built with its index, not from the parameters
 
     @staticmethod
     def index_from_map(landmark_map: Any) -> dict:

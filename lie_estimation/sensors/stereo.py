@@ -32,7 +32,8 @@ from typing import Any, Mapping, Optional
 import numpy as np
 
 from ..lie.base import LieGroup
-from .landmarks import observe, pose_of
+from .base import LandmarkModelBase, register_landmark_model
+from .cartesian import observe, pose_of
 
 __all__ = [
     "StereoCamera",
@@ -150,7 +151,8 @@ def triangulate(pixels: Any, camera: StereoCamera, pixel_var: Any) -> tuple[np.n
     return p, C
 
 
-class StereoLandmarkModel:
+@register_landmark_model("stereo")
+class StereoLandmarkModel(LandmarkModelBase):
     """y = π((X·S)⁻¹·b) + n, H = ∂π/∂p · ∂p/∂δx (``predict`` is the ESKF's landmark-model interface).
 
     ``camera`` the intrinsics (a :class:`StereoCamera` or its mapping), ``extrinsic`` the left camera's pose S in
@@ -160,6 +162,7 @@ class StereoLandmarkModel:
     """
 
     measurement_dim = MEASUREMENT_DIM
+    field_set = "stereo"
 
     def __init__(self, camera: Any, extrinsic: Optional[LieGroup] = None, pose_block: int = 0,
                  min_depth: float = 1e-3) -> None:
@@ -174,6 +177,17 @@ class StereoLandmarkModel:
         self.pose_block = int(pose_block)
         self.min_depth = float(min_depth)
         self.rejections: dict[str, int] = {"behind_camera": 0}
+
+    @classmethod
+    def from_params(cls, group: type, params: Any, landmark_map: Any, extrinsic: Optional[LieGroup]
+                    ) -> "StereoLandmarkModel":
+        """The model of ``params.stereo_camera`` with the left camera at ``extrinsic``, for the filter assembly."""
+        if params.stereo_camera is None:
+            raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
+                             "baseline} in the parameters (docs/bag_schema.md)")
+        if group.dim != 3:
+            raise ValueError("stereo pixel clouds need an SE3 filter (a 3D map)")
+        return cls(params.stereo_camera, extrinsic)
 
     def project(self, p: Any) -> tuple[np.ndarray, np.ndarray]:
         """(π(p), ∂π/∂p) of camera-frame points, NaN (and counted) where there is no projection."""

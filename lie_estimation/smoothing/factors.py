@@ -25,6 +25,9 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..lie.rn import Rn
+from ..lie.so2 import wrap_angle
+from ..sensors.polar import cartesian_to_polar
+from ..sensors.stereo import MEASUREMENT_DIM, StereoCamera, stereo_project
 from .losses import Loss
 
 __all__ = [
@@ -33,7 +36,8 @@ __all__ = [
 ]
 
 
-def sqrt_information(information: Any = None, covariance: Any = None, sigma: Any = None, *, count: int, m: int) -> np.ndarray:
+def sqrt_information(information: Any = None, covariance: Any = None, sigma: Any = None, *, count: int,
+                     m: int) -> np.ndarray:
     """Upper-triangular L (count, m, m) with LᵀL = Ω, from exactly one of: information (m, m) or (count, m, m),
     covariance (same shapes), or standard deviations (scalar, (m,), (count, m))."""
     given = [x is not None for x in (information, covariance, sigma)]
@@ -269,8 +273,6 @@ class PolarLandmarkFactors(FactorBatch):
     def __init__(self, group: type, pose_keys: Sequence[Hashable], landmark_keys: Sequence[Hashable],
                  measurements: Any, *, information: Any = None, covariance: Any = None, sigma: Any = None,
                  sqrt_info: Any = None, loss: Optional[Loss] = None, extrinsic: Optional[LieGroup] = None) -> None:
-        from ..sensors.polar import wrap_angle
-
         self.dof = group.dim
         self.groups = (group, Rn.of(group.dim))
         self.sensor = _sensor_inverse(group, extrinsic)
@@ -284,15 +286,11 @@ class PolarLandmarkFactors(FactorBatch):
                          _info(F, group.dim, information, covariance, sigma, sqrt_info), loss)
 
     def _residual(self, q: np.ndarray) -> np.ndarray:
-        from ..sensors.polar import wrap_angle
-
         r = q - self.measurements
         r[:, 1] = wrap_angle(r[:, 1])
         return r
 
     def evaluate(self, args, jacobians=False):
-        from ..sensors.polar import cartesian_to_polar
-
         X, b = args
         if not jacobians:
             return self._residual(cartesian_to_polar(_observe(X, b, self.sensor, False))[0])
@@ -304,8 +302,8 @@ class PolarLandmarkFactors(FactorBatch):
 class StereoLandmarkFactors(FactorBatch):
     """r = π(S⁻¹·X_i⁻¹·b_k) − y: stereo pixel readings y (F, 4) = (ul, vl, ur, vr) of landmark b_k (SE3 only).
 
-    π is the rectified stereo projection of ``camera`` (:func:`lie_estimation.sensors.stereo.stereo_project`), S the left
-    camera's pose in the body frame. The residual is whitened by the pixel noise as given; its Jacobians are
+    π is the rectified stereo projection of ``camera`` (:func:`lie_estimation.sensors.stereo.stereo_project`), S the
+    left camera's pose in the body frame. The residual is whitened by the pixel noise as given; its Jacobians are
     ∂π/∂p times ∂p/∂X, ∂p/∂b from the library's blocks (chain rule), as in the ESKF's
     :class:`~lie_estimation.sensors.stereo.StereoLandmarkModel`. A point at z ≤ ``min_depth`` has no projection: its
     residual is NaN, which the solver's step test rejects (a step that would put a landmark behind the camera).
@@ -315,8 +313,6 @@ class StereoLandmarkFactors(FactorBatch):
                  measurements: Any, camera: Any, *, information: Any = None, covariance: Any = None,
                  sigma: Any = None, sqrt_info: Any = None, loss: Optional[Loss] = None,
                  extrinsic: Optional[LieGroup] = None, min_depth: float = 1e-3) -> None:
-        from ..sensors.stereo import MEASUREMENT_DIM, StereoCamera
-
         if group.dim != 3:
             raise TypeError(f"stereo factors need 3D poses, got {group.__name__}")
         self.dof = MEASUREMENT_DIM
@@ -332,11 +328,10 @@ class StereoLandmarkFactors(FactorBatch):
                          _info(F, self.dof, information, covariance, sigma, sqrt_info), loss)
 
     def evaluate(self, args, jacobians=False):
-        from ..sensors.stereo import stereo_project
-
         X, b = args
         if not jacobians:
-            return stereo_project(_observe(X, b, self.sensor, False), self.camera, self.min_depth)[0] - self.measurements
+            y = stereo_project(_observe(X, b, self.sensor, False), self.camera, self.min_depth)[0]
+            return y - self.measurements
         p, J_X, J_b = _observe(X, b, self.sensor, True)
         y, Jp, _ = stereo_project(p, self.camera, self.min_depth)
         return y - self.measurements, [Jp @ J_X, Jp @ J_b]
