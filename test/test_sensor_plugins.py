@@ -238,11 +238,11 @@ def test_a_registered_process_model_plugs_into_the_filter():
 def test_registration_checks_the_protocol_and_refuses_a_taken_name():
     with pytest.raises(TypeError, match="lacks predict"):
         register_landmark_model("broken")(type("Broken", (), {"field_set": "x", "measurement_dim": None}))
-    with pytest.raises(ValueError, match="taken by CartesianLandmarkModel"):
+    with pytest.raises(ValueError, match="taken by 'CartesianLandmarkModel'"):
         register_landmark_model("cartesian")(RangeOnlyModel)
     with pytest.raises(ValueError, match="needs a matches"):
         register_field_set("another", range_only_from_cloud)
-    with pytest.raises(ValueError, match="already registered"):
+    with pytest.raises(ValueError, match="field set name 'polar' is taken"):
         register_field_set("polar", range_only_from_cloud, _is_range_only)
 
 

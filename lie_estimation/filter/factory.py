@@ -8,30 +8,19 @@ know its subclass.
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 from ..lie.base import LieGroup
 from ..lie.se2 import SE2
-from ..sensors.base import LandmarkModel
 from .eskf import ESKF
-from .process import ProcessModel
 from .scalar_se2 import ScalarSE2ESKF
 
 __all__ = ["make_eskf"]
 
 
-def make_eskf(
-    X0: LieGroup,
-    P0: Any,
-    *,
-    gate_probability: Optional[float] = 0.999,
-    process_model: Optional[ProcessModel] = None,
-    landmark_model: Optional[LandmarkModel] = None,
-    fast: bool = True,
-) -> ESKF:
-    """An ESKF for X0, P0 (arguments as :class:`~lie_estimation.filter.eskf.ESKF`): the scalar implementation
-    :class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF` when ``fast`` and X0 is a plain SE2, else the generic
-    one."""
+def make_eskf(X0: LieGroup, P0: Any, *, fast: bool = True, **options: Any) -> ESKF:
+    """An ESKF for X0, P0: the scalar implementation :class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF` when
+    ``fast`` and X0 is a plain SE2, else the generic one. ``options`` are the ESKF's keyword arguments
+    (``gate_probability``, ``process_model``, ``landmark_model``: :class:`~lie_estimation.filter.eskf.ESKF`)."""
     cls = ScalarSE2ESKF if fast and type(X0) is SE2 else ESKF
-    return cls(X0, P0, gate_probability=gate_probability, process_model=process_model,
-               landmark_model=landmark_model, fast=fast)
+    return cls(X0, P0, fast=fast, **options)

@@ -15,6 +15,7 @@ from typing import Any, Callable, NamedTuple, Optional, Protocol, runtime_checka
 
 import numpy as np
 
+from ..io.registry import Registry
 from ..lie.base import LieGroup
 from ..lie.bundle import Bundle
 from ..lie.rn import Rn
@@ -65,34 +66,22 @@ class ProcessModel(Protocol):
 # ----------------------------------------------------------------------------------------------------------------
 # The registry
 # ----------------------------------------------------------------------------------------------------------------
-_PROCESS_MODELS: dict[str, type] = {}
+_PROCESS_MODELS = Registry("process model")
 
 
 def register_process_model(name: str) -> Callable[[type], type]:
     """Class decorator: register a process model under ``name`` (its ``name`` attribute is set to it)."""
-    def register(cls: type) -> type:
-        if not callable(getattr(cls, "increment", None)):
-            raise TypeError(f"process model {cls.__name__} has no increment(X, twist, cov, dt, ...)")
-        known = _PROCESS_MODELS.get(name)
-        if known is not None and known is not cls:
-            raise ValueError(f"process model name {name!r} is taken by {known.__name__}")
-        cls.name = name
-        _PROCESS_MODELS[name] = cls
-        return cls
-    return register
+    return _PROCESS_MODELS.class_decorator(name, ("increment",))
 
 
 def process_model_names() -> tuple[str, ...]:
     """The registered process-model names, sorted."""
-    return tuple(sorted(_PROCESS_MODELS))
+    return _PROCESS_MODELS.names()
 
 
 def process_model_class(name: str) -> type:
     """The process model registered as ``name``; ValueError naming the known ones otherwise."""
-    try:
-        return _PROCESS_MODELS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown process model {name!r}; known: {', '.join(process_model_names())}") from None
+    return _PROCESS_MODELS.get(name)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -25,13 +25,14 @@ from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from .registry import Registry
 from .messages import (BASE_FRAME, MAP_FRAME, MAX_CLOUD_POINTS, MessageError, MessageTypes, as_types, header_message,
                        stamp_to_ns)
 
 __all__ = [
     "LandmarkReading", "FieldSet", "register_field_set", "field_set_names", "field_set_of", "field_set_decoder",
     "decode_landmarks", "FLOAT32", "FLOAT64", "UINT32", "FORMATS", "MAX_VARIANCE", "cloud_fields", "records_dtype",
-    "cloud_records", "cloud_message", "landmarks_from_cloud", "landmark_cloud", "landmark_map_cloud",
+    "cloud_records", "cloud_message", "guarded", "encoder_arrays", "landmarks_from_cloud", "landmark_cloud", "landmark_map_cloud",
     "MAP_CLOUD_FIELDS", "value_variance_dtype", "RecordLayout",
 ]
 
@@ -70,6 +71,17 @@ def _buffer(data: Any) -> memoryview:
     if view.ndim != 1 or view.itemsize != 1:
         view = view.cast("B")
     return view
+
+
+def guarded(decode: Callable[..., Any], *args: Any) -> Any:
+    """``decode(*args)``, with any error a malformed message causes (a missing attribute, a wrong type, ...) as
+    ``MessageError("malformed")``: no malformed message makes a decoder raise anything else."""
+    try:
+        return decode(*args)
+    except MessageError:
+        raise
+    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
+        raise MessageError("malformed", str(err)) from None
 
 
 def cloud_fields(key_fields: tuple) -> dict[str, tuple[int, int, int]]:
@@ -144,6 +156,18 @@ def cloud_records(msg: Any, dim: int, max_points: int, layout_of: Callable, cach
     return stamp, frame, np.frombuffer(buf, dtype=layout.dtype, count=k), layout
 
 
+def encoder_arrays(values: Any, ids: Any, what: str, sizes: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+    """An encoder's inputs as arrays, shapes checked: ``values`` (k, n) float64 for an n in ``sizes``, ``ids``
+    (k,); ValueError naming ``what`` otherwise."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] not in sizes:
+        raise ValueError(f"{what} must have shape {' or '.join(f'(k, {n})' for n in sizes)}, got {v.shape}")
+    ids = np.asarray(ids)
+    if ids.shape != (len(v),):
+        raise ValueError(f"ids must have shape ({len(v)},), got {ids.shape}")
+    return v, ids
+
+
 def cloud_message(rec: np.ndarray, names: list, offsets: list, codes: list, stamp_ns: int, frame_id: str,
                   t: "MessageTypes") -> Any:
     """A one-row, little-endian, dense PointCloud2 holding the records ``rec`` (fields named, placed and typed by
@@ -200,7 +224,7 @@ class FieldSet(NamedTuple):
     decode: Callable[[Any, int], LandmarkReading]
 
 
-_FIELD_SETS: dict[str, FieldSet] = {}
+_FIELD_SETS = Registry("landmark field set")
 _DEFAULT_FIELD_SET = "cartesian"
 
 
@@ -211,23 +235,19 @@ def register_field_set(name: str, decode: Callable[[Any, int], LandmarkReading],
     :func:`field_set_of` tries the registered sets in registration order (stereo, polar, then plug-ins); only the
     default (Cartesian) set may have no ``matches``.
     """
-    known = _FIELD_SETS.get(name)
-    if known is not None and (known.decode is not decode or known.matches is not matches):
-        raise ValueError(f"field set {name!r} is already registered")
     if matches is None and name != _DEFAULT_FIELD_SET:
         raise ValueError(f"field set {name!r} needs a matches(msg) test")
-    fs = _FIELD_SETS[name] = FieldSet(name, matches, decode)
-    return fs
+    return _FIELD_SETS.add(name, FieldSet(name, matches, decode))
 
 
 def field_set_names() -> tuple[str, ...]:
     """The registered field-set names, sorted."""
-    return tuple(sorted(_FIELD_SETS))
+    return _FIELD_SETS.names()
 
 
 def field_set_of(msg: Any) -> str:
     """The name of the field set a landmark cloud carries (the Cartesian one unless another matches)."""
-    for fs in _FIELD_SETS.values():
+    for fs in _FIELD_SETS:
         if fs.matches is not None and fs.matches(msg):
             return fs.name
     return _DEFAULT_FIELD_SET
@@ -235,16 +255,13 @@ def field_set_of(msg: Any) -> str:
 
 def field_set_decoder(name: str) -> Callable[[Any, int], LandmarkReading]:
     """The decoder ``decode(msg, dim)`` of the field set ``name``; ValueError naming the known ones otherwise."""
-    fs = _FIELD_SETS.get(name)
-    if fs is None:
-        raise ValueError(f"unknown landmark field set {name!r}; known: {', '.join(field_set_names())}")
-    return fs.decode
+    return _FIELD_SETS.get(name).decode
 
 
 def decode_landmarks(msg: Any, dim: int) -> tuple[str, LandmarkReading]:
     """(field set name, reading) of a landmark cloud, decoded by its field set's decoder."""
     name = field_set_of(msg)
-    return name, _FIELD_SETS[name].decode(msg, dim)
+    return name, _FIELD_SETS.get(name).decode(msg, dim)
 
 
 
@@ -293,12 +310,7 @@ def landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_POINTS)
     """
     if dim not in (2, 3):
         raise ValueError(f"dim must be 2 or 3, got {dim}")
-    try:
-        return _decode_cloud(msg, dim, max_points)
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
-        raise MessageError("malformed", str(err)) from None
+    return guarded(_decode_cloud, msg, dim, max_points)
 
 
 class _CartesianLayout(NamedTuple):
@@ -373,13 +385,8 @@ def landmark_cloud(
     checks so tests can build malformed clouds; shapes are always checked.
     """
     t = as_types(types)
-    pts = np.asarray(points, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
-        raise ValueError(f"points must have shape (k, 2) or (k, 3), got {pts.shape}")
+    pts, ids = encoder_arrays(points, ids, "points", (2, 3))
     k, dim = pts.shape
-    ids = np.asarray(ids)
-    if ids.shape != (k,):
-        raise ValueError(f"ids must have shape ({k},), got {ids.shape}")
     if validate and ((ids < 0).any() or (ids > np.iinfo(np.uint32).max).any()):
         raise ValueError("ids must fit uint32")
     if (covariances is None) == (sigma is None):

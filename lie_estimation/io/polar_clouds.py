@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .clouds import (FLOAT64, MAX_VARIANCE, UINT32, LandmarkReading, RecordLayout, cloud_message, cloud_records,
-                     register_field_set, value_variance_dtype)
+                     encoder_arrays, guarded, register_field_set, value_variance_dtype)
 from .messages import BASE_FRAME, MAX_CLOUD_POINTS, MessageError, as_types
 
 __all__ = ["POLAR_FIELDS", "VARIANCE_FIELDS", "is_polar_cloud", "polar_landmarks_from_cloud", "polar_landmark_cloud"]
@@ -59,12 +59,7 @@ def polar_landmarks_from_cloud(msg: Any, dim: int, max_points: int = MAX_CLOUD_P
     """
     if dim not in (2, 3):
         raise ValueError(f"dim must be 2 or 3, got {dim}")
-    try:
-        return _decode_polar(msg, dim, max_points)
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
-        raise MessageError("malformed", str(err)) from None
+    return guarded(_decode_polar, msg, dim, max_points)
 
 
 def _decode_polar(msg: Any, dim: int, max_points: int) -> LandmarkReading:
@@ -106,13 +101,8 @@ def polar_landmark_cloud(
     points or (k, dim). ``validate=False`` skips the value checks so tests can build malformed clouds.
     """
     t = as_types(types)
-    m = np.asarray(measurements, dtype=np.float64)
-    if m.ndim != 2 or m.shape[1] not in (2, 3):
-        raise ValueError(f"measurements must have shape (k, 2) or (k, 3), got {m.shape}")
+    m, ids = encoder_arrays(measurements, ids, "measurements", (2, 3))
     k, dim = m.shape
-    ids = np.asarray(ids)
-    if ids.shape != (k,):
-        raise ValueError(f"ids must have shape ({k},), got {ids.shape}")
     var = np.broadcast_to(np.asarray(variances, dtype=np.float64), (k, dim))
     if validate:
         if k and ((ids < 0).any() or (ids > np.iinfo(np.uint32).max).any()):

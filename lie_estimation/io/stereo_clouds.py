@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from .clouds import (FLOAT64, MAX_VARIANCE, UINT32, LandmarkReading, RecordLayout, cloud_message, cloud_records,
-                     register_field_set, value_variance_dtype)
+                     encoder_arrays, guarded, register_field_set, value_variance_dtype)
 from .messages import BASE_FRAME, MAX_CLOUD_POINTS, MessageError, as_types
 
 __all__ = ["STEREO_FIELDS", "STEREO_VARIANCE_FIELDS", "is_stereo_cloud", "stereo_landmarks_from_cloud",
@@ -46,15 +46,10 @@ def stereo_landmarks_from_cloud(msg: Any, max_points: int = MAX_CLOUD_POINTS) ->
     noise makes it so for a far point; the model predicts from the state). Raises :class:`MessageError` with the
     reason codes of :func:`landmarks_from_cloud` (``nonfinite_point``, ``bad_variance``, ...).
     """
-    try:
-        stamp, frame, rec, _ = cloud_records(
-            msg, _STEREO_DIM, max_points,
-            lambda d, s, f: RecordLayout(value_variance_dtype(s, f, STEREO_FIELDS, STEREO_VARIANCE_FIELDS)),
-            _STEREO_LAYOUTS)
-    except MessageError:
-        raise
-    except (AttributeError, TypeError, ValueError, OverflowError, IndexError, KeyError) as err:
-        raise MessageError("malformed", str(err)) from None
+    stamp, frame, rec, _ = guarded(
+        cloud_records, msg, _STEREO_DIM, max_points,
+        lambda d, s, f: RecordLayout(value_variance_dtype(s, f, STEREO_FIELDS, STEREO_VARIANCE_FIELDS)),
+        _STEREO_LAYOUTS)
     k = len(rec)
     points = np.empty((k, 4))
     var = np.empty((k, 4))
@@ -78,13 +73,8 @@ def stereo_landmark_cloud(ids: Any, pixels: Any, variances: Any, *, stamp_ns: in
     ``validate=False`` skips the value checks so tests can build malformed clouds; shapes are always checked.
     """
     t = as_types(types)
-    m = np.asarray(pixels, dtype=np.float64)
-    if m.ndim != 2 or m.shape[1] != 4:
-        raise ValueError(f"pixels must have shape (k, 4), got {m.shape}")
+    m, ids = encoder_arrays(pixels, ids, "pixels", (4,))
     k = len(m)
-    ids = np.asarray(ids)
-    if ids.shape != (k,):
-        raise ValueError(f"ids must have shape ({k},), got {ids.shape}")
     var = np.broadcast_to(np.asarray(variances, dtype=np.float64), (k, 4))
     if validate:
         if k and ((ids < 0).any() or (ids > np.iinfo(np.uint32).max).any()):

@@ -19,6 +19,7 @@ from typing import Any, Callable, ClassVar, Optional, Protocol, Sequence, runtim
 
 import numpy as np
 
+from ..io.registry import Registry
 from ..lie.base import LieGroup
 
 __all__ = [
@@ -77,46 +78,33 @@ class LandmarkModelBase:
                          "not chosen by name")
 
 
-_LANDMARK_MODELS: dict[str, type] = {}
+_LANDMARK_MODELS = Registry("landmark model")
+_REQUIRED = ("predict", "innovation", "valid", "field_set", "measurement_dim", "from_params")
 
 
 def register_landmark_model(name: str) -> Callable[[type], type]:
     """Class decorator: register a landmark model under ``name`` (its ``name`` attribute is set to it).
 
-    The class must have ``predict``, ``innovation`` and ``valid`` and the attributes ``field_set`` and
-    ``measurement_dim`` (:class:`LandmarkModelBase` supplies the defaults).
+    The class must have ``predict``, ``innovation``, ``valid`` and ``from_params`` and the attributes ``field_set``
+    and ``measurement_dim`` (:class:`LandmarkModelBase` supplies the defaults).
     """
-    def register(cls: type) -> type:
-        missing = [a for a in ("predict", "innovation", "valid", "field_set", "measurement_dim", "from_params")
-                   if not hasattr(cls, a)]
-        if missing:
-            raise TypeError(f"landmark model {cls.__name__} lacks {', '.join(missing)} (see LandmarkModel)")
-        known = _LANDMARK_MODELS.get(name)
-        if known is not None and known is not cls:
-            raise ValueError(f"landmark model name {name!r} is taken by {known.__name__}")
-        cls.name = name
-        _LANDMARK_MODELS[name] = cls
-        return cls
-    return register
+    return _LANDMARK_MODELS.class_decorator(name, _REQUIRED)
 
 
 def landmark_model_names() -> tuple[str, ...]:
     """The registered landmark-model names, sorted."""
-    return tuple(sorted(_LANDMARK_MODELS))
+    return _LANDMARK_MODELS.names()
 
 
 def landmark_model_class(name: str) -> type:
     """The landmark model registered as ``name``; ValueError naming the known ones otherwise."""
-    try:
-        return _LANDMARK_MODELS[name]
-    except (KeyError, TypeError):
-        raise ValueError(f"unknown landmark model {name!r}; known: {', '.join(landmark_model_names())}") from None
+    return _LANDMARK_MODELS.get(name)
 
 
 def model_for_field_set(field_set: str) -> str:
     """The name of the model that reads clouds of ``field_set`` natively: by convention the model registered under
     the field set's own name (``cartesian``, ``polar``, ``stereo``, a plug-in's); ValueError if there is none."""
-    cls = _LANDMARK_MODELS.get(field_set)
+    cls = _LANDMARK_MODELS.find(field_set)
     if cls is None or cls.field_set != field_set:
         raise ValueError(f"no landmark model reads the {field_set!r} field set; models: "
                          f"{', '.join(landmark_model_names())}")
