@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
+from lie_estimation.io import clouds
 from lie_estimation.io import messages as M
 
 pytest.importorskip("rosbags")
@@ -26,7 +27,7 @@ def write_sample(path, **kw):
         (B.ODOM_TOPIC, 30, odom(30, np.full(6, 3.0))),
         (B.GROUND_TRUTH_TOPIC, 10, M.pose_stamped(SE3.identity(), 10)),
         (B.ODOM_TOPIC, 10, odom(10, np.full(6, 1.0))),
-        (B.LANDMARKS_TOPIC, 20, M.landmark_cloud([4], [[1.0, 2.0]], sigma=0.1, stamp_ns=20)),
+        (B.LANDMARKS_TOPIC, 20, clouds.landmark_cloud([4], [[1.0, 2.0]], sigma=0.1, stamp_ns=20)),
         (B.ODOM_TOPIC, 20, odom(20, np.full(6, 2.0))),
     ]
     with B.BagWriter(path, **kw) as w:

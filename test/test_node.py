@@ -40,6 +40,7 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 
 from lie_estimation import SE2, SE3, SO3  # noqa: E402
 from lie_estimation.io import bagio  # noqa: E402
+from lie_estimation.io import clouds, stereo_clouds  # noqa: E402
 from lie_estimation.io import messages as M  # noqa: E402
 from lie_estimation.lie.covariance import to_ros_covariance  # noqa: E402
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
@@ -237,7 +238,7 @@ def odom_msg(stamp_ns, twist=(1.0, 0.0, 0.0, 0.0, 0.0, 0.2), cov=None, pose=None
 
 
 def cloud(stamp_ns, ids, points, sigma=0.05, **kw):
-    return M.landmark_cloud(ids, points, sigma=sigma, stamp_ns=stamp_ns, types=TYPES, **kw)
+    return clouds.landmark_cloud(ids, points, sigma=sigma, stamp_ns=stamp_ns, types=TYPES, **kw)
 
 
 def assert_pose_message(msg, X, P, planar_variance=0.0, tol=1e-12):
@@ -803,7 +804,7 @@ def test_some_rejected_landmark_readings_are_a_warning_with_their_rate(harness):
         what = "odometry" if topic == bagio.ODOM_TOPIC else "landmarks"
         h.send(what, data)
         if what == "landmarks":  # after each reading, one in a frame the node cannot use
-            h.send("landmarks", M.landmark_cloud([1], [[1.0, 0.0]], sigma=0.1, stamp_ns=stamp, frame_id="laser",
+            h.send("landmarks", clouds.landmark_cloud([1], [[1.0, 0.0]], sigma=0.1, stamp_ns=stamp, frame_id="laser",
                                                  types=TYPES))
             bad += 1
     status = h.loc.diagnostics()
@@ -1019,7 +1020,8 @@ def test_clouds_of_the_wrong_frame_or_kind_are_rejected(harness):
     t = bag_prefix(BAG2, 0.05)[0][1]
     polar = polar_landmark_cloud([1], [[2.0, 0.3]], [0.01, 0.001], stamp_ns=t, types=TYPES)
     h = harness(initial_pose=gt_pose_param("se2"))
-    h.send("landmarks", M.landmark_cloud([1], [[1.0, 0.0]], sigma=0.05, stamp_ns=t, frame_id="camera", types=TYPES))
+    h.send("landmarks", clouds.landmark_cloud([1], [[1.0, 0.0]], sigma=0.05, stamp_ns=t, frame_id="camera",
+                                              types=TYPES))
     h.send("landmarks", polar)
     assert h.loc.rejections["wrong_frame"] == 1 and h.loc.rejections["wrong_cloud_kind"] == 1
     assert h.poses == []
@@ -1043,7 +1045,8 @@ def test_stereo_pixel_clouds_run_the_native_stereo_model(harness):
     lm = LandmarkMap.from_yaml(MAP3)
     ids = [i for i in lm.ids.tolist() if StereoLandmarkModel(cam, S).predict(X0, lm[i])[0][2] > 0][:3]
     pixels = np.array([StereoLandmarkModel(cam, S).predict(X0, lm[i])[0] for i in ids]) + 0.5
-    stereo = M.stereo_landmark_cloud(ids, pixels, [1.0, 1.0, 1.0, 1.0], stamp_ns=t, frame_id="camera", types=TYPES)
+    stereo = stereo_clouds.stereo_landmark_cloud(ids, pixels, [1.0, 1.0, 1.0, 1.0], stamp_ns=t, frame_id="camera",
+                                                 types=TYPES)
     h = harness(mode="se3", landmark_map_file=str(MAP3), initial_pose=gt_pose_param("se3"), landmark_model="stereo",
                 stereo_camera=[cam.fu, cam.fv, cam.cu, cam.cv, cam.baseline],
                 sensor_extrinsic=[float(v) for v in S.params])

@@ -18,7 +18,7 @@ from __future__ import annotations
 import array
 import importlib
 import math
-from typing import Any, Callable, NamedTuple, Sequence
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
