@@ -60,7 +60,7 @@ def test_write_then_read_both_forms(tmp_path, name):
         assert [m.log_time_ns for m in bag.raw([B.ODOM_TOPIC], start_ns=15, stop_ns=30)] == [20]
         assert list(bag.raw(["/nothing"])) == []
         (lm,) = bag.messages(B.LANDMARKS_TOPIC)
-        np.testing.assert_array_equal(M.landmarks_from_cloud(lm.msg, 2).points, [[1.0, 2.0]])
+        np.testing.assert_array_equal(clouds.landmarks_from_cloud(lm.msg, 2).points, [[1.0, 2.0]])
 
 
 def test_directory_mcap_opened_directly_and_without_metadata(tmp_path):

@@ -722,7 +722,7 @@ def test_malformed_messages_are_counted_and_the_state_is_kept(harness):
     assert status.name == "localisation: filter"
     assert status.level != b"\x02", status.message  # rejections in the window are a WARN, never an ERROR here
     # the state is that of the clean messages alone (and of the reading with an unknown id, a valid event)
-    u = M.landmarks_from_cloud(unknown, 2)
+    u = clouds.landmarks_from_cloud(unknown, 2)
     clean = list(events[:30]) + [LandmarkEvent(u.stamp_ns, u.ids, u.points, u.covariances)] + list(events[30:len(raw)])
     tl, _ = reference(h.loc, clean)
     assert np.array_equal(h.loc.timeline.eskf.X.params, tl.eskf.X.params)
