@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
+from lie_estimation.io import clouds
 from lie_estimation.io import messages as M
 
 pytest.importorskip("rosbags")
@@ -26,7 +27,7 @@ def write_sample(path, **kw):
         (B.ODOM_TOPIC, 30, odom(30, np.full(6, 3.0))),
         (B.GROUND_TRUTH_TOPIC, 10, M.pose_stamped(SE3.identity(), 10)),
         (B.ODOM_TOPIC, 10, odom(10, np.full(6, 1.0))),
-        (B.LANDMARKS_TOPIC, 20, M.landmark_cloud([4], [[1.0, 2.0]], sigma=0.1, stamp_ns=20)),
+        (B.LANDMARKS_TOPIC, 20, clouds.landmark_cloud([4], [[1.0, 2.0]], sigma=0.1, stamp_ns=20)),
         (B.ODOM_TOPIC, 20, odom(20, np.full(6, 2.0))),
     ]
     with B.BagWriter(path, **kw) as w:
@@ -59,7 +60,7 @@ def test_write_then_read_both_forms(tmp_path, name):
         assert [m.log_time_ns for m in bag.raw([B.ODOM_TOPIC], start_ns=15, stop_ns=30)] == [20]
         assert list(bag.raw(["/nothing"])) == []
         (lm,) = bag.messages(B.LANDMARKS_TOPIC)
-        np.testing.assert_array_equal(M.landmarks_from_cloud(lm.msg, 2).points, [[1.0, 2.0]])
+        np.testing.assert_array_equal(clouds.landmarks_from_cloud(lm.msg, 2).points, [[1.0, 2.0]])
 
 
 def test_directory_mcap_opened_directly_and_without_metadata(tmp_path):
