@@ -22,20 +22,20 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from ..io import bagio
-from ..lie import GROUPS
-from ..lie.bundle import Bundle
+from ..eval.metrics import evaluate
+from ..eval.trajectory import Trajectory
 from ..filter.assembly import calibration_estimate, make_filter
-from ..filter.params import ParameterValueError, initial_state, pose_element as _element
-from ..sensors.landmarks import LandmarkMap
-from ..io.clouds import landmarks_from_cloud
-from ..io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
-from ..io.stereo_clouds import is_stereo_cloud, stereo_landmarks_from_cloud
-from ..io.messages import MessageError, pose_from_message
+from ..filter.params import ParameterValueError, initial_state
+from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from ..io import bagio
+from ..io.clouds import decode_landmarks
+from ..io.messages import MessageError, MessageTypes, pose_from_message, pose_with_covariance_stamped
+from ..lie.bundle import Bundle
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
-from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
-from ..eval.trajectory import Trajectory
+from ..sensors.base import model_for_field_set
+from ..sensors.landmarks import LandmarkMap
+from .inputs import bag_landmark_dimension, choose_group, cloud_dimension
 from .params import InputMismatchError, ReplayParams
 
 __all__ = [
@@ -61,14 +61,24 @@ class BagEvents:
     messages: int
     unknown_ids: set
     landmark_frames: set
-    polar: bool
+    field_set: str
+    """The landmark clouds' PointCloud2 field set (:func:`lie_estimation.io.clouds.field_set_of`: ``cartesian``,
+    ``polar``, ``stereo`` or a plug-in's), which names the landmark model (``cartesian`` when there are none)."""
     read_time: float
-    stereo: bool = False
-    """The landmark clouds are stereo pixel quadruples (points (k, 4))."""
     truncation: Optional[str] = None
     """How much of a damaged bag could not be read (:attr:`lie_estimation.io.bagio.Bag.truncation`), None if whole."""
     landmarks_read: bool = True
     """Whether the landmark topic was read (False: no map or no such topic, dead reckoning)."""
+
+    @property
+    def polar(self) -> bool:
+        """The landmark clouds are range and bearing (and elevation)."""
+        return self.field_set == "polar"
+
+    @property
+    def stereo(self) -> bool:
+        """The landmark clouds are stereo pixel quadruples (points (k, 4))."""
+        return self.field_set == "stereo"
 
 
 _POSE = struct.Struct("<7d")
@@ -92,46 +102,6 @@ def _pose_stamped_cdr(data: Any) -> tuple[int, tuple]:
 
 def _have(topics: dict) -> str:
     return ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items())) or "none"
-
-
-def cloud_dimension(msg: Any) -> Optional[tuple[int, str]]:
-    """(2 or 3, what says so) of a landmark PointCloud2 (``docs/bag_schema.md``), None when it cannot tell.
-
-    3-D: stereo pixels, an ``elevation`` field (polar), the 3-D covariance fields (``cov_zz``...), or a ``sigma``
-    cloud with a nonzero ``z``; 2-D: polar without elevation, the 2-D covariance fields only (a 2-D cloud carries
-    ``z`` = 0 for RViz), or no ``z`` field. A ``sigma`` cloud whose z are all 0 could be either.
-    """
-    names = {str(f.name) for f in msg.fields}
-    if is_stereo_cloud(msg):
-        return 3, "stereo pixel fields ul, vl, ur, vr"
-    if is_polar_cloud(msg):
-        return (3, "polar fields with elevation") if "elevation" in names else (2, "polar fields without elevation")
-    if "cov_zz" in names:
-        return 3, "3D covariance fields cov_xz, cov_yz, cov_zz"
-    if "cov_xx" in names:
-        return 2, "2D covariance fields cov_xx, cov_xy, cov_yy only"
-    if "z" not in names:
-        return 2, "no z field"
-    z = landmarks_from_cloud(msg, 3).points[:, 2]
-    return (3, "nonzero z") if np.any(z != 0.0) else None
-
-
-def bag_landmark_dimension(path: str | Path, params: ReplayParams) -> Optional[tuple[int, str]]:
-    """The dimension of the bag's landmark clouds (:func:`cloud_dimension` of the first of its first 100 clouds that
-    tells; None: no landmark topic, or none of them tells), with what tells it (for messages)."""
-    with bagio.open_bag(path, quiet=True) as bag:
-        if params.landmarks_topic not in bag.topics:
-            return None
-        for k, raw in enumerate(bag.raw([params.landmarks_topic])):
-            if k >= 100:  # undecided (or malformed, which the replay's counts report) after this many
-                break
-            try:
-                found = cloud_dimension(bag.deserialize(raw.data, raw.msgtype))
-            except (MessageError, ValueError, AttributeError):
-                continue
-            if found is not None:
-                return found
-    return None
 
 
 def read_bag(
@@ -171,7 +141,7 @@ def read_bag(
         gt_params: list = []
         unknown: set = set()
         frames: set = set()
-        polar = cartesian = stereo = False
+        field_sets: set = set()
         floor = None if params.twist_variance_floor is None else np.asarray(params.twist_variance_floor, float)
         floored: tuple = (None, None)
         known = set(int(i) for i in landmark_map.ids)
@@ -199,16 +169,9 @@ def read_bag(
                     events.append(OdometryEvent(r.stamp_ns, r.twist, cov))
                     counts["odometry"] += 1
                 elif raw.topic == params.landmarks_topic:
-                    msg = bag.deserialize(raw.data, raw.msgtype)
-                    if is_stereo_cloud(msg):  # ul, vl, ur, vr field set: docs/bag_schema.md
-                        lm = stereo_landmarks_from_cloud(msg)
-                        stereo = True
-                    elif is_polar_cloud(msg):  # range, bearing(, elevation) field set: docs/bag_schema.md
-                        lm = polar_landmarks_from_cloud(msg, dim)
-                        polar = True
-                    else:
-                        lm = landmarks_from_cloud(msg, dim)
-                        cartesian = True
+                    # decoded by the decoder of the field set it carries (docs/bag_schema.md), the model's name
+                    field_set, lm = decode_landmarks(bag.deserialize(raw.data, raw.msgtype), dim)
+                    field_sets.add(field_set)
                     unknown.update(int(i) for i in lm.ids if int(i) not in known)
                     frames.add(lm.frame_id)
                     events.append(LandmarkEvent(lm.stamp_ns, lm.ids, lm.points, lm.covariances))
@@ -246,12 +209,14 @@ def read_bag(
         if keep.any() and len(stamps):
             traj = Trajectory(stamps[keep], SE3(p[keep]))
             ground_truth = traj.to_se2() if group is SE2 else traj
-    if polar + cartesian + stereo > 1:
-        raise ValueError(f"{path}: {params.landmarks_topic} mixes landmark field sets (Cartesian, polar, stereo)")
-    if stereo and dim != 3:
+    if len(field_sets) > 1:
+        raise ValueError(f"{path}: {params.landmarks_topic} mixes landmark field sets "
+                         f"({', '.join(sorted(field_sets))})")
+    field_set = field_sets.pop() if field_sets else "cartesian"
+    if field_set == "stereo" and dim != 3:
         raise ValueError(f"{path}: stereo pixel clouds need a 3D map (SE3), the map is {dim}D")
-    return BagEvents(events, ground_truth, counts, messages, unknown, frames, polar, time.perf_counter() - t0,
-                     stereo, truncation, use_landmarks)
+    return BagEvents(events, ground_truth, counts, messages, unknown, frames, field_set, time.perf_counter() - t0,
+                     truncation, use_landmarks)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -354,36 +319,6 @@ class ReplayResult:
     """:func:`rejection_summary` of the run."""
 
 
-def choose_group(params: ReplayParams, landmark_map: Optional[LandmarkMap], map_name: Any,
-                 cloud: Optional[tuple[int, str]], topic: str) -> type:
-    """The filter's group from ``mode``, the map and the bag's landmark clouds, which must agree.
-
-    ``cloud`` is :func:`bag_landmark_dimension`'s answer. A 2-D map with 3-D clouds (an SE3 bag) or a 3-D map with
-    2-D clouds is an error naming both; the one exception is an explicit ``mode: se2`` with a 2-D map, which reads
-    the x, y of 3-D Cartesian clouds (``messages.landmarks_from_cloud``). Without a map or clouds: ``mode``,
-    else SE3 (planar motion stays planar in SE3).
-    """
-    mode_dim = GROUPS[params.mode].dim if params.mode else None
-    if landmark_map is not None:
-        if mode_dim is not None and landmark_map.dim != mode_dim:
-            raise InputMismatchError(f"the map {map_name} is {landmark_map.dim}D but mode {params.mode} needs "
-                             f"{mode_dim}D landmarks")
-        cartesian = cloud is not None and "polar" not in cloud[1] and "stereo" not in cloud[1]
-        if cloud is not None and cloud[0] != landmark_map.dim and not (mode_dim == 2 and cloud[0] == 3 and cartesian):
-            raise InputMismatchError(
-                f"the map {map_name} is {landmark_map.dim}D ({'SE2' if landmark_map.dim == 2 else 'SE3'}) but the "
-                f"bag's {topic} clouds are {cloud[0]}D ({cloud[1]}): use the map the bag was recorded with")
-        return SE2 if landmark_map.dim == 2 else SE3
-    if mode_dim is not None:
-        if cloud is not None and cloud[0] < mode_dim:
-            raise InputMismatchError(f"mode {params.mode} needs 3D landmark clouds but the bag's {topic} clouds are "
-                             f"{cloud[0]}D ({cloud[1]})")
-        return GROUPS[params.mode]
-    if cloud is not None:
-        return SE2 if cloud[0] == 2 else SE3
-    return SE3
-
-
 def rejection_summary(bag: BagEvents, counters: dict) -> dict:
     """What share of the inputs the run did not use, by reason (``docs/metrics.md``, "Rejected inputs").
 
@@ -427,7 +362,6 @@ def replay(
     ``map_path`` None, or a bag without the landmark topic, is a dead-reckoning replay: the filter runs on the
     odometry alone (:attr:`ReplayResult.dead_reckoning_only`, said in :attr:`ReplayResult.notes`).
     """
-    from ..eval.metrics import evaluate
 
     params = params or ReplayParams()
     if map_path is None or isinstance(map_path, LandmarkMap):
@@ -464,8 +398,8 @@ def replay(
             "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=(
-        "stereo" if bag.stereo else "polar" if bag.polar else "cartesian")), progress)
+    model = model_for_field_set(bag.field_set)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model), progress)
     dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]
@@ -492,7 +426,6 @@ def write_estimates(bag_path: str | Path, out_path: str | Path, est: Trajectory,
     The input's rosbag2 custom_data, MCAP metadata records and attachments are copied. Written through
     :class:`bagio.BagWriter`: staged next to ``out_path`` and renamed into place when complete.
     """
-    from ..io.messages import MessageTypes, pose_with_covariance_stamped
 
     types = MessageTypes.rosbags(bagio.typestore())
     extras = bagio.read_extras(bag_path)
