@@ -14,7 +14,8 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .kernels import as_array
-from .base import ArrayLike, LieGroup, _as_float_array
+from .base import ArrayLike, LieGroup
+from .checks import as_float_array
 
 __all__ = ["Bundle"]
 
@@ -93,7 +94,7 @@ class Bundle(LieGroup):
 
     def tangent_blocks(self, tau: ArrayLike) -> list[np.ndarray]:
         """Split a tangent vector (..., DoF) into the blocks' tangents."""
-        tau = _as_float_array(tau, self.DoF, "tangent vector")
+        tau = as_float_array(tau, self.DoF, "tangent vector")
         return [tau[..., s] for s in self._tangent_slices]
 
     @classmethod
@@ -152,7 +153,7 @@ class Bundle(LieGroup):
 
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:
-        tau = _as_float_array(tau, cls.DoF, "tangent vector")
+        tau = as_float_array(tau, cls.DoF, "tangent vector")
         return _block_diag([t.hat(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
 
     @classmethod
@@ -167,12 +168,12 @@ class Bundle(LieGroup):
 
     @classmethod
     def jr(cls, tau: ArrayLike) -> np.ndarray:
-        tau = _as_float_array(tau, cls.DoF, "tangent vector")
+        tau = as_float_array(tau, cls.DoF, "tangent vector")
         return _block_diag([t.jr(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
 
     @classmethod
     def jr_inv(cls, tau: ArrayLike) -> np.ndarray:
-        tau = _as_float_array(tau, cls.DoF, "tangent vector")
+        tau = as_float_array(tau, cls.DoF, "tangent vector")
         return _block_diag([t.jr_inv(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
 
     def __repr__(self) -> str:

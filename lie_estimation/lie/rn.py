@@ -7,7 +7,8 @@ from typing import Any
 
 import numpy as np
 
-from .base import ArrayLike, LieGroup, _as_float_array, _check_last_row, _first_bad_index
+from .base import ArrayLike, LieGroup
+from .checks import as_float_array, check_last_row, first_bad_index
 
 __all__ = ["Rn"]
 
@@ -67,8 +68,8 @@ class Rn(LieGroup):
             raise ValueError(f"Rn: not a T(n) matrix [[I, t], [0, 1]] of shape {M.shape}")
         bad = ~(np.abs(M[..., :n, :n] - np.eye(n)) <= 1e-9).all(axis=(-2, -1))  # NaN fails
         if np.any(bad):
-            raise ValueError(f"{cls.__name__}: matrix at batch index {_first_bad_index(bad)} is not [[I, t], [0, 1]]")
-        _check_last_row(M, cls.__name__)
+            raise ValueError(f"{cls.__name__}: matrix at batch index {first_bad_index(bad)} is not [[I, t], [0, 1]]")
+        check_last_row(M, cls.__name__)
         return np.array(M[..., :n, n])
 
     @classmethod
@@ -120,7 +121,7 @@ class Rn(LieGroup):
     def jr(cls, tau: ArrayLike) -> np.ndarray:  # eq. (191)
         t = np.asarray(tau, dtype=np.float64)
         if cls is not Rn:
-            t = _as_float_array(t, cls.DoF, "tangent vector")
+            t = as_float_array(t, cls.DoF, "tangent vector")
         n = t.shape[-1]
         return np.array(np.broadcast_to(np.eye(n), t.shape[:-1] + (n, n)))
 

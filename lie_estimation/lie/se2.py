@@ -7,7 +7,8 @@ from typing import ClassVar
 import numpy as np
 
 from .kernels import SCALAR, VECTOR, as_array, as_matrix, block_form, c_sin, evaluate
-from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _check_last_row
+from .base import ArrayLike, LieGroup
+from .checks import as_float_array, check_finite, check_last_row
 from .so2 import SO2, check_rotation_matrix, normalize_unit
 
 __all__ = ["SE2"]
@@ -180,7 +181,7 @@ class SE2(LieGroup):
         if M.ndim < 2 or M.shape[-2:] != (3, 3):
             raise ValueError(f"SE2: homogeneous matrix must have shape (..., 3, 3), got {M.shape}")
         check_rotation_matrix(M[..., :2, :2], 2, cls.__name__)
-        _check_last_row(M, cls.__name__)
+        check_last_row(M, cls.__name__)
         return np.stack([M[..., 0, 2], M[..., 1, 2], M[..., 0, 0], M[..., 1, 0]], axis=-1)
 
     @classmethod
@@ -227,7 +228,7 @@ class SE2(LieGroup):
 
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:  # eq. (153)
-        tau = _as_float_array(tau, 3, "tangent vector")
+        tau = as_float_array(tau, 3, "tangent vector")
         M = np.zeros(tau.shape[:-1] + (3, 3))
         M[..., 0, 1] = -tau[..., 2]
         M[..., 1, 0] = tau[..., 2]
@@ -248,16 +249,16 @@ class SE2(LieGroup):
         """From position and heading; the three arguments broadcast."""
         x, y, th = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in (x, y, theta)))
         for v, name in ((x, "x"), (y, "y"), (th, "theta")):
-            _check_finite(v[..., None], f"from_xytheta: {name}", cls)
+            check_finite(v[..., None], f"from_xytheta: {name}", cls)
         return cls._wrap(np.stack([x, y, np.cos(th), np.sin(th)], axis=-1))
 
     @classmethod
     def from_rotation_translation(cls, R: SO2, t: ArrayLike) -> "SE2":
         """From an SO2 rotation and a translation (..., 2)."""
-        t = _as_float_array(t, 2, "translation")
+        t = as_float_array(t, 2, "translation")
         if not isinstance(R, SO2):
             raise TypeError(f"R must be an SO2, got {type(R).__name__}")
-        _check_finite(t, "from_rotation_translation: translation", cls)
+        check_finite(t, "from_rotation_translation: translation", cls)
         shape = np.broadcast_shapes(R.shape, t.shape[:-1])
         r = np.broadcast_to(R.params, shape + R.params.shape[-1:])
         return cls._wrap(np.concatenate([np.broadcast_to(t, shape + t.shape[-1:]), r], axis=-1))

@@ -7,7 +7,8 @@ from typing import ClassVar
 import numpy as np
 
 from .kernels import VECTOR, as_array, as_matrix, block_form, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
-from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _check_last_row
+from .base import ArrayLike, LieGroup
+from .checks import as_float_array, check_finite, check_last_row
 from .so2 import check_rotation_matrix, normalize_unit
 from .so3 import (SO3, canonical_quaternion, half_angle, jacobian_terms, log_half_angle, matrix_rows, quaternion_from_matrix, quaternion_product, rotate, rotation_matrix, write_rotation)
 
@@ -198,7 +199,7 @@ class SE3(LieGroup):
         if M.ndim < 2 or M.shape[-2:] != (4, 4):
             raise ValueError(f"SE3: homogeneous matrix must have shape (..., 4, 4), got {M.shape}")
         check_rotation_matrix(M[..., :3, :3], 3, cls.__name__)
-        _check_last_row(M, cls.__name__)
+        check_last_row(M, cls.__name__)
         return np.concatenate([M[..., :3, 3], quaternion_from_matrix(M[..., :3, :3])], axis=-1)
 
     @classmethod
@@ -235,7 +236,7 @@ class SE3(LieGroup):
 
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:  # eq. (169)
-        tau = _as_float_array(tau, 6, "tangent vector")
+        tau = as_float_array(tau, 6, "tangent vector")
         M = np.zeros(tau.shape[:-1] + (4, 4))
         M[..., :3, :3] = SO3.hat(tau[..., 3:])
         M[..., :3, 3] = tau[..., :3]
@@ -251,7 +252,7 @@ class SE3(LieGroup):
     @classmethod
     def jr_inv(cls, tau: ArrayLike) -> np.ndarray:
         """Jr⁻¹ = [[Jr⁻¹(θ), -Jr⁻¹(θ) Q Jr⁻¹(θ)], [0, Jr⁻¹(θ)]], eq. (179b) with (ρ, θ) -> (-ρ, -θ)."""
-        parts = as_array(evaluate(_jr_inv_parts, _as_float_array(tau, 6, "tangent vector")))
+        parts = as_array(evaluate(_jr_inv_parts, as_float_array(tau, 6, "tangent vector")))
         Ji = parts[..., :9].reshape(parts.shape[:-1] + (3, 3))
         Q = parts[..., 9:].reshape(parts.shape[:-1] + (3, 3))
         out = np.zeros(parts.shape[:-1] + (6, 6))
@@ -263,10 +264,10 @@ class SE3(LieGroup):
     @classmethod
     def from_rotation_translation(cls, R: SO3, t: ArrayLike) -> "SE3":
         """From an SO3 rotation and a translation (..., 3); they broadcast."""
-        t = _as_float_array(t, 3, "translation")
+        t = as_float_array(t, 3, "translation")
         if not isinstance(R, SO3):
             raise TypeError(f"R must be an SO3, got {type(R).__name__}")
-        _check_finite(t, "from_rotation_translation: translation", cls)
+        check_finite(t, "from_rotation_translation: translation", cls)
         shape = np.broadcast_shapes(R.shape, t.shape[:-1])
         r = np.broadcast_to(R.params, shape + R.params.shape[-1:])
         return cls._wrap(np.concatenate([np.broadcast_to(t, shape + t.shape[-1:]), r], axis=-1))

@@ -7,7 +7,8 @@ from typing import ClassVar
 import numpy as np
 
 from .kernels import as_array, evaluate
-from .base import ArrayLike, LieGroup, _as_float_array, _check_finite, _first_bad_index
+from .base import ArrayLike, LieGroup
+from .checks import as_float_array, check_finite, first_bad_index
 
 __all__ = ["SO2", "wrap_angle"]
 
@@ -32,7 +33,7 @@ def normalize_unit(p: np.ndarray, what: str, name: str) -> np.ndarray:
     off = np.abs(n - 1.0)
     bad = off > UNIT_TOLERANCE
     if np.any(bad):
-        idx = _first_bad_index(bad)
+        idx = first_bad_index(bad)
         raise ValueError(
             f"{name}: {what} at batch index {idx} has norm {float(np.asarray(n)[idx]):.9g}, "
             f"not 1 within {UNIT_TOLERANCE:g}"
@@ -54,7 +55,7 @@ def check_rotation_matrix(R: np.ndarray, n: int, name: str) -> None:
     err = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(n)).max(axis=(-2, -1))
     bad = ~(err <= UNIT_TOLERANCE) | ~(np.linalg.det(R) > 0)
     if np.any(bad):
-        raise ValueError(f"{name}: matrix at batch index {_first_bad_index(bad)} is not a rotation")
+        raise ValueError(f"{name}: matrix at batch index {first_bad_index(bad)} is not a rotation")
 
 
 def _compose(m, c1, s1, c2, s2):
@@ -127,7 +128,7 @@ class SO2(LieGroup):
 
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:
-        t = _as_float_array(tau, 1, "tangent vector")[..., 0]
+        t = as_float_array(tau, 1, "tangent vector")[..., 0]
         z = np.zeros_like(t)
         return np.stack([np.stack([z, -t], -1), np.stack([t, z], -1)], -2)
 
@@ -138,7 +139,7 @@ class SO2(LieGroup):
 
     @classmethod
     def jr(cls, tau: ArrayLike) -> np.ndarray:  # eq. (126)
-        t = _as_float_array(tau, 1, "tangent vector")
+        t = as_float_array(tau, 1, "tangent vector")
         return np.ones(t.shape[:-1] + (1, 1))
 
     jr_inv = jr
@@ -156,5 +157,5 @@ class SO2(LieGroup):
     def from_angle(cls, theta: ArrayLike) -> "SO2":
         """From the angle θ (any shape)."""
         t = np.asarray(theta, dtype=np.float64)[..., None]
-        _check_finite(t, "from_angle: theta", cls)
+        check_finite(t, "from_angle: theta", cls)
         return cls._wrap(cls._exp(t))

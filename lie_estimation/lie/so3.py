@@ -7,7 +7,8 @@ from typing import ClassVar
 import numpy as np
 
 from .kernels import as_array, as_matrix, block_form, c_cos, c_cot, c_sin, evaluate, sinc_half, sincos_half
-from .base import ArrayLike, LieGroup, _as_float_array, _check_finite
+from .base import ArrayLike, LieGroup
+from .checks import as_float_array, check_finite
 from .so2 import check_rotation_matrix, normalize_unit
 
 __all__ = ["SO3"]
@@ -249,7 +250,7 @@ class SO3(LieGroup):
     @classmethod
     def hat(cls, tau: ArrayLike) -> np.ndarray:
         """[θ]x, eq. (13)."""
-        w = _as_float_array(tau, 3, "tangent vector")
+        w = as_float_array(tau, 3, "tangent vector")
         z = np.zeros(w.shape[:-1])
         x, y, zz = w[..., 0], w[..., 1], w[..., 2]
         return np.stack([np.stack([z, -zz, y], -1), np.stack([zz, z, -x], -1), np.stack([-y, x, z], -1)], -2)
@@ -272,7 +273,7 @@ class SO3(LieGroup):
         """R = Rz(yaw)·Ry(pitch)·Rx(roll), the fixed-axis roll-pitch-yaw of tf2 and REP-103."""
         r, p, y = np.broadcast_arrays(*(0.5 * np.asarray(v, dtype=np.float64) for v in (roll, pitch, yaw)))
         for v, name in ((r, "roll"), (p, "pitch"), (y, "yaw")):
-            _check_finite(v[..., None], f"from_rpy: {name}", cls)
+            check_finite(v[..., None], f"from_rpy: {name}", cls)
         cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
         q = np.stack(
             [
