@@ -14,8 +14,10 @@ from typing import Any, Union
 
 import numpy as np
 
+from ..io.atomic import atomic_open
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
+from .metrics import nees, pose_errors
 from .trajectory import DEFAULT_MAX_DT, Trajectory, associate, map_position_covariance, map_rotation_covariance
 
 __all__ = ["plot_run", "build_figure", "covariance_ellipse", "ELLIPSE_GID"]
@@ -70,11 +72,10 @@ def build_figure(
     title: str | None = None,
 ) -> Any:
     """Draw the run figure and return the matplotlib ``Figure`` (see :func:`plot_run` for the panels)."""
+    # deferred: matplotlib, imported only when a figure is drawn (the evaluation modules need numpy alone)
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
     from matplotlib.patches import Ellipse
-
-    from .metrics import nees, pose_errors
 
     if est.group not in (SE2, SE3):
         raise TypeError(f"can plot SE2 or SE3 trajectories, not {est.group.__name__}")
@@ -267,8 +268,6 @@ def plot_run(
     complete (:mod:`lie_estimation.io.atomic`); ``overwrite=False`` refuses an existing ``path``.
     """
     fig = build_figure(est, gt, report, dead_reckoning, every, sigma, max_dt, title)
-    from ..io.atomic import atomic_open
-
     path = Path(path)
     with atomic_open(path, "wb", overwrite=overwrite) as f:
         fig.savefig(f, format="png")

@@ -20,6 +20,7 @@ from typing import Any, Iterable, Sequence, Union
 
 import numpy as np
 
+from ..io.atomic import atomic_open
 from ..lie.base import LieGroup
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
@@ -370,8 +371,6 @@ def write_tum(path: PathLike, traj: Trajectory, header: bool = True, *, overwrit
     lines = ["# timestamp tx ty tz qx qy qz qw\n"] if header else []
     for ns, row in zip(traj3.stamps, p):
         lines.append(_format_stamp(int(ns)) + " " + " ".join(repr(float(v)) for v in row) + "\n")
-    from ..io.atomic import atomic_open
-
     with atomic_open(path, "w", encoding="ascii", overwrite=overwrite) as f:
         f.writelines(lines)
 

@@ -21,6 +21,10 @@ import os
 from pathlib import Path
 from typing import Any, Optional
 
+from .. import __version__
+from ..pipelines.replay import ReplayParams
+from ..pipelines.simulate import SimulationConfig
+
 __all__ = ["ExperimentError", "ESTIMATORS", "Source", "ParameterSet", "Task", "Experiment", "load_experiment",
            "content_identity", "DEFAULT_METRICS"]
 
@@ -92,8 +96,6 @@ class Experiment:
 
     def tasks(self) -> list[Task]:
         """Every (source, parameter set) pair in file order (sources outer), keyed; identities are computed here."""
-        from lie_estimation import __version__
-
         out = []
         identities: dict[str, Any] = {}
 
@@ -165,7 +167,7 @@ def _label(values: dict) -> str:
 def _load(path: Path, what: str) -> Any:
     """The project's one YAML loader (:mod:`lie_estimation.io.yamlio`: safe, YAML 1.2 numbers, no duplicate keys),
     its one-line errors (file, line, key) as ExperimentError."""
-    from ..io.yamlio import YAMLInputError, load_yaml
+    from ..io.yamlio import YAMLInputError, load_yaml  # deferred: yaml (an experiment file is read only by `evaluate`)
 
     try:
         return load_yaml(path, what)[0]
@@ -319,8 +321,6 @@ def _display(b: Path | str, base: Path) -> str:
 
 
 def _simulated(run: dict, where: str, path: Path, base: Path) -> list[Source]:
-    from lie_estimation.pipelines.simulate import SimulationConfig
-
     block = run["simulate"]
     if not isinstance(block, dict):
         raise ExperimentError(f"{path}: {where}.simulate: expected a mapping (scenario, group, duration, seeds, ...)")
@@ -386,8 +386,6 @@ def _parameter_sets(grid: Any, sets: Any, path: Path) -> list[ParameterSet]:
 
 def _check_params(exp: Experiment) -> None:
     """Build ReplayParams for every (run params file, parameter set) now, so a bad value stops the run before it starts."""
-    from lie_estimation.pipelines.replay import ReplayParams
-
     checked = set()
     for src in exp.sources:
         run_params = dict(exp.base_params)

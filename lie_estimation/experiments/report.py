@@ -21,6 +21,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from ..eval.metrics import nees_monte_carlo
 from .experiment import Task
 from .runner import ResultStore, atomic_write
 
@@ -133,8 +134,6 @@ def monte_carlo(tasks: Sequence[Task], records: Sequence[Optional[dict]], probab
     independent, so the pooled mean of N samples of total dof D lies in χ²⁻¹((1∓p)/2; D)/N).
     """
     from scipy.stats import chi2
-
-    from lie_estimation.eval.metrics import nees_monte_carlo
 
     groups: dict[tuple[str, str], list[dict]] = {}
     for t, r in zip(tasks, records):

@@ -25,6 +25,15 @@ import traceback
 from pathlib import Path
 from typing import Any, Callable, Iterable, Optional
 
+import numpy as np
+
+# The pipelines a task runs are imported here, not in the task: a Dask worker unpickles run_task by importing this
+# module and needs them for its first task anyway. Only the smoother waits for a task that needs it (scipy).
+from .. import __version__
+from ..eval.metrics import nees
+from ..eval.trajectory import associate
+from ..pipelines.replay import ReplayParams, replay
+from ..pipelines.simulate import SimulationConfig, simulate
 from .experiment import Task
 
 __all__ = ["run_task", "flat_metrics", "ResultStore", "Outcome", "execute", "local_executor", "dask_executor"]
@@ -71,8 +80,6 @@ def _local(path: Optional[str], tmp: str):
 
 
 def _simulate(simulation: dict, tmp: str) -> tuple[str, str]:
-    from lie_estimation.pipelines.simulate import SimulationConfig, simulate
-
     sim = simulate(SimulationConfig(**simulation))
     bag, lmap = os.path.join(tmp, "sim.mcap"), os.path.join(tmp, "sim_map.yaml")
     sim.write_bag(bag)
@@ -87,17 +94,14 @@ check over the seeds of a simulator block (:func:`lie_estimation.experiments.rep
 
 def _estimate(task: Task, bag: str, lmap: Optional[str]) -> tuple[dict, Optional[dict]]:
     """(the report as a dict, the NEES series of a simulated bag or None)."""
-    from lie_estimation.pipelines.replay import ReplayParams
-
     params = ReplayParams.from_dict(task.params, source=f"parameter set {task.param_set}")
     if task.estimator == "replay":
-        from lie_estimation.pipelines.replay import replay
-
         res = replay(bag, lmap, params)
         est, gt = res.run.estimates, res.bag.ground_truth
     elif task.estimator == "smooth":
+        # deferred: scipy (the smoother's sparse solver), loaded only by a worker that runs a smoothing task
         from lie_estimation.pipelines.smooth import smooth_bag
-        from lie_estimation.smoothing.solver import SolverOptions
+        from lie_estimation.smoothing.solver import SolverOptions  # deferred: scipy (as above)
 
         o = task.options
         opts = SolverOptions(method=o.get("solver", "lm"), max_iterations=o.get("max_iterations", 100))
@@ -112,11 +116,6 @@ def _estimate(task: Task, bag: str, lmap: Optional[str]) -> tuple[dict, Optional
 
 def _nees_series(est: Any, gt: Any, max_dt: float) -> Optional[dict]:
     """NEES at MONTE_CARLO_POINTS ground-truth times (the same times for every seed of a simulator block)."""
-    import numpy as np
-
-    from lie_estimation.eval.metrics import nees
-    from lie_estimation.eval.trajectory import associate
-
     if gt is None or len(est) == 0:
         return None
     a = associate(est, gt, max_dt)
@@ -130,8 +129,6 @@ def _nees_series(est: Any, gt: Any, max_dt: float) -> Optional[dict]:
 
 def run_task(task: Task) -> dict:
     """Run one task and return its result record (never raises for a failure of the task itself)."""
-    from lie_estimation import __version__
-
     t0 = time.perf_counter()
     record: dict[str, Any] = {
         "key": task.key, "bag": task.source.name, "params": task.param_set, "param_values": task.params,
@@ -234,12 +231,10 @@ def _ignore_sigint() -> None:
 def local_executor(workers: Optional[int] = None) -> cf.ProcessPoolExecutor:
     """A process pool of ``workers`` processes (default: the core count) that ignore SIGINT.
 
-    The estimators' modules (rosbags, scipy, the filter) are imported here first: on Linux the workers are forked
-    and inherit them, instead of each importing them again on its first task.
+    The smoother's modules (scipy) are imported here first, like the filter's at the top of this module: on Linux
+    the workers are forked and inherit them, instead of each importing them again on its first task.
     """
-    import lie_estimation.pipelines.replay  # noqa: F401
-    import lie_estimation.pipelines.simulate  # noqa: F401
-    import lie_estimation.pipelines.smooth  # noqa: F401
+    import lie_estimation.pipelines.smooth  # noqa: F401  # deferred: scipy (the smoother), before the fork
 
     return cf.ProcessPoolExecutor(max_workers=workers or os.cpu_count() or 1, initializer=_ignore_sigint)
 

@@ -2,7 +2,8 @@
 
 ``simulate(SimulationConfig(...))`` returns a :class:`Simulation` held in memory (Monte Carlo tests use it
 directly); :meth:`Simulation.write_bag` and :meth:`Simulation.write_map` write the MCAP bag and the map YAML of
-``docs/bag_schema.md``. ``localisation simulate`` is the command-line front end.
+``docs/bag_schema.md``. ``localisation simulate`` is the command-line front end. The scenarios' true
+trajectories and the portable numerics are in :mod:`lie_estimation.pipelines.scenarios`.
 
 Time grid. Odometry ticks are t_k = t_0 + k/odom_rate, k = 0..N. The body motion over (t_{k-1}, t_k] is
 u_k = Log(X_{k-1}⁻¹ X_k) (X the true pose), so the interval-averaged twist u_k·odom_rate integrates exactly:
@@ -48,15 +49,16 @@ from typing import Any
 
 import numpy as np
 
-from ..lie.kernels import PORTABLE as _P
-from ..lie.kernels import evaluate_portable
+from ..io import bagio, clouds, messages
+from ..io.atomic import write_text
 from ..lie import GROUPS
+from ..lie.kernels import PORTABLE as _P
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
+from .scenarios import SCENARIOS, norm, portable_exp, portable_log, true_trajectory
 
 __all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
 
-SCENARIOS = ("circle", "figure8", "random_walk")
 _STREAMS = ("layout", "motion", "odometry", "landmark_noise", "outliers", "dropout", "odom_dropout", "unmapped")
 
 
@@ -230,14 +232,10 @@ class Simulation:
         p = Path(path)
         if p.exists() and not overwrite:
             raise FileExistsError(f"{p} exists (pass overwrite=True / --force to replace it)")
-        from ..io.atomic import write_text
-
         write_text(p, map_yaml(self.map_dict(), self.config), overwrite=overwrite)
 
     def write_bag(self, path: str | os.PathLike, overwrite: bool = False, compression: str = "zstd") -> dict[str, int]:
         """Write /odom, /landmarks and /ground_truth; returns the message count per topic."""
-        from ..io import bagio, clouds, messages
-
         store = bagio.typestore()
         types = messages.MessageTypes.rosbags(store)
         ser = store.serialize_cdr
@@ -304,38 +302,6 @@ def map_yaml(content: dict, config: SimulationConfig | None = None) -> str:
     return head + body + "\n".join(lines) + "\n"
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Portable numerics (see the module docstring)
-# ---------------------------------------------------------------------------------------------------------------
-def _exp(G: type, tau: np.ndarray) -> Any:
-    """G.exp(tau) computed on the PORTABLE back end."""
-    return G._wrap(evaluate_portable(G._exp_kernel, tau))
-
-
-def _log(X: Any) -> np.ndarray:
-    """X.log() computed on the PORTABLE back end."""
-    return evaluate_portable(type(X)._log_kernel, X)
-
-
-def _map(f: Any, *arrays: np.ndarray) -> np.ndarray:
-    """A scalar function of the PORTABLE back end over the elements of float arrays of one shape."""
-    a = [np.asarray(x, dtype=np.float64) for x in arrays]
-    return np.array([f(*v) for v in zip(*(x.ravel().tolist() for x in a))], dtype=np.float64).reshape(a[0].shape)
-
-
-def _cos_sin(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    cs = np.array([_P.cos_sin(v) for v in np.ravel(x).tolist()], dtype=np.float64).reshape(np.shape(x) + (2,))
-    return cs[..., 0], cs[..., 1]
-
-
-def _norm(p: np.ndarray) -> np.ndarray:
-    """Euclidean norm over the last axis (of size 2 or 3), summed in a fixed order."""
-    sq = p[..., 0] * p[..., 0] + p[..., 1] * p[..., 1]
-    if p.shape[-1] == 3:
-        sq = sq + p[..., 2] * p[..., 2]
-    return np.sqrt(sq)
-
-
 def _message_poses(X: Any) -> Any:
     """The poses as written to the messages. An SE2 becomes the SE3 with the yaw quaternion (0, 0, sin θ/2, cos θ/2),
     cos θ/2 >= 0, from the half-angle identities (sqrt and division: no libm call, unlike messages.pose_message),
@@ -353,102 +319,6 @@ def _message_poses(X: Any) -> Any:
         q[..., 5] = np.where(right, s / (2.0 * w_pos), z_neg)
         q[..., 6] = np.where(right, w_pos, s / (2.0 * z_neg))
     return SE3._wrap(q)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# Trajectories
-# ---------------------------------------------------------------------------------------------------------------
-def _circle(cfg: SimulationConfig, G: type, t: np.ndarray) -> Any:
-    w = cfg.speed / cfg.radius
-    xi = np.array([cfg.speed, 0.0, w]) if G is SE2 else np.array([cfg.speed, 0.0, cfg.climb, 0.0, 0.0, w])
-    return _exp(G, t[:, None] * xi)
-
-
-def _figure8(cfg: SimulationConfig, G: type, t: np.ndarray) -> Any:
-    a = cfg.radius
-    h = 0.2 * a if G is SE3 else 0.0
-
-    def path(phi: np.ndarray) -> tuple[np.ndarray, ...]:
-        # Lemniscate of Gerono turned by -45° so that it leaves the origin along +x; z rises and falls once a lap.
-        c1, s1 = _cos_sin(phi)
-        c2, s2 = _cos_sin(2 * phi)
-        u, v = a * s1, 0.5 * a * s2
-        du, dv = a * c1, a * c2
-        c = math.sqrt(0.5)
-        return c * (u + v), c * (v - u), h * (1 - c1), c * (du + dv), c * (dv - du), h * s1
-
-    grid = np.linspace(0.0, 2 * np.pi, 4097)[:-1]
-    _, _, _, dx, dy, dz = path(grid)
-    phi_rate = cfg.speed / (math.fsum(np.sqrt(dx * dx + dy * dy + dz * dz).tolist()) / len(grid))
-    x, y, z, dx, dy, dz = path(phi_rate * t)
-    yaw = np.unwrap(_map(_P.atan2, dy, dx))
-    if G is SE2:
-        return SE2._wrap(np.stack([x, y, *_cos_sin(yaw)], axis=-1))
-    from ..lie.so3 import SO3
-
-    horizontal = np.sqrt(dx * dx + dy * dy)
-    speed = phi_rate * np.sqrt(dx * dx + dy * dy + dz * dz)
-    pitch = -_map(_P.atan2, dz, horizontal)
-    # Bank like a coordinated turn (exaggerated three times) so that all six twist components move.
-    yaw_rate = np.gradient(yaw, t) if len(t) > 1 else np.zeros_like(t)
-    roll = _map(_P.atan2, 3.0 * speed * yaw_rate, np.full_like(t, 9.81))
-
-    def about(axis: int, angle: np.ndarray) -> SO3:
-        c, s = _cos_sin(0.5 * angle)
-        q = np.zeros(angle.shape + (4,))
-        q[..., axis], q[..., 3] = s, c
-        return SO3._wrap(q)
-
-    # R = Rz(yaw)·Ry(pitch)·Rx(roll), as SO3.from_rpy, with portable half-angle sines and cosines
-    R = about(2, yaw) @ about(1, pitch) @ about(0, roll)
-    return SE3.from_rotation_translation(R, np.stack([x, y, z], axis=-1))
-
-
-def _ou(rng: np.random.Generator, n: int, dt: float, tau: float) -> np.ndarray:
-    """(n, 5) independent unit-variance Ornstein-Uhlenbeck channels with correlation time tau, sampled every dt."""
-    a = _P.exp(-dt / tau)
-    s = math.sqrt(1 - a * a)
-    e = rng.standard_normal((n, 5))
-    out = np.empty_like(e)
-    x = e[0]
-    for k in range(n):
-        x = a * x + s * e[k] if k else x
-        out[k] = x
-    return out
-
-
-def _random_walk(cfg: SimulationConfig, G: type, t: np.ndarray, rng: np.random.Generator) -> Any:
-    n = len(t)
-    dt = 1.0 / cfg.odom_rate
-    ou = _ou(rng, n, dt, tau=2.0)
-    w_scale = cfg.speed / cfg.radius
-    params = np.empty((n, G.identity().params.shape[-1]))
-    X = G.identity()
-    for k in range(n):
-        params[k] = X.params
-        p = X.translation.tolist()
-        if G is SE2:
-            heading = _P.atan2(float(X.params[3]), float(X.params[2]))
-        else:
-            R = X.rotation.matrix().tolist()
-            heading = _P.atan2(R[1][0], R[0][0])
-        d = math.sqrt(p[0] * p[0] + p[1] * p[1])
-        # Steer back towards the start once outside the radius, harder the further out.
-        home = 0.0
-        if d > cfg.radius:
-            err = math.remainder(_P.atan2(-p[1], -p[0]) - heading, 2 * math.pi)  # exact: wrapped to [-π, π]
-            home = 2.0 * w_scale * err * min(1.0, (d - cfg.radius) / cfg.radius)
-        v = cfg.speed * (1.0 + 0.3 * ou[k, 0])
-        w = w_scale * ou[k, 1] + home
-        if G is SE2:
-            xi = np.array([v, 0.0, w])
-        else:
-            roll = _P.atan2(R[2][1], R[2][2])
-            pitch = -_P.atan2(R[2][0], math.sqrt(R[2][1] * R[2][1] + R[2][2] * R[2][2]))
-            vz = -0.5 * p[2] + 0.2 * cfg.speed * ou[k, 2]
-            xi = np.array([v, 0.0, vz, -2.0 * roll + 0.2 * ou[k, 3], -2.0 * pitch + 0.2 * ou[k, 4], w])
-        X = X @ _exp(G, xi * dt)
-    return G(params)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -494,14 +364,10 @@ def simulate(config: SimulationConfig) -> Simulation:
     t0 = int(round(cfg.start_time * 1e9))
     stamps = t0 + np.round(k * (1e9 / rate)).astype(np.int64)
 
-    if cfg.scenario == "circle":
-        truth = _circle(cfg, G, t)
-    elif cfg.scenario == "figure8":
-        truth = _figure8(cfg, G, t)
-    else:
-        truth = _random_walk(cfg, G, t, streams["motion"])
+    truth = true_trajectory(cfg.scenario, G, t, streams["motion"], speed=cfg.speed, radius=cfg.radius,
+                            climb=cfg.climb, odom_rate=cfg.odom_rate)
 
-    u = _log(truth[:-1].between(truth[1:]))  # (N, DoF): motion over (t_{k-1}, t_k]
+    u = portable_log(truth[:-1].between(truth[1:]))  # (N, DoF): motion over (t_{k-1}, t_k]
     true_tw = _as_ros_twist(np.concatenate([u[:1], u]) * rate, G)
     sv, sw = cfg.odom_sigma_v * cfg.odom_sigma_v, cfg.odom_sigma_w * cfg.odom_sigma_w
     var = np.array([sv, sv, sv, sw, sw, sw]) if G is SE3 else np.array([sv, sv, 0.0, 0.0, 0.0, sw])
@@ -509,7 +375,7 @@ def simulate(config: SimulationConfig) -> Simulation:
     noise = streams["odometry"].standard_normal((n + 1, 6)) * np.sqrt(var)
     twists = true_tw + noise
 
-    steps = _exp(G, twists[1:, [0, 1, 5]] * dt if G is SE2 else twists[1:] * dt)
+    steps = portable_exp(G, twists[1:, [0, 1, 5]] * dt if G is SE2 else twists[1:] * dt)
     dr = np.empty_like(truth.params)
     D = truth[0]
     dr[0] = D.params
@@ -545,10 +411,10 @@ def simulate(config: SimulationConfig) -> Simulation:
         published = bool(streams["dropout"].random() >= cfg.dropout)
 
         p = X.inverse().act(positions)
-        r = _norm(p)
+        r = norm(p)
         vis = (r >= cfg.range_min) & (r <= cfg.range_max)
         if cfg.fov < 360 or (d == 3 and cfg.vfov < 180):
-            horizontal = _norm(p[:, :2])
+            horizontal = norm(p[:, :2])
             if cfg.fov < 360:
                 vis &= p[:, 0] >= horizontal * cos_half_fov
             if d == 3 and cfg.vfov < 180:
@@ -567,7 +433,7 @@ def simulate(config: SimulationConfig) -> Simulation:
         outlier = out_u[idx] < cfg.outliers
         if outlier.any():
             dirs = out_dir[idx][outlier]
-            dirs /= _norm(dirs)[:, None]
+            dirs /= norm(dirs)[:, None]
             y[outlier] = pv[outlier] + cfg.outlier_magnitude * dirs
         readings.append(
             LandmarkObservation(
