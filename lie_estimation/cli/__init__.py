@@ -24,10 +24,11 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional, Sequence
+from typing import Optional, Sequence
 
-if TYPE_CHECKING:
-    from lie_estimation.io.atomic import OutputPlan
+# Both cheap (the standard library; the package is loaded already): the commands' heavy modules are what waits.
+from .. import __version__
+from ..io.atomic import OutputError, OutputPlan
 
 __all__ = ["COMMANDS", "CommandError", "Terminated", "main", "build_parser", "add_result_options", "check_inputs",
            "output_plan"]
@@ -76,8 +77,6 @@ def output_plan(force: bool, inputs: Sequence[Optional[Path]], outputs: Sequence
     Raises CommandError (one line naming the option and the path) for an existing output without ``--force``,
     a directory of other files, an output that is or lies inside an input, a missing or read-only directory.
     """
-    from lie_estimation.io.atomic import OutputError, OutputPlan
-
     plan = OutputPlan(force, inputs)
     for path, option, bag in outputs:
         plan.add(path, option, bag=bag)
@@ -119,8 +118,6 @@ def _available(name: str) -> bool:
 
 
 def _version() -> str:
-    from lie_estimation import __version__
-
     return f"localisation {__version__}"
 
 

@@ -10,14 +10,18 @@ import sys
 import time
 from pathlib import Path
 
+# At the top, not in run(): add_parser needs the report's defaults, so the experiment modules load with this
+# module anyway (which cli/__init__ imports only for the `evaluate` command).
+from .. import __version__
+from ..experiments.experiment import ExperimentError, load_experiment
+from ..experiments.report import DEFAULT_ABSOLUTE_TOLERANCE, DEFAULT_RELATIVE_TOLERANCE, compare, write_report
+from ..experiments.runner import ResultStore, atomic_write, dask_executor, execute, local_executor
 from . import COMMANDS, CommandError
 
 MANIFEST = "experiment.json"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from lie_estimation.experiments.report import DEFAULT_ABSOLUTE_TOLERANCE, DEFAULT_RELATIVE_TOLERANCE
-
     p = sub.add_parser(
         "evaluate",
         help=COMMANDS["evaluate"][1],
@@ -60,8 +64,6 @@ def run(args: argparse.Namespace) -> int:
     if args.workers is not None and args.scheduler is not None:
         raise CommandError("--workers is for the local pool; a Dask cluster has its own workers", status=2)
 
-    from lie_estimation.experiments.experiment import ExperimentError, load_experiment
-
     try:
         exp = load_experiment(args.experiment)
         tasks = exp.tasks()
@@ -69,13 +71,8 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(e), status=2) from None
     out = args.output
     _check_output(out, exp, args.force)
-    from lie_estimation.experiments.report import write_report
-    from lie_estimation.experiments.runner import ResultStore, atomic_write, dask_executor, execute, local_executor
-
     store = ResultStore(out)
     store.create()
-    from lie_estimation import __version__
-
     atomic_write(out / MANIFEST, json.dumps({"experiment": str(exp.path), "name": exp.name, "tasks": len(tasks),
                                              "version": __version__}, indent=1) + "\n")
     client = None
@@ -169,8 +166,6 @@ class _Progress:
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from lie_estimation.experiments.report import compare
-
     if args.tolerance < 0 or args.abs_tolerance < 0:
         raise CommandError("--tolerance and --abs-tolerance must be >= 0", status=2)
     a, b = args.compare

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.file.is_file():
         raise CommandError(f"dataset file not found: {args.file}")
     if args.dataset == "utias-2d":
-        from lie_estimation.datasets import utias2d as module
+        from lie_estimation.datasets import utias2d as module  # deferred: scipy, yaml, rosbags (the importer)
 
         if args.stereo is not None:
             raise CommandError("--stereo applies to utias-stereo only", 2)
@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError("--max-range must be > 0", 2)
         options = dict(max_range=args.max_range, cartesian=args.cartesian)
     else:
-        from lie_estimation.datasets import utias_stereo as module
+        from lie_estimation.datasets import utias_stereo as module  # deferred: scipy, yaml, rosbags (as above)
 
         if args.max_range is not None or args.cartesian:
             raise CommandError("--max-range and --cartesian apply to utias-2d only", 2)

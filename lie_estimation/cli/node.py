@@ -51,7 +51,7 @@ def run(args: argparse.Namespace) -> int:
     if args.lifecycle:
         ros_args += ["--ros-args", "-p", "lifecycle:=true"]  # rcl reads every --ros-args block
     try:
-        from localisation.node import main
+        from localisation.node import main  # deferred: rclpy (and the node), only for the `node` command
     except ImportError as err:
         raise CommandError(
             f"the ROS 2 node needs rclpy and the ROS message packages ({err}); install requirements/runtime.txt "

@@ -6,6 +6,7 @@ import argparse
 import time
 from pathlib import Path
 
+from ..io.atomic import atomic_open
 from . import CommandError, output_plan
 
 SUMMARY = "optimise a g2o pose graph (SE2/SE3) by Gauss-Newton or Levenberg-Marquardt"
@@ -34,9 +35,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lie_estimation.smoothing.g2o import G2oError, read_g2o, write_g2o
-    from lie_estimation.smoothing.init import initialize
-    from lie_estimation.smoothing.solver import SolverOptions, optimize
+    # deferred: scipy (the initialisation and the sparse solver), loaded once the arguments parse
+    from lie_estimation.smoothing.g2o import G2oError, read_g2o, write_g2o  # deferred: scipy (its graph, as above)
+    from lie_estimation.smoothing.init import initialize  # deferred: scipy (as above)
+    from lie_estimation.smoothing.solver import SolverOptions, optimize  # deferred: scipy (as above)
 
     if not args.graph.is_file():
         raise CommandError(f"graph not found: {args.graph}")
@@ -67,8 +69,6 @@ def run(args: argparse.Namespace) -> int:
     if res.failed:  # not a solution: nothing is written, and the status says so
         raise CommandError(f"{args.graph}: {res.reason} (iteration {len(res.iterations) + 1})")
     if args.output is not None:
-        from lie_estimation.io.atomic import atomic_open
-
         with atomic_open(args.output, "w", encoding="utf-8", overwrite=args.force) as f:
             write_g2o(f, pg, graph.values()[pg.group])
         print(f"wrote graph: {args.output}")

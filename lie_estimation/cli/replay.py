@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import Iterator
 
+from ..eval.plots import plot_run  # numpy only: matplotlib waits for a --plot
+from ..eval.trajectory import write_tum
 from . import COMMANDS, CommandError, add_result_options, check_inputs
 
 
@@ -30,7 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="landmark map YAML (omit for a dead-reckoning replay on the odometry alone)")
     p.add_argument("--params", type=Path, metavar="YAML",
                    help="filter/evaluation parameters (keys: see lie_estimation.pipelines.replay.ReplayParams)")
-    p.add_argument("--max-rejected", type=_fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
+    p.add_argument("--max-rejected", type=fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
                    help="fail (exit status %d) when a larger share of the landmark readings (gated, invalid, "
                    "unknown id) or of the messages (malformed, too late) was rejected (default %.2f; 1 never "
                    "fails on the share, a run accepting no reading still does)" % (EXIT_REJECTED,
@@ -44,7 +46,8 @@ EXIT_REJECTED = 3
 DEFAULT_MAX_REJECTED = 0.5
 
 
-def _fraction(text: str) -> float:
+def fraction(text: str) -> float:
+    """argparse type of --max-rejected (here and in ``smooth``): a float in [0, 1]."""
     try:
         v = float(text)
     except ValueError:
@@ -82,8 +85,9 @@ def _reasons(counts: dict) -> str:
 def input_errors() -> Iterator[None]:
     """Inputs a user got wrong (a parameter or map file's content, a map that does not fit the bag) as a usage
     error: one line, exit status 2."""
-    from lie_estimation.pipelines.replay import InputMismatchError, ParameterValueError
-    from lie_estimation.io.yamlio import YAMLInputError
+    # deferred: yaml and the filter pipeline (rosbags on the first read), loaded once the arguments parse
+    from lie_estimation.pipelines.replay import InputMismatchError, ParameterValueError  # deferred: as above
+    from lie_estimation.io.yamlio import YAMLInputError  # deferred: yaml (as above)
 
     try:
         yield
@@ -92,6 +96,7 @@ def input_errors() -> Iterator[None]:
 
 
 def run(args: argparse.Namespace) -> int:
+    # deferred: yaml and the filter pipeline (rosbags on the first read), not loaded for `replay --help`
     from lie_estimation.pipelines.replay import ReplayParams, replay, write_output
 
     with input_errors():
@@ -105,12 +110,8 @@ def run(args: argparse.Namespace) -> int:
     if args.output is not None:
         write_output(result, args.bag, args.output, overwrite=args.force)
     if args.tum is not None:
-        from lie_estimation.eval.trajectory import write_tum
-
         write_tum(args.tum, result.run.estimates, overwrite=args.force)
     if args.plot is not None:
-        from lie_estimation.eval.plots import plot_run
-
         kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
                  dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} {kind}",

@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from lie_estimation.lie import GROUPS
-from lie_estimation.pipelines.simulate import SCENARIOS, SimulationConfig
+from lie_estimation.pipelines.simulate import SCENARIOS, SimulationConfig, simulate
 
 from . import COMMANDS, CommandError, output_plan
 
@@ -146,8 +146,6 @@ def _default_map(out: Path) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     """Simulate and write the files; returns the exit status."""
-    from lie_estimation.pipelines.simulate import simulate
-
     cfg = config_from_args(args)
     try:
         cfg.validate()

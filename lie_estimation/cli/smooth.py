@@ -7,8 +7,11 @@ import json
 import sys
 from pathlib import Path
 
+from ..eval.plots import plot_run  # numpy only: matplotlib waits for a --plot
+from ..eval.trajectory import write_tum
+from ..io import bagio
 from . import COMMANDS, CommandError, add_result_options, check_inputs
-from .replay import DEFAULT_MAX_REJECTED, EXIT_REJECTED, _fraction, input_errors
+from .replay import DEFAULT_MAX_REJECTED, EXIT_REJECTED, fraction, input_errors
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -30,7 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--calibrate", action="store_true", help="estimate a constant odometry twist bias as well")
     p.add_argument("--solver", choices=("gn", "lm"), default="lm", help="Gauss-Newton or Levenberg-Marquardt (default)")
     p.add_argument("--max-iterations", type=int, default=100, metavar="N")
-    p.add_argument("--max-rejected", type=_fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
+    p.add_argument("--max-rejected", type=fraction, default=DEFAULT_MAX_REJECTED, metavar="FRACTION",
                    help="fail (exit status %d) when a larger share of the messages was malformed (default %.2f), "
                    "or when the bag has landmark messages and none could be read" % (EXIT_REJECTED,
                                                                                    DEFAULT_MAX_REJECTED))
@@ -57,9 +60,10 @@ def _verdict(res, max_rejected: float) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from lie_estimation.pipelines.replay import ReplayParams
-    from lie_estimation.pipelines.smooth import smooth_bag
-    from lie_estimation.smoothing.solver import SolverOptions
+    # deferred: scipy (the solver), yaml and the pipelines (rosbags on the first read), once the arguments parse
+    from lie_estimation.pipelines.replay import ReplayParams, write_estimates  # deferred: yaml, the pipeline (as above)
+    from lie_estimation.pipelines.smooth import smooth_bag  # deferred: scipy (as above)
+    from lie_estimation.smoothing.solver import SolverOptions  # deferred: scipy (as above)
 
     with input_errors():
         params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
@@ -70,24 +74,16 @@ def run(args: argparse.Namespace) -> int:
     with input_errors():
         res = smooth_bag(args.bag, args.map, params, calibrate=args.calibrate, options=opts, mode=args.mode)
     errors = _verdict(res, args.max_rejected)
-    from lie_estimation.io import bagio
-
     with bagio.open_bag(args.bag, quiet=True) as bag:  # a recording that was not closed: say so first
         notes = errors + ([f"warning: {bag.truncation}"] if bag.truncation else [])
     status = EXIT_REJECTED if errors else 0
     if errors:
         print(f"localisation smooth: {errors[0]}", file=sys.stderr)
     if args.output is not None:
-        from lie_estimation.pipelines.replay import write_estimates
-
         write_estimates(args.bag, args.output, res.estimates, overwrite=args.force)
     if args.tum is not None:
-        from lie_estimation.eval.trajectory import write_tum
-
         write_tum(args.tum, res.estimates, overwrite=args.force)
     if args.plot is not None:
-        from lie_estimation.eval.plots import plot_run
-
         plot_run(args.plot, res.estimates, res.ground_truth, report=res.report,
                  title=f"{args.bag.name}: {res.group.__name__} smoother", overwrite=args.force)
     if args.json:

@@ -37,14 +37,15 @@ from ..filter.params import initial_state, pose_element as _element
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import StereoCamera, triangulate
 from .params import ReplayParams
-from .replay import read_bag, run_filter
+from .replay import bag_landmark_dimension, choose_group, read_bag, run_filter
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent
+from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
 from ..smoothing.factors import (BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors, StereoLandmarkFactors)
 from ..smoothing.graph import Graph
-from ..smoothing.solver import Linearization, SolverOptions, SolverResult, optimize
+from ..smoothing.solver import Linearization, SolverOptions, SolverResult, marginal_covariances, optimize
 
 __all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "register_poses"]
 
@@ -359,12 +360,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     ``map_path`` a map YAML or LandmarkMap (landmarks fixed), or None to estimate the landmarks (then ``mode``
     or ``params.mode`` gives the group).
     """
-    from ..eval.metrics import evaluate
-
     t0 = time.perf_counter()
     params = params or ReplayParams()
-    from .replay import bag_landmark_dimension, choose_group
-
     if map_path is None and (mode or params.mode) not in GROUPS:
         raise ValueError("without a map, give the mode (se2 or se3)")
     landmark_map = None if map_path is None or isinstance(map_path, LandmarkMap) else LandmarkMap.from_yaml(map_path)
@@ -412,8 +409,6 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     bias = bias_cov = None
     if calibrate:
         bias = graph.value("c").params.copy()
-        from ..smoothing.solver import marginal_covariances
-
         bias_cov = marginal_covariances(graph, ["c"])["c"]
     landmarks = {k[1]: graph.value(k).params.copy() for k in graph.keys() if isinstance(k, tuple) and k[0] == "b"}
     total = time.perf_counter() - t0
