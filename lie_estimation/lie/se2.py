@@ -9,6 +9,7 @@ import numpy as np
 from .kernels import SCALAR, VECTOR, as_array, as_matrix, block_form, c_sin, evaluate
 from .base import ArrayLike, LieGroup
 from .checks import as_float_array, check_finite, check_last_row
+from .rigid_motion import RigidMotion
 from .so2 import SO2, check_rotation_matrix, normalize_unit
 
 __all__ = ["SE2"]
@@ -153,7 +154,7 @@ def _rplus_jacobians(m, x, y, c0, s0, u0, u1, u2):
             A, B, u0 * C - u1 * D, -B, A, u0 * D + u1 * C, 0.0, 0.0, 1.0)
 
 
-class SE2(LieGroup):
+class SE2(RigidMotion, LieGroup):
     """Rigid motions of the plane. Parameters (x, y, cos θ, sin θ); tangent (ρx, ρy, θ)."""
 
     DoF: ClassVar[int] = 3
@@ -161,6 +162,7 @@ class SE2(LieGroup):
     _nparams: ClassVar[int] = 4
     __slots__ = ()
     _tuple_exp: ClassVar[bool] = True
+    _rotation_group: ClassVar[type] = SO2  # rotation, translation, from_rotation_translation: RigidMotion's
 
     @classmethod
     def _normalize(cls, p: np.ndarray) -> np.ndarray:
@@ -251,25 +253,6 @@ class SE2(LieGroup):
         for v, name in ((x, "x"), (y, "y"), (th, "theta")):
             check_finite(v[..., None], f"from_xytheta: {name}", cls)
         return cls._wrap(np.stack([x, y, np.cos(th), np.sin(th)], axis=-1))
-
-    @classmethod
-    def from_rotation_translation(cls, R: SO2, t: ArrayLike) -> "SE2":
-        """From an SO2 rotation and a translation (..., 2)."""
-        t = as_float_array(t, 2, "translation")
-        if not isinstance(R, SO2):
-            raise TypeError(f"R must be an SO2, got {type(R).__name__}")
-        check_finite(t, "from_rotation_translation: translation", cls)
-        shape = np.broadcast_shapes(R.shape, t.shape[:-1])
-        r = np.broadcast_to(R.params, shape + R.params.shape[-1:])
-        return cls._wrap(np.concatenate([np.broadcast_to(t, shape + t.shape[-1:]), r], axis=-1))
-
-    @property
-    def rotation(self) -> SO2:
-        return SO2._wrap(np.array(self.params[..., 2:]))
-
-    @property
-    def translation(self) -> np.ndarray:
-        return np.array(self.params[..., :2])
 
     @property
     def angle(self) -> np.ndarray:

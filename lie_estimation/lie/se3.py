@@ -8,9 +8,11 @@ import numpy as np
 
 from .kernels import VECTOR, as_array, as_matrix, block_form, c_cos, c_cot, c_quint, c_sin, evaluate, sinc_half
 from .base import ArrayLike, LieGroup
-from .checks import as_float_array, check_finite, check_last_row
+from .checks import as_float_array, check_last_row
+from .rigid_motion import RigidMotion
 from .so2 import check_rotation_matrix, normalize_unit
-from .so3 import (SO3, canonical_quaternion, half_angle, jacobian_terms, log_half_angle, matrix_rows, quaternion_from_matrix, quaternion_product, rotate, rotation_matrix, write_rotation)
+from .so3 import (SO3, canonical_quaternion, half_angle, jacobian_terms, log_half_angle, matrix_rows,
+                  quaternion_from_matrix, quaternion_product, rotate, rotation_matrix, write_rotation)
 
 __all__ = ["SE3"]
 
@@ -167,7 +169,7 @@ def _jr_inv_parts(m, rx, ry, rz, wx, wy, wz):
     return j + q
 
 
-class SE3(LieGroup):
+class SE3(RigidMotion, LieGroup):
     """Rigid motions of space. Parameters (x, y, z, qx, qy, qz, qw); tangent (ρx, ρy, ρz, θx, θy, θz)."""
 
     DoF: ClassVar[int] = 6
@@ -175,6 +177,7 @@ class SE3(LieGroup):
     _nparams: ClassVar[int] = 7
     __slots__ = ()
     _tuple_exp: ClassVar[bool] = True
+    _rotation_group: ClassVar[type] = SO3  # rotation, translation, from_rotation_translation: RigidMotion's
 
     @classmethod
     def _normalize(cls, p: np.ndarray) -> np.ndarray:
@@ -260,25 +263,6 @@ class SE3(LieGroup):
         out[..., 3:, 3:] = Ji
         out[..., :3, 3:] = -(Ji @ Q @ Ji)
         return out
-
-    @classmethod
-    def from_rotation_translation(cls, R: SO3, t: ArrayLike) -> "SE3":
-        """From an SO3 rotation and a translation (..., 3); they broadcast."""
-        t = as_float_array(t, 3, "translation")
-        if not isinstance(R, SO3):
-            raise TypeError(f"R must be an SO3, got {type(R).__name__}")
-        check_finite(t, "from_rotation_translation: translation", cls)
-        shape = np.broadcast_shapes(R.shape, t.shape[:-1])
-        r = np.broadcast_to(R.params, shape + R.params.shape[-1:])
-        return cls._wrap(np.concatenate([np.broadcast_to(t, shape + t.shape[-1:]), r], axis=-1))
-
-    @property
-    def rotation(self) -> SO3:
-        return SO3._wrap(np.array(self.params[..., 3:]))
-
-    @property
-    def translation(self) -> np.ndarray:
-        return np.array(self.params[..., :3])
 
     def quaternion(self) -> np.ndarray:
         """The rotation's unit quaternion (..., 4) in ROS order (x, y, z, w)."""
