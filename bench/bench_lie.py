@@ -492,14 +492,12 @@ def bench_single(lie: Any, jl: JaxlieFns | None, gtsam: Any, inp: Inputs) -> lis
                 SINGLE_REPEAT_SECONDS,
             )
             t_ours, t_obj, t_arr, t_gts = t["ours"], t["obj"], t["arr"], t["gtsam"]
-            section = "single element, time per call"
+            # the same op, timed once, against each peer
+            ours_fields = dict(section="single element, time per call", op=f"{group} {op}", unit="us",
+                               ours=_scaled(t_ours, 1e6, "best"), ours_median=_scaled(t_ours, 1e6, "median"))
             rows.append(
                 Row(
-                    section=section,
-                    op=f"{group} {op}",
-                    unit="us",
-                    ours=_scaled(t_ours, 1e6, "best"),
-                    ours_median=_scaled(t_ours, 1e6, "median"),
+                    **ours_fields,
                     peer="jaxlie (a) obj",
                     peer_time=_scaled(t_obj, 1e6, "best"),
                     peer_median=_scaled(t_obj, 1e6, "median"),
@@ -510,11 +508,7 @@ def bench_single(lie: Any, jl: JaxlieFns | None, gtsam: Any, inp: Inputs) -> lis
             )
             rows.append(
                 Row(
-                    section=section,
-                    op=f"{group} {op}",
-                    unit="us",
-                    ours=_scaled(t_ours, 1e6, "best"),
-                    ours_median=_scaled(t_ours, 1e6, "median"),
+                    **ours_fields,
                     peer="gtsam",
                     peer_time=_scaled(t_gts, 1e6, "best"),
                     peer_median=_scaled(t_gts, 1e6, "median"),

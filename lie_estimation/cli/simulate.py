@@ -13,92 +13,65 @@ from . import COMMANDS, CommandError, output_plan
 
 _D = SimulationConfig()
 
-# (flags, config field, argparse keywords); the config dataclass holds the defaults.
-_OPTIONS: list[tuple[str, list[tuple[str, str, dict]]]] = [
-    (
-        "scenario",
-        [
-            ("--scenario", "scenario", dict(choices=SCENARIOS, help="trajectory (default: %(default)s)")),
-            ("--group", "group", dict(choices=tuple(GROUPS), help="planar se2 or 6-DoF se3 (default: %(default)s)")),
-            ("--duration", "duration", dict(type=float, metavar="S", help="seconds (default: %(default)s)")),
-            ("--seed", "seed", dict(type=int, metavar="N", help="random seed (default: %(default)s)")),
-            ("--speed", "speed", dict(type=float, metavar="M/S", help="forward speed (default: %(default)s)")),
-            ("--radius", "radius", dict(type=float, metavar="M",
-                                        help="circle radius / figure-eight half-width / random-walk boundary "
-                                             "(default: %(default)s)")),
-            ("--climb", "climb", dict(type=float, metavar="M/S",
-                                      help="se3 circle: vertical speed, making a helix (default: %(default)s)")),
-            ("--start-time", "start_time", dict(type=float, metavar="S",
-                                                help="stamp of the first message, s since the epoch "
-                                                     "(default: %(default)s)")),
-        ],
-    ),
-    (
-        "rates",
-        [
-            ("--odom-rate", "odom_rate", dict(type=float, metavar="HZ", help="odometry rate (default: %(default)s)")),
-            ("--landmark-rate", "landmark_rate", dict(type=float, metavar="HZ",
-                                                      help="landmark readings; must divide --odom-rate "
-                                                           "(default: %(default)s)")),
-            ("--gt-rate", "ground_truth_rate", dict(type=float, metavar="HZ",
-                                                    help="ground truth; must divide --odom-rate "
-                                                         "(default: the odometry rate)")),
-        ],
-    ),
-    (
-        "odometry noise (per message: the covariance Σ written in twist.covariance is that of each message's twist)",
-        [
-            ("--odom-sigma-v", "odom_sigma_v", dict(type=float, metavar="M/S",
-                                                    help="std of each linear twist component (default: %(default)s)")),
-            ("--odom-sigma-w", "odom_sigma_w", dict(type=float, metavar="RAD/S",
-                                                    help="std of each angular twist component "
-                                                         "(default: %(default)s)")),
-            ("--odom-dropout", "odom_dropout", dict(type=float, metavar="F",
-                                                    help="fraction of odometry messages not published "
-                                                         "(default: %(default)s)")),
-        ],
-    ),
-    (
-        "landmarks and sensor",
-        [
-            ("--landmarks", "landmarks", dict(type=int, metavar="N",
-                                              help="number of landmarks, random layout (default: %(default)s)")),
-            ("--layout", "layout", dict(choices=("random", "grid"), help="landmark layout (default: %(default)s)")),
-            ("--grid-spacing", "grid_spacing", dict(type=float, metavar="M",
-                                                    help="grid layout (default: %(default)s)")),
-            ("--box", "box", dict(type=float, nargs="+", metavar="V",
-                                  help="landmark box: XMIN YMIN XMAX YMAX (se3: XMIN YMIN ZMIN XMAX YMAX ZMAX); "
-                                       "default: the trajectory's extent plus --margin")),
-            ("--margin", "margin", dict(type=float, metavar="M",
-                                        help="margin of the default box (default: %(default)s)")),
-            ("--unmapped", "unmapped", dict(type=float, metavar="F",
-                                            help="fraction of landmarks left out of the map (default: %(default)s)")),
-            ("--range-min", "range_min", dict(type=float, metavar="M", help="sensor range (default: %(default)s)")),
-            ("--range-max", "range_max", dict(type=float, metavar="M", help="sensor range (default: %(default)s)")),
-            ("--fov", "fov", dict(type=float, metavar="DEG",
-                                  help="horizontal field of view, full angle (default: %(default)s)")),
-            ("--vfov", "vfov", dict(type=float, metavar="DEG",
-                                    help="se3 vertical field of view, full angle (default: %(default)s)")),
-            ("--landmark-sigma", "landmark_sigma", dict(type=float, metavar="M",
-                                                        help="measurement std (default: %(default)s)")),
-            ("--landmark-range-factor", "landmark_range_factor", dict(type=float, metavar="K",
-                                                                      help="radial std = sigma * (1 + K * range) "
-                                                                           "(default: %(default)s)")),
-            ("--landmark-cov", "landmark_covariance", dict(choices=("full", "sigma"),
-                                                           help="write cov_* fields or one sigma field "
-                                                                "(default: %(default)s)")),
-            ("--outliers", "outliers", dict(type=float, metavar="F",
-                                            help="fraction of landmark observations replaced by outliers "
-                                                 "(default: %(default)s)")),
-            ("--outlier-magnitude", "outlier_magnitude", dict(type=float, metavar="M",
-                                                              help="outlier displacement (default: %(default)s)")),
-            ("--dropout", "dropout", dict(type=float, metavar="F",
-                                          help="fraction of landmark messages not published (default: %(default)s)")),
-            ("--latency", "landmark_latency", dict(type=float, metavar="S",
-                                                   help="landmark messages are logged this late "
-                                                        "(default: %(default)s)")),
-        ],
-    ),
+Option = tuple[str, str, dict]
+
+
+def _number(flag: str, metavar: str, text: str, name: str | None = None, type: type = float) -> Option:
+    """A numeric option: the config field is the flag's name (unless ``name``), the help ends with the default."""
+    return flag, name or flag[2:].replace("-", "_"), dict(type=type, metavar=metavar,
+                                                          help=f"{text} (default: %(default)s)")
+
+
+def _choice(flag: str, choices: tuple, text: str, name: str | None = None) -> Option:
+    """An option of a few named values, otherwise as :func:`_number`."""
+    return flag, name or flag[2:].replace("-", "_"), dict(choices=choices, help=f"{text} (default: %(default)s)")
+
+
+# (title, [(flag, config field, argparse keywords)]) per option group; the config dataclass holds the defaults.
+_OPTIONS: list[tuple[str, list[Option]]] = [
+    ("scenario", [
+        _choice("--scenario", SCENARIOS, "trajectory"),
+        _choice("--group", tuple(GROUPS), "planar se2 or 6-DoF se3"),
+        _number("--duration", "S", "seconds"),
+        _number("--seed", "N", "random seed", type=int),
+        _number("--speed", "M/S", "forward speed"),
+        _number("--radius", "M", "circle radius / figure-eight half-width / random-walk boundary"),
+        _number("--climb", "M/S", "se3 circle: vertical speed, making a helix"),
+        _number("--start-time", "S", "stamp of the first message, s since the epoch"),
+    ]),
+    ("rates", [
+        _number("--odom-rate", "HZ", "odometry rate"),
+        _number("--landmark-rate", "HZ", "landmark readings; must divide --odom-rate"),
+        ("--gt-rate", "ground_truth_rate", dict(type=float, metavar="HZ", help="ground truth; must divide "
+                                                "--odom-rate (default: the odometry rate)")),
+    ]),
+    ("odometry noise (per message: the covariance Σ written in twist.covariance is that of each message's twist)", [
+        _number("--odom-sigma-v", "M/S", "std of each linear twist component"),
+        _number("--odom-sigma-w", "RAD/S", "std of each angular twist component"),
+        _number("--odom-dropout", "F", "fraction of odometry messages not published"),
+    ]),
+    ("landmarks and sensor", [
+        _number("--landmarks", "N", "number of landmarks, random layout", type=int),
+        _choice("--layout", ("random", "grid"), "landmark layout"),
+        _number("--grid-spacing", "M", "grid layout"),
+        ("--box", "box", dict(type=float, nargs="+", metavar="V",
+                              help="landmark box: XMIN YMIN XMAX YMAX (se3: XMIN YMIN ZMIN XMAX YMAX ZMAX); "
+                                   "default: the trajectory's extent plus --margin")),
+        _number("--margin", "M", "margin of the default box"),
+        _number("--unmapped", "F", "fraction of landmarks left out of the map"),
+        _number("--range-min", "M", "sensor range"),
+        _number("--range-max", "M", "sensor range"),
+        _number("--fov", "DEG", "horizontal field of view, full angle"),
+        _number("--vfov", "DEG", "se3 vertical field of view, full angle"),
+        _number("--landmark-sigma", "M", "measurement std"),
+        _number("--landmark-range-factor", "K", "radial std = sigma * (1 + K * range)"),
+        _choice("--landmark-cov", ("full", "sigma"), "write cov_* fields or one sigma field",
+                name="landmark_covariance"),
+        _number("--outliers", "F", "fraction of landmark observations replaced by outliers"),
+        _number("--outlier-magnitude", "M", "outlier displacement"),
+        _number("--dropout", "F", "fraction of landmark messages not published"),
+        _number("--latency", "S", "landmark messages are logged this late", name="landmark_latency"),
+    ]),
 ]
 
 

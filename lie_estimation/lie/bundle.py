@@ -152,9 +152,14 @@ class Bundle(LieGroup):
         raise TypeError("Bundle.from_matrix is not supported; build a Bundle from its elements")
 
     @classmethod
-    def hat(cls, tau: ArrayLike) -> np.ndarray:
+    def _blockwise(cls, op: str, tau: ArrayLike) -> np.ndarray:
+        """The block-diagonal matrix of each block's ``op`` (hat, jr, jr_inv) on its slice of τ."""
         tau = as_float_array(tau, cls.DoF, "tangent vector")
-        return _block_diag([t.hat(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
+        return _block_diag([getattr(t, op)(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
+
+    @classmethod
+    def hat(cls, tau: ArrayLike) -> np.ndarray:
+        return cls._blockwise("hat", tau)
 
     @classmethod
     def vee(cls, m: ArrayLike) -> np.ndarray:
@@ -168,13 +173,11 @@ class Bundle(LieGroup):
 
     @classmethod
     def jr(cls, tau: ArrayLike) -> np.ndarray:
-        tau = as_float_array(tau, cls.DoF, "tangent vector")
-        return _block_diag([t.jr(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
+        return cls._blockwise("jr", tau)
 
     @classmethod
     def jr_inv(cls, tau: ArrayLike) -> np.ndarray:
-        tau = as_float_array(tau, cls.DoF, "tangent vector")
-        return _block_diag([t.jr_inv(tau[..., s]) for t, s in zip(cls.types, cls._tangent_slices)])
+        return cls._blockwise("jr_inv", tau)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(" + ", ".join(repr(e) for e in self.elements) + ")"
