@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import Any, Optional
 
 from .. import __version__
-from ..pipelines.replay import ReplayParams
+from ..io.yamlio import YAMLInputError, load_yaml
+from ..pipelines.params import ReplayParams
 from ..pipelines.simulate import SimulationConfig
 
 __all__ = ["ExperimentError", "ESTIMATORS", "Source", "ParameterSet", "Task", "Experiment", "load_experiment",
@@ -167,8 +168,6 @@ def _label(values: dict) -> str:
 def _load(path: Path, what: str) -> Any:
     """The project's one YAML loader (:mod:`lie_estimation.io.yamlio`: safe, YAML 1.2 numbers, no duplicate keys),
     its one-line errors (file, line, key) as ExperimentError."""
-    from ..io.yamlio import YAMLInputError, load_yaml  # deferred: yaml (an experiment file is read only by `evaluate`)
-
     try:
         return load_yaml(path, what)[0]
     except YAMLInputError as e:

@@ -32,7 +32,8 @@ import numpy as np
 from .. import __version__
 from ..eval.metrics import nees
 from ..eval.trajectory import associate
-from ..pipelines.replay import ReplayParams, replay
+from ..pipelines.params import ReplayParams
+from ..pipelines.replay import replay
 from ..pipelines.simulate import SimulationConfig, simulate
 from .experiment import Task
 

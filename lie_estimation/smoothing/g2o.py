@@ -16,6 +16,7 @@ from typing import Optional, TextIO
 
 import numpy as np
 
+from ..io.atomic import write_text
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from .factors import BetweenFactors
@@ -245,6 +246,4 @@ def write_g2o(path: str | Path | TextIO, pg: PoseGraph, poses: Optional[object] 
     if hasattr(path, "write"):
         path.write(text)
     else:
-        from ..io.atomic import write_text
-
         write_text(path, text)  # staged and renamed into place
