@@ -37,7 +37,8 @@ from ..filter.params import initial_state, pose_element as _element
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import StereoCamera, triangulate
 from .params import ReplayParams
-from .replay import bag_landmark_dimension, choose_group, read_bag, run_filter
+from .inputs import bag_landmark_dimension, choose_group
+from .replay import read_bag, run_filter
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent
