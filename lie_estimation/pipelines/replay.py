@@ -15,7 +15,6 @@ front end is ``localisation replay`` (``lie_estimation/cli/replay.py``).
 from __future__ import annotations
 
 import dataclasses
-import struct
 import time
 from pathlib import Path
 from typing import Any, Callable, Optional, Sequence
@@ -28,6 +27,7 @@ from ..filter.assembly import calibration_estimate, make_filter
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..io import bagio
+from ..io.cdr import pose_stamped_cdr
 from ..io.clouds import decode_landmarks
 from ..io.messages import MessageError, MessageTypes, pose_from_message, pose_with_covariance_stamped
 from ..lie.bundle import Bundle
@@ -79,25 +79,6 @@ class BagEvents:
     def stereo(self) -> bool:
         """The landmark clouds are stereo pixel quadruples (points (k, 4))."""
         return self.field_set == "stereo"
-
-
-_POSE = struct.Struct("<7d")
-
-
-def _pose_stamped_cdr(data: Any) -> tuple[int, tuple]:
-    """(stamp_ns, (x, y, z, qx, qy, qz, qw)) of a little-endian CDR geometry_msgs/PoseStamped, without a message.
-
-    Layout: 4-byte encapsulation, stamp (2 x uint32), frame_id (uint32 length + bytes), then 7 doubles aligned to
-    8 relative to the payload start. Big-endian or truncated data raise MessageError (the caller falls back to the
-    full deserialiser for anything unusual).
-    """
-    if len(data) < 16 or data[0] != 0 or data[1] != 1:
-        raise MessageError("bad_cdr", "not little-endian plain CDR")
-    sec, nsec, flen = struct.unpack_from("<IIL", data, 4)
-    pos = ((16 + flen - 4 + 7) & ~7) + 4
-    if pos + 56 > len(data):
-        raise MessageError("bad_cdr", "truncated")
-    return sec * 1_000_000_000 + nsec, _POSE.unpack_from(data, pos)
 
 
 def _have(topics: dict) -> str:
@@ -180,7 +161,7 @@ def read_bag(
                     p = None
                     if gt_type == bagio.POSE_STAMPED:
                         try:
-                            stamp, p = _pose_stamped_cdr(raw.data)
+                            stamp, p = pose_stamped_cdr(raw.data)
                         except MessageError:
                             pass
                     if p is None:
