@@ -441,7 +441,7 @@ def test_raw_cdr_readers_agree_with_the_deserialised_messages():
 
 @pytest.mark.parametrize("frame, child", [("map", "base_link"), ("m", "b"), ("world_frame_x", "robot1/base")])
 def test_output_bytes_are_rclpy_serialisations(frame, child):
-    from localisation.node import _CdrWriter
+    from localisation.node import RosCdrWriter as _CdrWriter
 
     rng = np.random.default_rng(len(frame) + len(child))
     pose_writer, odom_writer = _CdrWriter(PoseWithCovarianceStamped, frame), _CdrWriter(Odometry, frame, child)
