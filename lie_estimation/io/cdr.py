@@ -177,7 +177,8 @@ class TwistDecoder:
 _DECODERS: dict[str, TwistDecoder] = {}
 
 
-def decode_twist_cdr(data: bytes | memoryview, msgtype: str = _ODOMETRY, default_covariance: Any = None) -> TwistReading:
+def decode_twist_cdr(data: bytes | memoryview, msgtype: str = _ODOMETRY,
+                     default_covariance: Any = None) -> TwistReading:
     """One-shot form of :class:`TwistDecoder` (a cached decoder per type when there is no default covariance)."""
     if default_covariance is not None:
         return TwistDecoder(msgtype, default_covariance)(data)
