@@ -131,7 +131,7 @@ def _lifecycle_requested(kwargs: dict) -> bool:
                  cli_args=kwargs.get("cli_args"))
     try:
         spec = params_module.SPECS["lifecycle"]
-        value = probe.declare_parameter(spec.name, spec.default, params_module._descriptor(spec)).value
+        value = probe.declare_parameter(spec.name, spec.default, params_module.descriptor(spec)).value
     finally:
         probe.destroy_node()
     if not isinstance(value, bool):
