@@ -28,10 +28,11 @@ from diagnostic_msgs.msg import DiagnosticArray
 from visualization_msgs.msg import MarkerArray
 
 from lie_estimation.filter.assembly import make_filter
-from lie_estimation.filter.eskf import gate_threshold
+from lie_estimation.filter.eskf import gate_threshold, measurement_dim
 from lie_estimation.filter.timeline import Estimate, Timeline
 from lie_estimation.io.cdr import TwistDecoder
 from lie_estimation.io.messages import MessageTypes
+from lie_estimation.sensors.base import landmark_model_class
 
 from . import params as params_module
 from .diagnostics import Diagnostics
@@ -182,7 +183,8 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             (lambda: handle.get_now().nanoseconds) if handle is not None and hasattr(handle, "get_now")
             else (lambda: clock.now().nanoseconds))
         self._dim = cfg.landmark_map.dim
-        self._cloud_kind = cfg.landmark_model
+        # the field set the configured model reads: clouds of any other set are rejected (wrong_cloud_kind)
+        self._cloud_kind = landmark_model_class(cfg.landmark_model).field_set
         floor = cfg.replay_params.twist_variance_floor
         self._floor = None if floor is None else np.asarray(floor, dtype=np.float64)
         self._floored: tuple = (None, None)
@@ -191,7 +193,8 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         self._build_filter(cfg.X0, cfg.P0)
         # The gate's χ² quantile imports scipy on first use (~1 s): pay it now, not on the first landmark reading
         # while the odometry queue overflows behind it.
-        gate_threshold(cfg.replay_params.gate_probability, 4 if self._cloud_kind == "stereo" else self._dim)
+        gate_threshold(cfg.replay_params.gate_probability,
+                       measurement_dim(self.timeline.eskf.landmark_model, cfg.landmark_map))
         self._waiting = bool(cfg.initial_pose_from_topic)
         self._odom_keep_ns = int(round((cfg.replay_params.lag + 1.0) * 1e9))
         broadcaster_cls, self.tf_problem = _tf_broadcaster_class(cfg)

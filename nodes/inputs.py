@@ -17,10 +17,8 @@ from sensor_msgs.msg import PointCloud2
 
 from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent, coalesce_odometry
 from lie_estimation.io.cdr import odometry_pose_cdr
-from lie_estimation.io.clouds import landmarks_from_cloud
+from lie_estimation.io.clouds import field_set_decoder, field_set_of
 from lie_estimation.io.messages import MessageError
-from lie_estimation.io.polar_clouds import is_polar_cloud, polar_landmarks_from_cloud
-from lie_estimation.io.stereo_clouds import is_stereo_cloud, stereo_landmarks_from_cloud
 
 __all__ = ["HELD_LIMIT", "TAKE_LIMIT", "InputHandling", "deserialize"]
 
@@ -189,13 +187,10 @@ class InputHandling:
 
     def _on_landmarks(self, data: bytes) -> LandmarkEvent:
         msg = deserialize(data, PointCloud2)
-        kind = "stereo" if is_stereo_cloud(msg) else "polar" if is_polar_cloud(msg) else "cartesian"
+        kind = field_set_of(msg)
         if kind != self._cloud_kind:
             raise MessageError("wrong_cloud_kind", f"a {kind} cloud, but landmark_model is {self._cloud_kind}")
-        if kind == "stereo":
-            lm = stereo_landmarks_from_cloud(msg)
-        else:
-            lm = (polar_landmarks_from_cloud if kind == "polar" else landmarks_from_cloud)(msg, self._dim)
+        lm = field_set_decoder(kind)(msg, self._dim)
         if self._body_frames is not None and lm.frame_id not in self._body_frames:
             raise MessageError(
                 "wrong_frame", f"cloud in frame {lm.frame_id!r}, not {self.config.base_link_frame!r}: set "

@@ -12,6 +12,7 @@ import dataclasses
 from typing import Any, Optional
 
 from lie_estimation.filter.params import FilterParams, schema
+from lie_estimation.sensors.base import field_set_model_names
 
 __all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
 
@@ -99,7 +100,7 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("landmark_model", "cartesian", "string",
          "landmark clouds: cartesian (x, y, z fields), polar (range, bearing, elevation fields) or stereo "
          "(ul, vl, ur, vr pixel fields; needs stereo_camera and an SE3 map)",
-         choices=("cartesian", "polar", "stereo")),
+         choices=field_set_model_names()),
     filter_spec("stereo_camera", "double_array"),
     filter_spec("gate_probability", "double"),
     filter_spec("lag", "double"),

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator, NamedTuple
 
 from .mcap_salvage import SalvageReader
-from .messages import MessageError, _jazzy_typestore
+from .messages import MessageError, jazzy_typestore
 
 __all__ = ["typestore", "TopicInfo", "RawMessage", "Message", "Bag", "open_bag"]
 
@@ -25,7 +25,7 @@ _warned: set = set()
 
 def typestore() -> Any:
     """The shared rosbags ROS 2 Jazzy typestore (do not register types into it; use a copy)."""
-    return _jazzy_typestore()
+    return jazzy_typestore()
 
 
 class TopicInfo(NamedTuple):

@@ -33,7 +33,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from .messages import MessageError, TwistReading, _default_covariance, check_twist_covariance
+from .messages import MessageError, TwistReading, default_twist_covariance, check_twist_covariance
 
 __all__ = [
     "LITTLE_ENDIAN_HEADER",
@@ -125,7 +125,7 @@ class TwistDecoder:
         self._odometry = msgtype == _ODOMETRY
         self._has_cov = msgtype != _TWIST_STAMPED
         self._offset = 8 * TWIST_OFFSETS[msgtype]
-        default = _default_covariance(default_covariance)
+        default = default_twist_covariance(default_covariance)
         if default is not None:
             default = default.copy()
             default.setflags(write=False)

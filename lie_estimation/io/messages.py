@@ -36,6 +36,8 @@ __all__ = [
     "TwistReading",
     "PoseReading",
     "as_types",
+    "jazzy_typestore",
+    "default_twist_covariance",
     "stamp_to_ns",
     "time_message",
     "header_message",
@@ -126,7 +128,7 @@ class MessageTypes:
     def rosbags(cls, typestore: Any = None) -> "MessageTypes":
         """Classes of a rosbags typestore (default: the shared ROS 2 Jazzy store)."""
         if typestore is None:
-            typestore = _jazzy_typestore()
+            typestore = jazzy_typestore()
         return cls(typestore.types.__getitem__, _contiguous_uint8, "rosbags")
 
     @classmethod
@@ -148,7 +150,8 @@ def _contiguous_uint8(a: np.ndarray) -> np.ndarray:
 _JAZZY: list[Any] = []
 
 
-def _jazzy_typestore() -> Any:
+def jazzy_typestore() -> Any:
+    """The rosbags typestore of ROS 2 Jazzy, made once (rosbags is imported on first use only)."""
     if not _JAZZY:
         from rosbags.typesys import Stores, get_typestore
 
@@ -231,7 +234,8 @@ def check_twist_covariance(c: Any, default: np.ndarray | None = None) -> np.ndar
     return m
 
 
-def _default_covariance(default: Any) -> np.ndarray | None:
+def default_twist_covariance(default: Any) -> np.ndarray | None:
+    """A twist covariance to use when a message has none: 6 variances (a diagonal) or a 6x6 (shape checked); None: none."""
     if default is None:
         return None
     d = np.asarray(default, dtype=np.float64)
@@ -263,7 +267,7 @@ def twist_from_message(msg: Any, default_covariance: Any = None) -> TwistReading
     if not all(map(math.isfinite, values)):
         raise MessageError("nonfinite_twist")
     twist = np.array(values)
-    default = _default_covariance(default_covariance)
+    default = default_twist_covariance(default_covariance)
     C = default if cov is None else check_twist_covariance(cov, default)
     return TwistReading(stamp, str(frame), twist, C)
 

@@ -24,7 +24,7 @@ from ..lie.base import LieGroup
 
 __all__ = [
     "LandmarkModel", "LandmarkModelBase", "register_landmark_model", "landmark_model_class", "landmark_model_names",
-    "model_for_field_set",
+    "model_for_field_set", "field_set_model_names",
 ]
 
 
@@ -94,6 +94,12 @@ def register_landmark_model(name: str) -> Callable[[type], type]:
 def landmark_model_names() -> tuple[str, ...]:
     """The registered landmark-model names, sorted."""
     return _LANDMARK_MODELS.names()
+
+
+def field_set_model_names() -> tuple[str, ...]:
+    """The models that read a field set natively (:func:`model_for_field_set`), sorted: the names a node or a
+    replay can choose; the others augment one of these."""
+    return tuple(n for n in landmark_model_names() if _LANDMARK_MODELS.get(n).field_set == n)
 
 
 def landmark_model_class(name: str) -> type:
