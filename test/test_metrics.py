@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3
-from lie_estimation.eval.metrics import (align, ate, chi2_mean_test, evaluate, nees, nees_monte_carlo, nis, pose_errors, rpe)
+from lie_estimation.eval.metrics import (align, ate, chi2_mean_test, evaluate, nees, nees_monte_carlo, nis,
+                                         pose_errors, rpe)
 from lie_estimation.eval.trajectory import Trajectory
 
 REPO = Path(__file__).resolve().parent.parent

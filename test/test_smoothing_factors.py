@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Rn
-from lie_estimation.smoothing import (BetweenFactors, BiasedMotionFactors, Cauchy, Graph, Huber, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors, sqrt_information)
+from lie_estimation.smoothing import (BetweenFactors, BiasedMotionFactors, Cauchy, Graph, Huber, LandmarkFactors,
+                                      MotionFactors, PolarLandmarkFactors, PriorFactors, sqrt_information)
 
 GROUPS = [SE2, SE3]
 F = 5  # factors per batch: checks that batching keeps the factors apart

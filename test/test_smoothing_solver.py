@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from lie_estimation import SE2, SE3, Rn
-from lie_estimation.smoothing import (BiasedMotionFactors, Cauchy, Graph, LandmarkFactors, MotionFactors, PriorFactors, marginal_covariances, optimize)
+from lie_estimation.smoothing import (BiasedMotionFactors, Cauchy, Graph, LandmarkFactors, MotionFactors,
+                                      PriorFactors, marginal_covariances, optimize)
 
 PAIRS = {0: [0, 1, 3], 1: [0, 2, 4], 2: [1, 2, 4]}
 LANDMARKS_2D = np.array([[3.0, 0.0], [2.0, -1.0], [2.0, 1.0], [3.0, -1.0], [3.0, 1.0]])

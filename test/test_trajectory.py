@@ -9,7 +9,8 @@ import pytest
 
 from lie_estimation import SE2, SE3, SO3
 from lie_estimation.lie import covariance
-from lie_estimation.eval.trajectory import (Trajectory, associate, dead_reckoning, map_position_covariance, map_rotation_covariance, read_tum, write_tum)
+from lie_estimation.eval.trajectory import (Trajectory, associate, dead_reckoning, map_position_covariance,
+                                            map_rotation_covariance, read_tum, write_tum)
 
 NS = 1_000_000_000
 EPOCH = 1_700_000_000 * NS + 123_456_789  # a present-day stamp: float seconds cannot hold its nanoseconds

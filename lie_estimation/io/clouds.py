@@ -31,9 +31,10 @@ from .messages import (BASE_FRAME, MAP_FRAME, MAX_CLOUD_POINTS, MessageError, Me
 
 __all__ = [
     "LandmarkReading", "FieldSet", "register_field_set", "field_set_names", "field_set_of", "field_set_decoder",
-    "decode_landmarks", "FLOAT32", "FLOAT64", "UINT32", "FORMATS", "MAX_VARIANCE", "cloud_fields", "records_dtype",
-    "cloud_records", "cloud_message", "guarded", "encoder_arrays", "landmarks_from_cloud", "landmark_cloud", "landmark_map_cloud",
-    "MAP_CLOUD_FIELDS", "value_variance_dtype", "RecordLayout",
+    "cloud_dimension", "decode_landmarks", "FLOAT32", "FLOAT64", "UINT32", "FORMATS", "MAX_VARIANCE",
+    "cloud_fields", "records_dtype", "cloud_records", "cloud_message", "guarded", "encoder_arrays",
+    "landmarks_from_cloud", "landmark_cloud", "landmark_map_cloud", "MAP_CLOUD_FIELDS", "value_variance_dtype",
+    "RecordLayout",
 ]
 
 # sensor_msgs/PointField datatype -> numpy little-endian format
@@ -217,11 +218,14 @@ class RecordLayout(NamedTuple):
 # ---------------------------------------------------------------------------------------------------------------
 class FieldSet(NamedTuple):
     """A registered field set: its ``name``, ``matches(msg)`` (whether a cloud carries it; None for the default,
-    the Cartesian set, which is what a cloud is when no other set matches) and ``decode(msg, dim)``."""
+    the Cartesian set, which is what a cloud is when no other set matches), ``decode(msg, dim)``, and
+    ``dimension(msg)``: (2 or 3, what says so) of the landmarks a cloud measures, None when it cannot tell (the
+    replay checks the map against it before it starts); None: the set does not tell."""
 
     name: str
     matches: Optional[Callable[[Any], bool]]
     decode: Callable[[Any, int], LandmarkReading]
+    dimension: Optional[Callable[[Any], Optional[tuple[int, str]]]] = None
 
 
 _FIELD_SETS = Registry("landmark field set")
@@ -229,15 +233,17 @@ _DEFAULT_FIELD_SET = "cartesian"
 
 
 def register_field_set(name: str, decode: Callable[[Any, int], LandmarkReading],
-                       matches: Optional[Callable[[Any], bool]] = None) -> FieldSet:
-    """Register the field set ``name``: ``decode(msg, dim) -> LandmarkReading`` and ``matches(msg) -> bool``.
+                       matches: Optional[Callable[[Any], bool]] = None,
+                       dimension: Optional[Callable[[Any], Optional[tuple[int, str]]]] = None) -> FieldSet:
+    """Register the field set ``name``: ``decode(msg, dim) -> LandmarkReading``, ``matches(msg) -> bool`` and
+    optionally ``dimension(msg)`` (:class:`FieldSet`).
 
     :func:`field_set_of` tries the registered sets in registration order (stereo, polar, then plug-ins); only the
     default (Cartesian) set may have no ``matches``.
     """
     if matches is None and name != _DEFAULT_FIELD_SET:
         raise ValueError(f"field set {name!r} needs a matches(msg) test")
-    return _FIELD_SETS.add(name, FieldSet(name, matches, decode))
+    return _FIELD_SETS.add(name, FieldSet(name, matches, decode, dimension))
 
 
 def field_set_names() -> tuple[str, ...]:
@@ -256,6 +262,13 @@ def field_set_of(msg: Any) -> str:
 def field_set_decoder(name: str) -> Callable[[Any, int], LandmarkReading]:
     """The decoder ``decode(msg, dim)`` of the field set ``name``; ValueError naming the known ones otherwise."""
     return _FIELD_SETS.get(name).decode
+
+
+def cloud_dimension(msg: Any) -> Optional[tuple[int, str]]:
+    """(2 or 3, what says so) of a landmark PointCloud2 (``docs/bag_schema.md``), from its field set; None when it
+    cannot tell."""
+    fs = _FIELD_SETS.get(field_set_of(msg))
+    return fs.dimension(msg) if fs.dimension is not None else None
 
 
 def decode_landmarks(msg: Any, dim: int) -> tuple[str, LandmarkReading]:
@@ -469,4 +482,19 @@ def landmark_map_cloud(ids: Any, positions: Any, stamp_ns: int, frame_id: str = 
     return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
 
 
-register_field_set("cartesian", landmarks_from_cloud)
+def _cartesian_dimension(msg: Any) -> Optional[tuple[int, str]]:
+    """3-D: the 3-D covariance fields (``cov_zz``...) or a ``sigma`` cloud with a nonzero ``z``; 2-D: the 2-D
+    covariance fields only (a 2-D cloud carries ``z`` = 0 for RViz) or no ``z`` field. A ``sigma`` cloud whose z are
+    all 0 could be either."""
+    names = {str(f.name) for f in msg.fields}
+    if "cov_zz" in names:
+        return 3, "3D covariance fields cov_xz, cov_yz, cov_zz"
+    if "cov_xx" in names:
+        return 2, "2D covariance fields cov_xx, cov_xy, cov_yy only"
+    if "z" not in names:
+        return 2, "no z field"
+    z = landmarks_from_cloud(msg, 3).points[:, 2]
+    return (3, "nonzero z") if np.any(z != 0.0) else None
+
+
+register_field_set("cartesian", landmarks_from_cloud, dimension=_cartesian_dimension)

@@ -129,4 +129,9 @@ def polar_landmark_cloud(
     return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
 
 
-register_field_set("polar", polar_landmarks_from_cloud, is_polar_cloud)
+def _polar_dimension(msg: Any) -> tuple[int, str]:
+    names = {str(f.name) for f in msg.fields}
+    return (3, "polar fields with elevation") if "elevation" in names else (2, "polar fields without elevation")
+
+
+register_field_set("polar", polar_landmarks_from_cloud, is_polar_cloud, _polar_dimension)

@@ -96,4 +96,5 @@ def stereo_landmark_cloud(ids: Any, pixels: Any, variances: Any, *, stamp_ns: in
     return cloud_message(rec, names, offsets, codes, stamp_ns, frame_id, t)
 
 
-register_field_set("stereo", lambda msg, dim: stereo_landmarks_from_cloud(msg), is_stereo_cloud)
+register_field_set("stereo", lambda msg, dim: stereo_landmarks_from_cloud(msg), is_stereo_cloud,
+                   lambda msg: (3, "stereo pixel fields ul, vl, ur, vr"))

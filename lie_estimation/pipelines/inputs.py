@@ -9,13 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Optional
 
-import numpy as np
-
 from ..io import bagio
-from ..io.clouds import landmarks_from_cloud
+from ..io.clouds import cloud_dimension
 from ..io.messages import MessageError
-from ..io.polar_clouds import is_polar_cloud
-from ..io.stereo_clouds import is_stereo_cloud
 from ..lie import GROUPS
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
@@ -23,28 +19,6 @@ from ..sensors.landmarks import LandmarkMap
 from .params import InputMismatchError, ReplayParams
 
 __all__ = ["cloud_dimension", "bag_landmark_dimension", "choose_group"]
-
-
-def cloud_dimension(msg: Any) -> Optional[tuple[int, str]]:
-    """(2 or 3, what says so) of a landmark PointCloud2 (``docs/bag_schema.md``), None when it cannot tell.
-
-    3-D: stereo pixels, an ``elevation`` field (polar), the 3-D covariance fields (``cov_zz``...), or a ``sigma``
-    cloud with a nonzero ``z``; 2-D: polar without elevation, the 2-D covariance fields only (a 2-D cloud carries
-    ``z`` = 0 for RViz), or no ``z`` field. A ``sigma`` cloud whose z are all 0 could be either.
-    """
-    names = {str(f.name) for f in msg.fields}
-    if is_stereo_cloud(msg):
-        return 3, "stereo pixel fields ul, vl, ur, vr"
-    if is_polar_cloud(msg):
-        return (3, "polar fields with elevation") if "elevation" in names else (2, "polar fields without elevation")
-    if "cov_zz" in names:
-        return 3, "3D covariance fields cov_xz, cov_yz, cov_zz"
-    if "cov_xx" in names:
-        return 2, "2D covariance fields cov_xx, cov_xy, cov_yy only"
-    if "z" not in names:
-        return 2, "no z field"
-    z = landmarks_from_cloud(msg, 3).points[:, 2]
-    return (3, "nonzero z") if np.any(z != 0.0) else None
 
 
 def bag_landmark_dimension(path: str | Path, params: ReplayParams) -> Optional[tuple[int, str]]:

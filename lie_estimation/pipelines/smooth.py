@@ -44,7 +44,8 @@ from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent
 from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
-from ..smoothing.factors import (BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors, StereoLandmarkFactors)
+from ..smoothing.factors import (BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors,
+                                 PriorFactors, StereoLandmarkFactors)
 from ..smoothing.graph import Graph
 from ..smoothing.solver import Linearization, SolverOptions, SolverResult, marginal_covariances, optimize
 

@@ -8,7 +8,8 @@
 * :mod:`.g2o`: g2o pose-graph files; :mod:`.init`: odometry and LAGO initialisation; :mod:`.bag`: smoothing a bag.
 """
 
-from .factors import (BetweenFactors, BiasedMotionFactors, FactorBatch, LandmarkFactors, MotionFactors, PolarLandmarkFactors, PriorFactors, sqrt_information)
+from .factors import (BetweenFactors, BiasedMotionFactors, FactorBatch, LandmarkFactors, MotionFactors,
+                      PolarLandmarkFactors, PriorFactors, sqrt_information)
 from .graph import Graph
 from .losses import Cauchy, Huber, Loss
 from .solver import IterationRecord, SolverOptions, SolverResult, marginal_covariances, optimize
