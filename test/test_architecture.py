@@ -4,7 +4,7 @@
 from its own layer and the layers below; it may not import from a layer above, take part in an import cycle, or
 import another module's underscore names. A function-local import of the package's own modules is allowed only
 where it defers an optional heavy dependency, and then says which in a ``# deferred: ...`` comment on the import
-or the line above it. Deprecated aliases (one-line re-exports of moved modules) are outside the layers.
+or the line above it. Deprecated aliases (re-exports of moved modules) are outside the layers.
 """
 
 from __future__ import annotations
@@ -143,12 +143,13 @@ def test_every_module_has_a_layer():
     assert [m for m in LAYERED if _layer(m) is None] == []
 
 
-def test_deprecated_aliases_are_one_line_re_exports():
+def test_deprecated_aliases_are_re_exports_only():
     for m in DEPRECATED_ALIASES:
         assert m in MODULES, f"{m} is listed as an alias but does not exist: drop it from DEPRECATED_ALIASES"
         tree = ast.parse(MODULES[m].read_text())
         body = [s for s in tree.body if not (isinstance(s, ast.Expr) and isinstance(s.value, ast.Constant))]
-        assert len(body) == 1 and isinstance(body[0], ast.ImportFrom), f"{m}: an alias holds one re-export only"
+        assert body and all(isinstance(s, ast.ImportFrom) and [a.name for a in s.names] == ["*"] for s in body), (
+            f"{m}: an alias holds `from <new home> import *` lines only")
 
 
 def test_nothing_imports_a_higher_layer():
@@ -225,3 +226,17 @@ def test_the_contract_catches_a_violation(tmp_path, monkeypatch):
 
 
 _READ = Path.read_text
+
+
+@pytest.mark.parametrize("alias", sorted(DEPRECATED_ALIASES))
+def test_deprecated_aliases_still_import(alias):
+    """Old module paths keep working for one release: each alias imports and exports what its new home does."""
+    import importlib
+
+    module = importlib.import_module(alias)
+    tree = ast.parse(MODULES[alias].read_text())
+    for stmt in tree.body:
+        if isinstance(stmt, ast.ImportFrom):
+            home = importlib.import_module(stmt.module)
+            public = getattr(home, "__all__", [n for n in vars(home) if not n.startswith("_")])
+            assert [n for n in public if not hasattr(module, n)] == [], f"{alias} lacks names of {stmt.module}"
