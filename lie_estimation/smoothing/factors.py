@@ -32,7 +32,7 @@ from .losses import Loss
 
 __all__ = [
     "FactorBatch", "PriorFactors", "MotionFactors", "BiasedMotionFactors", "BetweenFactors", "LandmarkFactors",
-    "PolarLandmarkFactors", "StereoLandmarkFactors", "sqrt_information",
+    "PolarLandmarkFactors", "StereoLandmarkFactors", "sqrt_information", "sqrt_info_of",
 ]
 
 
@@ -109,7 +109,9 @@ class FactorBatch:
         return f"{type(self).__name__}({self.count} factors)"
 
 
-def _info(count: int, m: int, information: Any, covariance: Any, sigma: Any, sqrt_info: Any) -> np.ndarray:
+def sqrt_info_of(count: int, m: int, information: Any, covariance: Any, sigma: Any, sqrt_info: Any) -> np.ndarray:
+    """A factor constructor's noise arguments as L (count, m, m): ``sqrt_info`` broadcast as given, else
+    :func:`sqrt_information` of the one of information, covariance or sigma given."""
     if sqrt_info is not None:
         return np.array(np.broadcast_to(np.asarray(sqrt_info, dtype=np.float64), (count, m, m)))
     return sqrt_information(information, covariance, sigma, count=count, m=m)
@@ -124,7 +126,7 @@ class PriorFactors(FactorBatch):
         self.groups = (group,)
         F = len(keys)
         self.mean = _as_batch(group, mean, F, "prior mean")
-        super().__init__([keys], _info(F, group.DoF, information, covariance, sigma, sqrt_info), loss)
+        super().__init__([keys], sqrt_info_of(F, group.DoF, information, covariance, sigma, sqrt_info), loss)
 
     def evaluate(self, args, jacobians=False):
         (X,) = args
@@ -144,7 +146,7 @@ class BetweenFactors(FactorBatch):
         self.groups = (group, group)
         F = len(keys_i)
         self.measured = _as_batch(group, measured, F, "measurement")
-        super().__init__([keys_i, keys_j], _info(F, group.DoF, information, covariance, sigma, sqrt_info), loss)
+        super().__init__([keys_i, keys_j], sqrt_info_of(F, group.DoF, information, covariance, sigma, sqrt_info), loss)
 
     def evaluate(self, args, jacobians=False):
         Xi, Xj = args
@@ -165,7 +167,7 @@ class MotionFactors(FactorBatch):
         self.groups = (group, group)
         F = len(keys_i)
         self.increments = np.array(np.broadcast_to(np.asarray(increments, dtype=np.float64), (F, group.DoF)))
-        super().__init__([keys_i, keys_j], _info(F, group.DoF, information, covariance, sigma, sqrt_info), loss)
+        super().__init__([keys_i, keys_j], sqrt_info_of(F, group.DoF, information, covariance, sigma, sqrt_info), loss)
 
     def _log(self, Xi, Xj, jacobians):
         if not jacobians:
@@ -250,7 +252,7 @@ class LandmarkFactors(FactorBatch):
         F = len(pose_keys)
         self.points = np.array(np.broadcast_to(np.asarray(points, dtype=np.float64), (F, group.dim)))
         super().__init__([pose_keys, landmark_keys],
-                         _info(F, group.dim, information, covariance, sigma, sqrt_info), loss)
+                         sqrt_info_of(F, group.dim, information, covariance, sigma, sqrt_info), loss)
 
     def evaluate(self, args, jacobians=False):
         X, b = args
@@ -283,7 +285,7 @@ class PolarLandmarkFactors(FactorBatch):
         y[:, 1] = wrap_angle(y[:, 1])
         self.measurements = y
         super().__init__([pose_keys, landmark_keys],
-                         _info(F, group.dim, information, covariance, sigma, sqrt_info), loss)
+                         sqrt_info_of(F, group.dim, information, covariance, sigma, sqrt_info), loss)
 
     def _residual(self, q: np.ndarray) -> np.ndarray:
         r = q - self.measurements
@@ -325,7 +327,7 @@ class StereoLandmarkFactors(FactorBatch):
         if not np.all(np.isfinite(self.measurements)):
             raise ValueError("stereo measurements must be finite")
         super().__init__([pose_keys, landmark_keys],
-                         _info(F, self.dof, information, covariance, sigma, sqrt_info), loss)
+                         sqrt_info_of(F, self.dof, information, covariance, sigma, sqrt_info), loss)
 
     def evaluate(self, args, jacobians=False):
         X, b = args
