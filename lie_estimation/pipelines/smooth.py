@@ -34,6 +34,7 @@ from ..filter.process import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
 from ..filter.params import initial_state, pose_element as _element
+from ..sensors.base import landmark_model_class, model_for_field_set
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import StereoCamera, triangulate
 from .params import ReplayParams
@@ -47,11 +48,15 @@ from ..eval.trajectory import Trajectory
 from ..smoothing.factors import (BiasedMotionFactors, LandmarkFactors, MotionFactors, PolarLandmarkFactors,
                                  PriorFactors, StereoLandmarkFactors)
 from ..smoothing.graph import Graph
+from ..smoothing.model_factors import ModelLandmarkFactors
 from ..smoothing.solver import Linearization, SolverOptions, SolverResult, marginal_covariances, optimize
 
 __all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "register_poses"]
 
 BIAS_PRIOR_SIGMA = 10.0
+BATCHED_MODELS = ("cartesian", "polar", "stereo")
+"""The landmark models with batched analytic factors (:mod:`lie_estimation.smoothing.factors`); any other
+registered model is smoothed through :class:`~lie_estimation.smoothing.model_factors.ModelLandmarkFactors`."""
 
 
 @dataclasses.dataclass
@@ -87,7 +92,8 @@ def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
 def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], X0: Any, P0: np.ndarray,
                 noise: str = "sample", calibrate: bool = False,
                 initial: Optional[Trajectory] = None, *, extrinsic: Any = None, polar: bool = False,
-                anchors: Optional[Trajectory] = None, stereo: Any = None) -> tuple[Graph, np.ndarray, dict]:
+                anchors: Optional[Trajectory] = None, stereo: Any = None, model: Any = None
+                ) -> tuple[Graph, np.ndarray, dict]:
     """The smoothing graph of a bag's events; returns (graph, node stamps, info) with the poses keyed ("x", i),
     landmarks ("b", id), the bias "c".
 
@@ -96,10 +102,16 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     e.g. from :func:`register_poses`). ``extrinsic`` is the sensor pose in the body frame (None: the readings are
     in base_link); ``polar`` says that the readings are (range, bearing[, elevation]) (:class:`PolarLandmarkFactors`),
     ``stereo`` (a :class:`~lie_estimation.sensors.stereo.StereoCamera` or its mapping) that they are stereo pixels
-    (ul, vl, ur, vr) of that camera (:class:`StereoLandmarkFactors`).
+    (ul, vl, ur, vr) of that camera (:class:`StereoLandmarkFactors`). ``model`` (a registered landmark model,
+    :mod:`lie_estimation.sensors.base`) says that they are that model's measurements (:class:`ModelLandmarkFactors`,
+    landmarks of the map only; readings the model finds invalid are dropped).
     """
     if stereo is not None and polar:
         raise ValueError("polar and stereo readings are exclusive")
+    if model is not None and (polar or stereo is not None):
+        raise ValueError("a landmark model replaces the polar and stereo readings")
+    if model is not None and (landmark_map is None or not len(landmark_map)):
+        raise ValueError(_no_map_message(model.name))
     odo = sorted((e for e in events if isinstance(e, OdometryEvent)), key=lambda e: e.stamp_ns)
     if len(odo) < 2:
         raise ValueError("smoothing needs at least two odometry messages")
@@ -150,7 +162,7 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     else:
         g.add(MotionFactors(group, poses[:-1], poses[1:], u, covariance=W))
     dim = group.dim
-    m = 4 if stereo is not None else dim  # numbers per reading
+    m = (model.measurement_dim or dim) if model is not None else 4 if stereo is not None else dim  # per reading
     node = {int(s): i for i, s in enumerate(stamps)}
     pi, bk, ys, Rs = [], [], [], []
     for e in lms:
@@ -166,6 +178,8 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     if pi:
         ys, Rs = np.concatenate(ys), np.concatenate(Rs)
         ok = np.all(np.isfinite(ys), axis=1) & np.all(np.isfinite(Rs), axis=(1, 2)) & (np.linalg.det(Rs) > 0)
+        if model is not None:
+            ok &= np.array([model.valid(y) for y in ys.tolist()], dtype=bool)
         L = Rn.of(dim)
         seen = sorted({b[1] for b in bk})
         if landmark_map is not None and len(landmark_map):
@@ -185,7 +199,10 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
             info["estimated_landmarks"] = len(keys)
         sel = np.flatnonzero(ok)
         S = _sensor_pose(group, extrinsic)
-        if stereo is not None:
+        if model is not None:
+            g.add(ModelLandmarkFactors(group, [pi[i] for i in sel], np.array([landmark_map[bk[i][1]] for i in sel]),
+                                       ys[sel], model, covariance=Rs[sel]))
+        elif stereo is not None:
             g.add(StereoLandmarkFactors(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], stereo,
                                         covariance=Rs[sel], extrinsic=S))
         else:
@@ -193,6 +210,11 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
             g.add(kind(group, [pi[i] for i in sel], [bk[i] for i in sel], ys[sel], covariance=Rs[sel], extrinsic=S))
         info["observations"] = int(len(sel))
     return g, stamps, info
+
+
+def _no_map_message(name: str) -> str:
+    return (f"the {name!r} landmark model has no smoothing factor that estimates landmarks: smoothing its readings "
+            "needs a map (--map)")
 
 
 def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
@@ -386,20 +408,29 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             raise ValueError("stereo pixel clouds (ul, vl, ur, vr fields) need stereo_camera {fu, fv, cu, cv, "
                              "baseline} in the parameters (--params; docs/bag_schema.md)")
         stereo = StereoCamera.from_mapping(params.stereo_camera)
+    name = model_for_field_set(bag.field_set)
+    model = None
+    if name not in BATCHED_MODELS:
+        if landmark_map is None:
+            raise ValueError(_no_map_message(name))
+        model = landmark_model_class(name).from_params(group, params, landmark_map, extrinsic)
     X0, P0 = initial_state(group, params, bag.ground_truth)
     initial = anchors = None
-    if landmark_map is not None:
+    if model is not None:
+        # register_poses knows the built-in readings only: the filter's run through the model is the start
+        initial = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=name)).estimates
+    elif landmark_map is not None:
         # Start from the poses the landmarks alone give, the odometry filling the gaps between them: anything that
         # integrates the odometry (dead reckoning, the filter) can be spoiled by a large bias, and running the filter
         # first costs more than the smoothing itself (9 s against 1 s on the 12 609 poses of Lost in the Woods).
         anchors = register_poses(group, bag.events, landmark_map, extrinsic, bag.polar, stereo=stereo)
         if len(anchors) < 2:
             # with a map the filter's estimate is a far better start than dead reckoning
-            eskf = make_filter(group, params, landmark_map, X0, P0,
-                               model="stereo" if bag.stereo else "polar" if bag.polar else "cartesian")
+            eskf = make_filter(group, params, landmark_map, X0, P0, model=name)
             initial = run_filter(bag.events, eskf).estimates
     graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial,
-                                      extrinsic=extrinsic, polar=bag.polar, anchors=anchors, stereo=stereo)
+                                      extrinsic=extrinsic, polar=bag.polar, anchors=anchors, stereo=stereo,
+                                      model=model)
     res = optimize(graph, options or SolverOptions(), callback=callback)
     poses = [("x", i) for i in range(len(stamps))]
     if landmark_map is None:
