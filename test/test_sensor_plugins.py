@@ -24,14 +24,20 @@ from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent
 from lie_estimation.io.clouds import (FLOAT64, UINT32, LandmarkReading, RecordLayout, cloud_message, cloud_records,
                                       decode_landmarks, field_set_decoder, field_set_names, field_set_of,
                                       register_field_set, value_variance_dtype)
-from lie_estimation.io.messages import MAX_CLOUD_POINTS, MessageError, as_types
+from lie_estimation.io import bagio
+from lie_estimation.io.messages import MAX_CLOUD_POINTS, MessageError, as_types, odometry_message, pose_stamped
 from lie_estimation.io.polar_clouds import polar_landmark_cloud
+from lie_estimation.lie.rn import Rn
 from lie_estimation.lie.se2 import SE2
+from lie_estimation.lie.se3 import SE3
 from lie_estimation.pipelines.replay import ReplayParams, run_filter
+from lie_estimation.pipelines.smooth import build_graph, smooth_bag
 from lie_estimation.sensors.base import (LandmarkModel, LandmarkModelBase, landmark_model_class,
                                          landmark_model_names, model_for_field_set, register_landmark_model)
 from lie_estimation.sensors.cartesian import observe, pose_of
 from lie_estimation.sensors.landmarks import LandmarkMap
+from lie_estimation.smoothing.factors import LandmarkFactors, PolarLandmarkFactors
+from lie_estimation.smoothing.model_factors import ModelLandmarkFactors
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -195,8 +201,6 @@ def test_every_registered_model_satisfies_the_protocol():
     params = ReplayParams(mode="se3", stereo_camera={"fu": 400.0, "fv": 400.0, "cu": 320.0, "cv": 240.0,
                                                      "baseline": 0.1})
     lm3 = LandmarkMap({1: (3.0, 0.5, 0.2)})
-    from lie_estimation.lie.se3 import SE3
-
     for name in ("cartesian", "polar", "stereo", "range_only"):
         model = landmark_model_class(name).from_params(SE3, params, lm3, None)
         assert isinstance(model, LandmarkModel), name
@@ -262,3 +266,106 @@ def test_the_factory_chooses_the_scalar_form_and_the_base_class_does_not():
     assert type(make_eskf(SE2.identity(), np.eye(3), fast=False)) is ESKF
     assert type(ESKF(SE2.identity(), np.eye(3))) is ESKF  # no __new__ choosing a subclass
     assert not ESKF(SE2.identity(), np.eye(3)).fast and make_eskf(SE2.identity(), np.eye(3)).fast
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The smoother: the plug-in through the generic factor, by its field set's name
+# ----------------------------------------------------------------------------------------------------------------
+def _numeric_pose_jacobian(batch, X, eps=1e-6):
+    """∂r/∂δx by central differences of the right perturbation X·Exp(δx), the solver's retraction."""
+    r0 = batch.evaluate([X])
+    J = np.zeros(r0.shape + (X.DoF,))
+    for a in range(X.DoF):
+        d = np.zeros((len(X), X.DoF))
+        d[:, a] = eps
+        J[..., a] = (batch.evaluate([X.rplus(d)]) - batch.evaluate([X.rplus(-d)])) / (2 * eps)
+    return J
+
+
+@pytest.mark.parametrize("group_name", ["se2", "se3"])
+def test_the_generic_factor_has_the_model_residual_and_its_pose_jacobian(group_name):
+    group = SE2 if group_name == "se2" else SE3
+    rng = np.random.default_rng(7)
+    X = group.exp(rng.normal(size=(5, group.DoF)))
+    S = group.exp(rng.normal(size=group.DoF) * 0.3)
+    b = rng.normal(size=(5, group.dim)) * 4.0
+    model = RangeOnlyModel(S)
+    y = np.array([[np.linalg.norm((X[f] @ S).inverse().act(b[f])) + 0.1 * f] for f in range(5)])
+    batch = ModelLandmarkFactors(group, [("x", f) for f in range(5)], b, y, model, sigma=SIGMA_R)
+    r, (J,) = batch.evaluate([X], jacobians=True)
+    assert r.shape == (5, 1) and J.shape == (5, 1, group.DoF)
+    np.testing.assert_allclose(r[:, 0], -0.1 * np.arange(5), atol=1e-12)  # ŷ − y: prediction minus measurement
+    np.testing.assert_allclose(J, _numeric_pose_jacobian(batch, X), atol=1e-6)
+    np.testing.assert_allclose(batch.evaluate([X]), r)
+
+
+@pytest.mark.parametrize("name", ["cartesian", "polar"])
+def test_the_generic_factor_agrees_with_the_batched_factor_of_a_built_in_model(name):
+    """Sign and perturbation convention: through the built-in model's protocol the generic factor gives the batched
+    factor's residual and pose Jacobian."""
+    rng = np.random.default_rng(11)
+    X = SE2.exp(rng.normal(size=(6, 3)))
+    S = SE2.from_xytheta(0.3, -0.1, 0.2)
+    b = rng.normal(size=(6, 2)) * 5.0
+    y = rng.normal(size=(6, 2))
+    y[:, 0] = np.abs(y[:, 0]) + 1.0
+    y[:, 1] = np.array([3.1, -3.1, 0.2, 1.0, -2.0, 3.0])  # bearings near ±π: the wrapping must agree
+    keys = [("x", f) for f in range(6)]
+    model = landmark_model_class(name).from_params(SE2, ReplayParams(), LANDMARKS, S)
+    generic = ModelLandmarkFactors(SE2, keys, b, y, model, sigma=0.1)
+    kind = LandmarkFactors if name == "cartesian" else PolarLandmarkFactors
+    built_in = kind(SE2, keys, [("b", f) for f in range(6)], y, sigma=0.1, extrinsic=S)
+    r, (J,) = generic.evaluate([X], jacobians=True)
+    r0, (J0, _) = built_in.evaluate([X, Rn.of(2)(b)], jacobians=True)
+    np.testing.assert_allclose(r, r0, atol=1e-12)
+    np.testing.assert_allclose(J, J0, atol=1e-12)
+
+
+def _write_range_only_bag(path, truth, events, clouds):
+    msgs = [(bagio.ODOM_TOPIC, e.stamp_ns, odometry_message(e.stamp_ns, e.twist, e.covariance)) for e in events]
+    msgs += [(bagio.GROUND_TRUTH_TOPIC, e.stamp_ns, pose_stamped(X, e.stamp_ns)) for e, X in zip(events, truth[1:])]
+    msgs += [(bagio.LANDMARKS_TOPIC, m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m) for m in clouds]
+    with bagio.BagWriter(path) as w:
+        for topic, t, msg in sorted(msgs, key=lambda x: (x[1], x[0])):
+            w.write(topic, t, msg)
+
+
+def _position_errors(trajectory, truth_by_stamp):
+    out = []
+    for t, p in zip(trajectory.stamps.tolist(), np.asarray(trajectory.poses.params).tolist()):
+        if int(t) in truth_by_stamp:
+            out.append(np.linalg.norm(np.asarray(p)[:2] - truth_by_stamp[int(t)].params[:2]))
+    return np.array(out)
+
+
+def test_a_test_only_model_is_smoothed_by_name_through_the_generic_factor(tmp_path):
+    pytest.importorskip("rosbags")
+    truth, events, clouds = _drive()
+    path = tmp_path / "range_only.mcap"
+    _write_range_only_bag(path, truth, events, clouds)
+    params = ReplayParams(initial_pose="identity", initial_sigma=(0.3, 0.3, 0.1))
+    res = smooth_bag(path, LANDMARKS, params)
+    readings = 4 * len(clouds)
+    assert res.report.counters["observations"] >= 0.95 * readings  # the model's readings became factors
+    assert set(res.landmarks) == set(LANDMARKS.ids)  # the map's landmarks, fixed
+    assert res.solver.iterations
+    truth_by_stamp = {e.stamp_ns: X for e, X in zip(events, truth[1:])}
+    smoothed = _position_errors(res.estimates, truth_by_stamp)
+    tl = make_filter(SE2, params, LANDMARKS, SE2.identity(), np.diag([0.3, 0.3, 0.1]) ** 2, model="range_only")
+    filtered = _position_errors(run_filter(_events_with_readings(events, clouds), tl).estimates, truth_by_stamp)
+    assert len(smoothed) == len(events) and len(filtered) > 0.9 * len(events)
+    rms_s, rms_f = np.sqrt(np.mean(smoothed**2)), np.sqrt(np.mean(filtered**2))
+    assert rms_s < 0.05 and rms_s < rms_f  # all the readings at once beat the filter's running estimate
+    assert np.all(np.isfinite(np.asarray(res.estimates.covariances)))
+
+
+def test_a_plug_in_model_without_a_map_is_an_error_naming_the_model(tmp_path):
+    pytest.importorskip("rosbags")
+    truth, events, clouds = _drive(n=40)
+    path = tmp_path / "range_only.mcap"
+    _write_range_only_bag(path, truth, events, clouds)
+    with pytest.raises(ValueError, match="'range_only' landmark model .* needs a map"):
+        smooth_bag(path, None, ReplayParams(mode="se2"))
+    with pytest.raises(ValueError, match="'range_only' landmark model .* needs a map"):
+        build_graph(SE2, _events_with_readings(events, clouds), None, SE2.identity(), np.eye(3),
+                    model=RangeOnlyModel())
