@@ -409,12 +409,25 @@ def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
             last_stamp = 0
             t_fuzz = time.monotonic()
             in_chunk = 0
-            # A first clean odometry message gives the hostile readings stamped "now" a time base.
-            seen = len(poses)
-            last_stamp = fuzz.anchor = time.time_ns()
-            pubs["/odom"].publish(_ser(_odom(last_stamp)))
+            # A first clean odometry message gives the hostile readings stamped "now" a time base. Discovery is
+            # not symmetric: this publisher can see the node's subscription before the node's reader has matched
+            # it, and a message sent in between never arrives. So clean odometry is sent until one is answered,
+            # and the ones the node did receive are counted from its diagnostics (1 but for that race).
+            for attempt in range(10):
+                seen = len(poses)
+                last_stamp = fuzz.anchor = time.time_ns()
+                pubs["/odom"].publish(_ser(_odom(last_stamp)))
+                try:
+                    _wait_for_stamp(poses, seen, last_stamp, proc, timeout=3.0)
+                    break
+                except AssertionError:
+                    if attempt == 9:
+                        raise
             clean += 1
-            _wait_for_stamp(poses, seen, last_stamp, proc)
+            t_answered = time.monotonic()  # a status produced after the answer counts every handshake message
+            wait_until(lambda: any(ts > t_answered + 0.3 for ts, *_ in diags.history[-3:]), 20,
+                       what="a fresh status", alive=proc)
+            extra_clean = as_int(diags.latest("localisation")[3], "odometry_received") - 1
             seen = len(poses)
             for i in range(N_HOSTILE):
                 now = max(time.time_ns(), last_stamp + 1_000_000)
@@ -441,7 +454,7 @@ def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
             fuzz_time = time.monotonic() - t_fuzz
 
             assert proc.poll() is None, "the node died"
-            sent_odom = fuzz.sent["/odom"] + clean
+            sent_odom = fuzz.sent["/odom"] + clean + extra_clean
             sent_landmarks = fuzz.sent["/landmarks"] + clean - 1  # the first clean odometry came alone
             values = fresh_diagnostics(
                 diags, lambda v: as_int(v, "odometry_received") == sent_odom
