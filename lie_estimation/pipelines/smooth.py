@@ -33,7 +33,7 @@ from ..filter.assembly import make_filter
 from ..filter.process import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
-from ..filter.params import initial_state, pose_element as _element
+from ..filter.params import initial_state, pose_element
 from ..sensors.base import landmark_model_class, model_for_field_set
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import StereoCamera, triangulate
@@ -222,7 +222,7 @@ def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
     stays None (the readings are in base_link)."""
     if extrinsic is None or isinstance(extrinsic, LieGroup):
         return extrinsic
-    return _element(group, extrinsic, "extrinsic")
+    return pose_element(group, extrinsic, "extrinsic")
 
 
 def _sensor_points(ys: np.ndarray, C: np.ndarray, polar: bool, stereo: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -401,7 +401,7 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     if frames and params.sensor_extrinsic is None:
         raise ValueError(f"landmark clouds are in frame(s) {', '.join(sorted(frames))}, not base_link: set "
                          "sensor_extrinsic (the base_link -> sensor pose) in the parameters (--params)")
-    extrinsic = _element(group, params.sensor_extrinsic, "sensor_extrinsic") if frames else None
+    extrinsic = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic") if frames else None
     stereo = None
     if bag.stereo:
         if params.stereo_camera is None:
