@@ -42,6 +42,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "optimize": ("lie_estimation.cli.optimize", "optimise a g2o pose graph (SE2/SE3) by Gauss-Newton or Levenberg-Marquardt"),
     "import": ("lie_estimation.cli.import_", "convert a public dataset into a bag of the localisation schema"),
     "node": ("lie_estimation.cli.node", "run the live ROS 2 localisation node"),
+    "map": ("lie_estimation.cli.map", "build a landmark map from a bag (smoothing and mapping), with covariances"),
     "evaluate": ("lie_estimation.cli.evaluate", "run an experiment (bags x parameter sets x seeds), resumable, on a pool or Dask"),
 }
 

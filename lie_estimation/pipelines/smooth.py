@@ -54,6 +54,8 @@ from ..smoothing.solver import Linearization, SolverOptions, SolverResult, margi
 __all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "register_poses"]
 
 BIAS_PRIOR_SIGMA = 10.0
+PARTIAL_PRIOR_SIGMA = 100.0
+"""σ (tangent units) of the first pose's prior when a partial map's landmarks anchor the frame (``partial``)."""
 BATCHED_MODELS = ("cartesian", "polar", "stereo")
 """The landmark models with batched analytic factors (:mod:`lie_estimation.smoothing.factors`); any other
 registered model is smoothed through :class:`~lie_estimation.smoothing.model_factors.ModelLandmarkFactors`."""
@@ -74,6 +76,8 @@ class SmoothResult:
     counts: dict
     messages: int
     total_time: float
+    graph: Optional[Graph] = None
+    """The optimised graph (poses ("x", i), landmarks ("b", id)), e.g. for landmark marginals (mapping)."""
 
 
 def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
@@ -92,8 +96,8 @@ def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
 def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], X0: Any, P0: np.ndarray,
                 noise: str = "sample", calibrate: bool = False,
                 initial: Optional[Trajectory] = None, *, extrinsic: Any = None, polar: bool = False,
-                anchors: Optional[Trajectory] = None, stereo: Any = None, model: Any = None
-                ) -> tuple[Graph, np.ndarray, dict]:
+                anchors: Optional[Trajectory] = None, stereo: Any = None, model: Any = None,
+                partial: bool = False) -> tuple[Graph, np.ndarray, dict]:
     """The smoothing graph of a bag's events; returns (graph, node stamps, info) with the poses keyed ("x", i),
     landmarks ("b", id), the bias "c".
 
@@ -104,7 +108,8 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     ``stereo`` (a :class:`~lie_estimation.sensors.stereo.StereoCamera` or its mapping) that they are stereo pixels
     (ul, vl, ur, vr) of that camera (:class:`StereoLandmarkFactors`). ``model`` (a registered landmark model,
     :mod:`lie_estimation.sensors.base`) says that they are that model's measurements (:class:`ModelLandmarkFactors`,
-    landmarks of the map only; readings the model finds invalid are dropped).
+    landmarks of the map only; readings the model finds invalid are dropped). With ``partial`` the map may miss
+    some of the ids seen: those are estimated like landmarks without a map, the map's ones stay fixed.
     """
     if stereo is not None and polar:
         raise ValueError("polar and stereo readings are exclusive")
@@ -182,21 +187,26 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
             ok &= np.array([model.valid(y) for y in ys.tolist()], dtype=bool)
         L = Rn.of(dim)
         seen = sorted({b[1] for b in bk})
-        if landmark_map is not None and len(landmark_map):
-            missing = [j for j in seen if j not in landmark_map]
-            if missing:
-                raise ValueError(f"the map is missing landmark id(s) seen in the bag: {missing[:10]}")
-            g.add_variables([("b", j) for j in seen], L(np.array([landmark_map[j] for j in seen])), fixed=True)
-        else:
+        mapped = landmark_map is not None and len(landmark_map) > 0
+        known = {j for j in seen if j in landmark_map} if mapped else set()
+        missing = [j for j in seen if j not in known]
+        if mapped and missing and not partial:
+            raise ValueError(f"the map is missing landmark id(s) seen in the bag: {missing[:10]}")
+        if known:
+            fixed = sorted(known)
+            g.add_variables([("b", j) for j in fixed], L(np.array([landmark_map[j] for j in fixed])), fixed=True)
+        if len(known) < len(seen):
             # first observation through the initial pose as the landmark's initial guess
             body = _body_points(group, ys, extrinsic, polar, stereo)
             first = {}
             for p, b, y, good in zip(pi, bk, body, ok):
-                if good and b not in first:
+                if good and b not in first and b[1] not in known:
                     first[b] = group(P[p[1]]).act(y)
             keys = sorted(first, key=lambda b: b[1])
             g.add_variables(keys, L(np.array([first[b] for b in keys])))
             info["estimated_landmarks"] = len(keys)
+            # a landmark with no valid reading has no variable: drop its (invalid) readings' keys
+            ok &= np.array([b[1] in known or b in first for b in bk], dtype=bool)
         sel = np.flatnonzero(ok)
         S = _sensor_pose(group, extrinsic)
         if model is not None:
@@ -378,11 +388,13 @@ def _tridiagonal_marginals(T: Any, d: int) -> np.ndarray:
 
 def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[ReplayParams] = None,
                calibrate: bool = False, options: Optional[SolverOptions] = None, mode: Optional[str] = None,
-               callback: Any = None) -> SmoothResult:
+               callback: Any = None, partial: bool = False) -> SmoothResult:
     """Read a bag, smooth it, and evaluate the result like ``replay`` (:func:`lie_estimation.eval.metrics.evaluate`).
 
     ``map_path`` a map YAML or LandmarkMap (landmarks fixed), or None to estimate the landmarks (then ``mode``
-    or ``params.mode`` gives the group).
+    or ``params.mode`` gives the group). With ``partial`` the map may miss ids of the bag: those landmarks are
+    estimated, the map's ones anchor the frame; the prior on the first pose is then weakened to
+    :data:`PARTIAL_PRIOR_SIGMA` so that it does not compete with them.
     """
     t0 = time.perf_counter()
     params = params or ReplayParams()
@@ -415,6 +427,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             raise ValueError(_no_map_message(name))
         model = landmark_model_class(name).from_params(group, params, landmark_map, extrinsic)
     X0, P0 = initial_state(group, params, bag.ground_truth)
+    if partial and landmark_map is not None:
+        P0 = np.eye(group.DoF) * PARTIAL_PRIOR_SIGMA**2
     initial = anchors = None
     if model is not None:
         # register_poses knows the built-in readings only: the filter's run through the model is the start
@@ -430,7 +444,7 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             initial = run_filter(bag.events, eskf).estimates
     graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial,
                                       extrinsic=extrinsic, polar=bag.polar, anchors=anchors, stereo=stereo,
-                                      model=model)
+                                      model=model, partial=partial)
     res = optimize(graph, options or SolverOptions(), callback=callback)
     poses = [("x", i) for i in range(len(stamps))]
     if landmark_map is None:
@@ -452,4 +466,4 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     report = evaluate(est, bag.ground_truth, max_dt=params.max_dt, rpe_distance=params.rpe_distance,
                       alignment=params.alignment, counters=counters, messages=bag.messages, run_time=total)
     return SmoothResult(group, est, bag.ground_truth, landmarks, bias, bias_cov, res, report, bag.counts,
-                        bag.messages, total)
+                        bag.messages, total, graph)

@@ -1,0 +1,137 @@
+"""Offline mapping (``localisation map``): full smoothing and mapping (SAM, paper V-B) of a bag, the landmarks as
+variables, written as a landmark map file that the localiser can use.
+
+The graph is the smoother's (:func:`lie_estimation.pipelines.smooth.build_graph`): one pose per odometry / reading
+stamp, motion factors, the prior on the first pose, a landmark factor per reading; every landmark id seen is a
+variable, initialised from its first reading. The solution is unique only up to the gauge, a rigid motion of the
+whole (every factor but the prior is invariant under X_i ← T·X_i, b_k ← T·b_k):
+
+* **without a partial map** the prior fixes it: the map's frame is that of the first pose's prior, ``initial_pose``
+  (``ground_truth``, the default, puts it in the ground truth's frame when the bag has one; ``identity``, or a bag
+  without ground truth, makes the map frame the robot's first pose). The landmarks' marginal covariances are
+  conditioned on the first pose (held fixed, as in a pose graph whose first vertex is fixed): they say how well the
+  bag determines the map relative to where the robot started, not how well the prior knows that start.
+* **with a partial map** (``PARTIAL.yaml``) its landmarks are fixed variables in its frame and anchor the gauge; the
+  ids it lacks are estimated and added; the prior on the first pose is weak (σ = ``PARTIAL_PRIOR_SIGMA``). The
+  marginals are then in the map frame.
+
+Each estimated landmark gets its marginal covariance (a block of H⁻¹ at the optimum) and its number of readings,
+the optional ``covariance`` / ``readings`` keys of :mod:`lie_estimation.io.map_estimates`. With a reference map (the
+simulation's truth, a survey) the result has the map error after a rigid alignment
+(:func:`lie_estimation.eval.maps.map_error`) and, with ``/ground_truth`` in the bag, the trajectory ATE
+(the smoother's report).
+
+Cost: one sparse solve per landmark coordinate for the marginals, on top of the smoothing itself.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional
+
+import numpy as np
+
+from ..eval.maps import MapError, map_error
+from ..io.atomic import write_text
+from ..io.map_estimates import estimated_map_text
+from ..sensors.landmarks import LandmarkMap
+from ..smoothing.graph import Graph
+from ..smoothing.solver import SolverOptions, marginal_covariances
+from .params import ReplayParams
+from .smooth import SmoothResult, smooth_bag
+
+__all__ = ["MappingResult", "map_bag", "landmark_readings", "landmark_marginals"]
+
+
+@dataclasses.dataclass
+class MappingResult:
+    """A map built from a bag: positions of every landmark (``ids`` order), the estimated ones' covariances and
+    readings, the frame, the smoothing run behind it, and the map errors against a reference (None without one)."""
+
+    frame_id: str
+    ids: np.ndarray
+    positions: np.ndarray
+    covariances: dict
+    readings: dict
+    known: frozenset
+    """Ids fixed by the partial map (not estimated)."""
+    smooth: SmoothResult
+    error: Optional[MapError] = None
+    """Estimated landmarks against the reference, after the rigid alignment."""
+    error_in_frame: Optional[MapError] = None
+    """The same without alignment (meaningful when the map's frame is the reference's: a partial map, or
+    ``initial_pose: ground_truth`` in a simulated world)."""
+
+    @property
+    def landmark_map(self) -> LandmarkMap:
+        """The map as the localiser reads it (positions only)."""
+        if not len(self.ids):
+            return LandmarkMap({}, frame_id=self.frame_id, dim=self.smooth.group.dim)
+        return LandmarkMap.from_arrays(self.ids, self.positions, frame_id=self.frame_id)
+
+    def text(self, header: str = "") -> str:
+        """The map file's text (:func:`lie_estimation.io.map_estimates.estimated_map_text`)."""
+        return estimated_map_text(self.frame_id, self.ids, self.positions, self.covariances, self.readings, header)
+
+    def write(self, path: Any, overwrite: bool = False, header: str = "") -> None:
+        """Write the map YAML atomically (temporary file, then rename)."""
+        write_text(path, self.text(header), overwrite=overwrite)
+
+
+def landmark_readings(graph: Graph) -> dict:
+    """{id: number of landmark factors on ("b", id)} over the graph's factor batches."""
+    counts: dict = {}
+    for batch in graph.factors:
+        for keys in batch.keys:
+            for k in keys:
+                if isinstance(k, tuple) and len(k) == 2 and k[0] == "b":
+                    counts[k[1]] = counts.get(k[1], 0) + 1
+    return counts
+
+
+def landmark_marginals(graph: Graph, ids: list, gauge: Optional[Any] = None) -> dict:
+    """{id: (dim, dim)} marginal covariances of the landmarks ("b", id) at the graph's values; ``gauge`` a variable
+    held fixed while they are computed (the first pose, when nothing else fixes the frame)."""
+    if not ids:
+        return {}
+    if gauge is not None:
+        graph.set_fixed(gauge, True)
+    try:
+        covs = marginal_covariances(graph, [("b", j) for j in ids])
+    finally:
+        if gauge is not None:
+            graph.set_fixed(gauge, False)
+    return {j: covs[("b", j)] for j in ids}
+
+
+def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any = None, mode: Optional[str] = None,
+            options: Optional[SolverOptions] = None, reference: Any = None) -> MappingResult:
+    """Build the landmark map of a bag (module docstring). ``partial`` a map file or LandmarkMap whose landmarks are
+    known; ``reference`` a map file or LandmarkMap to measure the map error against; ``mode`` (or ``params.mode``)
+    the group when there is no partial map."""
+    params = params or ReplayParams()
+    known_map = partial if partial is None or isinstance(partial, LandmarkMap) else LandmarkMap.from_file(partial)
+    if known_map is not None:
+        res = smooth_bag(bag_path, known_map, params, options=options, mode=mode, partial=True)
+    else:
+        res = smooth_bag(bag_path, None, params, options=options, mode=mode)
+    graph = res.graph
+    known = frozenset(int(j) for j in known_map.ids) if known_map is not None else frozenset()
+    estimated = sorted(j for j in res.landmarks if j not in known)
+    covs = landmark_marginals(graph, estimated, gauge=("x", 0) if known_map is None else None)
+    counts = landmark_readings(graph)
+    ids = sorted(res.landmarks)
+    dim = res.group.dim
+    positions = np.array([res.landmarks[j] for j in ids], dtype=np.float64).reshape(len(ids), dim)
+    frame_id = known_map.frame_id if known_map is not None else "map"
+    out = MappingResult(frame_id, np.array(ids, dtype=np.int64), positions, covs,
+                        {j: counts.get(j, 0) for j in estimated}, known, res)
+    if reference is not None:
+        ref = reference if isinstance(reference, LandmarkMap) else LandmarkMap.from_file(reference)
+        if ref.dim != dim:
+            raise ValueError(f"the reference map is {ref.dim}-D, the bag's landmarks are {dim}-D")
+        est = {j: res.landmarks[j] for j in estimated}
+        out.error = map_error(est, ref)
+        out.error_in_frame = map_error(est, ref, "none")
+    return out
+
