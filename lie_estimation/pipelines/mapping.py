@@ -12,7 +12,7 @@ whole (every factor but the prior is invariant under X_i ← T·X_i, b_k ← T·
   conditioned on the first pose (held fixed, as in a pose graph whose first vertex is fixed): they say how well the
   bag determines the map relative to where the robot started, not how well the prior knows that start.
 * **with a partial map** (``PARTIAL.yaml``) its landmarks are fixed variables in its frame and anchor the gauge; the
-  ids it lacks are estimated and added; the prior on the first pose is weak (σ = ``PARTIAL_PRIOR_SIGMA``). The
+  ids it lacks are estimated and added (the output holds all of its landmarks, seen or not); the prior on the first pose is weak (σ = ``PARTIAL_PRIOR_SIGMA``). The
   marginals are then in the map frame.
 
 Each estimated landmark gets its marginal covariance (a block of H⁻¹ at the optimum) and its number of readings,
@@ -120,9 +120,12 @@ def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any =
     estimated = sorted(j for j in res.landmarks if j not in known)
     covs = landmark_marginals(graph, estimated, gauge=("x", 0) if known_map is None else None)
     counts = landmark_readings(graph)
-    ids = sorted(res.landmarks)
+    # every landmark of the partial map (seen or not) and every estimated one
+    every = {int(j): np.asarray(known_map[int(j)]) for j in known} if known_map is not None else {}
+    every.update((j, res.landmarks[j]) for j in estimated)
+    ids = sorted(every)
     dim = res.group.dim
-    positions = np.array([res.landmarks[j] for j in ids], dtype=np.float64).reshape(len(ids), dim)
+    positions = np.array([every[j] for j in ids], dtype=np.float64).reshape(len(ids), dim)
     frame_id = known_map.frame_id if known_map is not None else "map"
     out = MappingResult(frame_id, np.array(ids, dtype=np.int64), positions, covs,
                         {j: counts.get(j, 0) for j in estimated}, known, res)
