@@ -157,6 +157,7 @@ SPECS = {s.name: s for s in PARAMETERS}
 
 NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "sensor_offset_sigma",
                        "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
-                       "sensor_pose_sigma", "sensor_pose_tau")
+                       "sensor_pose_sigma", "sensor_pose_tau",
+                       "mapping", "max_landmarks", "mapping_min_separation")  # live mapping: replay only so far
 """The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
 prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

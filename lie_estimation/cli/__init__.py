@@ -100,7 +100,8 @@ def check_inputs(args: argparse.Namespace, bag: Path, landmark_map: Optional[Pat
         if path is not None and not path.exists():
             raise CommandError(f"{what} not found: {path}")
     output_plan(args.force, [bag, landmark_map, getattr(args, "params", None)],
-                [(args.output, "--output", True), (args.tum, "--tum", False), (args.plot, "--plot", False)])
+                [(args.output, "--output", True), (args.tum, "--tum", False), (args.plot, "--plot", False),
+                 (getattr(args, "map_output", None), "--map-output", False)])
 
 
 class _Parser(argparse.ArgumentParser):

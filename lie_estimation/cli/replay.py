@@ -38,6 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    "fails on the share, a run accepting no reading still does)" % (EXIT_REJECTED,
                                                                                     DEFAULT_MAX_REJECTED))
     add_result_options(p, "estimated")
+    p.add_argument("--map-output", type=Path, metavar="MAP.yaml",
+                   help="with mapping: true in --params, write the map the filter built (the --map landmarks, fixed, "
+                   "and the new ones with their covariance and readings; docs/mapping.md)")
     return p
 
 
@@ -102,6 +105,8 @@ def run(args: argparse.Namespace) -> int:
     with input_errors():
         params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
     check_inputs(args, args.bag, args.map)
+    if args.map_output is not None and not params.mapping:
+        raise CommandError("--map-output needs live mapping: set mapping: true in --params", status=2)
     progress = _Progress() if sys.stderr.isatty() and not args.json else None
     with input_errors():
         result = replay(args.bag, args.map, params, progress=progress)
@@ -111,6 +116,14 @@ def run(args: argparse.Namespace) -> int:
         write_output(result, args.bag, args.output, overwrite=args.force)
     if args.tum is not None:
         write_tum(args.tum, result.run.estimates, overwrite=args.force)
+    if args.map_output is not None:
+        from lie_estimation.io.atomic import write_text  # deferred: only for --map-output
+
+        n = len(result.filter.landmark_ids)
+        write_text(args.map_output, result.filter.map_text(
+            result.landmark_map if len(result.landmark_map) else None,
+            header=f"# Landmark map built live by `localisation replay` from {args.bag.name}: {n} estimated"),
+            overwrite=args.force)
     if args.plot is not None:
         kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
@@ -133,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
         print(result.report.table())
         if calibration is not None:
             print(_calibration_table(calibration))
-        for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot")):
+        for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot"),
+                           (args.map_output, "map")):
             if path is not None:
                 print(f"wrote {what}: {path}")
     if errors:

@@ -31,6 +31,7 @@ from ..sensors.polar import BiasedPolarLandmarkModel
 from ..sensors.sensor_offset import SensorPoseOffsetModel
 from .calibration import CALIBRATION_NAMES, OdometryCalibrationModel
 from .factory import make_eskf
+from .mapping import mapping_filter
 from .params import pose_element
 from .process import BiasedTwistModel, BodyTwistModel, process_model_class
 from .sensor_offset import GaussMarkovOffsetProcess, augment_state
@@ -60,6 +61,9 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
     """
     extrinsic = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic")
     landmark_model = landmark_model_class(model).from_params(group, params, landmark_map, extrinsic)
+    if getattr(params, "mapping", False):  # live mapping: the state grows with the landmarks (filter/mapping.py)
+        return Timeline(mapping_filter(params, X0, P0, landmark_model, landmark_map), landmark_map,
+                        lag=params.lag, noise=params.noise, callback=callback)
     process: Any = None
     name = process_name(params)
     if name == "odometry_calibration":

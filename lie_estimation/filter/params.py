@@ -132,6 +132,18 @@ def _stereo_camera(name: str, value: Any, mode: Optional[str]) -> None:
             raise ParameterValueError(name, str(err).removeprefix("stereo_camera: ")) from None
 
 
+def _flag(name: str, value: Any) -> None:
+    if not isinstance(value, (bool, np.bool_)):
+        raise bad(name, "true or false", value)
+
+
+def _count(name: str, value: Any, bounds: tuple) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not (
+            bounds[0] <= value <= bounds[1]):
+        raise bad(name, f"an integer in [{bounds[0]}, {bounds[1]}]", value)
+
+
+_MAX_LANDMARKS = (0, 100_000)
 _NC = len(CALIBRATION_NAMES)
 _GATE = (0.0, 1.0)
 _LAG = (0.0, 3600.0)
@@ -276,6 +288,19 @@ class FilterParams:
         None, _stereo_camera,
         "fu fv cu cv baseline of the rectified stereo pair (px px px px m) for landmark_model stereo; "
         "sensor_extrinsic is then the left camera's optical frame")
+    # live mapping (lie_estimation.filter.mapping, docs/mapping.md)
+    mapping: bool = param_field(
+        False, lambda n, v, m: _flag(n, v),
+        "live mapping: readings of ids not in the map add the landmark to the state (EKF-SLAM); false: unknown "
+        "ids are skipped")
+    max_landmarks: int = param_field(
+        500, lambda n, v, m: _count(n, v, _MAX_LANDMARKS),
+        "live mapping: most landmarks in the state; readings of new ids beyond it are refused (counted map_full)",
+        bounds=_MAX_LANDMARKS)
+    mapping_min_separation: float = param_field(
+        0.0, lambda n, v, m: scalar(n, v, "a distance >= 0 [m]", 0.0),
+        "live mapping: a new landmark closer than this (m) to another id's is counted too_close (still added); "
+        "0: off")
 
     CHECK_ORDER: ClassVar[tuple] = ()
     """The order in which the fields are checked (the first bad one is reported); empty: declaration order."""

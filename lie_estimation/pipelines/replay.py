@@ -298,6 +298,9 @@ class ReplayResult:
     """Lines the report must show first (dead reckoning, a truncated bag)."""
     rejections: dict = dataclasses.field(default_factory=dict)
     """:func:`rejection_summary` of the run."""
+    filter: Any = None
+    """The filter at the end of the run (with ``mapping``, a :class:`~lie_estimation.filter.mapping.MappingFilter`
+    holding the landmarks it built)."""
 
 
 def rejection_summary(bag: BagEvents, counters: dict) -> dict:
@@ -352,6 +355,8 @@ def replay(
     t0 = time.perf_counter()  # after the map: its loading is not part of the messages/s
     cloud = bag_landmark_dimension(bag_path, params)
     group = choose_group(params, landmark_map, map_path, cloud, params.landmarks_topic)
+    if params.mapping and landmark_map is None:  # live mapping from nothing: every landmark is new
+        landmark_map = LandmarkMap([], dim=group.dim)
     bag = read_bag(bag_path, landmark_map, params, group, progress)
     notes: list = []
     if bag.truncation:
@@ -365,7 +370,7 @@ def replay(
             landmark_map = LandmarkMap([], dim=group.dim)
     if bag.counts["odometry"] == 0:
         raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
-    if bag.unknown_ids:
+    if bag.unknown_ids and not params.mapping:
         ids = sorted(bag.unknown_ids)
         shown = ", ".join(map(str, ids[:10])) + (" ..." if len(ids) > 10 else "")
         raise ValueError(
@@ -380,9 +385,12 @@ def replay(
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model), progress)
+    timeline = make_filter(group, params, landmark_map, X0, P0, model=model)
+    run = run_filter(bag.events, timeline, progress)
     dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
+    if params.mapping:  # live mapping's counters and the landmarks it holds (lie_estimation.filter.mapping)
+        counters.update(timeline.eskf.counts, landmarks_in_state=len(timeline.eskf.landmark_ids))
     counters["malformed_messages"] = bag.counts["malformed"]
     total = time.perf_counter() - t0
     report = evaluate(
@@ -391,7 +399,7 @@ def replay(
         messages=bag.messages, run_time=total,
     )
     return ReplayResult(params, group, landmark_map, bag, run, dr, report, total, not bag.landmarks_read, notes,
-                        rejection_summary(bag, run.counters))
+                        rejection_summary(bag, run.counters), timeline.eskf)
 
 
 def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:

@@ -1,0 +1,359 @@
+"""Live mapping: an ESKF whose state grows with the landmarks it meets (EKF-SLAM on the composite manifold
+⟨X, b_1, ..., b_N⟩ = G × R^{d·N}, paper section IV, eqs. 84-91; landmarks as in V-D).
+
+State and covariance. The state is the pose X ∈ G (SE2 or SE3) and the landmark positions b_k ∈ R^d in the map
+frame; ⊕ acts block-wise (X ⊕ δx on the pose, b + δb on each landmark: the Bundle's ⊕), and P is the covariance of
+the composite local error (δx, δb_1, ..., δb_N). :attr:`MappingFilter.state` gives it as a
+:class:`~lie_estimation.lie.bundle.Bundle` element ``Bundle(X, Rn(b_1..b_N))``.
+
+* **Prediction** moves the pose only: X ← X ⊕ u, P_xx ← F P_xx Fᵀ + G W Gᵀ, P_xb ← F P_xb (F = Ad⁻¹_{Exp(u)},
+  G = Jr(u), eqs. 99-100). P_xb is not multiplied out at every step: the filter keeps the product F_acc of the
+  F's since the last correction and applies it there (P_xb = F_acc P_xb⁰), so a prediction costs O(DoF³) whatever
+  the number of landmarks.
+* **Correction** with a reading of landmark k in the state: y = h(X, b_k) + n with the landmark model's ŷ and pose
+  Jacobian H_x. Every built-in model (Cartesian, polar, stereo) measures a function of q = (X·S)⁻¹·b, so the
+  landmark Jacobian follows from the pose one: a right perturbation ρ of X's translation moves q by −Sᵣᵀρ, one of
+  b by R_Yᵀ δb, hence H_b = ∂y/∂b = −H_x[:, :d]·R_Xᵀ (no per-model code). The update is the Kalman update on the
+  sparse H = [H_x, 0.., H_b, 0..]: P Hᵀ from 2 column blocks, Z = H P Hᵀ + R, gate d² = zᵀZ⁻¹z, δ = P Hᵀ Z⁻¹ z,
+  P ← P − (PHᵀ) Z⁻¹ (PHᵀ)ᵀ, symmetrised (the Joseph form would cost O(n³) at n = DoF + d·N). Cost per reading
+  O(n²·m), n = DoF + d·N: ~(d·N)² multiply-adds, the figure ``bench/bench_mapping.py`` measures.
+* **Known landmarks** (ids of the map given to the filter) stay fixed: their readings update the pose (and, through
+  P_xb, the landmarks correlated with it) with H_b = 0, as the plain ESKF would.
+* **Augmentation** (an id neither in the map nor in the state): the landmark's position from the reading by the
+  inverse observation, b = (X·S)·q(y) (Cartesian: q = y; polar: the polar inverse; stereo: the triangulated point),
+  refined by Gauss-Newton on y = h(X, b), and its covariance from the inverse observation Jacobians:
+  G_y = (H_bᵀR⁻¹H_b)⁻¹H_bᵀR⁻¹ (H_b⁻¹ when y has d numbers), G_x = −G_y H_x, P_bb = G_x P_xx G_xᵀ + G_y R G_yᵀ,
+  P_bx = G_x P_xx, P_b,others = G_x P_x,others. The reading that creates a landmark is used for that only.
+* **Bounds.** At ``max_landmarks`` landmarks in the state, readings of new ids are refused and counted
+  (``map_full``); the filter keeps localising on the landmarks it has. A new landmark within ``min_separation``
+  of a landmark of another id is added but counted (``too_close``): two ids for one object, or a mislabelled
+  reading, is for the user to see, never merged silently.
+
+The class has the interface the :class:`~lie_estimation.filter.timeline.Timeline` needs of an ESKF (``dof``,
+``group``, ``stats``, ``landmark_model``, ``predict_twist``, ``correct_landmarks``, ``save_state``,
+``restore_state``, ``state_estimate``); a snapshot's estimate is the pose and its marginal P_xx, so replay's
+trajectory and NEES are those of the pose.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple, Optional
+
+import numpy as np
+
+from ..lie.base import LieGroup
+from ..lie.bundle import Bundle
+from ..lie.rn import Rn
+from ..sensors.base import LandmarkModel
+from ..sensors.cartesian import CartesianLandmarkModel
+from ..sensors.polar import polar_to_cartesian
+from ..sensors.stereo import triangulate
+from ..io.map_estimates import estimated_map_text
+from .eskf import Correction, FilterStats, gate_threshold, measurement_dim
+from .linalg import inverse_pd, landmark_inputs
+from .process import BodyTwistModel, ProcessModel
+
+__all__ = ["MappingFilter", "MappingState", "MAPPING_COUNTERS", "landmark_jacobian", "mapping_filter"]
+
+MAPPING_COUNTERS = ("added", "map_full", "too_close", "init_failed")
+"""Counters of the mapping: landmarks added to the state, new ids refused at ``max_landmarks``, new landmarks
+closer than ``min_separation`` to another, readings from which no landmark could be initialised."""
+
+_GN_ITERATIONS = 3
+
+
+class MappingState(NamedTuple):
+    """An immutable snapshot (``stats`` is the FilterStats tuple, as in :class:`~lie_estimation.filter.eskf.
+    FilterState`, so the Timeline's rewinds work on it)."""
+
+    x: Any
+    pxx: np.ndarray
+    facc: Optional[np.ndarray]
+    pxb: np.ndarray
+    pbb: np.ndarray
+    b: np.ndarray
+    ids: tuple
+    stats: tuple
+    counts: tuple
+    readings: tuple = ()
+    """Per estimated landmark, the readings it rests on (the one that created it and the accepted updates)."""
+
+
+def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
+    """∂y/∂b (m, d) of a measurement of q = (X·S)⁻¹·b from its pose Jacobian H_x (m, DoF): −H_x[:, :d]·R_Xᵀ
+    (module docstring)."""
+    d = X.dim
+    R = X.rotation.matrix()
+    return -H_x[:, :d] @ R.T
+
+
+def _sensor_point(model: Any, y: np.ndarray) -> np.ndarray:
+    """A first guess of the landmark in the sensor frame from one reading of ``model`` (refined afterwards)."""
+    field_set = getattr(model, "field_set", "cartesian")
+    if field_set == "polar":
+        q = polar_to_cartesian(y)[0]
+        centre = getattr(model, "bearing_centre", None)
+        return q if centre is None else q + np.asarray(centre, dtype=np.float64)
+    if field_set == "stereo":
+        return triangulate(y[None], model.camera, np.ones((1, 4)))[0][0]
+    return np.array(y, dtype=np.float64)
+
+
+class MappingFilter:
+    """The EKF-SLAM filter of the module docstring: pose X0 with covariance P0, the fixed landmarks of
+    ``landmark_map`` (may be empty), up to ``max_landmarks`` estimated ones."""
+
+    def __init__(self, X0: LieGroup, P0: Any, *, gate_probability: Optional[float] = 0.999,
+                 process_model: Optional[ProcessModel] = None, landmark_model: Optional[LandmarkModel] = None,
+                 max_landmarks: int = 500, min_separation: float = 0.0, dim: Optional[int] = None) -> None:
+        if not isinstance(X0, LieGroup) or X0.shape != () or isinstance(X0, Bundle):
+            raise TypeError("live mapping needs a plain pose state (SE2 or SE3), not a Bundle")
+        self.group: type = type(X0)
+        self.dof: int = X0.DoF
+        self.dim: int = X0.dim if dim is None else int(dim)
+        self.gate_probability = gate_probability
+        self.process_model = process_model if process_model is not None else BodyTwistModel()
+        self.landmark_model = CartesianLandmarkModel() if landmark_model is None else landmark_model
+        if int(max_landmarks) < 0:
+            raise ValueError(f"max_landmarks must be >= 0, got {max_landmarks}")
+        self.max_landmarks = int(max_landmarks)
+        self.min_separation = float(min_separation)
+        self.stats = FilterStats()
+        self._counts = [0] * len(MAPPING_COUNTERS)
+        P0 = np.array(P0, dtype=np.float64)
+        if P0.shape != (self.dof, self.dof):
+            raise ValueError(f"P0 must be ({self.dof}, {self.dof})")
+        d = self.dim
+        self._s = MappingState(X0, 0.5 * (P0 + P0.T), None, np.zeros((self.dof, 0)), np.zeros((0, 0)),
+                               np.zeros((0, d)), (), self.stats.as_tuple(), tuple(self._counts))
+        self._index: dict = {}
+
+    # --- state ---------------------------------------------------------------------------------------------------
+    @property
+    def X(self) -> LieGroup:
+        """The pose estimate."""
+        return self._s.x
+
+    @property
+    def P(self) -> np.ndarray:
+        """The pose covariance P_xx (the marginal of the pose)."""
+        return self._s.pxx
+
+    @property
+    def landmark_ids(self) -> tuple:
+        """The ids of the estimated landmarks, in state order."""
+        return self._s.ids
+
+    @property
+    def landmarks(self) -> np.ndarray:
+        """Positions (N, d) of the estimated landmarks, in the order of :attr:`landmark_ids`."""
+        return self._s.b
+
+    def landmark_covariances(self) -> np.ndarray:
+        """Marginal covariances (N, d, d) of the estimated landmarks."""
+        d, n = self.dim, len(self._s.ids)
+        B = self._s.pbb.reshape(n, d, n, d)
+        return np.ascontiguousarray(B[np.arange(n), :, np.arange(n), :])
+
+    def map_text(self, landmark_map: Any = None, header: str = "") -> str:
+        """The map file (:mod:`lie_estimation.io.map_estimates`) of the fixed landmarks of ``landmark_map`` (without
+        covariance) and the estimated ones (with their marginal covariance and readings), sorted by id."""
+        fixed = {} if landmark_map is None else {int(j): landmark_map[int(j)] for j in landmark_map}
+        est = dict(zip(self._s.ids, self._s.b))
+        every = {**fixed, **est}
+        ids = sorted(every)
+        pos = np.array([every[j] for j in ids], dtype=np.float64).reshape(len(ids), self.dim)
+        covs = dict(zip(self._s.ids, self.landmark_covariances()))
+        frame = landmark_map.frame_id if landmark_map is not None else "map"
+        return estimated_map_text(frame, ids, pos, covs, dict(zip(self._s.ids, self._s.readings)), header)
+
+    @property
+    def counts(self) -> dict:
+        """The mapping counters (:data:`MAPPING_COUNTERS`) by name."""
+        return dict(zip(MAPPING_COUNTERS, self._counts))
+
+    @property
+    def state(self) -> Bundle:
+        """The whole state as a composite element ⟨X, b_1..b_N⟩ (pose, Rn of the stacked positions)."""
+        return Bundle(self._s.x, Rn(self._s.b.reshape(-1)))
+
+    def full_covariance(self) -> np.ndarray:
+        """The covariance (DoF + d·N)² of the composite error (δx, δb_1, ..., δb_N)."""
+        s = self._s
+        pxb = s.pxb if s.facc is None else s.facc @ s.pxb
+        return np.block([[s.pxx, pxb], [pxb.T, s.pbb]])
+
+    def save_state(self) -> MappingState:
+        return self._s._replace(stats=self.stats.as_tuple(), counts=tuple(self._counts))
+
+    def state_estimate(self, state: MappingState) -> tuple[LieGroup, np.ndarray]:
+        """The pose and its covariance held by a snapshot."""
+        return state.x, state.pxx
+
+    def restore_state(self, state: MappingState) -> None:
+        self._s = state
+        self.stats.load(state.stats)
+        self._counts = list(state.counts)
+        self._index = {j: i for i, j in enumerate(state.ids)}
+
+    # --- prediction ----------------------------------------------------------------------------------------------
+    def predict(self, u: Any, W: Any, *, du_dx: Any = None) -> bool:
+        """X ← X ⊕ u; P_xx ← F P_xx Fᵀ + G W Gᵀ, F_acc ← F F_acc (module docstring)."""
+        u = np.asarray(u, dtype=np.float64)
+        W = np.asarray(W, dtype=np.float64)
+        if not (np.isfinite(u).all() and np.isfinite(W).all()):
+            self.stats.invalid_predictions += 1
+            return False
+        s = self._s
+        Xn, F, G = s.x.rplus(u, jacobians=True)
+        if du_dx is not None:
+            F = F + G @ np.asarray(du_dx, dtype=np.float64)
+        pxx = F @ s.pxx @ F.T + G @ W @ G.T
+        facc = F if s.facc is None else F @ s.facc
+        self._s = s._replace(x=Xn, pxx=0.5 * (pxx + pxx.T), facc=facc if s.ids else None)
+        self.stats.predictions += 1
+        return True
+
+    def predict_twist(self, twist: Any, cov: Any, dt: float, *, noise: str = "density",
+                      interval: Optional[float] = None) -> bool:
+        """Predict with a body twist held for ``dt`` seconds (as :meth:`ESKF.predict_twist`)."""
+        inc = self.process_model.increment(self.X, twist, cov, float(dt), noise=noise, interval=interval)
+        return self.predict(inc.u, inc.W, du_dx=inc.du_dx)
+
+    # --- correction ----------------------------------------------------------------------------------------------
+    def correct_landmarks(self, ids: Any, points: Any, covs: Any, landmark_map: Any, *,
+                          model: Optional[LandmarkModel] = None) -> list[Correction]:
+        """One reading: each landmark in turn updates (a known or an estimated one) or is added (a new id)."""
+        model = self.landmark_model if model is None else model
+        dim = measurement_dim(model, landmark_map)
+        ids_l, pts_l, covs_l = landmark_inputs(ids, points, covs, dim, False)
+        out = []
+        for lid, y, R in zip(ids_l, pts_l, covs_l):
+            if R is None or not model.valid(y):
+                self.stats.invalid += 1
+                out.append(Correction(False, "invalid", math.nan, dim, lid))
+                continue
+            y = np.array(y, dtype=np.float64)
+            known = landmark_map.get(lid) if landmark_map is not None else None
+            if known is not None:
+                out.append(self._update(model, y, R, lid, np.array(known), None))
+            elif lid in self._index:
+                out.append(self._update(model, y, R, lid, self._s.b[self._index[lid]], self._index[lid]))
+            else:
+                out.append(self._augment(model, y, R, lid, landmark_map))
+        return out
+
+    def _materialise(self) -> MappingState:
+        s = self._s
+        if s.facc is not None:
+            s = self._s = s._replace(pxb=s.facc @ s.pxb, facc=None)
+        return s
+
+    def _update(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, b: np.ndarray,
+                k: Optional[int]) -> Correction:
+        s = self._materialise()
+        D, d = self.dof, self.dim
+        m = y.shape[0]
+        y_pred, Hx = model.predict(s.x, b)
+        z = model.innovation(y, y_pred)
+        P = np.block([[s.pxx, s.pxb], [s.pxb.T, s.pbb]])
+        PHt = P[:, :D] @ Hx.T
+        Hb = None
+        if k is not None:
+            Hb = landmark_jacobian(s.x, Hx)
+            c = D + d * k
+            PHt = PHt + P[:, c:c + d] @ Hb.T
+        Z = Hx @ PHt[:D] + R + (Hb @ PHt[c:c + d] if Hb is not None else 0.0)
+        Zi = inverse_pd(0.5 * (Z + Z.T))
+        if Zi is None or not np.isfinite(z).all():
+            self.stats.invalid += 1
+            return Correction(False, "invalid", math.nan, m, lid)
+        Ziz = Zi @ z
+        d2 = float(z @ Ziz)
+        if d2 > gate_threshold(self.gate_probability, m):
+            self.stats.gated += 1
+            return Correction(False, "gated", d2, m, lid)
+        dx = PHt @ Ziz
+        Pn = P - PHt @ Zi @ PHt.T
+        Pn = 0.5 * (Pn + Pn.T)
+        if not (np.isfinite(dx).all() and np.isfinite(Pn).all()):
+            self.stats.invalid += 1
+            return Correction(False, "invalid", d2, m, lid)
+        self._s = s._replace(x=s.x.rplus(dx[:D]), b=s.b + dx[D:].reshape(-1, d), pxx=Pn[:D, :D], pxb=Pn[:D, D:],
+                             pbb=Pn[D:, D:])
+        if k is not None:
+            self._s = self._s._replace(readings=self._s.readings[:k] + (self._s.readings[k] + 1,)
+                                       + self._s.readings[k + 1:])
+        self.stats.accepted += 1
+        return Correction(True, "accepted", d2, m, lid)
+
+    def _initial_landmark(self, model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup) -> Optional[tuple]:
+        """(b, H_x, H_b) at the refined inverse observation of ``y``, or None when it fails."""
+        S = getattr(model, "extrinsic", None)
+        Y = X if S is None else X @ S
+        q = _sensor_point(model, y)
+        if q.shape != (self.dim,) or not np.isfinite(q).all():
+            return None
+        b = Y.act(q)
+        Ri = inverse_pd(R)
+        if Ri is None:
+            return None
+        for _ in range(_GN_ITERATIONS):  # exact after one step for the Cartesian model; refines the others
+            y_pred, Hx = model.predict(X, b)
+            Hb = landmark_jacobian(X, Hx)
+            A = inverse_pd(Hb.T @ Ri @ Hb)
+            if A is None:
+                return None
+            b = b + A @ Hb.T @ Ri @ model.innovation(y, y_pred)
+        y_pred, Hx = model.predict(X, b)
+        if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
+            return None
+        return b, Hx, landmark_jacobian(X, Hx), Ri
+
+    def _augment(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, landmark_map: Any) -> Correction:
+        m = y.shape[0]
+        if len(self._s.ids) >= self.max_landmarks:
+            self._counts[1] += 1
+            return Correction(False, "map_full", math.nan, m, lid)
+        s = self._materialise()
+        init = self._initial_landmark(model, y, R, s.x)
+        A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
+        if A is None:
+            self._counts[3] += 1
+            self.stats.invalid += 1
+            return Correction(False, "invalid", math.nan, m, lid)
+        b, Hx, Hb, Ri = init
+        Gy = A @ Hb.T @ Ri
+        Gx = -Gy @ Hx
+        pbb_new = Gx @ s.pxx @ Gx.T + Gy @ R @ Gy.T
+        pbx = Gx @ s.pxx
+        pb_old = Gx @ s.pxb
+        if self.min_separation > 0 and self._too_close(b, landmark_map):
+            self._counts[2] += 1
+        n = len(s.ids)
+        self._s = s._replace(
+            b=np.vstack([s.b, b[None]]), ids=s.ids + (lid,), readings=s.readings + (1,), pxb=np.hstack([s.pxb, pbx.T]),
+            pbb=np.block([[s.pbb, pb_old.T], [pb_old, 0.5 * (pbb_new + pbb_new.T)]]))
+        self._index[lid] = n
+        self._counts[0] += 1
+        return Correction(False, "added", math.nan, m, lid)
+
+    def _too_close(self, b: np.ndarray, landmark_map: Any) -> bool:
+        others = [self._s.b]
+        if landmark_map is not None and len(landmark_map):
+            others.append(np.asarray(landmark_map.positions))
+        pts = np.vstack(others)
+        return bool(len(pts)) and float(np.min(np.linalg.norm(pts - b, axis=1))) < self.min_separation
+
+
+def mapping_filter(params: Any, X0: LieGroup, P0: Any, landmark_model: Any, landmark_map: Any) -> MappingFilter:
+    """The live-mapping filter of the parameters (``mapping``, ``max_landmarks``, ``mapping_min_separation``,
+    ``gate_probability``); the self-calibration, twist-bias and sensor-pose states are not combined with it."""
+    if getattr(params, "calibrated", False) or params.twist_bias_sigma is not None or \
+            params.sensor_pose_sigma is not None:
+        raise ValueError("mapping: true cannot be combined with the self-calibration, twist_bias_sigma or "
+                         "sensor_pose_sigma keys (the mapping state is the pose and the landmarks)")
+    dim = landmark_map.dim if landmark_map is not None else X0.dim
+    return MappingFilter(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,
+                         max_landmarks=params.max_landmarks, min_separation=params.mapping_min_separation, dim=dim)
