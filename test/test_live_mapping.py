@@ -1,0 +1,156 @@
+"""Live mapping (issue 16 §2): the augmented landmark's covariance is the inverse observation's, a run with every
+landmark known is the plain ESKF's, max_landmarks bounds the state, snapshots restore exactly, the live map is
+about as good as the offline one, and ``replay --map-output`` writes it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+pytest.importorskip("yaml")
+
+from lie_estimation import cli  # noqa: E402
+from lie_estimation.eval.maps import map_error  # noqa: E402
+from lie_estimation.filter.mapping import MappingFilter, landmark_jacobian  # noqa: E402
+from lie_estimation.io.map_estimates import read_map_estimates  # noqa: E402
+from lie_estimation.lie.se2 import SE2  # noqa: E402
+from lie_estimation.lie.se3 import SE3  # noqa: E402
+from lie_estimation.pipelines.mapping import map_bag  # noqa: E402
+from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
+from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa: E402
+from lie_estimation.sensors.cartesian import CartesianLandmarkModel  # noqa: E402
+from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
+from lie_estimation.sensors.polar import PolarLandmarkModel, cartesian_to_polar  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("live")
+    sim = simulate(SimulationConfig(scenario="circle", group="se2", duration=30.0, odom_rate=50.0, seed=5,
+                                    layout="grid", box=(-8, -8, 8, 8), grid_spacing=4.0))
+    sim.write_bag(d / "r.mcap")
+    sim.write_map(d / "r_map.yaml")
+    return d / "r.mcap", d / "r_map.yaml"
+
+
+def _numeric_jacobian(f, x, eps=1e-6):
+    x = np.asarray(x, dtype=np.float64)
+    return np.stack([(f(x + e) - f(x - e)) / (2 * eps) for e in np.eye(len(x)) * eps], axis=-1)
+
+
+@pytest.mark.parametrize("group", [SE2, SE3])
+@pytest.mark.parametrize("kind", ["cartesian", "polar"])
+def test_a_new_landmark_gets_the_inverse_observation_covariance(group, kind):
+    rng = np.random.default_rng(7)
+    X = group.exp(rng.normal(size=group.DoF))
+    S = group.exp(0.2 * rng.normal(size=group.DoF))
+    model = CartesianLandmarkModel(S) if kind == "cartesian" else PolarLandmarkModel(S)
+    A = rng.normal(size=(group.DoF, group.DoF))
+    P0 = 0.01 * (A @ A.T) + 1e-3 * np.eye(group.DoF)
+    d = group.dim
+    q = np.array([3.0, -1.0, 0.5][:d])
+    y = q if kind == "cartesian" else cartesian_to_polar(q)[0]
+    R = np.diag([0.02, 0.01, 0.015][:d]) ** 2
+    f = MappingFilter(X, P0, landmark_model=model, dim=d)
+    (c,) = f.correct_landmarks([9], y[None], R[None], LandmarkMap({}, dim=d))
+    assert c.reason == "added" and f.landmark_ids == (9,)
+
+    def inverse(x_tangent, yy):  # b = (X ⊕ δx)·S·q(y), by the model's own prediction inverted numerically
+        Xp = X.rplus(x_tangent)
+        qq = yy if kind == "cartesian" else _polar_inverse(yy)
+        return (Xp @ S).act(qq)
+
+    assert np.allclose(f.landmarks[0], inverse(np.zeros(group.DoF), y), atol=1e-9)
+    Gx = _numeric_jacobian(lambda t: inverse(t, y), np.zeros(group.DoF))
+    Gy = _numeric_jacobian(lambda yy: inverse(np.zeros(group.DoF), yy), y)
+    P = f.full_covariance()
+    D = group.DoF
+    assert np.allclose(P[D:, D:], Gx @ P0 @ Gx.T + Gy @ R @ Gy.T, rtol=1e-5, atol=1e-10)
+    assert np.allclose(P[D:, :D], Gx @ P0, rtol=1e-5, atol=1e-10)
+    # the landmark Jacobian of the update: −H_ρ R_Xᵀ, against differences of the model's prediction
+    _, Hx = model.predict(X, f.landmarks[0])
+    num = _numeric_jacobian(lambda b: model.predict(X, b)[0], f.landmarks[0])
+    assert np.allclose(landmark_jacobian(X, Hx), num, atol=1e-6)
+
+
+def _polar_inverse(y):
+    from lie_estimation.sensors.polar import polar_to_cartesian
+
+    return polar_to_cartesian(y)[0]
+
+
+def test_with_every_landmark_known_it_is_the_plain_filter(run):
+    bag, truth = run
+    plain = replay(bag, truth, ReplayParams())
+    live = replay(bag, truth, ReplayParams(mapping=True))
+    assert live.report.counters["landmarks_in_state"] == 0 and live.report.counters["added"] == 0
+    a, b = plain.run.estimates, live.run.estimates
+    assert np.array_equal(a.stamps, b.stamps)
+    assert np.allclose(a.poses.params, b.poses.params, atol=1e-9)
+    assert np.allclose(a.covariances, b.covariances, atol=1e-12)
+
+
+def test_max_landmarks_bounds_the_state_and_counts_the_refused(run):
+    bag, _ = run
+    r = replay(bag, None, ReplayParams(mapping=True, mode="se2", max_landmarks=4))
+    c = r.report.counters
+    assert c["landmarks_in_state"] == 4 and c["added"] == 4 and c["map_full"] > 0
+    assert r.filter.full_covariance().shape == (3 + 2 * 4,) * 2
+    assert c["accepted"] > 0  # it keeps localising on the four it has
+
+
+def test_snapshots_restore_exactly():
+    f = MappingFilter(SE2.identity(), np.eye(3) * 1e-4, dim=2)
+    empty = LandmarkMap({}, dim=2)
+    f.correct_landmarks([1, 2], np.array([[2.0, 0.5], [1.0, -1.0]]), 0.05, empty)
+    s = f.save_state()
+    before = (f.X.params.copy(), f.full_covariance().copy(), f.landmarks.copy(), f.counts)
+    f.predict(np.array([0.1, 0.0, 0.05]), np.eye(3) * 1e-4)
+    f.correct_landmarks([1, 3], np.array([[1.9, 0.4], [0.5, 0.5]]), 0.05, empty)
+    assert len(f.landmark_ids) == 3
+    f.restore_state(s)
+    assert np.array_equal(f.X.params, before[0]) and np.array_equal(f.full_covariance(), before[1])
+    assert np.array_equal(f.landmarks, before[2]) and f.counts == before[3] and f.landmark_ids == (1, 2)
+    # a landmark re-added after the rewind goes where it belongs
+    f.correct_landmarks([3], np.array([[0.5, 0.5]]), 0.05, empty)
+    assert f.landmark_ids == (1, 2, 3) and f.full_covariance().shape == (9, 9)
+
+
+def test_the_live_map_is_about_as_good_as_the_offline_one(run):
+    bag, truth = run
+    ref = LandmarkMap.from_file(truth)
+    live = replay(bag, None, ReplayParams(mapping=True, mode="se2"))
+    est = dict(zip(live.filter.landmark_ids, live.filter.landmarks))
+    offline = map_bag(bag, ReplayParams(mode="se2"), reference=ref)
+    e_live = map_error(est, ref)
+    assert e_live.common == offline.error.common
+    assert e_live.rmse <= 1.5 * offline.error.rmse, (e_live.rmse, offline.error.rmse)
+
+
+def test_replay_map_output_writes_the_map_with_a_partial_map_fixed(run, tmp_path, capsys):
+    bag, truth = run
+    full = LandmarkMap.from_file(truth)
+    part = LandmarkMap.from_arrays(full.ids[::2], full.positions[::2])
+    part_path = tmp_path / "part.yaml"
+    part.to_yaml(part_path)
+    params = tmp_path / "p.yaml"
+    params.write_text("mapping: true\nmapping_min_separation: 0.5\n")
+    out = tmp_path / "out.yaml"
+    assert cli.main(["replay", str(bag), "--map", str(part_path), "--params", str(params), "--map-output",
+                     str(out)]) == 0
+    m = LandmarkMap.from_file(out)
+    covs, counts = read_map_estimates(out)
+    for j in part.ids.tolist():
+        assert np.array_equal(m[j], part[j]) and j not in covs
+    assert covs and set(covs) == set(counts) == set(m.ids.tolist()) - set(part.ids.tolist())
+    assert map_error({j: m[j] for j in covs}, full, "none").rmse < 0.1
+    # refused: an existing output without --force; --map-output without mapping
+    assert cli.main(["replay", str(bag), "--map", str(part_path), "--params", str(params), "--map-output",
+                     str(out)]) == 1
+    assert cli.main(["replay", str(bag), "--map", str(truth), "--map-output", str(tmp_path / "x.yaml")]) == 2
+    assert "mapping: true" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="max_landmarks"):
+        ReplayParams(mapping=True, max_landmarks=-1)
+    with pytest.raises(ValueError, match="mapping"):
+        ReplayParams(mapping="yes")
