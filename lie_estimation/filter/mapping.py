@@ -70,8 +70,9 @@ class MappingState(NamedTuple):
     x: Any
     pxx: np.ndarray
     facc: Optional[np.ndarray]
-    pxb: np.ndarray
-    pbb: np.ndarray
+    p: np.ndarray
+    """The full covariance, its pose rows and columns as of the last correction (current: ``pxx``, and
+    ``facc`` @ p[:DoF, DoF:] for the pose-landmark block)."""
     b: np.ndarray
     ids: tuple
     stats: tuple
@@ -86,6 +87,13 @@ def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
     d = X.dim
     R = X.rotation.matrix()
     return -H_x[:, :d] @ R.T
+
+
+def _cholesky(A: np.ndarray) -> Optional[np.ndarray]:
+    try:
+        return np.linalg.cholesky(0.5 * (A + A.T))
+    except np.linalg.LinAlgError:
+        return None
 
 
 def _sensor_point(model: Any, y: np.ndarray) -> np.ndarray:
@@ -125,8 +133,9 @@ class MappingFilter:
         if P0.shape != (self.dof, self.dof):
             raise ValueError(f"P0 must be ({self.dof}, {self.dof})")
         d = self.dim
-        self._s = MappingState(X0, 0.5 * (P0 + P0.T), None, np.zeros((self.dof, 0)), np.zeros((0, 0)),
-                               np.zeros((0, d)), (), self.stats.as_tuple(), tuple(self._counts))
+        P0 = 0.5 * (P0 + P0.T)
+        self._s = MappingState(X0, P0, None, P0.copy(), np.zeros((0, d)), (), self.stats.as_tuple(),
+                               tuple(self._counts))
         self._index: dict = {}
 
     # --- state ---------------------------------------------------------------------------------------------------
@@ -153,7 +162,7 @@ class MappingFilter:
     def landmark_covariances(self) -> np.ndarray:
         """Marginal covariances (N, d, d) of the estimated landmarks."""
         d, n = self.dim, len(self._s.ids)
-        B = self._s.pbb.reshape(n, d, n, d)
+        B = self._s.p[self.dof:, self.dof:].reshape(n, d, n, d)
         return np.ascontiguousarray(B[np.arange(n), :, np.arange(n), :])
 
     def map_text(self, landmark_map: Any = None, header: str = "") -> str:
@@ -181,8 +190,17 @@ class MappingFilter:
     def full_covariance(self) -> np.ndarray:
         """The covariance (DoF + d·N)² of the composite error (δx, δb_1, ..., δb_N)."""
         s = self._s
-        pxb = s.pxb if s.facc is None else s.facc @ s.pxb
-        return np.block([[s.pxx, pxb], [pxb.T, s.pbb]])
+        return self._full(s)
+
+    def _full(self, s: MappingState) -> np.ndarray:
+        """A new array: the full covariance with the pose block and the pose-landmark block brought up to date."""
+        D = self.dof
+        P = s.p.copy()
+        P[:D, :D] = s.pxx
+        if s.facc is not None:
+            P[:D, D:] = s.facc @ s.p[:D, D:]
+            P[D:, :D] = P[:D, D:].T
+        return P
 
     def save_state(self) -> MappingState:
         return self._s._replace(stats=self.stats.as_tuple(), counts=tuple(self._counts))
@@ -244,20 +262,14 @@ class MappingFilter:
                 out.append(self._augment(model, y, R, lid, landmark_map))
         return out
 
-    def _materialise(self) -> MappingState:
-        s = self._s
-        if s.facc is not None:
-            s = self._s = s._replace(pxb=s.facc @ s.pxb, facc=None)
-        return s
-
     def _update(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, b: np.ndarray,
                 k: Optional[int]) -> Correction:
-        s = self._materialise()
+        s = self._s
         D, d = self.dof, self.dim
         m = y.shape[0]
         y_pred, Hx = model.predict(s.x, b)
         z = model.innovation(y, y_pred)
-        P = np.block([[s.pxx, s.pxb], [s.pxb.T, s.pbb]])
+        P = self._full(s)
         PHt = P[:, :D] @ Hx.T
         Hb = None
         if k is not None:
@@ -275,13 +287,17 @@ class MappingFilter:
             self.stats.gated += 1
             return Correction(False, "gated", d2, m, lid)
         dx = PHt @ Ziz
-        Pn = P - PHt @ Zi @ PHt.T
-        Pn = 0.5 * (Pn + Pn.T)
-        if not (np.isfinite(dx).all() and np.isfinite(Pn).all()):
+        C = _cholesky(Zi)
+        if C is None:
             self.stats.invalid += 1
             return Correction(False, "invalid", d2, m, lid)
-        self._s = s._replace(x=s.x.rplus(dx[:D]), b=s.b + dx[D:].reshape(-1, d), pxx=Pn[:D, :D], pxb=Pn[:D, D:],
-                             pbb=Pn[D:, D:])
+        Wk = PHt @ C
+        P -= Wk @ Wk.T  # P − PHᵀ Z⁻¹ H P, in place on the fresh copy; W·Wᵀ keeps it exactly symmetric
+        if not (np.isfinite(dx).all() and np.isfinite(P).all()):
+            self.stats.invalid += 1
+            return Correction(False, "invalid", d2, m, lid)
+        self._s = s._replace(x=s.x.rplus(dx[:D]), b=s.b + dx[D:].reshape(-1, d), pxx=P[:D, :D].copy(), facc=None,
+                             p=P)
         if k is not None:
             self._s = self._s._replace(readings=self._s.readings[:k] + (self._s.readings[k] + 1,)
                                        + self._s.readings[k + 1:])
@@ -316,7 +332,7 @@ class MappingFilter:
         if len(self._s.ids) >= self.max_landmarks:
             self._counts[1] += 1
             return Correction(False, "map_full", math.nan, m, lid)
-        s = self._materialise()
+        s = self._s
         init = self._initial_landmark(model, y, R, s.x)
         A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
         if A is None:
@@ -327,14 +343,18 @@ class MappingFilter:
         Gy = A @ Hb.T @ Ri
         Gx = -Gy @ Hx
         pbb_new = Gx @ s.pxx @ Gx.T + Gy @ R @ Gy.T
-        pbx = Gx @ s.pxx
-        pb_old = Gx @ s.pxb
+        P = self._full(s)
+        n0 = P.shape[0]
+        Pn = np.empty((n0 + self.dim, n0 + self.dim))
+        Pn[:n0, :n0] = P
+        Pn[n0:, :n0] = Gx @ P[:self.dof, :]  # [P_bx, P_b,others] = G_x [P_xx, P_x,others]
+        Pn[:n0, n0:] = Pn[n0:, :n0].T
+        Pn[n0:, n0:] = 0.5 * (pbb_new + pbb_new.T)
         if self.min_separation > 0 and self._too_close(b, landmark_map):
             self._counts[2] += 1
         n = len(s.ids)
-        self._s = s._replace(
-            b=np.vstack([s.b, b[None]]), ids=s.ids + (lid,), readings=s.readings + (1,), pxb=np.hstack([s.pxb, pbx.T]),
-            pbb=np.block([[s.pbb, pb_old.T], [pb_old, 0.5 * (pbb_new + pbb_new.T)]]))
+        self._s = s._replace(b=np.vstack([s.b, b[None]]), ids=s.ids + (lid,), readings=s.readings + (1,), p=Pn,
+                             facc=None)
         self._index[lid] = n
         self._counts[0] += 1
         return Correction(False, "added", math.nan, m, lid)

@@ -1,0 +1,265 @@
+"""Mapping accuracy study (issue 16): offline map error against GTSAM on the same factor graph, live map error
+against offline, over simulated seeds; real data (Lost in the Woods, UTIAS dataset3) against the surveyed map.
+
+    python scripts/mapping_study.py sim --group se2 --seeds 20 [--json OUT.json]
+    python scripts/mapping_study.py sim --group se3 --seeds 20
+    python scripts/mapping_study.py real OUT2D/... --params OUT2D/params.yaml --map OUT2D/map.yaml
+
+``sim``: per seed a simulated run (se2: circle, se3: figure8; 30 s (--duration), odometry 50 Hz, landmarks 10 Hz, 30 random
+landmarks), then (a) ``localisation map``'s pipeline (our LM) and GTSAM's LM from the same initial values on the
+same graph (every factor a ``gtsam.CustomFactor`` with the residual and whitening of ours: motion
+Log(X_i⁻¹X_j) − u, landmark X_i⁻¹·b − y, prior Log(X̄⁻¹X_0)), map RMSE after the rigid alignment for both;
+(b) live mapping (``replay`` with ``mapping: true`` from no map): its final map RMSE, and the NEES of its
+trajectory with the first pose as the frame (initial_sigma 1e-6: the map frame is the first pose, so the world-frame
+prior uncertainty is not counted twice). ``real``: the map of a real bag offline and live against the survey
+(aligned), and ``replay`` on the saved map against ``replay`` on the surveyed map (ATE, se2/se3-aligned).
+
+GTSAM is only in the bench venv (bench/README.md); without it the GTSAM column reads n/a. Its factors are Python
+callbacks, so GTSAM's time here (~30 s per 30-s run) is not a speed comparison.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from lie_estimation.eval.maps import map_error  # noqa: E402
+from lie_estimation.lie.se2 import SE2  # noqa: E402
+from lie_estimation.pipelines.mapping import map_bag  # noqa: E402
+from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
+from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa: E402
+from lie_estimation.pipelines.smooth import smooth_bag  # noqa: E402
+from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
+from lie_estimation.smoothing.factors import LandmarkFactors, MotionFactors, PriorFactors  # noqa: E402
+from lie_estimation.smoothing.solver import SolverOptions, optimize  # noqa: E402
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# GTSAM on our graph
+# ---------------------------------------------------------------------------------------------------------------
+def _perm(group: type) -> np.ndarray:
+    """Our tangent order → GTSAM's: SE2 (x, y, θ) both; SE3 ours (ρ, θ), GTSAM (ω, v)."""
+    return np.arange(3) if group is SE2 else np.array([3, 4, 5, 0, 1, 2])
+
+
+def gtsam_landmarks(graph, group: type) -> tuple[dict, float]:
+    """Optimise ``graph`` (at its initial values) with GTSAM's LM; ({id: position}, seconds)."""
+    import gtsam
+
+    se2 = group is SE2
+    P = gtsam.Pose2 if se2 else gtsam.Pose3
+    perm = _perm(group)
+    D = group.DoF
+    sym = {}
+
+    def key(k):
+        if k not in sym:
+            sym[k] = gtsam.symbol("x", k[1]) if k[0] == "x" else gtsam.symbol("l", k[1])
+        return sym[k]
+
+    def pose(params):
+        M = group(params).matrix()
+        return gtsam.Pose2(M[0, 2], M[1, 2], np.arctan2(M[1, 0], M[0, 0])) if se2 else gtsam.Pose3(M)
+
+    values = gtsam.Values()
+    for k in graph.keys():
+        v = graph.value(k)
+        if k[0] == "x":
+            values.insert(key(k), pose(v.params))
+        else:
+            values.insert(key(k), np.asarray(v.params, dtype=np.float64))
+    fg = gtsam.NonlinearFactorGraph()
+
+    def between_log(a, b):
+        """Log(a⁻¹b) in GTSAM order and its Jacobians wrt a and b (GTSAM's tangents)."""
+        Ha, Hb = np.zeros((D, D), order="F"), np.zeros((D, D), order="F")
+        E = a.between(b, Ha, Hb)
+        HL = np.zeros((D, D), order="F")
+        r = P.Logmap(E, HL)
+        return r, HL @ Ha, HL @ Hb
+
+    for batch in graph.factors:
+        L = batch.sqrt_info
+        if isinstance(batch, MotionFactors):
+            for f, (ki, kj) in enumerate(zip(*batch.keys)):
+                u = batch.increments[f][perm]
+                noise = gtsam.noiseModel.Gaussian.SqrtInformation(L[f][:, perm])
+
+                def err(this, vals, H, u=u):
+                    a, b = vals.atPose2(this.keys()[0]) if se2 else vals.atPose3(this.keys()[0]), None
+                    b = vals.atPose2(this.keys()[1]) if se2 else vals.atPose3(this.keys()[1])
+                    r, Ja, Jb = between_log(a, b)
+                    if H is not None:
+                        H[0], H[1] = Ja, Jb
+                    return r - u
+                fg.add(gtsam.CustomFactor(noise, [key(ki), key(kj)], err))
+        elif isinstance(batch, PriorFactors):
+            for f, (k,) in enumerate(zip(*batch.keys)):
+                mean = pose(batch.mean[f].params if batch.mean.shape else batch.mean.params)
+                noise = gtsam.noiseModel.Gaussian.SqrtInformation(L[f][:, perm])
+
+                def err(this, vals, H, mean=mean):
+                    x = vals.atPose2(this.keys()[0]) if se2 else vals.atPose3(this.keys()[0])
+                    r, _, Jx = between_log(mean, x)
+                    if H is not None:
+                        H[0] = Jx
+                    return r
+                fg.add(gtsam.CustomFactor(noise, [key(k)], err))
+        elif isinstance(batch, LandmarkFactors):
+            d = group.dim
+            for f, (kx, kb) in enumerate(zip(*batch.keys)):
+                y = batch.points[f]
+                noise = gtsam.noiseModel.Gaussian.SqrtInformation(L[f])
+
+                def err(this, vals, H, y=y):
+                    x = vals.atPose2(this.keys()[0]) if se2 else vals.atPose3(this.keys()[0])
+                    b = vals.atVector(this.keys()[1])
+                    Dx, Db = np.zeros((d, D), order="F"), np.zeros((d, d), order="F")
+                    q = x.transformTo(b, Dx, Db)
+                    if H is not None:
+                        H[0], H[1] = Dx, Db
+                    return q - y
+                fg.add(gtsam.CustomFactor(noise, [key(kx), key(kb)], err))
+        else:
+            raise TypeError(f"no GTSAM form for {type(batch).__name__}")
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-5)
+    params.setAbsoluteErrorTol(1e-5)
+    t = time.perf_counter()
+    out = gtsam.LevenbergMarquardtOptimizer(fg, values, params).optimize()
+    seconds = time.perf_counter() - t
+    return {k[1]: np.asarray(out.atVector(sym[k])) for k in sym if k[0] == "b"}, seconds
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Simulated seeds
+# ---------------------------------------------------------------------------------------------------------------
+def sim_seed(group: str, seed: int, work: Path, use_gtsam: bool, duration: float = 30.0) -> dict:
+    cfg = SimulationConfig(scenario="circle" if group == "se2" else "figure8", group=group, duration=duration,
+                           odom_rate=50.0, seed=seed)
+    sim = simulate(cfg)
+    bag, truth = work / f"{group}_{seed}.mcap", work / f"{group}_{seed}_map.yaml"
+    sim.write_bag(bag, overwrite=True)
+    sim.write_map(truth, overwrite=True)
+    ref = LandmarkMap.from_file(truth)
+    params = ReplayParams(mode=group)
+    row = {"seed": seed}
+    t = time.perf_counter()
+    ours = map_bag(bag, params, reference=ref)
+    row["offline_rmse"], row["offline_s"] = ours.error.rmse, time.perf_counter() - t
+    row["landmarks"] = ours.error.common
+    if use_gtsam:
+        start = smooth_bag(bag, None, params, options=SolverOptions(max_iterations=0), mode=group)
+        ref_graph_lms, seconds = gtsam_landmarks(start.graph, start.group)
+        row["gtsam_rmse"], row["gtsam_s"] = map_error(ref_graph_lms, ref).rmse, seconds
+        # ours on the very same start (what map_bag did, checked)
+        optimize(start.graph, SolverOptions())
+        lms = {k[1]: start.graph.value(k).params for k in start.graph.keys() if k[0] == "b"}
+        row["ours_same_start_rmse"] = map_error(lms, ref).rmse
+        common = sorted(set(lms) & set(ref_graph_lms))
+        row["ours_vs_gtsam_max_m"] = float(max(np.linalg.norm(lms[j] - ref_graph_lms[j]) for j in common))
+    live_params = ReplayParams(mode=group, mapping=True, initial_sigma=1e-6)
+    t = time.perf_counter()
+    live = replay(bag, None, live_params)
+    row["live_s"] = time.perf_counter() - t
+    est = dict(zip(live.filter.landmark_ids, live.filter.landmarks))
+    row["live_rmse"] = map_error(est, ref).rmse
+    row["live_nees"] = live.report.to_dict()["nees"]["mean"]
+    row["live_ate"] = live.report.ate_position
+    return row
+
+
+def run_sim(args: argparse.Namespace) -> dict:
+    try:
+        import gtsam  # noqa: F401
+        use_gtsam = not args.no_gtsam
+    except ImportError:
+        use_gtsam = False
+        print("gtsam not importable: the GTSAM column reads n/a", file=sys.stderr)
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in range(args.seeds):
+            row = sim_seed(args.group, seed, Path(d), use_gtsam, args.duration)
+            rows.append(row)
+            print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    off = np.array([r["offline_rmse"] for r in rows])
+    live = np.array([r["live_rmse"] for r in rows])
+    out = {"group": args.group, "seeds": args.seeds, "offline_rmse_mean": float(off.mean()),
+           "live_rmse_mean": float(live.mean()), "live_over_offline_mean": float((live / off).mean()),
+           "live_over_offline_max": float((live / off).max()),
+           "live_nees_mean": float(np.mean([r["live_nees"] for r in rows]))}
+    if use_gtsam:
+        g = np.array([r["gtsam_rmse"] for r in rows])
+        out.update(gtsam_rmse_mean=float(g.mean()), ours_over_gtsam_mean=float((off / g).mean()),
+                   ours_over_gtsam_max=float((off / g).max()),
+                   ours_vs_gtsam_landmark_max_m=float(max(r["ours_vs_gtsam_max_m"] for r in rows)))
+    print(json.dumps(out, indent=2))
+    return {"summary": out, "rows": rows}
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Real data
+# ---------------------------------------------------------------------------------------------------------------
+def run_real(args: argparse.Namespace) -> dict:
+    params = ReplayParams.from_yaml(args.params)
+    survey = LandmarkMap.from_file(args.map)
+    align = "se2" if survey.dim == 2 else "se3"
+    t = time.perf_counter()
+    off = map_bag(args.bag, params, reference=survey)
+    out = {"bag": str(args.bag), "offline_rmse": off.error.rmse, "offline_max": off.error.max,
+           "landmarks": off.error.common, "offline_s": time.perf_counter() - t,
+           "smoothed_ate": off.smooth.report.ate_position}
+    with tempfile.TemporaryDirectory() as d:
+        saved = Path(d) / "map.yaml"
+        off.write(saved)
+        ev = ReplayParams.from_dict({**{k: getattr(params, k) for k in params.__dataclass_fields__},
+                                     "alignment": align})
+        on_saved = replay(args.bag, saved, ev).report.ate_position
+        on_survey = replay(args.bag, survey, ev).report.ate_position
+        out.update(ate_on_saved=on_saved, ate_on_survey=on_survey, ate_ratio=on_saved / on_survey)
+    if not args.no_live:
+        live_params = ReplayParams.from_dict({**{k: getattr(params, k) for k in params.__dataclass_fields__},
+                                              "mapping": True})
+        t = time.perf_counter()
+        live = replay(args.bag, LandmarkMap({}, dim=survey.dim), live_params)
+        est = dict(zip(live.filter.landmark_ids, live.filter.landmarks))
+        e = map_error(est, survey)
+        out.update(live_rmse=e.rmse, live_landmarks=e.common, live_s=time.perf_counter() - t,
+                   live_ate=live.report.ate_position)
+    print(json.dumps(out, indent=2))
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    s = sub.add_parser("sim")
+    s.add_argument("--group", choices=("se2", "se3"), default="se2")
+    s.add_argument("--seeds", type=int, default=20)
+    s.add_argument("--no-gtsam", action="store_true")
+    s.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
+    s.add_argument("--json", type=Path)
+    r = sub.add_parser("real")
+    r.add_argument("bag", type=Path)
+    r.add_argument("--params", type=Path, required=True)
+    r.add_argument("--map", type=Path, required=True)
+    r.add_argument("--no-live", action="store_true")
+    r.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    result = run_sim(args) if args.what == "sim" else run_real(args)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
