@@ -21,6 +21,7 @@ callbacks, so GTSAM's time here (~30 s per 30-s run) is not a speed comparison.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import tempfile
@@ -221,14 +222,12 @@ def run_real(args: argparse.Namespace) -> dict:
     with tempfile.TemporaryDirectory() as d:
         saved = Path(d) / "map.yaml"
         off.write(saved)
-        ev = ReplayParams.from_dict({**{k: getattr(params, k) for k in params.__dataclass_fields__},
-                                     "alignment": align})
+        ev = dataclasses.replace(params, alignment=align)
         on_saved = replay(args.bag, saved, ev).report.ate_position
         on_survey = replay(args.bag, survey, ev).report.ate_position
         out.update(ate_on_saved=on_saved, ate_on_survey=on_survey, ate_ratio=on_saved / on_survey)
     if not args.no_live:
-        live_params = ReplayParams.from_dict({**{k: getattr(params, k) for k in params.__dataclass_fields__},
-                                              "mapping": True})
+        live_params = dataclasses.replace(params, mapping=True)
         t = time.perf_counter()
         live = replay(args.bag, LandmarkMap({}, dim=survey.dim), live_params)
         est = dict(zip(live.filter.landmark_ids, live.filter.landmarks))
@@ -237,6 +236,89 @@ def run_real(args: argparse.Namespace) -> dict:
                    live_ate=live.report.ate_position)
     print(json.dumps(out, indent=2))
     return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Id-less readings with clutter
+# ---------------------------------------------------------------------------------------------------------------
+def idless_seed(group: str, seed: int, work: Path, clutter: float, duration: float) -> dict:
+    """One simulated world driven with ids and without (plus clutter): association correctness, spurious
+    landmarks, ATE ratio. A reading is correct when it updates the landmark it came from (an automatic id counts
+    as the true landmark most of its readings came from), or, for clutter, when it updates nothing."""
+    from lie_estimation.filter.association import NO_ID
+    from lie_estimation.filter.assembly import make_filter
+    from lie_estimation.pipelines.replay import initial_state, read_bag, run_filter
+
+    base = dict(scenario="circle" if group == "se2" else "figure8", group=group, duration=duration,
+                odom_rate=50.0, seed=seed)
+    row = {"seed": seed}
+    ref = None
+    for name, extra in (("ids", {}), ("idless", {"clutter": clutter, "no_ids": True})):
+        sim = simulate(SimulationConfig(**base, **extra))
+        bag = work / f"{group}_{seed}_{name}.mcap"
+        sim.write_bag(bag, overwrite=True)
+        if ref is None:
+            ref = LandmarkMap.from_arrays(sim.landmark_ids, sim.landmark_positions)
+        params = ReplayParams(mode=group, mapping=True, initial_sigma=1e-6)
+        G = SE2 if group == "se2" else __import__("lie_estimation.lie.se3", fromlist=["SE3"]).SE3
+        ev = read_bag(bag, LandmarkMap({}, dim=G.dim), params, G)
+        X0, P0 = initial_state(G, params, ev.ground_truth)
+        got: list = []
+        tl = make_filter(G, params, LandmarkMap({}, dim=G.dim), X0, P0,
+                         callback=lambda e: got.append(e) if e.kind == "landmarks" and not e.revised else None)
+        run = run_filter(ev.events, tl)
+        f = tl.eskf
+        from lie_estimation.eval.metrics import evaluate
+        rep = evaluate(run.estimates, ev.ground_truth)
+        row[f"{name}_ate"] = rep.ate_position
+        row[f"{name}_landmarks"] = len(f.landmark_ids)
+        if name == "ids":
+            row["ids_map_rmse"] = map_error(dict(zip(f.landmark_ids, f.landmarks)), ref).rmse
+        else:
+            readings = [r for r in sim.readings if r.published]
+            votes: dict = {}
+            pairs = []
+            for r, e in zip(readings, got):
+                truth = list(r.ids[:len(r.ids) - r.clutter]) + [-1] * r.clutter
+                for t, c in zip(truth, e.corrections):
+                    assigned = c.id if c.reason in ("accepted", "gated", "added") and c.id != NO_ID else None
+                    pairs.append((int(t), assigned))
+                    if assigned is not None and t >= 0:
+                        votes.setdefault(assigned, {}).setdefault(int(t), 0)
+                        votes[assigned][int(t)] += 1
+            owner = {a: max(v, key=v.get) for a, v in votes.items()}
+            ok = sum(1 for t, a in pairs if (a is None and t < 0) or (a is not None and owner.get(a) == t))
+            used = [(t, a) for t, a in pairs if a is not None]
+            row["readings"], row["clutter_readings"] = len(pairs), sum(1 for t, _ in pairs if t < 0)
+            row["correct_fraction_all"] = ok / len(pairs)
+            row["correct_fraction_used"] = sum(1 for t, a in used if owner.get(a) == t) / max(1, len(used))
+            row["unused_true_readings"] = sum(1 for t, a in pairs if a is None and t >= 0)
+            row["spurious_landmarks"] = sum(1 for a in f.landmark_ids
+                                            if a not in owner or sum(votes.get(a, {}).values()) < 3)
+            row["duplicate_landmarks"] = len(owner) - len(set(owner.values()))
+            row["counts"] = f.counts
+            est = {owner[a]: b for a, b in zip(f.landmark_ids, f.landmarks) if a in owner}
+            row["idless_map_rmse"] = map_error(est, ref).rmse
+    row["ate_ratio"] = row["idless_ate"] / row["ids_ate"]
+    return row
+
+
+def run_idless(args: argparse.Namespace) -> dict:
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in range(args.seeds):
+            row = idless_seed(args.group, seed, Path(d), args.clutter, args.duration)
+            rows.append(row)
+            print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+    keys = ("correct_fraction_all", "correct_fraction_used", "ate_ratio", "spurious_landmarks",
+            "duplicate_landmarks", "idless_map_rmse", "ids_map_rmse")
+    out = {"group": args.group, "seeds": args.seeds, "clutter": args.clutter,
+           **{f"{k}_mean": float(np.mean([r[k] for r in rows])) for k in keys},
+           "correct_fraction_all_min": float(min(r["correct_fraction_all"] for r in rows)),
+           "ate_ratio_max": float(max(r["ate_ratio"] for r in rows)),
+           "spurious_landmarks_total": int(sum(r["spurious_landmarks"] for r in rows))}
+    print(json.dumps(out, indent=2))
+    return {"summary": out, "rows": rows}
 
 
 def main() -> int:
@@ -248,6 +330,12 @@ def main() -> int:
     s.add_argument("--no-gtsam", action="store_true")
     s.add_argument("--duration", type=float, default=30.0, help="seconds per run (default 30)")
     s.add_argument("--json", type=Path)
+    i = sub.add_parser("idless")
+    i.add_argument("--group", choices=("se2", "se3"), default="se2")
+    i.add_argument("--seeds", type=int, default=10)
+    i.add_argument("--clutter", type=float, default=0.05)
+    i.add_argument("--duration", type=float, default=30.0)
+    i.add_argument("--json", type=Path)
     r = sub.add_parser("real")
     r.add_argument("bag", type=Path)
     r.add_argument("--params", type=Path, required=True)
@@ -255,7 +343,7 @@ def main() -> int:
     r.add_argument("--no-live", action="store_true")
     r.add_argument("--json", type=Path)
     args = ap.parse_args()
-    result = run_sim(args) if args.what == "sim" else run_real(args)
+    result = {"sim": run_sim, "idless": run_idless, "real": run_real}[args.what](args)
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

@@ -117,11 +117,12 @@ def run(args: argparse.Namespace) -> int:
     if args.tum is not None:
         write_tum(args.tum, result.run.estimates, overwrite=args.force)
     if args.map_output is not None:
+        from lie_estimation.filter.mapping import map_text  # deferred: only for --map-output
         from lie_estimation.io.atomic import write_text  # deferred: only for --map-output
 
         n = len(result.filter.landmark_ids)
-        write_text(args.map_output, result.filter.map_text(
-            result.landmark_map if len(result.landmark_map) else None,
+        write_text(args.map_output, map_text(
+            result.filter, result.landmark_map if len(result.landmark_map) else None,
             header=f"# Landmark map built live by `localisation replay` from {args.bag.name}: {n} estimated"),
             overwrite=args.force)
     if args.plot is not None:

@@ -71,6 +71,9 @@ _OPTIONS: list[tuple[str, list[Option]]] = [
         _number("--outlier-magnitude", "M", "outlier displacement"),
         _number("--dropout", "F", "fraction of landmark messages not published"),
         _number("--latency", "S", "landmark messages are logged this late", name="landmark_latency"),
+        _number("--clutter", "F", "false readings (id 2^32-1) per message, a fraction of its true ones"),
+        ("--no-ids", "no_ids", dict(action="store_true", help="write every reading without id (id 2^32-1; "
+                                    "docs/mapping.md)")),
     ]),
 ]
 

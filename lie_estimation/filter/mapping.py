@@ -50,15 +50,22 @@ from ..sensors.cartesian import CartesianLandmarkModel
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import triangulate
 from ..io.map_estimates import estimated_map_text
+from .association import NO_ID, associate, drop_stale, tentative_sighting
 from .eskf import Correction, FilterStats, gate_threshold, measurement_dim
 from .linalg import inverse_pd, landmark_inputs
 from .process import BodyTwistModel, ProcessModel
 
-__all__ = ["MappingFilter", "MappingState", "MAPPING_COUNTERS", "landmark_jacobian", "mapping_filter"]
+__all__ = ["MappingFilter", "MappingState", "MAPPING_COUNTERS", "AUTO_ID_START", "landmark_jacobian",
+           "mapping_filter", "map_text"]
 
-MAPPING_COUNTERS = ("added", "map_full", "too_close", "init_failed")
+MAPPING_COUNTERS = ("added", "map_full", "too_close", "init_failed", "associated", "tentative", "promoted",
+                    "tentative_dropped")
 """Counters of the mapping: landmarks added to the state, new ids refused at ``max_landmarks``, new landmarks
-closer than ``min_separation`` to another, readings from which no landmark could be initialised."""
+closer than ``min_separation`` to another, readings from which no landmark could be initialised; for id-less
+readings (:mod:`lie_estimation.filter.association`): associated by JCBB, left to the tentative list, tentative
+landmarks promoted to the map (with a new id from :data:`AUTO_ID_START`), tentative ones dropped unconfirmed."""
+AUTO_ID_START = 1_000_000_000
+"""The first id given to a landmark found among id-less readings (above every map id in use: max + 1)."""
 
 _GN_ITERATIONS = 3
 
@@ -79,6 +86,10 @@ class MappingState(NamedTuple):
     counts: tuple
     readings: tuple = ()
     """Per estimated landmark, the readings it rests on (the one that created it and the accepted updates)."""
+    tentative: tuple = ()
+    """Unconfirmed landmarks from id-less readings: (position, covariance, sightings, last message)."""
+    messages: int = 0
+    """Landmark messages processed (the tentative list's clock)."""
 
 
 def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
@@ -155,6 +166,11 @@ class MappingFilter:
         return self._s.ids
 
     @property
+    def landmark_readings(self) -> tuple:
+        """Per estimated landmark, the readings it rests on."""
+        return self._s.readings
+
+    @property
     def landmarks(self) -> np.ndarray:
         """Positions (N, d) of the estimated landmarks, in the order of :attr:`landmark_ids`."""
         return self._s.b
@@ -164,18 +180,6 @@ class MappingFilter:
         d, n = self.dim, len(self._s.ids)
         B = self._s.p[self.dof:, self.dof:].reshape(n, d, n, d)
         return np.ascontiguousarray(B[np.arange(n), :, np.arange(n), :])
-
-    def map_text(self, landmark_map: Any = None, header: str = "") -> str:
-        """The map file (:mod:`lie_estimation.io.map_estimates`) of the fixed landmarks of ``landmark_map`` (without
-        covariance) and the estimated ones (with their marginal covariance and readings), sorted by id."""
-        fixed = {} if landmark_map is None else {int(j): landmark_map[int(j)] for j in landmark_map}
-        est = dict(zip(self._s.ids, self._s.b))
-        every = {**fixed, **est}
-        ids = sorted(every)
-        pos = np.array([every[j] for j in ids], dtype=np.float64).reshape(len(ids), self.dim)
-        covs = dict(zip(self._s.ids, self.landmark_covariances()))
-        frame = landmark_map.frame_id if landmark_map is not None else "map"
-        return estimated_map_text(frame, ids, pos, covs, dict(zip(self._s.ids, self._s.readings)), header)
 
     @property
     def counts(self) -> dict:
@@ -246,7 +250,8 @@ class MappingFilter:
         model = self.landmark_model if model is None else model
         dim = measurement_dim(model, landmark_map)
         ids_l, pts_l, covs_l = landmark_inputs(ids, points, covs, dim, False)
-        out = []
+        out: list = []
+        idless = []
         for lid, y, R in zip(ids_l, pts_l, covs_l):
             if R is None or not model.valid(y):
                 self.stats.invalid += 1
@@ -254,13 +259,64 @@ class MappingFilter:
                 continue
             y = np.array(y, dtype=np.float64)
             known = landmark_map.get(lid) if landmark_map is not None else None
-            if known is not None:
+            if lid == NO_ID:
+                idless.append((len(out), y, R))
+                out.append(None)
+            elif known is not None:
                 out.append(self._update(model, y, R, lid, np.array(known), None))
             elif lid in self._index:
                 out.append(self._update(model, y, R, lid, self._s.b[self._index[lid]], self._index[lid]))
             else:
                 out.append(self._augment(model, y, R, lid, landmark_map))
+        if idless:
+            for (n, _, _), c in zip(idless, self._idless(model, idless, landmark_map)):
+                out[n] = c
+        self._s = self._s._replace(messages=self._s.messages + 1)
         return out
+
+    def _idless(self, model: Any, readings: list, landmark_map: Any) -> list[Correction]:
+        """JCBB of the id-less readings against every landmark, updates with the pairings, the tentative list for
+        the rest (:mod:`lie_estimation.filter.association`)."""
+        s = self._s
+        tentative, dropped = drop_stale(s.tentative, s.messages)
+        self._counts[7] += dropped
+        self._s = s = s._replace(tentative=tentative)
+        fixed = [] if landmark_map is None else [j for j in landmark_map.ids.tolist() if j != NO_ID]
+        cand = fixed + list(s.ids)
+        pos = np.array([landmark_map[j] for j in fixed] + list(s.b), dtype=np.float64).reshape(len(cand), self.dim)
+        cols = np.array([-1] * len(fixed) + [self.dof + self.dim * k for k in range(len(s.ids))], dtype=np.int64)
+        ys = np.array([y for _, y, _ in readings])
+        Rs = np.array([R for _, _, R in readings])
+        pairing = associate(s.x, self._full(s), model, ys, Rs, pos, cols, self.gate_probability)
+        out = []
+        for (_, y, R), a in zip(readings, pairing):
+            if a < 0:
+                out.append(self._sighting(model, y, R, landmark_map, cand))
+                continue
+            lid = cand[a]
+            self._counts[4] += 1
+            k = self._index.get(lid)
+            b = np.array(landmark_map[lid]) if k is None else self._s.b[k]
+            out.append(self._update(model, y, R, lid, b, k))
+        return out
+
+    def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list) -> Correction:
+        """An unassociated id-less reading into the tentative list; a confirmed entry becomes a landmark."""
+        s = self._s
+        init = self._initial_landmark(model, y, R, s.x)
+        A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
+        if A is None:
+            self._counts[3] += 1
+            return Correction(False, "invalid", math.nan, len(y), NO_ID)
+        b, Hx, Hb, Ri = init
+        Gx = -A @ Hb.T @ Ri @ Hx
+        tentative, confirmed, _ = tentative_sighting(s.tentative, s.messages, b, Gx @ s.pxx @ Gx.T + A)
+        self._s = s._replace(tentative=tentative)
+        if not confirmed:
+            self._counts[5] += 1
+            return Correction(False, "tentative", math.nan, len(y), NO_ID)
+        self._counts[6] += 1
+        return self._augment(model, y, R, max([AUTO_ID_START - 1] + ids + list(self._s.ids)) + 1, landmark_map)
 
     def _update(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, b: np.ndarray,
                 k: Optional[int]) -> Correction:
@@ -350,7 +406,7 @@ class MappingFilter:
         Pn[n0:, :n0] = Gx @ P[:self.dof, :]  # [P_bx, P_b,others] = G_x [P_xx, P_x,others]
         Pn[:n0, n0:] = Pn[n0:, :n0].T
         Pn[n0:, n0:] = 0.5 * (pbb_new + pbb_new.T)
-        if self.min_separation > 0 and self._too_close(b, landmark_map):
+        if self.min_separation > 0 and _too_close(b, self._s.b, landmark_map, self.min_separation):
             self._counts[2] += 1
         n = len(s.ids)
         self._s = s._replace(b=np.vstack([s.b, b[None]]), ids=s.ids + (lid,), readings=s.readings + (1,), p=Pn,
@@ -359,12 +415,29 @@ class MappingFilter:
         self._counts[0] += 1
         return Correction(False, "added", math.nan, m, lid)
 
-    def _too_close(self, b: np.ndarray, landmark_map: Any) -> bool:
-        others = [self._s.b]
-        if landmark_map is not None and len(landmark_map):
-            others.append(np.asarray(landmark_map.positions))
-        pts = np.vstack(others)
-        return bool(len(pts)) and float(np.min(np.linalg.norm(pts - b, axis=1))) < self.min_separation
+
+
+def _too_close(b: np.ndarray, estimated: np.ndarray, landmark_map: Any, distance: float) -> bool:
+    """Whether ``b`` lies within ``distance`` of an estimated or a mapped landmark."""
+    others = [estimated]
+    if landmark_map is not None and len(landmark_map):
+        others.append(np.asarray(landmark_map.positions))
+    pts = np.vstack(others)
+    return bool(len(pts)) and float(np.min(np.linalg.norm(pts - b, axis=1))) < distance
+
+
+def map_text(f: MappingFilter, landmark_map: Any = None, header: str = "") -> str:
+    """The map file (:mod:`lie_estimation.io.map_estimates`) of a mapping filter: the fixed landmarks of
+    ``landmark_map`` (without covariance) and the estimated ones (with their marginal covariance and readings),
+    sorted by id."""
+    fixed = {} if landmark_map is None else {int(j): landmark_map[int(j)] for j in landmark_map}
+    est = dict(zip(f.landmark_ids, f.landmarks))
+    every = {**fixed, **est}
+    ids = sorted(every)
+    pos = np.array([every[j] for j in ids], dtype=np.float64).reshape(len(ids), f.dim)
+    covs = dict(zip(f.landmark_ids, f.landmark_covariances()))
+    frame = landmark_map.frame_id if landmark_map is not None else "map"
+    return estimated_map_text(frame, ids, pos, covs, dict(zip(f.landmark_ids, f.landmark_readings)), header)
 
 
 def mapping_filter(params: Any, X0: LieGroup, P0: Any, landmark_model: Any, landmark_map: Any) -> MappingFilter:

@@ -1,0 +1,175 @@
+"""Data association for readings without ids: individual Mahalanobis gating, then joint compatibility branch and
+bound (JCBB, Neira & Tardós 2001), and the tentative list that new landmarks must pass before they enter the map.
+
+A reading carries no id when its ``id`` field holds :data:`NO_ID` (2³²−1, the largest UINT32: documented in
+``docs/bag_schema.md``; a map may not use that id for a landmark of its own while association is on).
+
+JCBB. Given k readings and c candidate landmarks with the individual squared Mahalanobis distances
+d²_ij = ν_ijᵀ S_ij⁻¹ ν_ij (∞ where outside the χ²(m) gate), find the hypothesis (reading i ↦ landmark j or none,
+each landmark used at most once) with the most pairings whose *joint* innovation passes the χ²(Σm) gate:
+the stacked ν with S = H P Hᵀ + R over all its pairings, so that a set of pairings that are each plausible but
+together imply inconsistent pose corrections is rejected (the point of JCBB over nearest neighbour). Ties in the
+number of pairings go to the smaller joint d². Depth-first over the readings, fewest candidates first, with the
+bound "pairings so far + readings left ≤ best": exact, with a cap on the joint tests (``max_tests``) after which
+the best hypothesis found so far is returned.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional, Sequence
+
+import numpy as np
+
+from ..lie.base import LieGroup
+from .eskf import gate_threshold
+
+__all__ = ["NO_ID", "jcbb", "associate", "CONFIRMATIONS", "TENTATIVE_TIMEOUT"]
+
+NO_ID = 2**32 - 1
+"""The id of a reading that has none (the largest UINT32)."""
+
+CONFIRMATIONS = 3
+"""Sightings (in distinct messages) a tentative landmark needs before it enters the map."""
+TENTATIVE_TIMEOUT = 20
+"""Landmark messages after its last sighting at which an unconfirmed tentative landmark is dropped."""
+
+
+def jcbb(individual: np.ndarray, joint: Callable[[Sequence[tuple[int, int]]], float],
+         threshold: Callable[[int], float], max_tests: int = 5000) -> list[int]:
+    """The JCBB hypothesis: per reading the index of its landmark, or -1.
+
+    ``individual`` (k, c): individual d² (``inf`` for incompatible pairs); ``joint(pairs)`` the joint d² of a list of
+    (reading, landmark) pairs; ``threshold(n)`` the gate of a joint test with ``n`` pairs.
+    """
+    k, c = individual.shape
+    order = sorted(range(k), key=lambda i: int(np.isfinite(individual[i]).sum()))
+    options = {i: [int(j) for j in np.argsort(individual[i]) if np.isfinite(individual[i, j])] for i in range(k)}
+    best: list = [[], np.inf]
+    tests = [0]
+
+    def visit(depth: int, pairs: list, used: set, d2: float) -> None:
+        if len(pairs) + (k - depth) < len(best[0]) or (len(pairs) + (k - depth) == len(best[0]) and d2 >= best[1]):
+            return
+        if depth == k:
+            best[0], best[1] = list(pairs), d2
+            return
+        i = order[depth]
+        for j in options[i]:
+            if j in used or tests[0] >= max_tests:
+                continue
+            tests[0] += 1
+            cand = pairs + [(i, j)]
+            dj = joint(cand)
+            if dj <= threshold(len(cand)):
+                used.add(j)
+                visit(depth + 1, cand, used, dj)
+                used.discard(j)
+        visit(depth + 1, pairs, used, d2)  # reading i unpaired
+
+    if k and c:
+        visit(0, [], set(), 0.0)
+    out = [-1] * k
+    for i, j in best[0]:
+        out[i] = j
+    return out
+
+
+
+def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.ndarray, positions: np.ndarray,
+              columns: np.ndarray, gate_probability: Optional[float]) -> list[int]:
+    """JCBB of readings ``ys`` (k, m) with noise ``Rs`` (k, m, m) against landmarks ``positions`` (c, d) of a filter
+    with pose X and covariance P (pose first): ``columns`` (c,) the column of each landmark's block in P, or -1 for
+    a fixed (mapped) landmark. Returns per reading the index of its landmark, or -1."""
+    k, c = len(ys), len(positions)
+    if not k or not c:
+        return [-1] * k
+    D = X.DoF
+    d = positions.shape[1]
+    m = ys.shape[1]
+    yp, Hx = model.predict(X, positions)  # batched over the landmarks: (c, m), (c, m, D)
+    yp, Hx = np.asarray(yp).reshape(c, m), np.asarray(Hx).reshape(c, m, D)
+    R_X = X.rotation.matrix()
+    Hb = -Hx[:, :, :d] @ R_X.T  # the landmark Jacobian of every built-in model (lie_estimation.filter.mapping)
+    # H over the full state, one row block per candidate, as (columns index, block) pairs
+    est = columns >= 0
+    Pxx = P[:D, :D]
+    S0 = Hx @ Pxx @ np.swapaxes(Hx, 1, 2)  # (c, m, m)
+    if est.any():
+        cols = columns[est][:, None] + np.arange(d)[None]
+        Pxb = np.stack([P[:D, cc] for cc in cols])            # (e, D, d)
+        Pbb = np.stack([P[np.ix_(cc, cc)] for cc in cols])     # (e, d, d)
+        He, Hbe = Hx[est], Hb[est]
+        cross = He @ Pxb @ np.swapaxes(Hbe, 1, 2)
+        S0[est] += cross + np.swapaxes(cross, 1, 2) + Hbe @ Pbb @ np.swapaxes(Hbe, 1, 2)
+    ind = np.full((k, c), np.inf)
+    gate1 = gate_threshold(gate_probability, m)
+    nus = np.empty((k, c, m))
+    for i in range(k):
+        nu = np.array([model.innovation(ys[i], yp[j]) for j in range(c)])
+        nus[i] = nu
+        S = S0 + Rs[i]
+        try:
+            d2 = np.einsum("ca,ca->c", nu, np.linalg.solve(S, nu[..., None])[..., 0])
+        except np.linalg.LinAlgError:
+            continue
+        ind[i] = np.where(d2 <= gate1, d2, np.inf)
+
+    def rows(j: int) -> tuple[np.ndarray, np.ndarray]:
+        """The candidate's H restricted to the columns it touches, and those columns."""
+        if columns[j] < 0:
+            return Hx[j], np.arange(D)
+        return np.hstack([Hx[j], Hb[j]]), np.concatenate([np.arange(D), columns[j] + np.arange(d)])
+
+    def joint(pairs: list) -> float:
+        cols = np.unique(np.concatenate([rows(j)[1] for _, j in pairs]))
+        where = {int(col): n for n, col in enumerate(cols)}
+        H = np.zeros((m * len(pairs), len(cols)))
+        nu = np.empty(m * len(pairs))
+        Rb = np.zeros((m * len(pairs),) * 2)
+        for n, (i, j) in enumerate(pairs):
+            h, cc = rows(j)
+            H[n * m:(n + 1) * m, [where[int(x)] for x in cc]] = h
+            nu[n * m:(n + 1) * m] = nus[i, j]
+            Rb[n * m:(n + 1) * m, n * m:(n + 1) * m] = Rs[i]
+        S = H @ P[np.ix_(cols, cols)] @ H.T + Rb
+        try:
+            return float(nu @ np.linalg.solve(S, nu))
+        except np.linalg.LinAlgError:
+            return np.inf
+
+    return jcbb(ind, joint, lambda n: gate_threshold(gate_probability, m * n))
+
+
+def tentative_sighting(tentative: tuple, message: int, b: np.ndarray, C: np.ndarray,
+                       probability: Optional[float] = 0.99) -> tuple[tuple, bool, Optional[tuple]]:
+    """One unassociated reading's world-frame point ``b`` with covariance ``C`` against the tentative list
+    ``tentative`` (entries (position, covariance, sightings, last message)): fused (information-weighted) into
+    the nearest entry within the χ²(d) gate not already seen in this ``message``, or added as a new entry.
+    Returns (new list, whether an entry reached :data:`CONFIRMATIONS` — it is then removed —, that entry)."""
+    gate = gate_threshold(probability, len(b))
+    best, best_d2 = -1, np.inf
+    for t, (pos, cov, _, last) in enumerate(tentative):
+        if last == message:
+            continue
+        diff = b - pos
+        try:
+            d2 = float(diff @ np.linalg.solve(cov + C, diff))
+        except np.linalg.LinAlgError:
+            continue
+        if d2 <= gate and d2 < best_d2:
+            best, best_d2 = t, d2
+    if best < 0:
+        return tentative + ((b, C, 1, message),), False, None
+    pos, cov, hits, _ = tentative[best]
+    K = cov @ np.linalg.inv(cov + C)
+    entry = (pos + K @ (b - pos), cov - K @ cov, hits + 1, message)
+    rest = tentative[:best] + tentative[best + 1:]
+    if entry[2] >= CONFIRMATIONS:
+        return rest, True, entry
+    return rest[:best] + (entry,) + rest[best:], False, None
+
+
+def drop_stale(tentative: tuple, message: int) -> tuple[tuple, int]:
+    """The entries seen within :data:`TENTATIVE_TIMEOUT` messages, and how many were dropped."""
+    kept = tuple(e for e in tentative if message - e[3] <= TENTATIVE_TIMEOUT)
+    return kept, len(tentative) - len(kept)
