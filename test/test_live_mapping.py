@@ -154,3 +154,64 @@ def test_replay_map_output_writes_the_map_with_a_partial_map_fixed(run, tmp_path
         ReplayParams(mapping=True, max_landmarks=-1)
     with pytest.raises(ValueError, match="mapping"):
         ReplayParams(mapping="yes")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Readings without ids (issue 16 §3)
+# ---------------------------------------------------------------------------------------------------------------
+def test_jcbb_rejects_pairings_that_are_only_individually_compatible():
+    from lie_estimation.filter.association import jcbb
+
+    # two readings, two landmarks; every pair passes the individual gate, and reading 0 is nearest to landmark 0
+    # and so is reading 1: nearest neighbour would pair both with 0. Jointly, {0→0, 1→1} is inconsistent (say the
+    # two corrections pull the pose apart) while {0→1, 1→0} is consistent.
+    ind = np.array([[0.5, 1.0], [0.4, 1.2]])
+
+    def joint(pairs):
+        if set(pairs) >= {(0, 0), (1, 1)}:
+            return 100.0
+        return sum(ind[i, j] for i, j in pairs)
+
+    assert jcbb(ind, joint, lambda n: 5.99 * n) == [1, 0]
+    # nothing compatible: nothing paired
+    assert jcbb(np.full((2, 2), np.inf), joint, lambda n: 5.99 * n) == [-1, -1]
+
+
+def test_simulator_id_less_and_clutter_options_leave_the_true_readings_alone():
+    base = dict(duration=5.0, odom_rate=50.0, seed=3)
+    plain = simulate(SimulationConfig(**base))
+    other = simulate(SimulationConfig(**base, clutter=0.2, no_ids=True))
+    assert np.array_equal(plain.twists, other.twists)
+    n = 0
+    for a, b in zip(plain.readings, other.readings):
+        k = len(a.ids)
+        assert np.array_equal(a.ids, b.ids[:k]) and np.array_equal(a.points, b.points[:k])
+        assert b.clutter == len(b.ids) - k and np.all(b.ids[k:] == 2**32 - 1)
+        n += b.clutter
+    assert n > 0
+
+
+def test_id_less_readings_with_clutter_build_the_map_without_spurious_landmarks(tmp_path):
+    from lie_estimation.filter.association import NO_ID
+
+    world = dict(scenario="circle", group="se2", duration=12.0, odom_rate=20.0, seed=4, layout="grid",
+                 box=(-8, -8, 8, 8), grid_spacing=4.0)
+    ids_sim = simulate(SimulationConfig(**world))
+    sim = simulate(SimulationConfig(**world, clutter=0.05, no_ids=True))
+    ids_sim.write_bag(tmp_path / "ids.mcap")
+    sim.write_bag(tmp_path / "noid.mcap")
+    truth = LandmarkMap.from_arrays(sim.landmark_ids, sim.landmark_positions)
+    p = ReplayParams(mapping=True, mode="se2", initial_sigma=1e-6)
+    with_ids = replay(tmp_path / "ids.mcap", None, p)
+    r = replay(tmp_path / "noid.mcap", None, p)
+    f = r.filter
+    assert sum(x.clutter for x in sim.readings) > 0
+    assert len(f.landmark_ids) == len(with_ids.filter.landmark_ids)
+    assert all(j >= 1_000_000_000 and j != NO_ID for j in f.landmark_ids)
+    # every landmark of the map is a true one: each lies near a true landmark, none near another's match
+    near = [int(np.argmin(np.linalg.norm(truth.positions - b, axis=1))) for b in f.landmarks]
+    assert len(set(near)) == len(near)
+    est = {int(truth.ids[k]): b for k, b in zip(near, f.landmarks)}
+    assert map_error(est, truth, "none").rmse < 0.1
+    assert r.report.counters["gated"] == 0
+    assert r.report.ate_position <= 1.2 * with_ids.report.ate_position

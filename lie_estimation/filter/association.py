@@ -105,7 +105,7 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
     gate1 = gate_threshold(gate_probability, m)
     nus = np.empty((k, c, m))
     for i in range(k):
-        nu = np.array([model.innovation(ys[i], yp[j]) for j in range(c)])
+        nu = np.asarray(model.innovation(np.broadcast_to(ys[i], yp.shape), yp), dtype=np.float64).reshape(c, m)
         nus[i] = nu
         S = S0 + Rs[i]
         try:
