@@ -36,7 +36,7 @@ from lie_estimation.eval.maps import map_error  # noqa: E402
 from lie_estimation.lie.se2 import SE2  # noqa: E402
 from lie_estimation.pipelines.mapping import map_bag  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
-from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa: E402
+from lie_estimation.pipelines.simulate import IdlessSimulationConfig, SimulationConfig, simulate  # noqa: E402
 from lie_estimation.pipelines.smooth import smooth_bag  # noqa: E402
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
 from lie_estimation.smoothing.factors import LandmarkFactors, MotionFactors, PriorFactors  # noqa: E402
@@ -254,7 +254,7 @@ def idless_seed(group: str, seed: int, work: Path, clutter: float, duration: flo
     row = {"seed": seed}
     ref = None
     for name, extra in (("ids", {}), ("idless", {"clutter": clutter, "no_ids": True})):
-        sim = simulate(SimulationConfig(**base, **extra))
+        sim = simulate(IdlessSimulationConfig(**base, **extra) if extra else SimulationConfig(**base))
         bag = work / f"{group}_{seed}_{name}.mcap"
         sim.write_bag(bag, overwrite=True)
         if ref is None:

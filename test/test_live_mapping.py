@@ -18,7 +18,7 @@ from lie_estimation.lie.se2 import SE2  # noqa: E402
 from lie_estimation.lie.se3 import SE3  # noqa: E402
 from lie_estimation.pipelines.mapping import map_bag  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
-from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa: E402
+from lie_estimation.pipelines.simulate import IdlessSimulationConfig, SimulationConfig, simulate  # noqa: E402
 from lie_estimation.sensors.cartesian import CartesianLandmarkModel  # noqa: E402
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
 from lie_estimation.sensors.polar import PolarLandmarkModel, cartesian_to_polar  # noqa: E402
@@ -180,7 +180,7 @@ def test_jcbb_rejects_pairings_that_are_only_individually_compatible():
 def test_simulator_id_less_and_clutter_options_leave_the_true_readings_alone():
     base = dict(duration=5.0, odom_rate=50.0, seed=3)
     plain = simulate(SimulationConfig(**base))
-    other = simulate(SimulationConfig(**base, clutter=0.2, no_ids=True))
+    other = simulate(IdlessSimulationConfig(**base, clutter=0.2, no_ids=True))
     assert np.array_equal(plain.twists, other.twists)
     n = 0
     for a, b in zip(plain.readings, other.readings):
@@ -197,7 +197,7 @@ def test_id_less_readings_with_clutter_build_the_map_without_spurious_landmarks(
     world = dict(scenario="circle", group="se2", duration=12.0, odom_rate=20.0, seed=4, layout="grid",
                  box=(-8, -8, 8, 8), grid_spacing=4.0)
     ids_sim = simulate(SimulationConfig(**world))
-    sim = simulate(SimulationConfig(**world, clutter=0.05, no_ids=True))
+    sim = simulate(IdlessSimulationConfig(**world, clutter=0.05, no_ids=True))
     ids_sim.write_bag(tmp_path / "ids.mcap")
     sim.write_bag(tmp_path / "noid.mcap")
     truth = LandmarkMap.from_arrays(sim.landmark_ids, sim.landmark_positions)

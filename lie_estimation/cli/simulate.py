@@ -7,11 +7,12 @@ import dataclasses
 from pathlib import Path
 
 from lie_estimation.lie import GROUPS
-from lie_estimation.pipelines.simulate import SCENARIOS, SimulationConfig, simulate
+from lie_estimation.pipelines.simulate import SCENARIOS, IdlessSimulationConfig, SimulationConfig, simulate
 
 from . import COMMANDS, CommandError, output_plan
 
 _D = SimulationConfig()
+_IDLESS = IdlessSimulationConfig()
 
 Option = tuple[str, str, dict]
 
@@ -103,7 +104,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     for title, options in _OPTIONS:
         g = p.add_argument_group(title)
         for flag, name, kw in options:
-            g.add_argument(flag, dest=name, default=getattr(_D, name), **kw)
+            g.add_argument(flag, dest=name, default=getattr(_D, name, getattr(_IDLESS, name, None)), **kw)
     return p
 
 
@@ -112,6 +113,9 @@ def config_from_args(args: argparse.Namespace) -> SimulationConfig:
     values = {name: getattr(args, name) for _, opts in _OPTIONS for _, name, _ in opts}
     if values["box"] is not None:
         values["box"] = tuple(values["box"])
+    extra = {name: values.pop(name) for name in ("clutter", "no_ids")}
+    if any(extra.values()):  # the options of IdlessSimulationConfig: a plain config (and bag) without them
+        return IdlessSimulationConfig(**dataclasses.asdict(dataclasses.replace(_D, **values)), **extra)
     return dataclasses.replace(_D, **values)
 
 

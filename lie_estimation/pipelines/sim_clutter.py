@@ -1,9 +1,7 @@
-"""The simulator's clutter and id-less options (``SimulationConfig.clutter``, ``no_ids``; docs/mapping.md), kept out
-of :mod:`lie_estimation.pipelines.simulate` so that the draws of every other option stay where they were."""
+"""The simulator's clutter (``IdlessSimulationConfig.clutter``; docs/mapping.md): the false readings' draws."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
@@ -11,17 +9,7 @@ import numpy as np
 
 from ..lie.kernels import PORTABLE as _P
 
-__all__ = ["clutter_points", "provenance"]
-
-
-def provenance(cfg: Any) -> dict:
-    """The config as written into the bag; the clutter / id-less options only when on, so that the bags of every
-    other config are byte for byte what they were before the options existed."""
-    d = dataclasses.asdict(cfg)
-    for name in ("clutter", "no_ids"):
-        if not d[name]:
-            del d[name]
-    return d
+__all__ = ["clutter_points"]
 
 
 def clutter_points(cfg: Any, d: int, visible: int, rng: np.random.Generator) -> np.ndarray:

@@ -56,10 +56,10 @@ from ..lie.kernels import PORTABLE as _P
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..filter.association import NO_ID
-from .sim_clutter import clutter_points as _clutter, provenance as _provenance
+from .sim_clutter import clutter_points as _clutter
 from .scenarios import SCENARIOS, norm, portable_exp, portable_log, true_trajectory
 
-__all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
+__all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "IdlessSimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
 
 _STREAMS = ("layout", "motion", "odometry", "landmark_noise", "outliers", "dropout", "odom_dropout", "unmapped",
             "clutter")  # spawned children depend on their index only: appending leaves the others' draws alone
@@ -121,12 +121,6 @@ class SimulationConfig:
     """Probability that an odometry message is not published (the odometer keeps integrating)."""
     landmark_latency: float = 0.0
     """Log time minus stamp of the landmark messages (s): they are recorded late by this much."""
-    # id-less readings and clutter (docs/mapping.md); both off by default, and then no random draw changes
-    clutter: float = 0.0
-    """False readings per message, as a fraction of its true ones (Poisson mean), uniform in range and field of
-    view, isotropic nominal noise, id NO_ID; appended after the true readings."""
-    no_ids: bool = False
-    """Write every reading's id as NO_ID (2³²−1: a reading without id); the truth stays in ``readings``."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first inconsistent parameter."""
@@ -145,8 +139,6 @@ class SimulationConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be >= 0, got {v}")
-        if not (math.isfinite(self.clutter) and 0.0 <= self.clutter <= 10.0):
-            raise ValueError(f"clutter must be in [0, 10] (false readings per true reading), got {self.clutter}")
         for name in ("outliers", "dropout", "odom_dropout", "unmapped"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
@@ -188,6 +180,23 @@ class SimulationConfig:
         """Number N of odometry intervals (N + 1 odometry messages before dropouts)."""
         return int(round(self.duration * self.odom_rate))
 
+
+
+@dataclass(frozen=True)
+class IdlessSimulationConfig(SimulationConfig):
+    """A :class:`SimulationConfig` with the id-less and clutter options (docs/mapping.md). A subclass, so that every
+    plain config, its draws and its bag (whose provenance is ``asdict`` of the config) are as they always were."""
+
+    clutter: float = 0.0
+    """False readings per message, as a fraction of its true ones (Poisson mean), uniform in range and field of
+    view, isotropic nominal noise, id NO_ID; appended after the true readings."""
+    no_ids: bool = False
+    """Write every reading's id as NO_ID (2³²−1: a reading without id); the truth stays in ``readings``."""
+
+    def validate(self) -> None:
+        super().validate()
+        if not (math.isfinite(self.clutter) and 0.0 <= self.clutter <= 10.0):
+            raise ValueError(f"clutter must be in [0, 10] (false readings per true reading), got {self.clutter}")
 
 @dataclass
 class LandmarkObservation:
@@ -274,7 +283,7 @@ class Simulation:
         for r in self.readings:
             if not r.published:
                 continue
-            rids = np.full(len(r.ids), NO_ID, dtype=np.uint32) if cfg.no_ids else r.ids
+            rids = np.full(len(r.ids), NO_ID, dtype=np.uint32) if getattr(cfg, "no_ids", False) else r.ids
             if cfg.landmark_covariance == "full":
                 msg = clouds.landmark_cloud(rids, r.points, r.covariances, stamp_ns=r.stamp_ns, types=types)
             else:
@@ -290,7 +299,7 @@ class Simulation:
             w.add_topic(bagio.ODOM_TOPIC, bagio.ODOMETRY)
             w.add_topic(bagio.LANDMARKS_TOPIC, bagio.POINT_CLOUD2)
             w.add_topic(bagio.GROUND_TRUTH_TOPIC, bagio.POSE_STAMPED)
-            w.set_custom_data("localisation.simulate", json.dumps(_provenance(cfg), sort_keys=True))
+            w.set_custom_data("localisation.simulate", json.dumps(dataclasses.asdict(cfg), sort_keys=True))
             for t, _, _, topic, msgtype, data in events:
                 w.write_raw(topic, t, data, msgtype)
             return dict(w.counts)
@@ -450,7 +459,7 @@ def simulate(config: SimulationConfig) -> Simulation:
             dirs /= norm(dirs)[:, None]
             y[outlier] = pv[outlier] + cfg.outlier_magnitude * dirs
         rids, n_clutter = ids[idx], 0
-        if cfg.clutter > 0:  # drawn only when on: the other streams never see it
+        if getattr(cfg, "clutter", 0.0) > 0:  # drawn only when on: the other streams never see it
             yc = _clutter(cfg, d, len(idx), streams["clutter"])
             n_clutter = len(yc)
             rids = np.concatenate([rids, np.full(n_clutter, NO_ID, dtype=np.uint32)])
