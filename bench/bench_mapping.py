@@ -59,6 +59,13 @@ def _filter(n: int):
     return f, empty, pts
 
 
+def _print_columns(cells: list) -> None:
+    """Left-aligned columns, a rule under the first row."""
+    w = [max(len(row[i]) for row in cells) for i in range(len(cells[0]))]
+    lines = ["  ".join(x.ljust(n) for x, n in zip(row, w)).rstrip() for row in cells]
+    print("\n".join(lines[:1] + ["  ".join("-" * n for n in w)] + lines[1:]))
+
+
 def run(*, write_json: bool = True) -> dict:
     """Time each size, print the table, write ``bench/results/mapping.json``; returns the results."""
     rows = []
@@ -105,17 +112,17 @@ def run(*, write_json: bool = True) -> dict:
                          f"{r['update_us']:.1f}", f"{r['first_update_us']:.1f}", f"{r['load_200hz_20hz_x5']:.3f}",
                          f"< {TARGET_LOAD_AT_100:g}" if r["target"] else "-",
                          ("met" if r["met"] else "NOT MET") if r["target"] else "info") for r in rows]
-    widths = [max(len(c[i]) for c in cells) for i in range(len(header))]
-    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
-    print("  ".join("-" * w for w in widths))
-    for c in cells[1:]:
-        print("  ".join(x.ljust(w) for x, w in zip(c, widths)).rstrip())
-    results = {"python": platform.python_version(), "cores": os.cpu_count(), "load_avg_1min_start": load_start,
-               "load_avg_1min_end": os.getloadavg()[0], "rows": rows}
-    if write_json:
-        RESULTS_PATH.parent.mkdir(parents=True, exist_ok=True)
-        RESULTS_PATH.write_text(json.dumps(results, indent=2) + "\n")
-        print(f"wrote {RESULTS_PATH.relative_to(REPO)}")
+    _print_columns(cells)
+    results = dict(python=platform.python_version(), cores=os.cpu_count(), load_avg_1min_start=load_start,
+                   load_avg_1min_end=os.getloadavg()[0], rows=rows)
+    return _saved(results) if write_json else results
+
+
+def _saved(results: dict) -> dict:
+    """``results`` written to :data:`RESULTS_PATH` (the bench convention: bench/results/<name>.json)."""
+    RESULTS_PATH.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS_PATH.write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {RESULTS_PATH.relative_to(REPO)}")
     return results
 
 
