@@ -27,7 +27,7 @@ from lie_estimation.sensors.polar import PolarLandmarkModel, cartesian_to_polar 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     d = tmp_path_factory.mktemp("live")
-    sim = simulate(SimulationConfig(scenario="circle", group="se2", duration=30.0, odom_rate=50.0, seed=5,
+    sim = simulate(SimulationConfig(scenario="circle", group="se2", duration=20.0, odom_rate=20.0, seed=5,
                                     layout="grid", box=(-8, -8, 8, 8), grid_spacing=4.0))
     sim.write_bag(d / "r.mcap")
     sim.write_map(d / "r_map.yaml")
@@ -215,3 +215,8 @@ def test_id_less_readings_with_clutter_build_the_map_without_spurious_landmarks(
     assert map_error(est, truth, "none").rmse < 0.1
     assert r.report.counters["gated"] == 0
     assert r.report.ate_position <= 1.2 * with_ids.report.ate_position
+    # offline: `localisation map` gives the id-less readings ids by one run of the live association, then smooths
+    off_ids = map_bag(tmp_path / "ids.mcap", ReplayParams(mode="se2"), reference=truth)
+    off = map_bag(tmp_path / "noid.mcap", ReplayParams(mode="se2"), reference=truth)
+    assert len(off.ids) == len(off_ids.ids) and off.error.common == off_ids.error.common
+    assert off.error.rmse <= 1.5 * off_ids.error.rmse, (off.error.rmse, off_ids.error.rmse)

@@ -20,7 +20,7 @@ from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from .metrics import align
 
-__all__ = ["MapError", "map_error", "point_poses"]
+__all__ = ["MapError", "map_error", "point_poses", "match_by_position"]
 
 
 def point_poses(points: np.ndarray) -> LieGroup:
@@ -76,3 +76,18 @@ def map_error(estimate: Mapping[int, Any], reference: Any, alignment: str = "aut
     e = np.linalg.norm(T.act(A.translation) - B.translation, axis=1)
     return MapError(float(np.sqrt(np.mean(e**2))), float(e.max()), len(common), len(set(ref) - set(est)),
                     len(set(est) - set(ref)), alignment, T, e)
+
+
+def match_by_position(estimate: Mapping[int, Any], reference: Any, radius: float = 1.0) -> dict:
+    """{estimated id: reference id} by mutual nearest neighbour within ``radius`` (m) in the common frame: for maps
+    whose ids are not the reference's (built from id-less readings), when the map's frame is the reference's (a
+    partial map, or ``initial_pose: ground_truth`` in a simulation)."""
+    ref_ids = [int(k) for k in reference]
+    if not ref_ids or not estimate:
+        return {}
+    R = np.array([np.asarray(reference[k], dtype=np.float64) for k in ref_ids])
+    est_ids = [int(k) for k in estimate]
+    E = np.array([np.asarray(estimate[k], dtype=np.float64) for k in est_ids])
+    D = np.linalg.norm(E[:, None, :] - R[None, :, :], axis=2)
+    a, b = D.argmin(axis=1), D.argmin(axis=0)
+    return {est_ids[i]: ref_ids[a[i]] for i in range(len(est_ids)) if b[a[i]] == i and D[i, a[i]] <= radius}

@@ -21,6 +21,9 @@ simulation's truth, a survey) the result has the map error after a rigid alignme
 (:func:`lie_estimation.eval.maps.map_error`) and, with ``/ground_truth`` in the bag, the trajectory ATE
 (the smoother's report).
 
+Readings without ids (id NO_ID) are given ids first by one run of the live-mapping filter over the bag
+(:func:`associate_events`: JCBB and the tentative list); what it left unassociated is not in the graph.
+
 Cost: one sparse solve per landmark coordinate for the marginals, on top of the smoothing itself.
 """
 
@@ -31,16 +34,20 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..eval.maps import MapError, map_error
+from ..eval.maps import MapError, map_error, match_by_position
+from ..filter.assembly import make_filter
+from ..filter.association import NO_ID
+from ..filter.timeline import LandmarkEvent
 from ..io.atomic import write_text
 from ..io.map_estimates import estimated_map_text
 from ..sensors.landmarks import LandmarkMap
 from ..smoothing.graph import Graph
 from ..smoothing.solver import SolverOptions, marginal_covariances
 from .params import ReplayParams
+from .replay import run_filter
 from .smooth import SmoothResult, smooth_bag
 
-__all__ = ["MappingResult", "map_bag", "landmark_readings", "landmark_marginals"]
+__all__ = ["MappingResult", "map_bag", "landmark_readings", "landmark_marginals", "associate_events"]
 
 
 @dataclasses.dataclass
@@ -104,6 +111,41 @@ def landmark_marginals(graph: Graph, ids: list, gauge: Optional[Any] = None) -> 
     return {j: covs[("b", j)] for j in ids}
 
 
+def associate_events(params: ReplayParams) -> Any:
+    """The ``relabel`` of :func:`~lie_estimation.pipelines.smooth.smooth_bag` for id-less readings: when a bag has
+    readings with id NO_ID, the live-mapping filter (``mapping: true``: JCBB and the tentative list,
+    docs/mapping.md) runs over it once and each id-less reading takes the id of the landmark it updated (or
+    created); readings it left unassociated (clutter, tentative sightings) are dropped from the graph."""
+
+    def relabel(events: list, group: type, X0: Any, P0: Any, landmark_map: Any, model: str) -> list:
+        if not any(isinstance(e, LandmarkEvent) and np.any(np.asarray(e.ids) == NO_ID) for e in events):
+            return events
+        lmap = landmark_map if landmark_map is not None else LandmarkMap({}, dim=group.dim)
+        done: dict = {}
+        mapping = dataclasses.replace(params, mapping=True)
+        timeline = make_filter(group, mapping, lmap, X0, P0, model=model, callback=lambda e: done.setdefault(
+            e.stamp_ns, []).append(e.corrections) if e.kind == "landmarks" and not e.revised else None)
+        run_filter(events, timeline)
+        out = []
+        for e in events:
+            if not isinstance(e, LandmarkEvent) or not np.any(np.asarray(e.ids) == NO_ID):
+                out.append(e)
+                continue
+            queue = done.get(e.stamp_ns)
+            corrections = queue.pop(0) if queue else ()
+            ids = np.asarray(e.ids).reshape(-1).astype(np.int64)
+            new = np.array([c.id if c.id is not None and c.reason in ("accepted", "gated", "added") else NO_ID
+                            for c in corrections] if len(corrections) == len(ids) else ids, dtype=np.int64)
+            keep = new != NO_ID
+            if keep.any():
+                C = np.asarray(e.covariances)
+                cov = C[keep] if C.ndim >= 1 and C.shape[:1] == (len(ids),) else C
+                out.append(LandmarkEvent(e.stamp_ns, new[keep], np.asarray(e.points)[keep], cov))
+        return out
+
+    return relabel
+
+
 def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any = None, mode: Optional[str] = None,
             options: Optional[SolverOptions] = None, reference: Any = None) -> MappingResult:
     """Build the landmark map of a bag (module docstring). ``partial`` a map file or LandmarkMap whose landmarks are
@@ -112,9 +154,10 @@ def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any =
     params = params or ReplayParams()
     known_map = partial if partial is None or isinstance(partial, LandmarkMap) else LandmarkMap.from_file(partial)
     if known_map is not None:
-        res = smooth_bag(bag_path, known_map, params, options=options, mode=mode, partial=True)
+        res = smooth_bag(bag_path, known_map, params, options=options, mode=mode, partial=True,
+                         relabel=associate_events(params))
     else:
-        res = smooth_bag(bag_path, None, params, options=options, mode=mode)
+        res = smooth_bag(bag_path, None, params, options=options, mode=mode, relabel=associate_events(params))
     graph = res.graph
     known = frozenset(int(j) for j in known_map.ids) if known_map is not None else frozenset()
     estimated = sorted(j for j in res.landmarks if j not in known)
@@ -134,6 +177,9 @@ def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any =
         if ref.dim != dim:
             raise ValueError(f"the reference map is {ref.dim}-D, the bag's landmarks are {dim}-D")
         est = {j: res.landmarks[j] for j in estimated}
+        if not set(est) & set(ref.ids.tolist()):  # ids of id-less mapping: matched by position
+            match = match_by_position(est, ref)
+            est = {match[j]: b for j, b in est.items() if j in match}
         out.error = map_error(est, ref)
         out.error_in_frame = map_error(est, ref, "none")
     return out

@@ -388,13 +388,14 @@ def _tridiagonal_marginals(T: Any, d: int) -> np.ndarray:
 
 def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[ReplayParams] = None,
                calibrate: bool = False, options: Optional[SolverOptions] = None, mode: Optional[str] = None,
-               callback: Any = None, partial: bool = False) -> SmoothResult:
+               callback: Any = None, partial: bool = False, relabel: Any = None) -> SmoothResult:
     """Read a bag, smooth it, and evaluate the result like ``replay`` (:func:`lie_estimation.eval.metrics.evaluate`).
 
     ``map_path`` a map YAML or LandmarkMap (landmarks fixed), or None to estimate the landmarks (then ``mode``
     or ``params.mode`` gives the group). With ``partial`` the map may miss ids of the bag: those landmarks are
     estimated, the map's ones anchor the frame; the prior on the first pose is then weakened to
-    :data:`PARTIAL_PRIOR_SIGMA` so that it does not compete with them.
+    :data:`PARTIAL_PRIOR_SIGMA` so that it does not compete with them. ``relabel(events, group, X0, P0, map, model)``,
+    if given, returns the events to smooth in place of the bag's (the id-less readings given ids: mapping).
     """
     t0 = time.perf_counter()
     params = params or ReplayParams()
@@ -429,6 +430,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     X0, P0 = initial_state(group, params, bag.ground_truth)
     if partial and landmark_map is not None:
         P0 = np.eye(group.DoF) * PARTIAL_PRIOR_SIGMA**2
+    if relabel is not None:
+        bag = dataclasses.replace(bag, events=relabel(bag.events, group, X0, P0, landmark_map, name))
     initial = anchors = None
     if model is not None:
         # register_poses knows the built-in readings only: the filter's run through the model is the start
