@@ -17,7 +17,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 from hypothesis import settings
 
-from lie_estimation import SE2, SE3, SO2, SO3, Bundle, Rn
+from lie_estimation import SE2, SE3, SE23, SO2, SO3, Bundle, Rn
 
 settings.register_profile("ci", derandomize=True, deadline=None, print_blob=True)
 settings.register_profile("dev", deadline=None)
@@ -45,7 +45,7 @@ class GroupCase:
     """
 
     name: str
-    kind: str  # "SO", "SE", "Rn" or "Bundle"
+    kind: str  # "SO", "SE", "SE23" (extended pose: a 5x5 matrix acting on (p, 0, 1)), "Rn" or "Bundle"
     dof: int
     dim: int | None
     n_params: int
@@ -186,6 +186,8 @@ CASE_SO3 = GroupCase("SO3", "SO", dof=3, dim=3, n_params=4, cls=SO3, rot_blocks=
                      quat_blocks=(slice(0, 4),))
 CASE_SE3 = GroupCase("SE3", "SE", dof=6, dim=3, n_params=7, cls=SE3, rot_blocks=(slice(3, 6),),
                      quat_blocks=(slice(3, 7),))
+CASE_SE23 = GroupCase("SE23", "SE23", dof=9, dim=3, n_params=10, cls=SE23, rot_blocks=(slice(6, 9),),
+                      quat_blocks=(slice(3, 7),))
 CASE_R3 = GroupCase("R3", "Rn", dof=3, dim=3, n_params=3, cls=R3)
 CASE_R1 = GroupCase("R1", "Rn", dof=1, dim=1, n_params=1, cls=R1)
 CASE_R2 = GroupCase("R2", "Rn", dof=2, dim=2, n_params=2, cls=R2)
@@ -207,7 +209,7 @@ CASE_B_SE2_R2 = _bundle_case("Bundle(SE2,R2)", CASE_SE2, CASE_R2)
 CASE_B_SE3_SO3 = _bundle_case("Bundle(SE3,SO3)", CASE_SE3, CASE_SO3)
 
 #: Single groups (with from_matrix and a group action on points).
-MATRIX_CASES = [CASE_SO2, CASE_SE2, CASE_SO3, CASE_SE3, CASE_R3, CASE_R1]
+MATRIX_CASES = [CASE_SO2, CASE_SE2, CASE_SO3, CASE_SE3, CASE_SE23, CASE_R3, CASE_R1]
 #: Bundles of paper section IV.
 BUNDLE_CASES = [CASE_B_SE2_R2, CASE_B_SE3_SO3]
 ALL_CASES = MATRIX_CASES + BUNDLE_CASES

@@ -1,4 +1,4 @@
-"""Independent high-precision (mpmath, ~40 digits) reference for SO2, SE2, SO3 and SE3.
+"""Independent high-precision (mpmath, ~40 digits) reference for SO2, SE2, SO3, SE3 and SE23.
 
 Nothing here reuses the closed forms of ``lie_estimation``: the exponential is the generic
 matrix exponential of the Lie-algebra matrix (``expm``), the Jacobians are the defining
@@ -7,7 +7,7 @@ Only the self-checks in ``test_precision.py`` use a closed form (Rodrigues), and
 validate this module.
 
 Tangent orders follow the library: SE2 (rho_x, rho_y, theta), SE3 (rho_x, rho_y, rho_z,
-theta_x, theta_y, theta_z).
+theta_x, theta_y, theta_z), SE23 (rho, nu, theta) with the 5x5 matrix [[R, v, t], [0, 1, 0], [0, 0, 1]].
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ DPS = 40
 ctx = mpmath.MPContext()
 ctx.dps = DPS
 
-GROUPS: Tuple[str, ...] = ("SO2", "SE2", "SO3", "SE3")
-DOF: Dict[str, int] = {"SO2": 1, "SE2": 3, "SO3": 3, "SE3": 6}
-MATRIX_SIZE: Dict[str, int] = {"SO2": 2, "SE2": 3, "SO3": 3, "SE3": 4}
+GROUPS: Tuple[str, ...] = ("SO2", "SE2", "SO3", "SE3", "SE23")
+DOF: Dict[str, int] = {"SO2": 1, "SE2": 3, "SO3": 3, "SE3": 6, "SE23": 9}
+MATRIX_SIZE: Dict[str, int] = {"SO2": 2, "SE2": 3, "SO3": 3, "SE3": 4, "SE23": 5}
 
 # Series terms are dropped once they fall below this (absolute, in units of the running
 # sum's scale); a few digits beyond DPS so the truncation is invisible at 40 digits.
@@ -91,6 +91,15 @@ def hat(group: str, tau: Sequence[float]) -> "Mat":
                 out[i, j] = W[i, j]
             out[i, 3] = t[i]
         return out
+    if group == "SE23":
+        out = ctx.matrix(5, 5)
+        W = skew(t[6:])
+        for i in range(3):
+            for j in range(3):
+                out[i, j] = W[i, j]
+            out[i, 3] = t[3 + i]
+            out[i, 4] = t[i]
+        return out
     raise ValueError(f"unknown group {group!r}")
 
 
@@ -105,6 +114,9 @@ def vee(group: str, M: "Mat") -> list:
     if group == "SE3":
         R = ctx.matrix([[M[i, j] for j in range(3)] for i in range(3)])
         return [M[0, 3], M[1, 3], M[2, 3]] + _unskew(R)
+    if group == "SE23":
+        R = ctx.matrix([[M[i, j] for j in range(3)] for i in range(3)])
+        return [M[0, 4], M[1, 4], M[2, 4], M[0, 3], M[1, 3], M[2, 3]] + _unskew(R)
     raise ValueError(f"unknown group {group!r}")
 
 
@@ -139,7 +151,7 @@ def _exp_rodrigues(group: str, tau: Sequence[float]) -> "Mat":
             V = ctx.matrix([[a, -b], [b, a]])
         p = V * ctx.matrix(t[:2])
         return ctx.matrix([[R[0, 0], R[0, 1], p[0]], [R[1, 0], R[1, 1], p[1]], [0, 0, 1]])
-    w = t if group == "SO3" else t[3:]
+    w = t if group == "SO3" else t[-3:]
     th = ctx.sqrt(sum(x * x for x in w))
     K = skew(w)
     if th == 0:
@@ -150,6 +162,15 @@ def _exp_rodrigues(group: str, tau: Sequence[float]) -> "Mat":
     if group == "SO3":
         return R
     p = V * ctx.matrix(t[:3])
+    if group == "SE23":
+        v = V * ctx.matrix(t[3:6])
+        out = ctx.eye(5)
+        for i in range(3):
+            for j in range(3):
+                out[i, j] = R[i, j]
+            out[i, 3] = v[i]
+            out[i, 4] = p[i]
+        return out
     out = ctx.eye(4)
     for i in range(3):
         for j in range(3):
@@ -171,6 +192,9 @@ def ad(group: str, tau: Sequence[float]) -> "Mat":
     if group == "SE3":
         Wr, Wt = skew(t[:3]), skew(t[3:])
         return _block([[Wt, Wr], [ctx.zeros(3, 3), Wt]])
+    if group == "SE23":
+        Wr, Wn, Wt, Z = skew(t[:3]), skew(t[3:6]), skew(t[6:]), ctx.zeros(3, 3)
+        return _block([[Wt, Z, Wr], [Z, Wt, Wn], [Z, Z, Wt]])
     raise ValueError(f"unknown group {group!r}")
 
 
@@ -276,6 +300,8 @@ def matrix_to_params(group: str, M: "Mat") -> list:
     q = quaternion_from_rotation(R)
     if group == "SO3":
         return q
+    if group == "SE23":
+        return [M[0, 4], M[1, 4], M[2, 4]] + q + [M[0, 3], M[1, 3], M[2, 3]]
     return [M[0, 3], M[1, 3], M[2, 3]] + q
 
 

@@ -14,6 +14,7 @@ from lie_fixtures import (
     ALL_CASES,
     BUNDLE_CASES,
     CASE_SE3,
+    CASE_SE23,
     CASE_SO2,
     CASE_SO3,
     ELEMENT_KINDS,
@@ -28,7 +29,7 @@ from lie_fixtures import (
     rng_for,
     skew,
 )
-from lie_estimation import SE2, SE3, SO2, SO3, Bundle, Rn
+from lie_estimation import SE2, SE3, SE23, SO2, SO3, Bundle, Rn
 
 all_cases = pytest.mark.parametrize("case", ALL_CASES, ids=lambda c: c.name)
 matrix_cases = pytest.mark.parametrize("case", MATRIX_CASES, ids=lambda c: c.name)
@@ -297,6 +298,11 @@ def test_hat_layouts() -> None:
     se3[:3, :3] = skew(w)
     se3[:3, 3] = [1.0, 2.0, 3.0]
     assert_close(SE3.hat(np.concatenate([[1.0, 2.0, 3.0], w])), se3, msg="SE3 hat")
+    se23 = np.zeros((5, 5))  # manif's SE_2(3): tangent (ρ, ν, θ), ν in column 3, ρ in column 4
+    se23[:3, :3] = skew(w)
+    se23[:3, 3] = [4.0, 5.0, 6.0]
+    se23[:3, 4] = [1.0, 2.0, 3.0]
+    assert_close(SE23.hat(np.concatenate([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], w])), se23, msg="SE23 hat")
 
 
 # ----- matrix representation and action -----------------------------------------------------------------------------
@@ -325,6 +331,10 @@ def test_matrix_structure(case: GroupCase, kind: str) -> None:
     if case.kind == "SO":
         assert m.shape == (n, n)
         r = m
+    elif case.kind == "SE23":
+        assert m.shape == (n + 2, n + 2)
+        assert_close(m[n:], np.eye(n + 2)[n:], msg=f"{case.name} last two rows")
+        r = m[:n, :n]
     else:
         assert m.shape == (n + 1, n + 1)
         assert_close(m[n], np.eye(n + 1)[n], msg=f"{case.name} last row")
@@ -342,6 +352,9 @@ def test_act_matches_homogeneous_matrix(case: GroupCase, kind: str) -> None:
     m = np.asarray(x.matrix())
     if case.kind == "SO":
         expected = p @ m.T
+    elif case.kind == "SE23":  # points are (p, 0, 1): the velocity column does not act on them
+        ph = np.concatenate([p, np.zeros((5, 1)), np.ones((5, 1))], axis=-1)
+        expected = (ph @ m.T)[:, : case.dim]
     else:
         ph = np.concatenate([p, np.ones((5, 1))], axis=-1)
         expected = (ph @ m.T)[:, : case.dim]
@@ -404,7 +417,7 @@ def test_constructor_copies_its_input(case: GroupCase) -> None:
 
 # ----- constructor validation -------------------------------------------------------------------------------------
 _UNIT_BLOCKS = {"SO2": (SO2, slice(0, 2)), "SE2": (SE2, slice(2, 4)), "SO3": (SO3, slice(0, 4)),
-                "SE3": (SE3, slice(3, 7))}
+                "SE3": (SE3, slice(3, 7)), "SE23": (SE23, slice(3, 7))}
 rot_cases = pytest.mark.parametrize("name", list(_UNIT_BLOCKS))
 
 
@@ -526,7 +539,7 @@ def test_from_quaternion_follows_hamilton_xyzw() -> None:
     assert_close(got * np.sign(got[3]), q, msg="quaternion()")
 
 
-@pytest.mark.parametrize("case", [CASE_SO3, CASE_SE3], ids=lambda c: c.name)
+@pytest.mark.parametrize("case", [CASE_SO3, CASE_SE3, CASE_SE23], ids=lambda c: c.name)
 def test_quaternion_double_cover(case: GroupCase) -> None:
     rng = rng_for(case.name, "doublecover")
     for _ in range(5):
@@ -563,6 +576,26 @@ def test_from_rotation_translation_and_accessors() -> None:
     assert_close(x.translation, t, msg="SE3 translation")
     assert_same_element(CASE_SO3, x.rotation, r, msg="SE3 rotation")
     assert_close(np.abs(np.dot(np.asarray(x.quaternion()), np.asarray(r.params))), 1.0, msg="SE3 quaternion()")
+
+
+def test_se23_from_parts_and_accessors() -> None:
+    rng = rng_for("SE23", "parts")
+    r = SO3.random(rng=rng)
+    t, v = np.array([0.5, -1.0, 2.0]), np.array([3.0, 0.25, -0.75])
+    x = SE23.from_parts(r, t, v)
+    m = np.eye(5)
+    m[:3, :3] = np.asarray(r.matrix())
+    m[:3, 3] = v
+    m[:3, 4] = t
+    assert_close(x.matrix(), m, msg="SE23.from_parts matrix")
+    assert_close(x.translation, t, msg="SE23 translation")
+    assert_close(x.velocity, v, msg="SE23 velocity")
+    assert_same_element(CASE_SO3, x.rotation, r, msg="SE23 rotation")
+    assert_close(np.abs(np.dot(np.asarray(x.quaternion()), np.asarray(r.params))), 1.0, msg="SE23 quaternion()")
+    # closeness covers the velocity: the same pose with another velocity is not close
+    assert x.isclose(x) and not x.isclose(SE23.from_parts(r, t, v + 1e-3))
+    with pytest.raises(ValueError, match="last two rows"):
+        SE23.from_matrix(np.eye(5) + np.eye(5, k=1) * (np.arange(5) == 3)[:, None])
 
 
 def test_se2_rotation_accessor() -> None:

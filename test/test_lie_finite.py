@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lie_fixtures import ALL_CASES, MATRIX_CASES, GroupCase, rng_for
-from lie_estimation import SE2, SE3, SO2, SO3, Rn
+from lie_estimation import SE2, SE3, SE23, SO2, SO3, Rn
 
 BAD = [np.nan, np.inf, -np.inf]
 SHAPES = [(), (3,), (2, 3)]
@@ -111,6 +111,8 @@ def test_from_angle_and_from_rotation_translation_refuse_non_finite(bad: float) 
         SE2.from_rotation_translation(SO2.identity(), [0.0, bad])
     with pytest.raises(ValueError, match=re.escape("translation contains NaN or Inf at batch index (2,)")):
         SE3.from_rotation_translation(SO3.identity(), np.array([[0, 0, 0]] * 2 + [[0, bad, 0]]))
+    with pytest.raises(ValueError, match=re.escape("SE23.from_parts: velocity contains NaN or Inf at batch index (2,)")):
+        SE23.from_parts(SO3.identity(), np.zeros(3), np.array([[0, 0, 0]] * 2 + [[0, bad, 0]]))
 
 
 @pytest.mark.parametrize("case", MATRIX_CASES, ids=lambda c: c.name)
@@ -131,3 +133,13 @@ def test_from_matrix_checks_the_last_row(name: str, G, n: int) -> None:
     M[-1, 0] = 0.5
     with pytest.raises(ValueError, match="last row"):
         G.from_matrix(M)
+
+
+def test_se23_from_matrix_checks_the_last_two_rows() -> None:
+    for i, j in ((3, 0), (4, 3), (3, 3)):
+        M = np.eye(5)
+        M[i, j] += 0.5
+        with pytest.raises(ValueError, match="last two rows"):
+            SE23.from_matrix(M)
+    with pytest.raises(ValueError, match="overflows"):
+        SE23.exp([0.0, 0.0, 0.0, 1e300, 0.0, 0.0, 0.0, 0.0, 1e10])

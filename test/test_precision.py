@@ -20,9 +20,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import mp_reference as ref  # noqa: E402
 
-from lie_estimation import SE2, SE3, SO2, SO3  # noqa: E402
+from lie_estimation import SE2, SE3, SE23, SO2, SO3  # noqa: E402
 
-GROUP_CLASSES = {"SO2": SO2, "SE2": SE2, "SO3": SO3, "SE3": SE3}
+GROUP_CLASSES = {"SO2": SO2, "SE2": SE2, "SO3": SO3, "SE3": SE3, "SE23": SE23}
 
 EXP_ATOL = 1e-13
 BATCH_SCALAR_ATOL = 4e-15  # a few ulp of O(1) values: batch and single paths agree to rounding
@@ -47,13 +47,13 @@ ANGLES: List[Tuple[str, float]] = [
 ]
 
 # Planar groups have only two rotation "axes" (signs); SO2 has nothing else to vary.
-N_AXES = {"SO2": 2, "SE2": 3, "SO3": 3, "SE3": 3}
+N_AXES = {"SO2": 2, "SE2": 3, "SO3": 3, "SE3": 3, "SE23": 3}
 _SEED = 20240611
 JACOBIANS = ("jr", "jl", "jr_inv", "jl_inv")
 
 
 def _rotation_slice(group: str) -> slice:
-    return {"SO2": slice(0, 1), "SE2": slice(2, 3), "SO3": slice(0, 3), "SE3": slice(3, 6)}[group]
+    return {"SO2": slice(0, 1), "SE2": slice(2, 3), "SO3": slice(0, 3), "SE3": slice(3, 6), "SE23": slice(6, 9)}[group]
 
 
 def make_tau(group: str, angle: float, axis: int) -> np.ndarray:
@@ -70,7 +70,7 @@ def make_tau(group: str, angle: float, axis: int) -> np.ndarray:
         rot = angle * (direction / np.linalg.norm(direction))
     if group in ("SO2", "SO3"):
         return rot
-    n = 2 if group == "SE2" else 3
+    n = {"SE2": 2, "SE3": 3, "SE23": 6}[group]  # SE23: (rho, nu) drawn as one vector
     rho = rng.standard_normal(n)
     rho *= rng.uniform(0.5, 1.5) / np.linalg.norm(rho)
     return np.concatenate([rho, rot])
@@ -129,12 +129,13 @@ def align_quaternion(group: str, params: np.ndarray, expected: np.ndarray) -> np
     q and -q are the same rotation and the API fixes no hemisphere; at |tau| ~ pi the rounding
     of tau alone decides the sign of w, so only the element, not the sign, is meaningful.
     """
-    if group not in ("SO3", "SE3"):
+    if group not in ("SO3", "SE3", "SE23"):
         return expected
-    q, q_ref = params[..., -4:], expected[..., -4:]
+    qs = slice(3, 7) if group == "SE23" else slice(-4, None)
+    q, q_ref = params[..., qs], expected[..., qs]
     if float(np.dot(q, q_ref)) < 0.0:
         expected = expected.copy()
-        expected[..., -4:] = -q_ref
+        expected[..., qs] = -q_ref
     return expected
 
 
@@ -194,6 +195,15 @@ def _hat_mp(group: str, t: list):
         return c.matrix([[0, -t[2], t[0]], [t[2], 0, t[1]], [0, 0, 0]])
     if group == "SO3":
         return ref.skew(t)
+    if group == "SE23":
+        out = c.matrix(5, 5)
+        W = ref.skew(t[6:])
+        for i in range(3):
+            for j in range(3):
+                out[i, j] = W[i, j]
+            out[i, 3] = t[3 + i]
+            out[i, 4] = t[i]
+        return out
     out = c.matrix(4, 4)
     W = ref.skew(t[3:])
     for i in range(3):
@@ -273,6 +283,8 @@ def _exact_pi_element(group: str, axis: int):
         return G(np.array([tau[0], tau[1], -1.0, 0.0]))
     u = tau[_rotation_slice(group)]
     q = np.concatenate([u / np.linalg.norm(u), [0.0]])
+    if group == "SE23":
+        return G(np.concatenate([tau[:3], q, tau[3:6]]))
     return G(q) if group == "SO3" else G(np.concatenate([tau[:3], q]))
 
 

@@ -14,10 +14,11 @@ from .so2 import check_rotation_matrix, normalize_unit
 from .so3 import (SO3, canonical_quaternion, half_angle, jacobian_terms, log_half_angle, matrix_rows,
                   quaternion_from_matrix, quaternion_product, rotate, rotation_matrix, write_rotation)
 
-__all__ = ["SE3"]
+__all__ = ["SE3", "cross", "q_block"]
 
 
-def _cross(ax, ay, az, bx, by, bz):
+def cross(ax, ay, az, bx, by, bz):
+    """a × b by components (the kernels' cross product; SE_2(3) reuses it)."""
     return ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
 
 
@@ -28,8 +29,8 @@ def _exp(m, rx, ry, rz, wx, wy, wz):
     k = 0.5 * sc
     c2 = k * sc  # (1 - cos t)/t², as c_cos
     a = c_sin(m, t, 2.0 * sh * ch)
-    cx, cy, cz = _cross(wx, wy, wz, rx, ry, rz)
-    dx, dy, dz = _cross(wx, wy, wz, cx, cy, cz)
+    cx, cy, cz = cross(wx, wy, wz, rx, ry, rz)
+    dx, dy, dz = cross(wx, wy, wz, cx, cy, cz)
     return (
         rx + c2 * cx + a * dx, ry + c2 * cy + a * dy, rz + c2 * cz + a * dz,
         k * wx, k * wy, k * wz, ch,
@@ -40,8 +41,8 @@ def _log(m, x, y, z, qx, qy, qz, qw):
     """Eq. (173): θ = Log(q), ρ = V⁻¹(θ) t = Jl⁻¹(θ) t = t - ½ θ×t + c θ×(θ×t), eq. (146)."""
     (wx, wy, wz), (t, sh, ch) = log_half_angle(m, qx, qy, qz, qw)
     c = c_cot(m, t, sh, ch)
-    cx, cy, cz = _cross(wx, wy, wz, x, y, z)
-    dx, dy, dz = _cross(wx, wy, wz, cx, cy, cz)
+    cx, cy, cz = cross(wx, wy, wz, x, y, z)
+    dx, dy, dz = cross(wx, wy, wz, cx, cy, cz)
     return x - 0.5 * cx + c * dx, y - 0.5 * cy + c * dy, z - 0.5 * cz + c * dz, wx, wy, wz
 
 
@@ -50,8 +51,8 @@ def _log_block(o, p):
     # ρ written straight into the result, in _log's order: x - ½cx + c·dx with x - ½cx computed as x + (-½cx)
     (wx, wy, wz), (t, sh, ch) = log_half_angle(VECTOR, *p[3:])
     c = c_cot(VECTOR, t, sh, ch)
-    cx, cy, cz = _cross(wx, wy, wz, p[0], p[1], p[2])
-    dx, dy, dz = _cross(wx, wy, wz, cx, cy, cz)
+    cx, cy, cz = cross(wx, wy, wz, p[0], p[1], p[2])
+    dx, dy, dz = cross(wx, wy, wz, cx, cy, cz)
     for i, (ci, di) in enumerate(((cx, dx), (cy, dy), (cz, dz))):
         np.multiply(-0.5, ci, out=o[i])
         o[i] += p[i]
@@ -119,7 +120,7 @@ def _adjoint_block(o, p):
     a[3:6, 0:3] = 0.0
 
 
-def _q_block(m, rx, ry, rz, wx, wy, wz):
+def q_block(m, rx, ry, rz, wx, wy, wz):
     """Q(ρ, θ) of eq. (180), row-major, in a form without 3x3 matrix products.
 
     With s = θ·ρ, the skew-matrix identities θ^ρ^ = ρθᵀ - sI, θ^ρ^θ^ = -s θ^,
@@ -133,8 +134,8 @@ def _q_block(m, rx, ry, rz, wx, wy, wz):
     a = c_sin(m, t, 2.0 * sh * ch)
     b, c = c_quint(m, t, a, c2)
     s = wx * rx + wy * ry + wz * rz
-    cx, cy, cz = _cross(wx, wy, wz, rx, ry, rz)
-    ux, uy, uz = _cross(wx, wy, wz, cx, cy, cz)  # θ×(θ×ρ)
+    cx, cy, cz = cross(wx, wy, wz, rx, ry, rz)
+    ux, uy, uz = cross(wx, wy, wz, cx, cy, cz)  # θ×(θ×ρ)
     # skew part ½ρ^ - a s θ^ + b (u^ + s θ^), as the vector k of [k]x
     kx = 0.5 * rx + (b - a) * s * wx + b * ux
     ky = 0.5 * ry + (b - a) * s * wy + b * uy
@@ -159,11 +160,11 @@ def _jr(m, rx, ry, rz, wx, wy, wz):
     """Blocks Jr(θ) and Q(-ρ, -θ) of Jr(ρ, θ) = Jl(-ρ, -θ) = [[Jr(θ), Q(-ρ, -θ)], [0, Jr(θ)]], eq. (179a)."""
     t, sh, ch = half_angle(m, wx, wy, wz)
     j = jacobian_terms(m, wx, wy, wz, -c_cos(m, t, sh), c_sin(m, t, 2.0 * sh * ch))
-    return _upper_block_triangular(j, _q_block(m, -rx, -ry, -rz, -wx, -wy, -wz))
+    return _upper_block_triangular(j, q_block(m, -rx, -ry, -rz, -wx, -wy, -wz))
 
 
 def _jr_inv_parts(m, rx, ry, rz, wx, wy, wz):
-    q = _q_block(m, -rx, -ry, -rz, -wx, -wy, -wz)
+    q = q_block(m, -rx, -ry, -rz, -wx, -wy, -wz)
     t, sh, ch = half_angle(m, wx, wy, wz)
     j = jacobian_terms(m, wx, wy, wz, 0.5, c_cot(m, t, sh, ch))
     return j + q
