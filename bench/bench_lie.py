@@ -31,6 +31,9 @@ from typing import Any, Callable
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import se23_cases  # noqa: E402  (SE_2(3) against a naive numpy baseline: jaxlie and GTSAM have no peer)
+
 N_BATCH = 100_000
 N_MEMORY = 1_000_000
 TARGET_BATCH_VS_JAXLIE = 0.5
@@ -518,6 +521,27 @@ def bench_single(lie: Any, jl: JaxlieFns | None, gtsam: Any, inp: Inputs) -> lis
     return rows
 
 
+def bench_se23(lie: Any, n: int = N_BATCH, seed: int = 3) -> list[Row]:
+    """SE23 batched and single-element ops against the naive numpy baseline of ``se23_cases`` (info, no target)."""
+    if lie is None or not hasattr(lie, "SE23"):
+        return []
+    rows: list[Row] = []
+    for index, ops, section, unit, factor in (
+        (slice(None), se23_cases.OPS, f"SE23 batched, N={n}, time per element", "ns", 1e9 / n),
+        (0, se23_cases.SINGLE_OPS, "SE23 single element, time per call", "us", 1e6),
+    ):
+        ours, naive = se23_cases.calls(lie, n, seed, index)
+        for op in ops:
+            t = measure_together({"ours": ours[op], "peer": naive[op]},
+                                 BATCH_REPEAT_SECONDS if unit == "ns" else SINGLE_REPEAT_SECONDS)
+            rows.append(Row(section=section, op=f"SE23 {op}", unit=unit, ours=_scaled(t["ours"], factor, "best"),
+                            ours_median=_scaled(t["ours"], factor, "median"), peer="naive numpy",
+                            peer_time=_scaled(t["peer"], factor, "best"),
+                            peer_median=_scaled(t["peer"], factor, "median"), target=None,
+                            note="5x5 matrices, Rodrigues, @ (bench/se23_cases.py)"))
+    return rows
+
+
 def bench_memory(lie: Any, n: int = N_MEMORY, seed: int = 1) -> list[Row]:
     if lie is None:
         return []
@@ -685,6 +709,13 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict[str, Any]:
     rows = bench_batched(lie, jl, inp)
     say("single-element ops ...")
     rows += bench_single(lie, jl, peers.gtsam, inp)
+    if lie is not None and hasattr(lie, "SE23"):
+        se23_problems = se23_cases.cross_check(lie)
+        for p in se23_problems:
+            say(f"  WARNING: {p}")
+        problems += se23_problems
+    say(f"SE23 against a naive numpy baseline, N={N_BATCH} and single ...")
+    rows += bench_se23(lie)
     say(f"peak memory of SE3 exp on N={N_MEMORY} ...")
     rows += bench_memory(lie)
 

@@ -1,0 +1,229 @@
+"""IMU process models, as plug-ins of the process-model protocol (docs/architecture.md, "Adding a process model").
+
+``"imu"`` (:class:`ImuModel`): the 3D strapdown model on the extended pose. The state is
+``Bundle(SE23, Rn.of(3) gyro bias, Rn.of(3) accelerometer bias)`` (:func:`imu_state`), tangent
+(ρ, ν, θ, δb_g, δb_a), 15 numbers. One IMU reading (a_m, ω_m) (specific force and angular rate in the IMU frame)
+held for dt moves the state as
+
+    R⁺ = R Exp(ω dt),   v⁺ = v + R a dt + g dt,   p⁺ = p + v dt + ½ R a dt² + ½ g dt²,
+    ω = R_BI (ω_m − b_g),   a = R_BI (a_m − b_a) − ω × (ω × p_BI)
+
+with (R_BI, p_BI) the IMU's pose in base_link (the extrinsic; the lever arm's centripetal term is kept, its angular
+acceleration term is not: the gyro does not measure ω̇), and g = (0, 0, −g) in ``map``. On SE_2(3) this is
+X⁺ = Γ ∘ f(X) ∘ U (Barrau and Bonnabel's group-affine form): Γ = (I, g dt, ½ g dt²) in the world, U = (Exp(ω dt),
+a dt, ½ a dt²) in the body, and f(R, v, p) = (R, v, p + v dt) an automorphism whose differential is
+F(ρ, ν, θ) = (ρ + ν dt, ν, θ). So the right (local) error δ of X = X̂ ⊕ δ propagates exactly as
+
+    δ⁺ = Ad_Û⁻¹ F δ + J_ω δω + J_a δa,   J_ω = [0; 0; dt Jr(ω dt)],   J_a = [½ dt² ΔRᵀ; dt ΔRᵀ; 0]
+
+(paper eqs. 80-81 for the input blocks; the error dynamics of the pose do not depend on the state estimate, the
+property that makes the filter's covariance honest on SE_2(3)). The measurement noise is white with the datasheet's
+densities N_g (rad/s/√Hz) and N_a (m/s²/√Hz), so its mean over one sample has covariance N²/dt; the biases are
+random walks of densities (rad/s²/√Hz, m/s³/√Hz), covariance N_b² dt per step. Within one step the model is a zero
+order hold of the reading (exact for a reading constant over dt); the bias random walk's own effect on the pose
+within the step (O(N_b² dt³)) is dropped.
+
+The ESKF applies a process model as X̂ ⊕ u with F = Ad⁻¹_{Exp(u)} + Jr(u)·du_dx and noise Jr(u) W Jr(u)ᵀ; the
+model hands it u = X̂⁺ ⊖ X̂ and the ``du_dx`` and W that make those equal to the transition Φ and noise Q above, so
+the filter needs no change.
+
+``"gyro_odometry"`` (:class:`GyroOdometryModel`): the planar configuration most robot_localization users run, wheel
+speeds from the odometry and the yaw rate from the gyro, with a gyro bias state: ``Bundle(SE2, Rn.of(1))``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional
+
+import numpy as np
+
+from ..lie.bundle import Bundle
+from ..lie.rn import Rn
+from ..lie.se2 import SE2
+from ..lie.se23 import SE23
+from ..lie.se3 import SE3
+from ..lie.so3 import SO3
+from .process import Increment, noise_scale, register_process_model, twist_to_tangent
+
+__all__ = ["ImuModel", "GyroOdometryModel", "imu_state", "gyro_odometry_state", "STANDARD_GRAVITY",
+           "imu_transition"]
+
+STANDARD_GRAVITY = 9.80665
+"""m/s², the default magnitude of gravity, along −z of ``map``."""
+
+_R3 = Rn.of(3)
+_R1 = Rn.of(1)
+
+
+def _skew(w: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def imu_state(E: SE23, P_pose: Any, gyro_bias_sigma: Any, accel_bias_sigma: Any,
+              gyro_bias: Any = (0.0, 0.0, 0.0), accel_bias: Any = (0.0, 0.0, 0.0)) -> tuple:
+    """(Bundle(SE23, R³, R³), P0 (15, 15)) from the extended pose, its 9x9 covariance and the bias priors
+    (one σ or three each, in rad/s and m/s²)."""
+    P = np.zeros((15, 15))
+    P[:9, :9] = np.asarray(P_pose, dtype=np.float64)
+    P[9:12, 9:12] = np.diag(np.broadcast_to(np.asarray(gyro_bias_sigma, dtype=np.float64), (3,)) ** 2)
+    P[12:, 12:] = np.diag(np.broadcast_to(np.asarray(accel_bias_sigma, dtype=np.float64), (3,)) ** 2)
+    return Bundle(E, _R3(np.asarray(gyro_bias, dtype=np.float64)), _R3(np.asarray(accel_bias, dtype=np.float64))), P
+
+
+def gyro_odometry_state(X: SE2, P_pose: Any, gyro_bias_sigma: float, gyro_bias: float = 0.0) -> tuple:
+    """(Bundle(SE2, R¹ gyro bias), P0 (4, 4))."""
+    P = np.zeros((4, 4))
+    P[:3, :3] = np.asarray(P_pose, dtype=np.float64)
+    P[3, 3] = float(gyro_bias_sigma) ** 2
+    return Bundle(X, _R1(np.array([float(gyro_bias)]))), P
+
+
+def imu_transition(E: SE23, omega: np.ndarray, accel: np.ndarray, dt: float, gravity: np.ndarray) -> tuple:
+    """The exact step of the module docstring for body rates ω and accelerations a (base frame, biases removed):
+    (X̂⁺, A = Ad_Û⁻¹ F, J_ω, J_a) with A (9, 9) and J_ω, J_a (9, 3)."""
+    dR = SO3.exp(omega * dt)
+    Rm = dR.matrix()
+    U = SE23.from_parts(dR, 0.5 * dt * dt * accel, dt * accel)
+    p, v = E.translation, E.velocity
+    R = E.rotation
+    Rw = R.matrix()
+    Rn_ = R.compose(dR)
+    vn = v + Rw @ (dt * accel) + dt * gravity
+    pn = p + dt * v + Rw @ (0.5 * dt * dt * accel) + 0.5 * dt * dt * gravity
+    En = SE23.from_parts(Rn_, pn, vn)
+    F = np.eye(9)
+    F[0:3, 3:6] = dt * np.eye(3)
+    A = U.inverse().adjoint() @ F
+    J_w = np.zeros((9, 3))
+    J_w[6:, :] = dt * SO3.jr(omega * dt)
+    J_a = np.zeros((9, 3))
+    J_a[0:3, :] = 0.5 * dt * dt * Rm.T
+    J_a[3:6, :] = dt * Rm.T
+    return En, A, J_w, J_a
+
+
+def _density(name: str, value: Any) -> np.ndarray:
+    a = np.broadcast_to(np.asarray(value, dtype=np.float64), (3,)).copy()
+    if not (np.all(np.isfinite(a)) and np.all(a >= 0.0)):
+        raise ValueError(f"{name} must be finite and >= 0, got {value!r}")
+    return a
+
+
+@register_process_model("imu")
+class ImuModel:
+    """The 3D IMU model of the module docstring: state Bundle(SE23, gyro bias, accel bias).
+
+    Parameters are the datasheet's: ``gyro_noise_density`` (rad/s/√Hz), ``accel_noise_density`` (m/s²/√Hz),
+    ``gyro_bias_density`` (rad/s²/√Hz), ``accel_bias_density`` (m/s³/√Hz), each one number or three (IMU axes);
+    ``gravity`` the magnitude along −z of ``map`` (m/s²) or a 3-vector in ``map``; ``extrinsic`` the IMU's pose in
+    base_link (an SE3, default identity).
+    """
+
+    def __init__(self, gyro_noise_density: Any = 1e-3, accel_noise_density: Any = 1e-2,
+                 gyro_bias_density: Any = 1e-5, accel_bias_density: Any = 1e-4, *,
+                 gravity: Any = STANDARD_GRAVITY, extrinsic: Optional[SE3] = None) -> None:
+        self.gyro_noise_density = _density("gyro_noise_density", gyro_noise_density)
+        self.accel_noise_density = _density("accel_noise_density", accel_noise_density)
+        self.gyro_bias_density = _density("gyro_bias_density", gyro_bias_density)
+        self.accel_bias_density = _density("accel_bias_density", accel_bias_density)
+        g = np.asarray(gravity, dtype=np.float64)
+        g = np.array([0.0, 0.0, -float(g)]) if g.ndim == 0 else g.reshape(-1)
+        if g.shape != (3,) or not np.all(np.isfinite(g)):
+            raise ValueError(f"gravity must be a finite magnitude or a 3-vector in map, got {gravity!r}")
+        self.gravity = g
+        T = SE3.identity() if extrinsic is None else extrinsic
+        if not isinstance(T, SE3) or T.shape != ():
+            raise TypeError("extrinsic must be a single SE3 (the IMU's pose in base_link)")
+        self.extrinsic = T
+        self._R_bi = T.rotation.matrix()
+        self._p_bi = T.translation
+        self._lever = bool(np.any(self._p_bi != 0.0))
+
+    def body_inputs(self, reading: np.ndarray, bg: np.ndarray, ba: np.ndarray) -> tuple:
+        """(ω, a, dω/db_g, da/db_g, da/db_a): the reading with the biases removed, in base_link."""
+        Rbi = self._R_bi
+        w = Rbi @ (reading[3:] - bg)
+        dw_dbg = -Rbi
+        a = Rbi @ (reading[:3] - ba)
+        da_dba = -Rbi
+        da_dbg = np.zeros((3, 3))
+        if self._lever:
+            p = self._p_bi
+            a = a - np.cross(w, np.cross(w, p))
+            dc_dw = np.outer(w, p) + float(w @ p) * np.eye(3) - 2.0 * np.outer(p, w)
+            da_dbg = -dc_dw @ dw_dbg
+        return w, a, dw_dbg, da_dbg, da_dba
+
+    def increment(self, X: Any, twist: Any, cov: Any, dt: float, *, noise: str = "density",
+                  interval: Optional[float] = None) -> Increment:
+        """``twist`` is the IMU reading (a_x, a_y, a_z, ω_x, ω_y, ω_z) (linear first, as a ROS twist); ``cov`` None
+        (the densities of the model) or the 6x6 power spectral density of its white noise in the same order."""
+        if not (isinstance(X, Bundle) and type(X).types == (SE23, _R3, _R3)):
+            raise TypeError("ImuModel needs a Bundle(SE23, Rn.of(3), Rn.of(3)) state (imu_state)")
+        reading = np.asarray(twist, dtype=np.float64).reshape(-1)
+        if reading.shape != (6,):
+            raise ValueError(f"an IMU reading is 6 numbers (ax, ay, az, wx, wy, wz), got {reading.shape}")
+        E, bg_v, ba_v = X.elements
+        bg, ba = bg_v.params, ba_v.params
+        w, a, dw_dbg, da_dbg, da_dba = self.body_inputs(reading, bg, ba)
+        En, A, J_w, J_a = imu_transition(E, w, a, dt, self.gravity)
+        # the input blocks: δω = dω/db_g (δb_g + n_g), δa = da/db_a (δb_a + n_a) + da/db_g (δb_g + n_g)
+        B_g = J_w @ dw_dbg + J_a @ da_dbg
+        B_a = J_a @ da_dba
+        Phi = np.eye(15)
+        Phi[:9, :9] = A
+        Phi[:9, 9:12] = B_g
+        Phi[:9, 12:] = B_a
+        if cov is None:
+            S = np.diag(np.concatenate([self.accel_noise_density, self.gyro_noise_density]) ** 2)
+        else:
+            S = np.asarray(cov, dtype=np.float64).reshape(6, 6)
+        # white noise of density S averaged over one sample has covariance S/dt; with noise="sample" and a given
+        # cov, cov is already the covariance of the reading (the mean over its interval)
+        Sn = S if (noise == "sample" and cov is not None) else S / max(dt, 1e-300)
+        Bn = np.concatenate([B_a, B_g], axis=1)  # reading order (a, ω)
+        Q = np.zeros((15, 15))
+        Q[:9, :9] = Bn @ Sn @ Bn.T if dt > 0.0 else 0.0
+        Q[9:12, 9:12] = np.diag(self.gyro_bias_density ** 2 * dt)
+        Q[12:, 12:] = np.diag(self.accel_bias_density ** 2 * dt)
+        u = np.zeros(15)
+        u[:9] = En.rminus(E)
+        # the ESKF's F = Ad⁻¹_{Exp(u)} + Jr(u)·du_dx and G = Jr(u): choose du_dx and W so that F = Φ, G W Gᵀ = Q
+        Jri = np.eye(15)
+        Jri[:9, :9] = SE23.jr_inv(u[:9])
+        Ad_inv = np.eye(15)
+        Ad_inv[:9, :9] = SE23.exp(u[:9]).inverse().adjoint()
+        du_dx = Jri @ (Phi - Ad_inv)
+        W = Jri @ Q @ Jri.T
+        return Increment(u, 0.5 * (W + W.T), du_dx)
+
+
+@register_process_model("gyro_odometry")
+class GyroOdometryModel:
+    """Planar wheel odometry with the yaw rate from a gyro: state Bundle(SE2, Rn.of(1) gyro bias).
+
+    ``twist`` is (v_x, v_y, ω_gyro) (or the ROS 6-vector whose angular z is the gyro's rate) and ``cov`` the
+    odometry's twist covariance (3x3 or ROS 6x6), of which only the linear block is used: the rotation's noise is
+    the gyro's density ``gyro_noise_density`` (rad/s/√Hz), its bias a random walk of ``gyro_bias_density``
+    (rad/s²/√Hz). u = (v dt, (ω_gyro − b) dt), W = (S_v·s, N_g² dt, N_b² dt), ∂u_θ/∂δb = −dt (s: the twist noise
+    model's scale, :func:`~lie_estimation.filter.process.noise_scale`).
+    """
+
+    def __init__(self, gyro_noise_density: float = 1e-3, gyro_bias_density: float = 1e-5) -> None:
+        self.gyro_noise_density = float(_density("gyro_noise_density", gyro_noise_density)[0])
+        self.gyro_bias_density = float(_density("gyro_bias_density", gyro_bias_density)[0])
+
+    def increment(self, X: Any, twist: Any, cov: Any, dt: float, *, noise: str = "density",
+                  interval: Optional[float] = None) -> Increment:
+        if not (isinstance(X, Bundle) and type(X).types == (SE2, _R1)):
+            raise TypeError("GyroOdometryModel needs a Bundle(SE2, Rn.of(1)) state (gyro_odometry_state)")
+        v, S = twist_to_tangent(SE2, twist, cov)
+        b = float(X.elements[1].params[0])
+        u = np.array([v[0] * dt, v[1] * dt, (v[2] - b) * dt, 0.0])
+        W = np.zeros((4, 4))
+        W[:2, :2] = S[:2, :2] * noise_scale(noise, dt, interval)
+        W[2, 2] = self.gyro_noise_density ** 2 * dt
+        W[3, 3] = self.gyro_bias_density ** 2 * dt
+        du_dx = np.zeros((4, 4))
+        du_dx[2, 3] = -dt
+        return Increment(u, W, du_dx)
