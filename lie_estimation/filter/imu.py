@@ -138,6 +138,9 @@ class ImuModel:
         self._R_bi = T.rotation.matrix()
         self._p_bi = T.translation
         self._lever = bool(np.any(self._p_bi != 0.0))
+        self._density_matrix = np.diag(np.concatenate([self.accel_noise_density, self.gyro_noise_density]) ** 2)
+        self._gyro_walk = np.diag(self.gyro_bias_density ** 2)
+        self._accel_walk = np.diag(self.accel_bias_density ** 2)
 
     def body_inputs(self, reading: np.ndarray, bg: np.ndarray, ba: np.ndarray) -> tuple:
         """(ω, a, dω/db_g, da/db_g, da/db_a): the reading with the biases removed, in base_link."""
@@ -164,37 +167,62 @@ class ImuModel:
         if reading.shape != (6,):
             raise ValueError(f"an IMU reading is 6 numbers (ax, ay, az, wx, wy, wz), got {reading.shape}")
         E, bg_v, ba_v = X.elements
-        bg, ba = bg_v.params, ba_v.params
-        w, a, dw_dbg, da_dbg, da_dba = self.body_inputs(reading, bg, ba)
-        En, A, J_w, J_a = imu_transition(E, w, a, dt, self.gravity)
-        # the input blocks: δω = dω/db_g (δb_g + n_g), δa = da/db_a (δb_a + n_a) + da/db_g (δb_g + n_g)
-        B_g = J_w @ dw_dbg + J_a @ da_dbg
-        B_a = J_a @ da_dba
+        w, a, dw_dbg, da_dbg, da_dba = self.body_inputs(reading, bg_v.params, ba_v.params)
+        # The step in matrices (the module docstring), written on 3x3 blocks: at 15x15 every group-object call
+        # would cost more than its arithmetic. ΔR = Exp(ω dt), D = X̂⁻¹X̂⁺ = (ΔR, Δv + Rᵀg dt, Rᵀv dt + Δp + ½Rᵀg dt²).
+        theta = w * dt
+        dR = SO3.exp(theta).matrix()
+        Rt = E.rotation.matrix().T
+        gb = Rt @ self.gravity
+        dv = a * dt
+        dp = 0.5 * dt * dv
+        d_v = dv + gb * dt
+        d_p = Rt @ E.velocity * dt + dp + 0.5 * dt * dt * gb
+        Vi = SO3.jl_inv(theta)
+        u = np.zeros(15)
+        u[0:3], u[3:6], u[6:9] = Vi @ d_p, Vi @ d_v, theta
+        dRt = dR.T
+        # Φ: A = Ad_{U⁻¹} F, U⁻¹ = (ΔRᵀ, −ΔRᵀΔv, −ΔRᵀΔp); F adds dt·(ν column) to the ρ column
         Phi = np.eye(15)
-        Phi[:9, :9] = A
-        Phi[:9, 9:12] = B_g
-        Phi[:9, 12:] = B_a
+        A = Phi[:9, :9]
+        for i in range(3):
+            A[3 * i:3 * i + 3, 3 * i:3 * i + 3] = dRt
+        A[0:3, 6:9] = _skew(-dRt @ dp) @ dRt
+        A[3:6, 6:9] = _skew(-dRt @ dv) @ dRt
+        A[0:3, 3:6] = dt * dRt
+        # input blocks: δω = dω/db_g (δb_g + n_g), δa = da/db_a (δb_a + n_a) + da/db_g (δb_g + n_g)
+        Jw = dt * SO3.jr(theta)
+        Ja_r, Ja_v = 0.5 * dt * dt * dRt, dt * dRt
+        B = np.zeros((9, 6))  # columns (a, ω): the reading's order
+        B[0:3, 0:3], B[3:6, 0:3] = Ja_r @ da_dba, Ja_v @ da_dba
+        B[0:3, 3:6], B[3:6, 3:6], B[6:9, 3:6] = Ja_r @ da_dbg, Ja_v @ da_dbg, Jw @ dw_dbg
+        Phi[:9, 9:12] = B[:, 3:6]
+        Phi[:9, 12:15] = B[:, 0:3]
         if cov is None:
-            S = np.diag(np.concatenate([self.accel_noise_density, self.gyro_noise_density]) ** 2)
+            S = self._density_matrix
         else:
             S = np.asarray(cov, dtype=np.float64).reshape(6, 6)
         # white noise of density S averaged over one sample has covariance S/dt; with noise="sample" and a given
         # cov, cov is already the covariance of the reading (the mean over its interval)
         Sn = S if (noise == "sample" and cov is not None) else S / max(dt, 1e-300)
-        Bn = np.concatenate([B_a, B_g], axis=1)  # reading order (a, ω)
         Q = np.zeros((15, 15))
-        Q[:9, :9] = Bn @ Sn @ Bn.T if dt > 0.0 else 0.0
-        Q[9:12, 9:12] = np.diag(self.gyro_bias_density ** 2 * dt)
-        Q[12:, 12:] = np.diag(self.accel_bias_density ** 2 * dt)
-        u = np.zeros(15)
-        u[:9] = En.rminus(E)
-        # the ESKF's F = Ad⁻¹_{Exp(u)} + Jr(u)·du_dx and G = Jr(u): choose du_dx and W so that F = Φ, G W Gᵀ = Q
-        Jri = np.eye(15)
-        Jri[:9, :9] = SE23.jr_inv(u[:9])
+        Q[:9, :9] = B @ Sn @ B.T
+        Q[9:12, 9:12] = self._gyro_walk * dt
+        Q[12:, 12:] = self._accel_walk * dt
+        # the ESKF's F = Ad⁻¹_{Exp(u)} + Jr(u)·du_dx and G = Jr(u): du_dx and W chosen so that F = Φ, G W Gᵀ = Q.
+        # Exp(u) = D, so Ad⁻¹_{Exp(u)} = Ad_{D⁻¹}, D⁻¹ = (ΔRᵀ, −ΔRᵀd_v, −ΔRᵀd_p).
         Ad_inv = np.eye(15)
-        Ad_inv[:9, :9] = SE23.exp(u[:9]).inverse().adjoint()
-        du_dx = Jri @ (Phi - Ad_inv)
-        W = Jri @ Q @ Jri.T
+        M = Ad_inv[:9, :9]
+        for i in range(3):
+            M[3 * i:3 * i + 3, 3 * i:3 * i + 3] = dRt
+        M[0:3, 6:9] = _skew(-dRt @ d_p) @ dRt
+        M[3:6, 6:9] = _skew(-dRt @ d_v) @ dRt
+        Jri = SE23.jr_inv(u[:9])
+        du_dx = Phi - Ad_inv
+        du_dx[:9] = Jri @ du_dx[:9]
+        W = Q.copy()
+        W[:9, :9] = Jri @ Q[:9, :9] @ Jri.T
+        W[:9, 9:] = 0.0
         return Increment(u, 0.5 * (W + W.T), du_dx)
 
 
