@@ -157,6 +157,9 @@ SPECS = {s.name: s for s in PARAMETERS}
 
 NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "sensor_offset_sigma",
                        "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
-                       "sensor_pose_sigma", "sensor_pose_tau")
+                       "sensor_pose_sigma", "sensor_pose_tau",
+                       "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
+                       "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma",
+                       "imu_gravity", "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit")
 """The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
 prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

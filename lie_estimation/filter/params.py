@@ -26,9 +26,10 @@ from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..sensors.stereo import StereoCamera
 from .calibration import CALIBRATION_NAMES
+from .imu import STANDARD_GRAVITY
 
 __all__ = ["FilterParams", "ParameterValueError", "FieldRule", "param_field", "schema", "check_field", "validate",
-           "bad", "numbers", "scalar", "choice", "pose_value", "pose_element", "initial_state"]
+           "bad", "numbers", "scalar", "choice", "pose_value", "pose_element", "initial_state", "IMU_MODELS"]
 
 Rule = Callable[[str, Any, Optional[str]], None]
 """A field's check: ``rule(name, value, mode)`` raises :class:`ParameterValueError`; ``mode`` (se2, se3 or None:
@@ -132,6 +133,23 @@ def _stereo_camera(name: str, value: Any, mode: Optional[str]) -> None:
             raise ParameterValueError(name, str(err).removeprefix("stereo_camera: ")) from None
 
 
+IMU_MODELS = ("imu", "gyro_odometry")
+"""The values of ``imu_model`` (:mod:`lie_estimation.filter.imu`)."""
+
+
+def _imu_model(name: str, value: Any, mode: Optional[str]) -> None:
+    choice(name, value, IMU_MODELS, optional=True)
+    need = {"imu": "se3", "gyro_odometry": "se2"}.get(value)
+    if need is not None and mode is not None and mode != need:
+        raise ParameterValueError(name, f"{value} needs mode {need}, got mode {mode}")
+
+
+def _nonneg(unit: str) -> Rule:
+    def rule(name: str, value: Any, mode: Optional[str]) -> None:
+        scalar(name, value, f"a number >= 0 [{unit}]", 0.0)
+    return rule
+
+
 _NC = len(CALIBRATION_NAMES)
 _GATE = (0.0, 1.0)
 _LAG = (0.0, 3600.0)
@@ -216,6 +234,23 @@ class FilterParams:
         stereo pixel field set (``docs/bag_schema.md``), read by
         :class:`lie_estimation.sensors.stereo.StereoLandmarkModel`; ``sensor_extrinsic`` is then the left camera's
         optical frame. Required for such clouds, ignored otherwise.
+
+    IMU (``docs/eskf.md``, "IMU"; off by default, replay only: the node does not read an IMU yet).
+
+    imu_model: ``imu`` (mode se3: state Bundle(SE23, gyro bias, accel bias), the IMU drives the prediction and the
+        odometry is not used) or ``gyro_odometry`` (mode se2: wheel speed from the odometry, yaw rate from the
+        IMU's gyro, with a gyro bias state); ``null``: off (:mod:`lie_estimation.filter.imu`).
+    imu_gyro_noise_density, imu_accel_noise_density: white-noise densities (rad/s/√Hz, m/s²/√Hz), used when the
+        message gives no covariance (−1 in element 0, or all zero).
+    imu_gyro_bias_density, imu_accel_bias_density: bias random-walk densities (rad/s²/√Hz, m/s³/√Hz).
+    imu_gyro_bias_sigma, imu_accel_bias_sigma: prior σ of the biases (rad/s, m/s²); imu_velocity_sigma: prior σ of
+        the velocity (m/s, starting at rest).
+    imu_gravity: magnitude of gravity along −z of ``map`` (m/s²).
+    imu_extrinsic: base_link -> imu_link pose [x, y, z, qx, qy, qz, qw]; ``null``: the IMU is at base_link.
+    imu_max_gap: longest gap (s) between IMU readings bridged by one prediction; a longer gap is counted and
+        predicted over with the covariance inflated by the gap's length.
+    imu_gyro_limit, imu_accel_limit: a reading with a component at or beyond these magnitudes (rad/s, m/s²) is
+        saturated and rejected (counted).
     """
 
     mode: Optional[str] = param_field(
@@ -276,6 +311,38 @@ class FilterParams:
         None, _stereo_camera,
         "fu fv cu cv baseline of the rectified stereo pair (px px px px m) for landmark_model stereo; "
         "sensor_extrinsic is then the left camera's optical frame")
+
+    # --- IMU (docs/eskf.md, "IMU") ---------------------------------------------------------------------------
+    imu_model: Optional[str] = param_field(
+        None, lambda n, v, m: _imu_model(n, v, m),
+        "IMU process model: imu (se3, the IMU drives the prediction) or gyro_odometry (se2, wheel speed + gyro "
+        "yaw rate); null: off", choices=IMU_MODELS)
+    imu_gyro_noise_density: float = param_field(
+        1e-3, _nonneg("rad/s/sqrt(Hz)"), "gyro white-noise density (rad/s/sqrt(Hz)) when a message has none")
+    imu_accel_noise_density: float = param_field(
+        1e-2, _nonneg("m/s^2/sqrt(Hz)"), "accelerometer white-noise density (m/s^2/sqrt(Hz)) when a message has none")
+    imu_gyro_bias_density: float = param_field(
+        1e-5, _nonneg("rad/s^2/sqrt(Hz)"), "gyro bias random-walk density (rad/s^2/sqrt(Hz))")
+    imu_accel_bias_density: float = param_field(
+        1e-4, _nonneg("m/s^3/sqrt(Hz)"), "accelerometer bias random-walk density (m/s^3/sqrt(Hz))")
+    imu_gyro_bias_sigma: float = param_field(1e-2, _nonneg("rad/s"), "prior sigma of the gyro bias (rad/s)")
+    imu_accel_bias_sigma: float = param_field(1e-1, _nonneg("m/s^2"), "prior sigma of the accelerometer bias (m/s^2)")
+    imu_velocity_sigma: float = param_field(0.1, _nonneg("m/s"), "prior sigma of the initial velocity (m/s; imu)")
+    imu_gravity: float = param_field(
+        STANDARD_GRAVITY, lambda n, v, m: scalar(n, v, "a magnitude > 0 [m/s^2]", 0.0, open_low=True),
+        "gravity (m/s^2) along -z of map")
+    imu_extrinsic: Any = param_field(
+        None, lambda n, v, m: None if v is None else pose_value(n, v, "se3"),
+        "base_link->imu_link pose [x, y, z, qx, qy, qz, qw]; null: the IMU is at base_link")
+    imu_max_gap: float = param_field(
+        0.1, lambda n, v, m: scalar(n, v, "a number of seconds > 0", 0.0, open_low=True),
+        "longest IMU gap (s) bridged as usual; longer gaps are counted and their covariance inflated")
+    imu_gyro_limit: float = param_field(
+        35.0, lambda n, v, m: scalar(n, v, "a rate > 0 [rad/s]", 0.0, open_low=True),
+        "gyro saturation (rad/s): a reading at or beyond it is rejected")
+    imu_accel_limit: float = param_field(
+        160.0, lambda n, v, m: scalar(n, v, "an acceleration > 0 [m/s^2]", 0.0, open_low=True),
+        "accelerometer saturation (m/s^2): a reading at or beyond it is rejected")
 
     CHECK_ORDER: ClassVar[tuple] = ()
     """The order in which the fields are checked (the first bad one is reported); empty: declaration order."""
@@ -346,6 +413,9 @@ def validate(p: FilterParams) -> None:
         rules[name](name, getattr(p, name), p.mode)
     if p.twist_bias_sigma is not None and p.calibrated:
         raise ParameterValueError("twist_bias_sigma", "cannot be combined with the self-calibration keys")
+    if p.imu_model is not None and (p.calibrated or p.twist_bias_sigma is not None or p.sensor_pose_sigma is not None):
+        raise ParameterValueError("imu_model", "cannot be combined with the self-calibration, twist bias or sensor "
+                                  "pose keys")
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -35,13 +35,15 @@ class ReplayParams(FilterParams):
     :class:`ParameterValueError` naming the key. :meth:`from_yaml` reads the file with
     :mod:`lie_estimation.io.yamlio` (YAML 1.2 numbers such as ``1e-4``).
 
-    odom_topic, landmarks_topic, ground_truth_topic: the schema's topics (``docs/bag_schema.md``).
+    odom_topic, landmarks_topic, ground_truth_topic, imu_topic: the schema's topics (``docs/bag_schema.md``; the
+    IMU topic is read only with ``imu_model``).
     max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
     """
 
     odom_topic: str = param_field(bagio.ODOM_TOPIC, _topic, "odometry topic of the bag")
     landmarks_topic: str = param_field(bagio.LANDMARKS_TOPIC, _topic, "landmark readings topic of the bag")
     ground_truth_topic: str = param_field(bagio.GROUND_TRUTH_TOPIC, _topic, "ground-truth poses topic of the bag")
+    imu_topic: str = param_field("/imu", _topic, "sensor_msgs/Imu topic of the bag (read with imu_model)")
     max_dt: float = param_field(0.2, lambda n, v, m: scalar(n, v, "a number of seconds > 0", 0.0, open_low=True),
                            "evaluation: longest gap (s) between an estimate and its ground-truth pose")
     rpe_distance: float = param_field(1.0, lambda n, v, m: scalar(n, v, "a distance > 0 [m]", 0.0, open_low=True),
@@ -54,7 +56,10 @@ class ReplayParams(FilterParams):
         "twist_variance_floor", "gate_probability", "lag", "initial_pose", "initial_sigma", "sensor_extrinsic",
         "max_dt", "rpe_distance", "alignment", "odometry_calibration", "odometry_calibration_density",
         "sensor_offset_sigma", "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
-        "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera")
+        "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera",
+        "imu_topic", "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
+        "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma", "imu_gravity",
+        "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit")
     """The order the fields were always checked in (the first bad one is reported)."""
 
     def filter_params(self) -> FilterParams:
