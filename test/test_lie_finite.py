@@ -111,7 +111,8 @@ def test_from_angle_and_from_rotation_translation_refuse_non_finite(bad: float) 
         SE2.from_rotation_translation(SO2.identity(), [0.0, bad])
     with pytest.raises(ValueError, match=re.escape("translation contains NaN or Inf at batch index (2,)")):
         SE3.from_rotation_translation(SO3.identity(), np.array([[0, 0, 0]] * 2 + [[0, bad, 0]]))
-    with pytest.raises(ValueError, match=re.escape("SE23.from_parts: velocity contains NaN or Inf at batch index (2,)")):
+    message = "SE23.from_parts: velocity contains NaN or Inf at batch index (2,)"
+    with pytest.raises(ValueError, match=re.escape(message)):
         SE23.from_parts(SO3.identity(), np.zeros(3), np.array([[0, 0, 0]] * 2 + [[0, bad, 0]]))
 
 

@@ -9,7 +9,9 @@ here, so that all three run the same one. The parameters are read as attributes 
   (:func:`lie_estimation.sensors.base.model_for_field_set`: ``cartesian``, ``polar``, ``stereo`` or a plug-in's),
   built by its ``from_params``;
 * the process model: :func:`process_name` of the parameters, as before: ``odometry_calibration`` with any
-  self-calibration key (``params.calibrated``), ``biased_twist`` with ``twist_bias_sigma``, else ``twist``; and the
+  self-calibration key (``params.calibrated``), ``biased_twist`` with ``twist_bias_sigma``, else ``twist``; the
+  IMU models ``imu`` / ``gyro_odometry`` with ``imu_model`` (:func:`~lie_estimation.filter.imu.imu_filter_parts`);
+  and the
   ``sensor_pose_offset`` wrapper of both models with ``sensor_pose_sigma``.
 
 The state grows with the augmentations: Bundle(pose, calibration blocks...) or Bundle(pose, twist bias), and the
@@ -31,7 +33,8 @@ from ..sensors.polar import BiasedPolarLandmarkModel
 from ..sensors.sensor_offset import SensorPoseOffsetModel
 from .calibration import CALIBRATION_NAMES, OdometryCalibrationModel
 from .factory import make_eskf
-from .params import pose_element
+from .imu import imu_filter_parts
+from .params import IMU_MODELS, pose_element
 from .process import BiasedTwistModel, BodyTwistModel, process_model_class
 from .sensor_offset import GaussMarkovOffsetProcess, augment_state
 from .timeline import Estimate, Timeline
@@ -42,6 +45,8 @@ __all__ = ["make_filter", "process_name", "sensor_pose_parts", "twist_bias_parts
 
 def process_name(params: Any) -> str:
     """The registered name of the process model the parameters ask for (module docstring)."""
+    if getattr(params, "imu_model", None) is not None:  # the IMU models (filter/imu.py)
+        return params.imu_model
     if params.calibrated:
         return "odometry_calibration"
     return "biased_twist" if params.twist_bias_sigma is not None else "twist"
@@ -67,6 +72,8 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
                                                                   landmark_model)
     elif name == "biased_twist":
         X0, P0, process = twist_bias_parts(group, params, X0, P0)
+    elif name in IMU_MODELS:
+        X0, P0, process = imu_filter_parts(group, params, X0, P0)
     if params.sensor_pose_sigma is not None:
         X0, P0, process, landmark_model = sensor_pose_parts(group, params, X0, P0, process, landmark_model)
     eskf = make_eskf(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,

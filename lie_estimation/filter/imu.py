@@ -46,7 +46,7 @@ from ..lie.so3 import SO3
 from .process import Increment, noise_scale, register_process_model, twist_to_tangent
 
 __all__ = ["ImuModel", "GyroOdometryModel", "imu_state", "gyro_odometry_state", "STANDARD_GRAVITY",
-           "imu_transition"]
+           "imu_transition", "imu_filter_parts"]
 
 STANDARD_GRAVITY = 9.80665
 """m/s², the default magnitude of gravity, along −z of ``map``."""
@@ -160,7 +160,8 @@ class ImuModel:
     def increment(self, X: Any, twist: Any, cov: Any, dt: float, *, noise: str = "density",
                   interval: Optional[float] = None) -> Increment:
         """``twist`` is the IMU reading (a_x, a_y, a_z, ω_x, ω_y, ω_z) (linear first, as a ROS twist); ``cov`` None
-        (the densities of the model) or the 6x6 power spectral density of its white noise in the same order."""
+        or all zero (the densities of the model), else 6x6 in the same order: the power spectral density of the
+        white noise with ``noise="density"``, the covariance of the reading (the message's) with ``"sample"``."""
         if not (isinstance(X, Bundle) and type(X).types == (SE23, _R3, _R3)):
             raise TypeError("ImuModel needs a Bundle(SE23, Rn.of(3), Rn.of(3)) state (imu_state)")
         reading = np.asarray(twist, dtype=np.float64).reshape(-1)
@@ -198,10 +199,9 @@ class ImuModel:
         B[0:3, 3:6], B[3:6, 3:6], B[6:9, 3:6] = Ja_r @ da_dbg, Ja_v @ da_dbg, Jw @ dw_dbg
         Phi[:9, 9:12] = B[:, 3:6]
         Phi[:9, 12:15] = B[:, 0:3]
-        if cov is None:
-            S = self._density_matrix
-        else:
-            S = np.asarray(cov, dtype=np.float64).reshape(6, 6)
+        S = None if cov is None else np.asarray(cov, dtype=np.float64).reshape(6, 6)
+        if S is None or not S.any():  # none, or all zero (the message's "unknown"): the model's densities
+            S, cov = self._density_matrix, None
         # white noise of density S averaged over one sample has covariance S/dt; with noise="sample" and a given
         # cov, cov is already the covariance of the reading (the mean over its interval)
         Sn = S if (noise == "sample" and cov is not None) else S / max(dt, 1e-300)
@@ -255,3 +255,31 @@ class GyroOdometryModel:
         du_dx = np.zeros((4, 4))
         du_dx[2, 3] = -dt
         return Increment(u, W, du_dx)
+
+
+def imu_filter_parts(group: type, params: Any, X0: Any, P0: np.ndarray) -> tuple:
+    """(X0, P0, process model) of ``params.imu_model`` from the pose prior (the filter assembly's branch).
+
+    ``imu``: X0 an SE3 and P0 (6, 6) over (ρ, θ) become the SE23 at rest with ``imu_velocity_sigma`` on ν, and the
+    bias priors; ``gyro_odometry``: the SE2 pose with the gyro bias prior."""
+    if params.imu_model == "imu":
+        if group is not SE3:
+            raise ValueError(f"imu_model imu needs mode se3, the filter is {group.__name__}")
+        E = SE23.from_parts(X0.rotation, X0.translation, np.zeros(3))
+        P = np.zeros((9, 9))
+        P0 = np.asarray(P0, dtype=np.float64)
+        idx = [0, 1, 2, 6, 7, 8]
+        P[np.ix_(idx, idx)] = P0
+        P[3:6, 3:6] = np.eye(3) * float(params.imu_velocity_sigma) ** 2
+        X, P = imu_state(E, P, params.imu_gyro_bias_sigma, params.imu_accel_bias_sigma)
+        extrinsic = None if params.imu_extrinsic is None else SE3(np.asarray(params.imu_extrinsic, dtype=np.float64))
+        model: Any = ImuModel(params.imu_gyro_noise_density, params.imu_accel_noise_density,
+                              params.imu_gyro_bias_density, params.imu_accel_bias_density,
+                              gravity=params.imu_gravity, extrinsic=extrinsic)
+        return X, P, model
+    if params.imu_model == "gyro_odometry":
+        if group is not SE2:
+            raise ValueError(f"imu_model gyro_odometry needs mode se2, the filter is {group.__name__}")
+        X, P = gyro_odometry_state(X0, P0, params.imu_gyro_bias_sigma)
+        return X, P, GyroOdometryModel(params.imu_gyro_noise_density, params.imu_gyro_bias_density)
+    raise ValueError(f"imu_model must be one of imu, gyro_odometry, got {params.imu_model!r}")

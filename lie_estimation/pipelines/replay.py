@@ -32,9 +32,11 @@ from ..io.clouds import decode_landmarks
 from ..io.messages import MessageError, MessageTypes, pose_from_message, pose_with_covariance_stamped
 from ..lie.bundle import Bundle
 from ..lie.se2 import SE2
+from ..lie.se23 import SE23
 from ..lie.se3 import SE3
 from ..sensors.base import model_for_field_set
 from ..sensors.landmarks import LandmarkMap
+from .imu_inputs import imu_events
 from .inputs import bag_landmark_dimension, choose_group, cloud_dimension
 from .params import InputMismatchError, ReplayParams
 
@@ -98,13 +100,14 @@ def read_bag(
     bag = bagio.open_bag(path)
     with bag:
         topics = bag.topics
-        if params.odom_topic not in topics:
+        imu_only = params.imu_model == "imu"  # the IMU drives the prediction: no odometry needed (imu_inputs.py)
+        if params.odom_topic not in topics and not imu_only:
             raise ValueError(f"{path}: required topic {params.odom_topic} not in the bag (it has: {_have(topics)})"
                              + (f"; {bag.truncation}" if bag.truncation else ""))
         use_landmarks = landmark_map is not None and params.landmarks_topic in topics
         if landmark_map is None:
             landmark_map = LandmarkMap([], dim=group.dim)
-        odom_type = topics[params.odom_topic].msgtype
+        odom_type = topics[params.odom_topic].msgtype if params.odom_topic in topics else bagio.ODOMETRY
         if odom_type not in (bagio.ODOMETRY, bagio.TWIST_WITH_COVARIANCE_STAMPED, bagio.TWIST_STAMPED):
             raise ValueError(f"{path}: {params.odom_topic} has type {odom_type}, not an odometry or twist message")
         default_cov = None if params.twist_covariance is None else np.diag(params.twist_covariance)
@@ -113,7 +116,8 @@ def read_bag(
         decode_twist = bagio.TwistDecoder(odom_type, default_cov)
         gt_topic = params.ground_truth_topic if params.ground_truth_topic in topics else None
         gt_type = topics[gt_topic].msgtype if gt_topic else None
-        wanted = ([params.odom_topic] + ([params.landmarks_topic] if use_landmarks else [])
+        wanted = ([params.odom_topic] * (params.odom_topic in topics)
+                  + ([params.landmarks_topic] if use_landmarks else [])
                   + ([gt_topic] if gt_topic else []))
         counts = {"odometry": 0, "landmark_messages": 0, "ground_truth": 0, "malformed": 0,
                   "malformed_odometry": 0, "malformed_landmarks": 0, "malformed_ground_truth": 0}
@@ -175,6 +179,9 @@ def read_bag(
                 counts["malformed_" + ("odometry" if raw.topic == params.odom_topic else
                                        "landmarks" if raw.topic == params.landmarks_topic else "ground_truth")] += 1
         truncation = bag.truncation
+    if params.imu_model is not None:  # the IMU's predictions in place of the odometry's (pipelines/imu_inputs.py)
+        events, imu_counts = imu_events(path, params, events)
+        counts.update(imu_counts)
     ground_truth = None
     if gt_stamps:
         stamps = np.asarray(gt_stamps, dtype=np.int64)
@@ -237,7 +244,12 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
                     nis_dofs.append(c.dof)
     stamps = [e.stamp_ns for e in out]
     group = timeline.eskf.group
-    if issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
+    if issubclass(group, Bundle) and group.types[0] is SE23:  # the IMU filter: the SE3 pose of the extended pose
+        group, idx = SE3, [0, 1, 2, 6, 7, 8]
+        if out:
+            poses = SE3(np.stack([e.X.elements[0].params[:7] for e in out]))
+            covs = np.stack([e.P[np.ix_(idx, idx)] for e in out])
+    elif issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
         group = group.types[0]
         k = group.DoF
         if out:
@@ -363,7 +375,7 @@ def replay(
         notes.append(f"dead reckoning: {why}; the estimate is the odometry integrated from the initial pose")
         if landmark_map is None:
             landmark_map = LandmarkMap([], dim=group.dim)
-    if bag.counts["odometry"] == 0:
+    if bag.counts["odometry"] == 0 and not (params.imu_model == "imu" and bag.counts.get("imu")):
         raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
     if bag.unknown_ids:
         ids = sorted(bag.unknown_ids)
@@ -381,7 +393,7 @@ def replay(
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
     run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model), progress)
-    dr = dead_reckoning(bag.events, X0, group)
+    dr = None if params.imu_model is not None else dead_reckoning(bag.events, X0, group)  # IMU events: no twists
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]
     total = time.perf_counter() - t0

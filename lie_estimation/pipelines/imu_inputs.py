@@ -1,0 +1,118 @@
+"""The replay's IMU input: sensor_msgs/Imu messages of ``imu_topic`` as prediction events for the IMU process
+models (``imu_model``, docs/eskf.md "IMU").
+
+* ``imu``: each reading (a, ω) is a prediction event over the interval since the previous reading (the
+  timeline's rule for odometry: the input at t_k holds over (t_{k−1}, t_k]); the odometry is not used.
+* ``gyro_odometry``: each reading's ω_z with the latest wheel speed (v_x, v_y) of the odometry at or before its
+  stamp is one event (v_x, v_y, 0, 0, 0, ω_z) with that odometry's covariance; before the first odometry, nothing.
+
+The message's conventions are respected: a covariance with −1 in element 0 ("not provided") or all zero
+("unknown") leaves the noise to the model's densities (``imu_*_noise_density``); the orientation is not used (no
+absolute roll/pitch reference: see docs/eskf.md). Rejected and counted: malformed or non-finite messages
+(``malformed_imu``), readings out of order (stamp not after the previous one: ``imu_out_of_order``) and saturated
+ones (a component at or beyond ``imu_gyro_limit`` / ``imu_accel_limit``: ``imu_saturated``). A gap longer than
+``imu_max_gap`` is counted (``imu_gaps``) and predicted over with the reading's covariance inflated by
+(gap / imu_max_gap)².
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..filter.timeline import LandmarkEvent, OdometryEvent
+from ..io import bagio
+from ..io.imu_cdr import IMU, decode_imu_cdr
+from ..io.messages import MessageError
+
+__all__ = ["read_imu", "imu_events", "IMU_COUNTS"]
+
+IMU_COUNTS = ("imu", "malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")
+
+
+def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
+    """The accepted readings of ``params.imu_topic`` as (stamp_ns, reading (6,), covariance 6x6 or None), in log
+    order, and the counts of :data:`IMU_COUNTS`."""
+    counts = {k: 0 for k in IMU_COUNTS}
+    out: list = []
+    last = None
+    with bagio.open_bag(path) as bag:
+        info = bag.topics.get(params.imu_topic)
+        if info is None:
+            raise ValueError(f"{path}: imu_model {params.imu_model} needs the IMU topic {params.imu_topic}, not in the "
+                             f"bag")
+        if info.msgtype != IMU:
+            raise ValueError(f"{path}: {params.imu_topic} has type {info.msgtype}, not {IMU}")
+        for raw in bag.raw([params.imu_topic]):
+            try:
+                r = decode_imu_cdr(raw.data)
+            except MessageError:
+                counts["malformed_imu"] += 1
+                continue
+            if last is not None and r.stamp_ns <= last:
+                counts["imu_out_of_order"] += 1
+                continue
+            if (np.max(np.abs(r.angular_velocity)) >= params.imu_gyro_limit
+                    or np.max(np.abs(r.linear_acceleration)) >= params.imu_accel_limit):
+                counts["imu_saturated"] += 1
+                continue
+            cov = None
+            g, a = r.angular_velocity_covariance, r.linear_acceleration_covariance
+            if g is not None and a is not None and np.any(g) and np.any(a):
+                cov = np.zeros((6, 6))
+                cov[:3, :3], cov[3:, 3:] = a, g
+            last = r.stamp_ns
+            out.append((r.stamp_ns, r.reading, cov))
+            counts["imu"] += 1
+    return out, counts
+
+
+def _inflate(readings: list, max_gap_ns: float, counts: dict, density_cov: np.ndarray) -> list:
+    """The readings with a gap before them longer than ``max_gap_ns`` given the inflated covariance."""
+    out = []
+    for i, (stamp, reading, cov) in enumerate(readings):
+        if i and stamp - readings[i - 1][0] > max_gap_ns:
+            counts["imu_gaps"] += 1
+            base = density_cov if cov is None else cov
+            cov = base * ((stamp - readings[i - 1][0]) / max_gap_ns) ** 2
+        out.append((stamp, reading, cov))
+    return out
+
+
+def imu_events(path: str | Path, params: Any, events: list) -> tuple[list, dict]:
+    """The replay's events with the IMU's predictions in place of the odometry's (module docstring): ``events``
+    are :func:`~lie_estimation.pipelines.replay.read_bag`'s; returns (events in stamp order, counts)."""
+    readings, counts = read_imu(path, params)
+    if len(readings) > 1:
+        dt = float(np.median(np.diff([r[0] for r in readings]))) * 1e-9
+    else:
+        dt = 0.01
+    # the per-reading covariance white noise of the model's densities has at the IMU's rate
+    dens = np.zeros((6, 6))
+    dens[:3, :3] = np.eye(3) * params.imu_accel_noise_density ** 2 / dt
+    dens[3:, 3:] = np.eye(3) * params.imu_gyro_noise_density ** 2 / dt
+    readings = _inflate(readings, params.imu_max_gap * 1e9, counts, dens)
+    landmarks = [e for e in events if isinstance(e, LandmarkEvent)]
+    zero = np.zeros((6, 6))  # "no covariance": the model's densities
+    if params.imu_model == "imu":
+        new = [OdometryEvent(s, r, zero if c is None else c) for s, r, c in readings]
+    else:
+        odom = sorted((e for e in events if isinstance(e, OdometryEvent)), key=lambda e: e.stamp_ns)
+        stamps = np.array([e.stamp_ns for e in odom], dtype=np.int64)
+        new = []
+        for s, r, c in readings:
+            j = int(np.searchsorted(stamps, s, side="right")) - 1
+            if j < 0:
+                continue
+            o = odom[j]
+            tw = np.asarray(o.twist, dtype=np.float64).reshape(-1)
+            if tw.size == 3:
+                tw = np.array([tw[0], tw[1], 0.0, 0.0, 0.0, tw[2]])
+            twist = np.array([tw[0], tw[1], 0.0, 0.0, 0.0, r[5]])
+            cov = np.asarray(o.covariance, dtype=np.float64).reshape(-1)
+            cov = cov.reshape(6, 6) if cov.size == 36 else np.pad(cov.reshape(3, 3), ((0, 3), (0, 3)))
+            new.append(OdometryEvent(s, twist, cov))
+    merged = sorted(new + landmarks, key=lambda e: (e.stamp_ns, isinstance(e, LandmarkEvent)))
+    return merged, counts
