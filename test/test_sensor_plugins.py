@@ -182,8 +182,9 @@ def test_an_unknown_model_name_is_an_error_naming_the_known_ones():
         landmark_model_class("sonar")
     with pytest.raises(ValueError, match="unknown landmark model 'sonar'.*range_only"):
         make_filter(SE2, ReplayParams(), LANDMARKS, SE2.identity(), np.eye(3), model="sonar")
-    with pytest.raises(ValueError, match="unknown process model 'imu'.*biased_twist.*twist"):
-        process_model_class("imu")
+    # 'imu' was the example of an unknown name until issue 17 registered it; now it is listed among the known ones
+    with pytest.raises(ValueError, match="unknown process model 'ins'.*biased_twist.*imu.*twist"):
+        process_model_class("ins")
     with pytest.raises(ValueError, match="unknown landmark field set 'sonar'.*cartesian.*polar.*range_only.*stereo"):
         field_set_decoder("sonar")
     with pytest.raises(ValueError, match="no landmark model reads the 'sonar' field set"):
