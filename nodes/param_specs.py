@@ -160,6 +160,7 @@ NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "
                        "sensor_pose_sigma", "sensor_pose_tau",
                        "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
                        "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma",
-                       "imu_gravity", "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit")
+                       "imu_gravity", "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit",
+                       "imu_static_alignment")
 """The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
 prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

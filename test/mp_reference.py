@@ -73,8 +73,12 @@ def _block(rows: Sequence[Sequence["Mat"]]) -> "Mat":
 
 
 def hat(group: str, tau: Sequence[float]) -> "Mat":
-    """Lie-algebra matrix of ``tau``: so(2) 2x2, se(2) 3x3, so(3) 3x3, se(3) 4x4."""
-    t = _mp_vector(tau, group)
+    """Lie-algebra matrix of ``tau``: so(2) 2x2, se(2) 3x3, so(3) 3x3, se(3) 4x4, se_2(3) 5x5."""
+    return hat_mp(group, _mp_vector(tau, group))
+
+
+def hat_mp(group: str, t: list) -> "Mat":
+    """:func:`hat` of mpf values ``t`` (for differences finer than float64)."""
     if group == "SO2":
         th = t[0]
         return ctx.matrix([[0, -th], [th, 0]])

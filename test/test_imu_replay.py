@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from lie_estimation import SE3, SO3
+from lie_estimation.filter.imu import ImuModel, imu_filter_parts, static_alignment
 from lie_estimation.io import bagio
 from lie_estimation.io.imu_cdr import IMU, ImuWriter, decode_imu_cdr
 from lie_estimation.io.messages import MessageError
@@ -128,3 +130,51 @@ def test_imu_parameters_are_checked() -> None:
         ReplayParams(imu_extrinsic=[0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="cannot be combined"):
         ReplayParams(imu_model="gyro_odometry", twist_bias_sigma=0.1)
+
+
+def _stationary(n: int, rng: np.random.Generator, roll: float, pitch: float, bg: np.ndarray, dt: float = 0.01):
+    R = SO3.from_rpy(roll, pitch, 0.7).matrix()
+    acc = R.T @ np.array([0.0, 0.0, 9.80665]) + 0.02 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    gyr = bg + 1e-3 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    return np.arange(1, n + 1) * int(dt * 1e9), np.concatenate([acc, gyr], axis=1)
+
+
+def test_static_alignment_detects_rest_and_estimates_tilt_and_gyro_bias() -> None:
+    rng = np.random.default_rng(9)
+    bg = np.array([0.01, -0.02, 0.005])
+    stamps, readings = _stationary(150, rng, 0.1, -0.05, bg)
+    model = ImuModel(gyro_noise_density=1e-3, accel_noise_density=0.02)
+    a = static_alignment(stamps, readings, model)
+    assert a is not None and a.n == 101  # the first second
+    assert abs(a.roll - 0.1) < 3 * a.tilt_sigma and abs(a.pitch + 0.05) < 3 * a.tilt_sigma
+    assert np.all(np.abs(a.gyro_bias - bg) < 4 * a.gyro_bias_sigma)
+    moving = readings.copy()
+    moving[50:, 5] += 0.3  # a turn begins within the first second
+    assert static_alignment(stamps, moving, model) is None
+    params = ReplayParams(imu_model="imu", mode="se3")
+    X, P, _ = imu_filter_parts(SE3, params, SE3.identity(), np.eye(6) * 0.01, a)
+    np.testing.assert_allclose(X.elements[0].rotation.to_rpy(), [a.roll, a.pitch, 0.0], atol=1e-12)
+    np.testing.assert_array_equal(X.elements[1].params, a.gyro_bias)
+    assert np.all(np.linalg.eigvalsh(P) > 0)
+
+
+def test_replay_with_static_alignment(tmp_path) -> None:
+    rng = np.random.default_rng(10)
+    stamps, readings = _stationary(150, rng, 0.1, -0.05, np.array([0.01, -0.02, 0.005]))
+    path = tmp_path / "rest.mcap"
+    w = ImuWriter()
+    with bagio.BagWriter(path) as bag:
+        for s, r in zip(stamps.tolist(), readings):
+            bag.write_raw("/imu", s, w.message(s, r[3:], r[:3]), IMU)
+    params = ReplayParams(imu_model="imu", mode="se3", imu_static_alignment=True, imu_accel_noise_density=0.02,
+                          initial_pose="identity")
+    res = replay(path, None, params)
+    assert any(n.startswith("static alignment: roll ") for n in res.notes), res.notes
+    rpy = SO3(res.run.estimates.poses[-1].params[3:]).to_rpy()
+    assert abs(rpy[0] - 0.1) < 0.01 and abs(rpy[1] + 0.05) < 0.01
+    off = replay(path, None, ReplayParams(imu_model="imu", mode="se3", initial_pose="identity"))
+    assert not any(n.startswith("static alignment") for n in off.notes)
+    # at rest: aligned, the dead reckoning stays within noise (~2 cm per axis over 1.5 s); unaligned, the 0.1 rad
+    # of roll it ignores is ~1 m/s² of false acceleration (over a metre)
+    drift, drift_off = (float(np.linalg.norm(r.run.estimates.poses[-1].translation)) for r in (res, off))
+    assert drift < 0.1 and drift < 0.1 * drift_off, (drift, drift_off)

@@ -196,14 +196,7 @@ def _hat_mp(group: str, t: list):
     if group == "SO3":
         return ref.skew(t)
     if group == "SE23":
-        out = c.matrix(5, 5)
-        W = ref.skew(t[6:])
-        for i in range(3):
-            for j in range(3):
-                out[i, j] = W[i, j]
-            out[i, 3] = t[3 + i]
-            out[i, 4] = t[i]
-        return out
+        return ref.hat_mp(group, t)
     out = c.matrix(4, 4)
     W = ref.skew(t[3:])
     for i in range(3):

@@ -53,7 +53,8 @@ def process_name(params: Any) -> str:
 
 
 def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.ndarray,
-                callback: Optional[Callable[[Estimate], None]] = None, *, model: str = "cartesian") -> Timeline:
+                callback: Optional[Callable[[Estimate], None]] = None, *, model: str = "cartesian",
+                imu_alignment: Any = None) -> Timeline:
     """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
 
     ``model`` is the registered name of the landmark model (:mod:`lie_estimation.sensors.base`), the one for the
@@ -62,6 +63,7 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
     any self-calibration parameter set (``params.calibrated``) the state is ``Bundle(pose, calibration
     blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0. ``sensor_pose_sigma`` appends the
     Gauss-Markov sensor-pose block last, to any of these states (:mod:`lie_estimation.filter.sensor_offset`).
+    ``imu_alignment``: a :class:`~lie_estimation.filter.imu.StaticAlignment` for ``imu_model: imu``.
     """
     extrinsic = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic")
     landmark_model = landmark_model_class(model).from_params(group, params, landmark_map, extrinsic)
@@ -73,7 +75,7 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
     elif name == "biased_twist":
         X0, P0, process = twist_bias_parts(group, params, X0, P0)
     elif name in IMU_MODELS:
-        X0, P0, process = imu_filter_parts(group, params, X0, P0)
+        X0, P0, process = imu_filter_parts(group, params, X0, P0, imu_alignment)
     if params.sensor_pose_sigma is not None:
         X0, P0, process, landmark_model = sensor_pose_parts(group, params, X0, P0, process, landmark_model)
     eskf = make_eskf(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,

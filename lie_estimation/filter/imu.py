@@ -33,7 +33,7 @@ speeds from the odometry and the yaw rate from the gyro, with a gyro bias state:
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any, NamedTuple, Optional
 
 import numpy as np
 
@@ -46,7 +46,7 @@ from ..lie.so3 import SO3
 from .process import Increment, noise_scale, register_process_model, twist_to_tangent
 
 __all__ = ["ImuModel", "GyroOdometryModel", "imu_state", "gyro_odometry_state", "STANDARD_GRAVITY",
-           "imu_transition", "imu_filter_parts"]
+           "imu_transition", "imu_filter_parts", "StaticAlignment", "static_alignment"]
 
 STANDARD_GRAVITY = 9.80665
 """m/s², the default magnitude of gravity, along −z of ``map``."""
@@ -57,6 +57,14 @@ _R1 = Rn.of(1)
 
 def _skew(w: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+
+
+def _inverse_adjoint_into(M: np.ndarray, Rt: np.ndarray, t: np.ndarray, v: np.ndarray) -> None:
+    """Ad of (R, v, t)⁻¹ = (Rᵀ, −Rᵀv, −Rᵀt) into the 9x9 block M (eq. 175 with the velocity block), from Rᵀ."""
+    for i in range(3):
+        M[3 * i:3 * i + 3, 3 * i:3 * i + 3] = Rt
+    M[0:3, 6:9] = _skew(-Rt @ t) @ Rt
+    M[3:6, 6:9] = _skew(-Rt @ v) @ Rt
 
 
 def imu_state(E: SE23, P_pose: Any, gyro_bias_sigma: Any, accel_bias_sigma: Any,
@@ -185,12 +193,8 @@ class ImuModel:
         dRt = dR.T
         # Φ: A = Ad_{U⁻¹} F, U⁻¹ = (ΔRᵀ, −ΔRᵀΔv, −ΔRᵀΔp); F adds dt·(ν column) to the ρ column
         Phi = np.eye(15)
-        A = Phi[:9, :9]
-        for i in range(3):
-            A[3 * i:3 * i + 3, 3 * i:3 * i + 3] = dRt
-        A[0:3, 6:9] = _skew(-dRt @ dp) @ dRt
-        A[3:6, 6:9] = _skew(-dRt @ dv) @ dRt
-        A[0:3, 3:6] = dt * dRt
+        _inverse_adjoint_into(Phi[:9, :9], dRt, dp, dv)
+        Phi[0:3, 3:6] = dt * dRt
         # input blocks: δω = dω/db_g (δb_g + n_g), δa = da/db_a (δb_a + n_a) + da/db_g (δb_g + n_g)
         Jw = dt * SO3.jr(theta)
         Ja_r, Ja_v = 0.5 * dt * dt * dRt, dt * dRt
@@ -212,11 +216,7 @@ class ImuModel:
         # the ESKF's F = Ad⁻¹_{Exp(u)} + Jr(u)·du_dx and G = Jr(u): du_dx and W chosen so that F = Φ, G W Gᵀ = Q.
         # Exp(u) = D, so Ad⁻¹_{Exp(u)} = Ad_{D⁻¹}, D⁻¹ = (ΔRᵀ, −ΔRᵀd_v, −ΔRᵀd_p).
         Ad_inv = np.eye(15)
-        M = Ad_inv[:9, :9]
-        for i in range(3):
-            M[3 * i:3 * i + 3, 3 * i:3 * i + 3] = dRt
-        M[0:3, 6:9] = _skew(-dRt @ d_p) @ dRt
-        M[3:6, 6:9] = _skew(-dRt @ d_v) @ dRt
+        _inverse_adjoint_into(Ad_inv[:9, :9], dRt, d_p, d_v)
         Jri = SE23.jr_inv(u[:9])
         du_dx = Phi - Ad_inv
         du_dx[:9] = Jri @ du_dx[:9]
@@ -257,21 +257,32 @@ class GyroOdometryModel:
         return Increment(u, W, du_dx)
 
 
-def imu_filter_parts(group: type, params: Any, X0: Any, P0: np.ndarray) -> tuple:
+def imu_filter_parts(group: type, params: Any, X0: Any, P0: np.ndarray,
+                     alignment: Optional["StaticAlignment"] = None) -> tuple:
     """(X0, P0, process model) of ``params.imu_model`` from the pose prior (the filter assembly's branch).
 
     ``imu``: X0 an SE3 and P0 (6, 6) over (ρ, θ) become the SE23 at rest with ``imu_velocity_sigma`` on ν, and the
-    bias priors; ``gyro_odometry``: the SE2 pose with the gyro bias prior."""
+    bias priors; with a :class:`StaticAlignment` its roll, pitch (X0's yaw kept) and gyro bias replace the prior's,
+    with their σ (the velocity σ then the noise's). ``gyro_odometry``: the SE2 pose with the gyro bias prior."""
     if params.imu_model == "imu":
         if group is not SE3:
             raise ValueError(f"imu_model imu needs mode se3, the filter is {group.__name__}")
-        E = SE23.from_parts(X0.rotation, X0.translation, np.zeros(3))
+        R0 = X0.rotation
+        P0 = np.array(P0, dtype=np.float64)
+        bg, bg_sigma, v_sigma = np.zeros(3), params.imu_gyro_bias_sigma, float(params.imu_velocity_sigma)
+        if alignment is not None:
+            R0 = SO3.from_rpy(alignment.roll, alignment.pitch, R0.to_rpy()[2])
+            # roll and pitch (world x, y axes) get the alignment's σ; in the body tangent that is R0ᵀ diag R0
+            Rm = R0.matrix()
+            S = np.diag([alignment.tilt_sigma ** 2, alignment.tilt_sigma ** 2, P0[5, 5]])
+            P0[3:, 3:], P0[:3, 3:], P0[3:, :3] = Rm.T @ S @ Rm, 0.0, 0.0
+            bg, bg_sigma, v_sigma = alignment.gyro_bias, alignment.gyro_bias_sigma, 0.01
+        E = SE23.from_parts(R0, X0.translation, np.zeros(3))
         P = np.zeros((9, 9))
-        P0 = np.asarray(P0, dtype=np.float64)
         idx = [0, 1, 2, 6, 7, 8]
         P[np.ix_(idx, idx)] = P0
-        P[3:6, 3:6] = np.eye(3) * float(params.imu_velocity_sigma) ** 2
-        X, P = imu_state(E, P, params.imu_gyro_bias_sigma, params.imu_accel_bias_sigma)
+        P[3:6, 3:6] = np.eye(3) * v_sigma ** 2
+        X, P = imu_state(E, P, bg_sigma, params.imu_accel_bias_sigma, gyro_bias=bg)
         extrinsic = None if params.imu_extrinsic is None else SE3(np.asarray(params.imu_extrinsic, dtype=np.float64))
         model: Any = ImuModel(params.imu_gyro_noise_density, params.imu_accel_noise_density,
                               params.imu_gyro_bias_density, params.imu_accel_bias_density,
@@ -283,3 +294,58 @@ def imu_filter_parts(group: type, params: Any, X0: Any, P0: np.ndarray) -> tuple
         X, P = gyro_odometry_state(X0, P0, params.imu_gyro_bias_sigma)
         return X, P, GyroOdometryModel(params.imu_gyro_noise_density, params.imu_gyro_bias_density)
     raise ValueError(f"imu_model must be one of imu, gyro_odometry, got {params.imu_model!r}")
+
+
+class StaticAlignment(NamedTuple):
+    """Roll and pitch of base_link in ``map`` (rad), the gyro bias (IMU frame, rad/s) and their standard
+    deviations, from a stationary interval of ``n`` readings over ``duration`` seconds."""
+
+    roll: float
+    pitch: float
+    gyro_bias: np.ndarray
+    tilt_sigma: float
+    gyro_bias_sigma: float
+    n: int
+    duration: float
+
+
+def static_alignment(stamps_ns: np.ndarray, readings: np.ndarray, model: ImuModel, *, window: float = 1.0,
+                     gyro_threshold: float = 0.02, accel_threshold: float = 0.3,
+                     accel_bias_sigma: float = 0.1) -> Optional[StaticAlignment]:
+    """Roll, pitch and gyro bias from the readings of the first ``window`` seconds, if the robot was stationary
+    then (None otherwise).
+
+    Stationary: the standard deviation of every gyro component at most ``gyro_threshold`` (rad/s), that of the
+    specific force's magnitude at most ``accel_threshold`` (m/s²), each plus 1.5 times the spread the model's
+    white noise gives one reading (N/√dt), and the mean magnitude within ``accel_threshold`` of ‖g‖. At rest the mean specific force in base_link is Rᵀ(0, 0, ‖g‖)
+    (R = Rz(ψ)Ry(θ)Rx(φ)), so roll φ = atan2(f_y, f_z) and pitch θ = atan2(−f_x, √(f_y² + f_z²)); yaw is not
+    observable. The gyro bias is the mean rate (the earth's rotation, 7e-5 rad/s, is not removed). An accelerometer
+    bias b_a tilts the estimate by ~b_a/‖g‖, so the tilt's σ is ``accel_bias_sigma``/‖g‖ (with the noise's); the
+    bias's σ is the gyro density over √duration.
+    """
+    stamps = np.asarray(stamps_ns, dtype=np.int64)
+    r = np.asarray(readings, dtype=np.float64)
+    if len(stamps) < 2:
+        return None
+    sel = stamps - stamps[0] <= int(window * 1e9)
+    duration = (stamps[sel][-1] - stamps[0]) * 1e-9
+    if duration < 0.5 * window or sel.sum() < 10:
+        return None
+    acc, gyr = r[sel, :3], r[sel, 3:]
+    g = float(np.linalg.norm(model.gravity))
+    dt = duration / max(int(sel.sum()) - 1, 1)
+    # the spread the white noise alone gives one reading (N/√dt), on top of the thresholds of motion
+    s_g = float(np.max(model.gyro_noise_density)) / np.sqrt(dt)
+    s_a = float(np.max(model.accel_noise_density)) / np.sqrt(dt)
+    norm = np.linalg.norm(acc, axis=1)
+    if (np.max(gyr.std(axis=0)) > gyro_threshold + 1.5 * s_g or norm.std() > accel_threshold + 1.5 * s_a
+            or abs(norm.mean() - g) > accel_threshold):
+        return None
+    f = model._R_bi @ acc.mean(axis=0)
+    roll = float(np.arctan2(f[1], f[2]))
+    pitch = float(np.arctan2(-f[0], np.hypot(f[1], f[2])))
+    n = int(sel.sum())
+    noise = float(np.max(model.accel_noise_density)) / np.sqrt(duration) / g
+    tilt = float(np.hypot(accel_bias_sigma / g, noise))
+    bias_sigma = float(np.max(model.gyro_noise_density)) / np.sqrt(duration)
+    return StaticAlignment(roll, pitch, gyr.mean(axis=0), tilt, bias_sigma, n, duration)

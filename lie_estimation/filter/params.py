@@ -144,6 +144,11 @@ def _imu_model(name: str, value: Any, mode: Optional[str]) -> None:
         raise ParameterValueError(name, f"{value} needs mode {need}, got mode {mode}")
 
 
+def _flag(name: str, value: Any) -> None:
+    if not isinstance(value, (bool, np.bool_)):
+        raise bad(name, "true or false", value)
+
+
 def _nonneg(unit: str) -> Rule:
     def rule(name: str, value: Any, mode: Optional[str]) -> None:
         scalar(name, value, f"a number >= 0 [{unit}]", 0.0)
@@ -251,6 +256,9 @@ class FilterParams:
         predicted over with the covariance inflated by the gap's length.
     imu_gyro_limit, imu_accel_limit: a reading with a component at or beyond these magnitudes (rad/s, m/s²) is
         saturated and rejected (counted).
+    imu_static_alignment: with ``imu``, take roll, pitch and the gyro bias from the first second of readings when
+        it is detected stationary (:func:`lie_estimation.filter.imu.static_alignment`; yaw stays the initial
+        pose's); otherwise, or when not stationary (a note says so), the priors.
     """
 
     mode: Optional[str] = param_field(
@@ -343,6 +351,9 @@ class FilterParams:
     imu_accel_limit: float = param_field(
         160.0, lambda n, v, m: scalar(n, v, "an acceleration > 0 [m/s^2]", 0.0, open_low=True),
         "accelerometer saturation (m/s^2): a reading at or beyond it is rejected")
+    imu_static_alignment: bool = param_field(
+        False, lambda n, v, m: _flag(n, v),
+        "imu: roll, pitch and gyro bias from the first second if stationary (detected); false: the priors")
 
     CHECK_ORDER: ClassVar[tuple] = ()
     """The order in which the fields are checked (the first bad one is reported); empty: declaration order."""

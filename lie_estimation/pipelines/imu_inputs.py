@@ -18,16 +18,18 @@ ones (a component at or beyond ``imu_gyro_limit`` / ``imu_accel_limit``: ``imu_s
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
 
+from ..filter.imu import ImuModel, StaticAlignment, static_alignment
 from ..filter.timeline import LandmarkEvent, OdometryEvent
 from ..io import bagio
 from ..io.imu_cdr import IMU, decode_imu_cdr
 from ..io.messages import MessageError
+from ..lie.se3 import SE3
 
-__all__ = ["read_imu", "imu_events", "IMU_COUNTS"]
+__all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of"]
 
 IMU_COUNTS = ("imu", "malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")
 
@@ -116,3 +118,15 @@ def imu_events(path: str | Path, params: Any, events: list) -> tuple[list, dict]
             new.append(OdometryEvent(s, twist, cov))
     merged = sorted(new + landmarks, key=lambda e: (e.stamp_ns, isinstance(e, LandmarkEvent)))
     return merged, counts
+
+
+def alignment_of(events: list, params: Any) -> Optional[StaticAlignment]:
+    """The static alignment of the first second of IMU events (``imu_static_alignment``), None if not stationary."""
+    imu = [e for e in events if isinstance(e, OdometryEvent)][:2000]
+    if not imu:
+        return None
+    extrinsic = None if params.imu_extrinsic is None else SE3(np.asarray(params.imu_extrinsic, dtype=np.float64))
+    model = ImuModel(params.imu_gyro_noise_density, params.imu_accel_noise_density, gravity=params.imu_gravity,
+                     extrinsic=extrinsic)
+    return static_alignment(np.array([e.stamp_ns for e in imu]), np.stack([np.asarray(e.twist) for e in imu]),
+                            model, accel_bias_sigma=params.imu_accel_bias_sigma)

@@ -9,6 +9,7 @@ over many seeds; the tests run a few short ones.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +51,17 @@ def _nees(e: np.ndarray, P: np.ndarray) -> float:
     return float(e @ np.linalg.solve(P, e))
 
 
+def _landmarks(eskf: ESKF, run: Any, k: int, lmap: LandmarkMap) -> bool:
+    """The landmark reading after step k, if there is one (then True: an epoch of the statistics)."""
+    obs = run.observations.get(k)
+    if obs is None:
+        return False
+    ids, pts = obs
+    if len(ids):
+        eskf.correct_landmarks(ids, pts, run.config.landmark_sigma, lmap)
+    return True
+
+
 def run_imu_3d(run: ImuRun, seed: int = 0) -> FilterRun:
     """The 3D IMU + landmark ESKF on ``run``."""
     cfg = run.config
@@ -68,12 +80,8 @@ def run_imu_3d(run: ImuRun, seed: int = 0) -> FilterRun:
     out_nees, out_pose, out_pos, out_head = [], [], [], []
     for k in range(len(run.readings)):
         eskf.predict_twist(run.readings[k], None, dt)
-        obs = run.observations.get(k + 1)
-        if obs is None:
+        if not _landmarks(eskf, run, k + 1, lmap):
             continue
-        ids, pts = obs
-        if len(ids):
-            eskf.correct_landmarks(ids, pts, cfg.landmark_sigma, lmap)
         X_true = Bundle(run.truth[k + 1], R3(run.bias[k + 1, :3]), R3(run.bias[k + 1, 3:]))
         e = X_true.rminus(eskf.X)
         P = eskf.P
@@ -112,12 +120,8 @@ def run_course_2d(run: Course2DRun, mode: str, seed: int = 0) -> FilterRun:
     R1 = Rn.of(1)
     for k in range(len(rates)):
         eskf.predict_twist(rates[k], twist_cov, dt)
-        obs = run.observations.get(k + 1)
-        if obs is None:
+        if not _landmarks(eskf, run, k + 1, lmap):
             continue
-        ids, pts = obs
-        if len(ids):
-            eskf.correct_landmarks(ids, pts, cfg.landmark_sigma, lmap)
         truth = run.truth[k + 1]
         X_true = truth if mode == "wheel" else Bundle(truth, R1(run.gyro_bias[k + 1:k + 2]))
         e = X_true.rminus(eskf.X)

@@ -59,7 +59,7 @@ class ReplayParams(FilterParams):
         "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera",
         "imu_topic", "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
         "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma", "imu_gravity",
-        "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit")
+        "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit", "imu_static_alignment")
     """The order the fields were always checked in (the first bad one is reported)."""
 
     def filter_params(self) -> FilterParams:

@@ -36,7 +36,7 @@ from ..lie.se23 import SE23
 from ..lie.se3 import SE3
 from ..sensors.base import model_for_field_set
 from ..sensors.landmarks import LandmarkMap
-from .imu_inputs import imu_events
+from .imu_inputs import alignment_of, imu_events
 from .inputs import bag_landmark_dimension, choose_group, cloud_dimension
 from .params import InputMismatchError, ReplayParams
 
@@ -392,7 +392,14 @@ def replay(
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model), progress)
+    alignment = None
+    if params.imu_model == "imu" and params.imu_static_alignment:  # docs/eskf.md, "IMU"
+        alignment = alignment_of(bag.events, params)
+        notes.append("static alignment: " + ("no stationary first second, the priors are used" if alignment is None
+                                              else f"roll {alignment.roll:.4f}, pitch {alignment.pitch:.4f} rad and "
+                                              f"the gyro bias from {alignment.n} readings"))
+    timeline = make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment)
+    run = run_filter(bag.events, timeline, progress)
     dr = None if params.imu_model is not None else dead_reckoning(bag.events, X0, group)  # IMU events: no twists
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]

@@ -125,12 +125,16 @@ def _observe(rng: np.random.Generator, cfg: ImuSimConfig, R: np.ndarray, p: np.n
     return ids, pts
 
 
-def simulate_imu_3d(cfg: ImuSimConfig) -> ImuRun:
-    """The 3D figure-eight run of the module docstring."""
-    rng = np.random.default_rng(cfg.seed)
+def _clock(cfg: ImuSimConfig) -> tuple:
+    """The run's generator, IMU period, number of steps and stamps (n + 1)."""
     dt = 1.0 / cfg.imu_rate
     n = int(round(cfg.duration * cfg.imu_rate))
-    t = np.arange(n + 1) * dt
+    return np.random.default_rng(cfg.seed), dt, n, np.arange(n + 1) * dt
+
+
+def simulate_imu_3d(cfg: ImuSimConfig) -> ImuRun:
+    """The 3D figure-eight run of the module docstring."""
+    rng, dt, n, t = _clock(cfg)
     Rref, pref, vref = _figure_eight(t)
     g = np.array([0.0, 0.0, -cfg.gravity])
     Rm = Rref.matrix()
@@ -170,10 +174,7 @@ def _course_rates(t: np.ndarray) -> tuple:
 
 def simulate_course_2d(cfg: ImuSimConfig) -> Course2DRun:
     """The 2D course of the module docstring (rates sampled at ``imu_rate``; wheel odometry at the same stamps)."""
-    rng = np.random.default_rng(cfg.seed)
-    dt = 1.0 / cfg.imu_rate
-    n = int(round(cfg.duration * cfg.imu_rate))
-    t = np.arange(n + 1) * dt
+    rng, dt, n, t = _clock(cfg)
     v, w = _course_rates(t[:-1])
     tau = np.stack([v * dt, np.zeros(n), w * dt], -1)
     steps = SE2.exp(tau)
