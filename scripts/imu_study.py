@@ -7,11 +7,13 @@
   M-run average (χ²(15M)/M; ``eval.consistency.nees_monte_carlo``), the share of epochs inside it, and the share of
   final bias components within 3σ of their truth.
 * 2D wheel + gyro + landmarks (``gyro_odometry``) and wheel-only + landmarks on the course with wheel slip, the same
-  runs for both: their NEES the same way, ATE (RMS position error) and heading RMSE, gyro-aided against wheel-only.
+  runs for both: their NEES the same way, ATE (RMS position error) and heading RMSE, gyro-aided against wheel-only;
+  and (``2d_no_slip``) the gyro-aided filter's NEES on the course without slip, which its model assumes.
 * Cost: one IMU prediction (``ImuModel.increment`` + ``ESKF.predict``) against one rosbags deserialisation of a
   ``sensor_msgs/msg/Imu``, timed interleaved in this run (best of repeats).
 
-    python scripts/imu_study.py [--runs 50] [--duration 30] [--output build/imu_study.json] [--force]
+    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip]
+                                [--output build/imu_study.json] [--force]
 """
 
 from __future__ import annotations
@@ -90,6 +92,20 @@ def study_2d(runs: int, duration: float) -> dict:
     return out
 
 
+def study_2d_no_slip(runs: int, duration: float) -> dict:
+    """The gyro-aided filter's consistency on the course without slip (the model's own assumptions)."""
+    nees, pose, within = [], [], []
+    for seed in range(runs):
+        run = simulate_course_2d(ImuSimConfig(duration=duration, imu_rate=50.0, landmark_rate=1.0, max_landmarks=2,
+                                              slip_fraction=0.0, seed=seed))
+        r = run_course_2d(run, "gyro", seed)
+        nees.append(r.nees)
+        pose.append(r.nees_pose)
+        within.append(bool(abs(r.final_error[3]) <= 3.0 * r.final_sigma[3]))
+    return {"runs": runs, "duration_s": duration, "nees_state": _consistency(nees, 4),
+            "nees_pose": _consistency(pose, 3), "gyro_bias_within_3sigma": float(np.mean(within))}
+
+
 def cost() -> dict:
     from rosbags.typesys import Stores, get_typestore  # deferred: rosbags
 
@@ -128,18 +144,23 @@ def main(argv: list | None = None) -> int:
     ap.add_argument("--duration-2d", type=float, default=60.0)
     ap.add_argument("--output", type=Path, default=None)
     ap.add_argument("--force", action="store_true", help="replace an existing --output")
+    ap.add_argument("--sections", default="cost,3d,2d,2d_no_slip", help="comma-separated: cost, 3d, 2d, 2d_no_slip")
     a = ap.parse_args(argv)
     if a.runs < 1:
         ap.error("--runs must be >= 1")
     if a.output is not None and a.output.exists() and not a.force:
         ap.error(f"{a.output} exists (use --force to replace it)")
     t0 = time.time()
-    result = {"cost": cost()}
-    print("cost:", json.dumps(result["cost"]), flush=True)
-    result["3d"] = study_3d(a.runs, a.duration)
-    print("3d:", json.dumps(result["3d"]), flush=True)
-    result["2d"] = study_2d(a.runs if a.runs_2d is None else a.runs_2d, a.duration_2d)
-    print("2d:", json.dumps(result["2d"]), flush=True)
+    runs_2d = a.runs if a.runs_2d is None else a.runs_2d
+    sections = {"cost": cost, "3d": lambda: study_3d(a.runs, a.duration),
+                "2d": lambda: study_2d(runs_2d, a.duration_2d),
+                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d)}
+    result: dict = {}
+    for name in a.sections.split(","):
+        if name not in sections:
+            ap.error(f"unknown section {name!r}; known: {', '.join(sections)}")
+        result[name] = sections[name]()
+        print(f"{name}:", json.dumps(result[name]), flush=True)
     result["seconds"] = time.time() - t0
     if a.output is not None:
         a.output.parent.mkdir(parents=True, exist_ok=True)
