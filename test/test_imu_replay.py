@@ -178,3 +178,26 @@ def test_replay_with_static_alignment(tmp_path) -> None:
     # of roll it ignores is ~1 m/s² of false acceleration (over a metre)
     drift, drift_off = (float(np.linalg.norm(r.run.estimates.poses[-1].translation)) for r in (res, off))
     assert drift < 0.1 and drift < 0.1 * drift_off, (drift, drift_off)
+
+
+def test_an_imu_in_another_clock_is_reported(tmp_path) -> None:
+    cfg = ImuSimConfig(duration=2.0, imu_rate=50.0, landmark_rate=1.0, max_landmarks=2, seed=4)
+    run = simulate_course_2d(cfg)
+    path = tmp_path / "c.mcap"
+    write_imu_bag(run, path)
+    # rewrite /imu 5 s late: the IMU's own clock
+    moved = tmp_path / "d.mcap"
+    with bagio.open_bag(path) as src, bagio.BagWriter(moved) as dst:
+        for raw in src.raw(list(src.topics)):
+            if raw.topic == "/imu":
+                r = decode_imu_cdr(raw.data)
+                data = ImuWriter().message(r.stamp_ns + 5_000_000_000, r.angular_velocity, r.linear_acceleration)
+                dst.write_raw(raw.topic, raw.log_time_ns, data, IMU)
+            else:
+                dst.write_raw(raw.topic, raw.log_time_ns, raw.data, raw.msgtype)
+    lmap = LandmarkMap.from_arrays(np.arange(len(run.landmarks)), run.landmarks)
+    res = replay(moved, lmap, _replay_params(cfg, imu_model="gyro_odometry"))
+    assert res.bag.counts["imu_clock_offset_s"] == pytest.approx(5.0, abs=0.05)
+    assert any("another clock" in n for n in res.notes)
+    ok = replay(path, lmap, _replay_params(cfg, imu_model="gyro_odometry"))
+    assert ok.bag.counts["imu_clock_offset_s"] == 0.0 and not any("another clock" in n for n in ok.notes)

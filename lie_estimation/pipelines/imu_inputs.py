@@ -12,7 +12,8 @@ absolute roll/pitch reference: see docs/eskf.md). Rejected and counted: malforme
 (``malformed_imu``), readings out of order (stamp not after the previous one: ``imu_out_of_order``) and saturated
 ones (a component at or beyond ``imu_gyro_limit`` / ``imu_accel_limit``: ``imu_saturated``). A gap longer than
 ``imu_max_gap`` is counted (``imu_gaps``) and predicted over with the reading's covariance inflated by
-(gap / imu_max_gap)².
+(gap / imu_max_gap)². An IMU whose first stamp is more than :data:`CLOCK_OFFSET_LIMIT` from the other topics' first
+is reported as stamped in another clock (``imu_clock_offset_s``; :func:`imu_notes`).
 """
 
 from __future__ import annotations
@@ -29,9 +30,26 @@ from ..io.imu_cdr import IMU, decode_imu_cdr
 from ..io.messages import MessageError
 from ..lie.se3 import SE3
 
-__all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of"]
+__all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of", "imu_notes", "CLOCK_OFFSET_LIMIT"]
 
 IMU_COUNTS = ("imu", "malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")
+
+CLOCK_OFFSET_LIMIT = 1.0
+"""Seconds between the first IMU stamp and the first stamp of the other topics beyond which the IMU is reported as
+stamped in another clock (:func:`imu_notes`)."""
+
+
+def imu_notes(counts: dict) -> list:
+    """The replay's warnings about the IMU input: a clock offset at start-up, rejected readings, gaps."""
+    out = []
+    offset = counts.get("imu_clock_offset_s", 0.0)
+    if offset:
+        out.append(f"warning: the first IMU stamp is {offset:+.3f} s from the other topics' first: the IMU is "
+                   "probably stamped in another clock (a constant offset); its readings will not line up")
+    bad = {k: counts.get(k, 0) for k in ("malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")}
+    if any(bad.values()):
+        out.append("IMU: " + ", ".join(f"{v} {k}" for k, v in bad.items() if v))
+    return out
 
 
 def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
@@ -87,6 +105,10 @@ def imu_events(path: str | Path, params: Any, events: list) -> tuple[list, dict]
     """The replay's events with the IMU's predictions in place of the odometry's (module docstring): ``events``
     are :func:`~lie_estimation.pipelines.replay.read_bag`'s; returns (events in stamp order, counts)."""
     readings, counts = read_imu(path, params)
+    others = [e.stamp_ns for e in events]
+    if readings and others:  # a constant offset between the IMU's clock and the others' (docs/bag_schema.md)
+        offset = 1e-9 * (readings[0][0] - min(others))
+        counts["imu_clock_offset_s"] = offset if abs(offset) > CLOCK_OFFSET_LIMIT else 0.0
     if len(readings) > 1:
         dt = float(np.median(np.diff([r[0] for r in readings]))) * 1e-9
     else:

@@ -36,7 +36,7 @@ from ..lie.se23 import SE23
 from ..lie.se3 import SE3
 from ..sensors.base import model_for_field_set
 from ..sensors.landmarks import LandmarkMap
-from .imu_inputs import alignment_of, imu_events
+from .imu_inputs import alignment_of, imu_events, imu_notes
 from .inputs import bag_landmark_dimension, choose_group, cloud_dimension
 from .params import InputMismatchError, ReplayParams
 
@@ -393,6 +393,7 @@ def replay(
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
     alignment = None
+    notes += imu_notes(bag.counts) if params.imu_model is not None else []
     if params.imu_model == "imu" and params.imu_static_alignment:  # docs/eskf.md, "IMU"
         alignment = alignment_of(bag.events, params)
         notes.append("static alignment: " + ("no stationary first second, the priors are used" if alignment is None
