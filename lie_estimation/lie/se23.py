@@ -1,5 +1,6 @@
-"""SE_2(3): extended poses (rotation, velocity, position), stored as (x, y, z, qx, qy, qz, qw, vx, vy, vz);
-tangent (ρ, ν, θ) as in manif's SE_2(3).
+"""SE_2(3): extended poses (rotation, velocity, position), stored as (x, y, z, qx, qy, qz, qw, vx, vy, vz) (manif's
+coefficient order); tangent (ρ, ν, θ), the order issue 17 fixes (translational blocks first, as SE(3)'s (ρ, θ)).
+manif's own SE_2_3Tangent is ordered (ρ, θ, ν): a vector converts by swapping the last two 3-blocks.
 
 The group is SO(3) ⋉ (R³ × R³): an element acts on the pair (t, v) with one rotation, so every closed form is the
 one of SE(3) (paper appendix D, eqs. 169-182) with the translation block repeated for the velocity. The matrix is
