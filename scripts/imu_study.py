@@ -9,10 +9,11 @@
 * 2D wheel + gyro + landmarks (``gyro_odometry``) and wheel-only + landmarks on the course with wheel slip, the same
   runs for both: their NEES the same way, ATE (RMS position error) and heading RMSE, gyro-aided against wheel-only;
   and (``2d_no_slip``) the gyro-aided filter's NEES on the course without slip, which its model assumes.
+* ``manif``: the scenario of manif's se_2_3_localization example (its beacons, motion, noise and prior).
 * Cost: one IMU prediction (``ImuModel.increment`` + ``ESKF.predict``) against one rosbags deserialisation of a
   ``sensor_msgs/msg/Imu``, timed interleaved in this run (best of repeats).
 
-    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip]
+    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip,manif]
                                 [--output build/imu_study.json] [--force]
 """
 
@@ -36,7 +37,8 @@ from lie_estimation.filter.eskf import ESKF  # noqa: E402
 from lie_estimation.filter.imu import ImuModel, imu_state  # noqa: E402
 from lie_estimation.io.atomic import write_text  # noqa: E402
 from lie_estimation.pipelines.imu_runs import run_course_2d, run_imu_3d  # noqa: E402
-from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_course_2d, simulate_imu_3d  # noqa: E402
+from lie_estimation.pipelines.simulate_imu import (ImuSimConfig, simulate_course_2d, simulate_imu_3d,  # noqa: E402
+                                                   simulate_manif_scenario)
 
 
 def _consistency(nees: list, dof: int) -> dict:
@@ -106,6 +108,21 @@ def study_2d_no_slip(runs: int, duration: float) -> dict:
             "nees_pose": _consistency(pose, 3), "gyro_bias_within_3sigma": float(np.mean(within))}
 
 
+def study_manif(runs: int) -> dict:
+    """manif's se_2_3_localization scenario (``simulate_manif_scenario``), with its prior (σ 0.0316 m, 0.0316 m/s,
+    0.1 rad); manif prints the states step by step and reports no error figure, so these are ours alone."""
+    P0 = np.diag(np.concatenate([np.full(3, 1e-3), np.full(3, 1e-3), np.full(3, 1e-2), np.full(6, 1e-18)]))
+    nees, pos, rot, final = [], [], [], []
+    for seed in range(runs):
+        r = run_imu_3d(simulate_manif_scenario(seed), seed, P0)
+        nees.append(r.nees_pose)
+        pos.append(float(np.sqrt(np.mean(r.position_error ** 2))))
+        rot.append(float(np.sqrt(np.mean(r.heading_error ** 2))))
+        final.append(float(np.linalg.norm(r.final_error[:3])))
+    return {"runs": runs, "nees_pose": _consistency(nees, 9), "position_rmse_m_mean": float(np.mean(pos)),
+            "rotation_z_rmse_rad_mean": float(np.mean(rot)), "final_position_error_m_mean": float(np.mean(final))}
+
+
 def cost() -> dict:
     from rosbags.typesys import Stores, get_typestore  # deferred: rosbags
 
@@ -144,7 +161,8 @@ def main(argv: list | None = None) -> int:
     ap.add_argument("--duration-2d", type=float, default=60.0)
     ap.add_argument("--output", type=Path, default=None)
     ap.add_argument("--force", action="store_true", help="replace an existing --output")
-    ap.add_argument("--sections", default="cost,3d,2d,2d_no_slip", help="comma-separated: cost, 3d, 2d, 2d_no_slip")
+    ap.add_argument("--sections", default="cost,3d,2d,2d_no_slip,manif",
+                    help="comma-separated: cost, 3d, 2d, 2d_no_slip, manif")
     a = ap.parse_args(argv)
     if a.runs < 1:
         ap.error("--runs must be >= 1")
@@ -154,7 +172,7 @@ def main(argv: list | None = None) -> int:
     runs_2d = a.runs if a.runs_2d is None else a.runs_2d
     sections = {"cost": cost, "3d": lambda: study_3d(a.runs, a.duration),
                 "2d": lambda: study_2d(runs_2d, a.duration_2d),
-                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d)}
+                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d), "manif": lambda: study_manif(a.runs)}
     result: dict = {}
     for name in a.sections.split(","):
         if name not in sections:

@@ -15,7 +15,8 @@ from lie_estimation.filter.imu import (GyroOdometryModel, ImuModel, gyro_odometr
                                        imu_transition)
 from lie_estimation.filter.process import process_model_class, process_model_names
 from lie_estimation.pipelines.imu_runs import run_course_2d, run_imu_3d
-from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_course_2d, simulate_imu_3d
+from lie_estimation.pipelines.simulate_imu import (ImuSimConfig, simulate_course_2d, simulate_imu_3d,
+                                                   simulate_manif_scenario)
 
 R3 = Rn.of(3)
 
@@ -193,3 +194,12 @@ def test_gyro_aided_odometry_beats_wheel_only_under_slip() -> None:
     assert rms(gyro.heading_error) < rms(wheel.heading_error)
     assert rms(gyro.position_error) < rms(wheel.position_error)
     assert abs(gyro.final_error[3]) <= 3.0 * gyro.final_sigma[3]
+
+
+def test_the_manif_example_scenario_is_tracked() -> None:
+    run = simulate_manif_scenario(0, duration=3.0)
+    assert len(run.readings) == 300 and all(len(ids) == 5 for ids, _ in run.observations.values())
+    P0 = np.diag(np.concatenate([np.full(3, 1e-3), np.full(3, 1e-3), np.full(3, 1e-2), np.full(6, 1e-18)]))
+    r = run_imu_3d(run, 0, P0)
+    assert np.sqrt(np.mean(r.position_error ** 2)) < 0.02
+    assert 4.0 < r.nees_pose.mean() < 16.0

@@ -62,11 +62,11 @@ def _landmarks(eskf: ESKF, run: Any, k: int, lmap: LandmarkMap) -> bool:
     return True
 
 
-def run_imu_3d(run: ImuRun, seed: int = 0) -> FilterRun:
-    """The 3D IMU + landmark ESKF on ``run``."""
+def run_imu_3d(run: ImuRun, seed: int = 0, P0: np.ndarray | None = None) -> FilterRun:
+    """The 3D IMU + landmark ESKF on ``run`` (prior :func:`imu_prior` unless ``P0`` (15, 15) is given)."""
     cfg = run.config
     rng = np.random.default_rng([seed, 17])
-    P0 = imu_prior(run)
+    P0 = imu_prior(run) if P0 is None else np.asarray(P0, dtype=np.float64)
     truth0, P0_pose = run.truth[0], P0[:9, :9]
     X_true0, _ = imu_state(truth0, P0_pose, cfg.gyro_bias_sigma, cfg.accel_bias_sigma, run.bias[0, :3],
                            run.bias[0, 3:])

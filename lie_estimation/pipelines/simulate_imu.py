@@ -30,7 +30,11 @@ from ..lie.se2 import SE2
 from ..lie.se23 import SE23
 from ..lie.so3 import SO3
 
-__all__ = ["ImuSimConfig", "ImuRun", "Course2DRun", "simulate_imu_3d", "simulate_course_2d", "landmark_epochs"]
+__all__ = ["ImuSimConfig", "ImuRun", "Course2DRun", "simulate_imu_3d", "simulate_course_2d", "landmark_epochs",
+           "simulate_manif_scenario", "MANIF_LANDMARKS"]
+
+MANIF_LANDMARKS = np.array([[2.0, 0.0, 0.0], [3.0, -1.0, -1.0], [2.0, -1.0, 1.0], [2.0, 1.0, 1.0], [2.0, 1.0, -1.0]])
+"""The five beacons of manif's se_2_3_localization example."""
 
 
 @dataclass(frozen=True)
@@ -210,6 +214,36 @@ def simulate_course_2d(cfg: ImuSimConfig) -> Course2DRun:
     for k in landmark_epochs(cfg, n):
         obs[int(k)] = _observe(rng, cfg, R_truth[k], p[k], landmarks)
     return Course2DRun(t, truth_a, wheel, gyro, gyro_bias, landmarks, obs, slipping, cfg)
+
+
+def simulate_manif_scenario(seed: int = 0, duration: float = 10.0) -> ImuRun:
+    """The scenario of manif's se_2_3_localization example: from rest at the identity, a constant body acceleration
+    (0.1, 0.01, 0.1) m/s² and rate (0.01, 0.1, 0) rad/s for 10 s (``duration``) at 100 Hz, the five beacons of
+    :data:`MANIF_LANDMARKS` all measured at every step with σ = 0.01 m, no biases. manif perturbs each increment
+    (ω dt, a dt) by 0.01 per axis (uniform in ±0.01); here the readings get white noise of that size per step
+    (Gaussian, σ = 0.01/dt, i.e. densities 0.1 rad/s/√Hz and 0.1 m/s²/√Hz), a little more than manif's."""
+    cfg = ImuSimConfig(duration=duration, imu_rate=100.0, landmark_rate=100.0, gyro_noise_density=0.1,
+                       accel_noise_density=0.1, gyro_bias_density=0.0, accel_bias_density=0.0,
+                       gyro_bias_sigma=1e-9, accel_bias_sigma=1e-9, landmark_sigma=0.01,
+                       n_landmarks=5, max_range=1e9, max_landmarks=5, seed=seed)
+    rng, dt, n, t = _clock(cfg)
+    g = np.array([0.0, 0.0, -cfg.gravity])
+    alpha, omega = np.array([0.1, 0.01, 0.1]), np.array([0.01, 0.1, 0.0])
+    E = SE23.identity()
+    truth, readings = [E.params], []
+    for _ in range(n):
+        a_m = alpha - E.rotation.matrix().T @ g  # the specific force the IMU reads
+        readings.append(np.concatenate([a_m, omega]))
+        E = imu_transition(E, omega, a_m, dt, g)[0]
+        truth.append(E.params)
+    readings_a = np.array(readings) + np.r_[np.full(3, cfg.accel_noise_density),
+                                            np.full(3, cfg.gyro_noise_density)] / np.sqrt(dt) * rng.standard_normal((n, 6))
+    truth_a = SE23(np.array(truth))
+    obs = {}
+    for k in range(1, n + 1):
+        R, p = truth_a[k].rotation.matrix(), truth_a[k].translation
+        obs[k] = (np.arange(5), (MANIF_LANDMARKS - p) @ R + cfg.landmark_sigma * rng.standard_normal((5, 3)))
+    return ImuRun(t, truth_a, np.zeros((n + 1, 6)), readings_a, MANIF_LANDMARKS.copy(), obs, cfg)
 
 
 def initial_error(rng: np.random.Generator, P0: np.ndarray) -> np.ndarray:
