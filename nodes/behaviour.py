@@ -53,6 +53,9 @@ _ODOM_CLASSES = {
 }
 
 
+POSE_COMMAND_DEPTH = 100  # keep-last depth of initialpose_topic and ~/set_pose
+
+
 def _qos(reliable: bool, depth: int, latched: bool = False) -> QoSProfile:
     return QoSProfile(
         history=HistoryPolicy.KEEP_LAST,
@@ -252,7 +255,9 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         landmark_qos = _qos(cfg.input_qos == "reliable", cfg.landmarks_queue_depth)
         self._landmark_sub = subscribe(PointCloud2, cfg.landmarks_topic, "landmarks", None, landmark_qos,
                                        warn_qos=True)
-        pose_qos = _qos(True, 10)
+        # Pose commands are rare but each one matters, and they wait behind the sensor inputs (which _on_input
+        # drains first): a shallow history would overwrite commands sent in a burst while the node is busy.
+        pose_qos = _qos(True, POSE_COMMAND_DEPTH)
         if cfg.initialpose_topic:
             subscribe(PoseWithCovarianceStamped, cfg.initialpose_topic, "initialpose", self._on_set_pose, pose_qos)
         subscribe(PoseWithCovarianceStamped, "~/set_pose", "set_pose", self._on_set_pose, pose_qos)

@@ -60,7 +60,7 @@ DOMAIN = domain_id_for(__name__)
 BAG = REPO / "bags" / "se2_circle.mcap"
 MAP = REPO / "bags" / "se2_circle_map.yaml"
 N_HOSTILE = 10_000
-CHUNK = 6  # hostile messages between two clean odometry messages; below the node's /initialpose depth (10)
+CHUNK = 6  # hostile messages between two clean odometry messages; far below the node's /initialpose depth (POSE_COMMAND_DEPTH)
 LOG_THROTTLE = 5.0
 TYPES = MessageTypes.rclpy()
 NS = 1_000_000_000
@@ -398,7 +398,7 @@ def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
         qos = reliable_qos(depth=1000)
         pubs = {"/odom": node.create_publisher(Odometry, "/odom", qos),
                 "/landmarks": node.create_publisher(PointCloud2, "/landmarks", qos),
-                "/initialpose": node.create_publisher(PoseWithCovarianceStamped, "/initialpose", reliable_qos(10))}
+                "/initialpose": node.create_publisher(PoseWithCovarianceStamped, "/initialpose", qos)}
         try:
             proc = start_process(node_command(pfile), DOMAIN, tmp_path, "node")
             wait_until(lambda: poses.publisher_count() > 0 and all(p.get_subscription_count() for p in pubs.values()),
