@@ -2,8 +2,8 @@
 
 Targets (from the project's ESKF/replay issue), measured in the same run:
 
-* ``replay`` throughput on the bundled SE2 bag at least 0.5x the throughput of merely reading and deserialising
-  the same bag with rosbags;
+* ``replay`` throughput on each bundled bag (SE2; SE3 too since the fleet-evaluation issue) at least 0.5x the
+  throughput of merely reading and deserialising the same bag with rosbags;
 * one SE2 predict + one landmark update at most the cost of deserialising one nav_msgs/Odometry with rosbags.
 
 Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_eskf.py``.
@@ -24,12 +24,6 @@ ROOT = Path(__file__).resolve().parent.parent
 BAGS = {"se2": ROOT / "bags" / "se2_circle.mcap", "se3": ROOT / "bags" / "se3_figure8.mcap"}
 RESULTS_PATH = Path(__file__).resolve().parent / "results" / "eskf.json"
 REPEATS = 7
-
-
-def _best(fn: Callable[[], Any], repeats: int = REPEATS, number: int = 1) -> float:
-    """Seconds per call: the best of ``repeats`` rounds of ``number`` calls (after one warm-up call)."""
-    fn()
-    return min(timeit.repeat(fn, number=number, repeat=repeats)) / number
 
 
 def _rosbags_read_deserialise(path: Path) -> int:
@@ -112,12 +106,13 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict:
     result: dict = {"load_average": os.getloadavg()[0], "rows": rows}
     for mode, path in BAGS.items():
         n = _rosbags_read_deserialise(path)
-        t_io = _best(lambda: _rosbags_read_deserialise(path), repeats=5)
-        t_rep = _best(lambda: _replay(path), repeats=5)
+        # interleaved: the peer's own throughput swings by 1.5x on this shared machine between runs
+        best = _interleaved_best({"io": lambda: _rosbags_read_deserialise(path), "replay": lambda: _replay(path)},
+                                 number=1, rounds=5)
+        t_io, t_rep = best["io"], best["replay"]
         rows.append({
             "metric": f"{mode} replay throughput (msg/s)", "ours": n / t_rep, "peer": n / t_io,
-            "ratio": t_io / t_rep, "target": ">= 0.5" if mode == "se2" else "info",
-            "met": (t_io / t_rep >= 0.5) if mode == "se2" else None,
+            "ratio": t_io / t_rep, "target": ">= 0.5", "met": t_io / t_rep >= 0.5,
         })
     c = _single_step_costs()
     r = c["predict_plus_update_us"] / c["deserialise_odometry_us"]

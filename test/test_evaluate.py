@@ -100,6 +100,30 @@ def test_the_minimal_experiment_works_as_written(minimal, minimal_run):
     assert len(list((minimal_run / "results").glob("*.json"))) == 4
 
 
+def test_bags_and_maps_given_as_fsspec_urls_give_the_same_rows(minimal, minimal_run, tmp_path):
+    """A worker reads a URL through fsspec (here the file:// backend, as s3:// would be): an .mcap and a rosbag2
+    directory, each with its map, give the rows of the same files given as paths."""
+    runs = minimal.parent / "runs"
+    exp = tmp_path / "urls.yaml"
+    exp.write_text(
+        "estimator: replay\n"
+        "runs:\n"
+        f"  - {{bag: '{(runs / 'a.mcap').as_uri()}', map: '{(runs / 'a_map.yaml').as_uri()}'}}\n"
+        f"  - {{bag: '{(runs / 'b').as_uri()}', map: '{(runs / 'b_map.yaml').as_uri()}',"
+        f" params: '{runs / 'b_params.yaml'}'}}\n"
+        "grid:\n"
+        "  gate_probability: [0.99, 0.999]\n"
+    )
+    out = tmp_path / "res"
+    assert main(["evaluate", str(exp), "--output", str(out), "--workers", "1"]) == 0
+    got, want = _rows(out), _rows(minimal_run)
+    assert [r["status"] for r in got] == ["ok"] * 4
+    assert [r["bag"] for r in got] == [(runs / "a.mcap").as_uri()] * 2 + [(runs / "b").as_uri()] * 2
+    for g, w in zip(got, want):
+        assert (g["params"], g["ate_position_rmse_m"], g["nees_mean"]) == (
+            w["params"], w["ate_position_rmse_m"], w["nees_mean"])
+
+
 def test_a_rerun_skips_every_done_task(minimal, minimal_run, capsys):
     before = _report(minimal_run)
     assert main(["evaluate", str(minimal), "--output", str(minimal_run)]) == 0
