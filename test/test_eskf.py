@@ -271,6 +271,82 @@ def test_scalar_se2_path_agrees_with_generic_path() -> None:
     assert s["gated"] > 0 and s["unknown_id"] > 0 and s["invalid"] > 0 and s["accepted"] > 500
 
 
+def test_lean_se3_path_is_the_generic_path_bit_for_bit() -> None:
+    """A long mixed SE3 run (a cached read-only odometry covariance, fresh ones, a non-PSD one, a NaN twist; every
+    covariance form of a reading, outliers, unknown ids, NaNs; snapshots restored): the same numbers, not just close."""
+    rng = np.random.default_rng(23)
+    X0 = SE3.random(rng)
+    P0 = np.diag(rng.uniform(0.01, 0.05, 6))
+    lm = LandmarkMap({i: rng.uniform(-5, 5, 3) for i in range(8)})
+    fa, ge = make_eskf(X0, P0), make_eskf(X0, P0, fast=False)
+    assert fa.fast and type(fa) is not ESKF and not ge.fast
+    C6 = np.diag([0.02, 0.01, 0.03, 0.002, 0.003, 0.02])
+    C6[0, 5] = C6[5, 0] = 0.001
+    C6.setflags(write=False)  # what the bag decoder hands out: reused while the bytes do not change
+    X_true, saved = X0, None
+    for step in range(300):
+        twist = np.array([1.0, 0.1, 0.05, 0.02, -0.01, 0.3 * math.sin(step / 20)])
+        X_true = X_true.rplus(twist * 0.05 + rng.normal(size=6) * 0.01)
+        cov = C6 if step % 3 else C6 + np.diag(rng.uniform(0, 1e-3, 6))
+        if step % 50 == 11:
+            cov = -C6  # not PSD: an invalid prediction
+        if step % 70 == 13:
+            twist = twist.copy()
+            twist[2] = np.nan
+        for f in (fa, ge):
+            f.predict_twist(twist, cov, 0.05 + 1e-3 * (step % 5), noise="density" if step % 2 else "sample",
+                            interval=0.1)
+        ids = rng.choice(10, size=4, replace=False)  # 8, 9 are unknown
+        pts = np.array([observe(X_true, lm.get(i) or (0.0, 0.0, 0.0))[0] for i in ids]) + rng.normal(size=(4, 3)) * 0.02
+        kind = step % 4
+        if kind == 0:
+            covs = 0.02
+        elif kind == 1:
+            covs = np.full(4, 0.02)
+        elif kind == 2:
+            A = rng.normal(size=(4, 3, 3)) * 0.02
+            covs = A @ np.swapaxes(A, 1, 2) + 1e-5 * np.eye(3)
+        else:
+            covs = np.diag([4e-4, 9e-4, 1e-3])
+        if step % 25 == 3:
+            pts[0] += 5.0  # outlier
+        if step % 40 == 7:
+            pts[1, 0] = np.nan
+        ra = fa.correct_landmarks(ids, pts, covs, lm)
+        rg = ge.correct_landmarks(ids, pts, covs, lm)
+        assert ra == rg
+        assert np.array_equal(fa.X.params, ge.X.params) and np.array_equal(fa.P, ge.P)
+        if step % 60 == 20:  # the timeline's rewind: back three steps, truth included
+            saved = (fa.save_state(), ge.save_state(), X_true)
+        if step % 60 == 23:
+            fa.restore_state(saved[0])
+            ge.restore_state(saved[1])
+            X_true = saved[2]
+            assert np.array_equal(fa.X.params, ge.X.params) and np.array_equal(fa.P, ge.P)
+    assert fa.stats == ge.stats
+    s = fa.stats.as_dict()
+    assert s["gated"] > 0 and s["unknown_id"] > 0 and s["invalid"] > 0 and s["invalid_predictions"] >= 8
+    assert s["accepted"] > 800  # most readings taken: the run tracks its truth through the rewinds
+
+
+def test_lean_se3_path_falls_back_to_the_generic_one_for_other_models() -> None:
+    """Another process model, a model with an extrinsic: the generic implementation, on the same state."""
+    X0, P0 = SE3.exp(np.array([0.3, -0.2, 0.1, 0.1, 0.2, -0.3])), np.diag([0.02, 0.03, 0.01, 0.01, 0.02, 0.01])
+    S = SE3.exp(np.array([0.2, 0.05, 0.1, 0.0, 0.0, 0.4]))
+
+    class Custom(BodyTwistModel):
+        pass
+
+    fa = make_eskf(X0, P0, process_model=Custom(), landmark_model=CartesianLandmarkModel(extrinsic=S))
+    ge = make_eskf(X0, P0, process_model=Custom(), landmark_model=CartesianLandmarkModel(extrinsic=S), fast=False)
+    for f in (fa, ge):
+        assert f.predict_twist([0.5, 0.0, 0.1, 0.0, 0.0, 0.1], np.eye(6) * 1e-3, 0.1)
+        y = observe(X0, SE3_LANDMARKS.get(1), S)[0]
+        assert f.correct_landmarks([1], y[None], 1e-3 * np.eye(3), SE3_LANDMARKS)[0].accepted
+    np.testing.assert_array_equal(fa.X.params, ge.X.params)
+    np.testing.assert_array_equal(fa.P, ge.P)
+
+
 def test_extrinsic_is_applied() -> None:
     """A sensor mounted 0.5 m ahead, turned 90°: the reading in its frame must be interpreted through S."""
     S = SE2.from_xytheta(0.5, 0.0, math.pi / 2)
@@ -456,7 +532,7 @@ def test_constructor_checks() -> None:
     with pytest.raises(ValueError, match="gate_probability"):
         make_eskf(SE2.identity(), np.eye(3), gate_probability=1.5)
     assert not make_eskf(SE2.identity(), np.eye(3), fast=False).fast
-    assert not make_eskf(SE3.identity(), np.eye(6)).fast
+    assert not make_eskf(SE3.identity(), np.eye(6), fast=False).fast and make_eskf(SE3.identity(), np.eye(6)).fast
 
 
 def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> None:
@@ -467,7 +543,7 @@ def test_an_se2_state_gets_the_scalar_subclass_which_copies_and_falls_back() -> 
     f = make_eskf(SE2.from_xytheta(0.2, 0.1, 0.3), np.diag([0.01, 0.01, 0.005]))
     assert type(f) is ScalarSE2ESKF and isinstance(f, ESKF) and f.fast
     assert type(make_eskf(SE2.identity(), np.eye(3), fast=False)) is ESKF
-    assert type(make_eskf(SE3.identity(), np.eye(6))) is ESKF
+    assert type(make_eskf(SE3.identity(), np.eye(6), fast=False)) is ESKF
     f.predict_twist([0.5, 0.0, 0.1], np.eye(3) * 1e-3, 0.1)
     g = copy.deepcopy(f)
     assert type(g) is ScalarSE2ESKF and g.save_state() == f.save_state()

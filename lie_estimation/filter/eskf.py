@@ -6,7 +6,7 @@ correction is the usual Kalman update with ⊕ in place of + (eq. 101) and a Jos
 of eq. 102, which loses symmetry and positivity under rounding). The same class runs SE2, SE3 and composites such as
 ``Bundle(SE2, Rn.of(3))`` (pose plus odometry bias), whose process model is a small pluggable object.
 
-Two implementations of the arithmetic sit behind one interface:
+Three implementations of the arithmetic sit behind one interface:
 
 * the generic one, here, for any group: library operations with ``jacobians=True`` and numpy matrices;
 * a scalar one for a plain SE2 state, which is the common case and the one whose cost is pinned by a benchmark:
@@ -14,7 +14,9 @@ Two implementations of the arithmetic sit behind one interface:
   :func:`lie_estimation.filter.factory.make_eskf` returns for an SE2 X0 (``ESKF`` itself is always the generic one). It
   calls the same SE2 formulas of the library on Python floats and keeps the 3x3 algebra unrolled, because at this
   size each numpy call (~0.5-1 µs) costs more than the arithmetic it performs. The two agree to rounding
-  (``test/test_eskf.py`` checks it); ``make_eskf(..., fast=False)`` forces the generic one.
+  (``test/test_eskf.py`` checks it); ``make_eskf(..., fast=False)`` forces the generic one;
+* a lean one for a plain SE3 state, :class:`lie_estimation.filter.fast_se3.FastSE3ESKF`: the same kernels and numpy
+  products in the same order, without the generic path's dispatch, so the same numbers bit for bit.
 
 scipy (for the χ² gate quantiles) is imported on first use only: ``import lie_estimation`` stays numpy-only.
 How the filter is meant to be used, with the conventions for twist noise, gating and late data: ``docs/eskf.md``.
@@ -190,7 +192,8 @@ class ESKF:
 
     @property
     def fast(self) -> bool:
-        """Whether the scalar SE2 implementation (:class:`lie_estimation.filter.scalar_se2.ScalarSE2ESKF`) is in use."""
+        """Whether a specialised implementation (:class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF`,
+        :class:`~lie_estimation.filter.fast_se3.FastSE3ESKF`) is in use."""
         return False
 
     @property

@@ -1,8 +1,10 @@
-"""The ESKF factory: the scalar SE(2) implementation for a plain SE2 state, the generic one otherwise.
+"""The ESKF factory: the scalar SE(2) or the lean SE(3) implementation for a plain pose state, the generic one
+otherwise.
 
 :class:`~lie_estimation.filter.eskf.ESKF` is the filter for any group; for a plain SE2 state its arithmetic is
 also written on Python floats (:class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF`), the same numbers to
-rounding at a fraction of the cost. Choosing between them is this function's job, so that the base class does not
+rounding at a fraction of the cost, and for a plain SE3 state without the generic path's dispatch
+(:class:`~lie_estimation.filter.fast_se3.FastSE3ESKF`), the same numbers bit for bit. Choosing between them is this function's job, so that the base class does not
 know its subclass.
 """
 
@@ -12,15 +14,18 @@ from typing import Any
 
 from ..lie.base import LieGroup
 from ..lie.se2 import SE2
+from ..lie.se3 import SE3
 from .eskf import ESKF
+from .fast_se3 import FastSE3ESKF
 from .scalar_se2 import ScalarSE2ESKF
 
 __all__ = ["make_eskf"]
 
 
 def make_eskf(X0: LieGroup, P0: Any, *, fast: bool = True, **options: Any) -> ESKF:
-    """An ESKF for X0, P0: the scalar implementation :class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF` when
-    ``fast`` and X0 is a plain SE2, else the generic one. ``options`` are the ESKF's keyword arguments
-    (``gate_probability``, ``process_model``, ``landmark_model``: :class:`~lie_estimation.filter.eskf.ESKF`)."""
-    cls = ScalarSE2ESKF if fast and type(X0) is SE2 else ESKF
+    """An ESKF for X0, P0: when ``fast``, :class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF` for a plain SE2
+    X0 and :class:`~lie_estimation.filter.fast_se3.FastSE3ESKF` for a plain SE3 one; else the generic one.
+    ``options`` are the ESKF's keyword arguments (``gate_probability``, ``process_model``, ``landmark_model``:
+    :class:`~lie_estimation.filter.eskf.ESKF`)."""
+    cls = (ScalarSE2ESKF if type(X0) is SE2 else FastSE3ESKF if type(X0) is SE3 else ESKF) if fast else ESKF
     return cls(X0, P0, fast=fast, **options)
