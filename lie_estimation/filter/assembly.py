@@ -9,7 +9,9 @@ here, so that all three run the same one. The parameters are read as attributes 
   (:func:`lie_estimation.sensors.base.model_for_field_set`: ``cartesian``, ``polar``, ``stereo`` or a plug-in's),
   built by its ``from_params``;
 * the process model: :func:`process_name` of the parameters, as before: ``odometry_calibration`` with any
-  self-calibration key (``params.calibrated``), ``biased_twist`` with ``twist_bias_sigma``, else ``twist``; and the
+  self-calibration key (``params.calibrated``), ``biased_twist`` with ``twist_bias_sigma``, else ``twist``; the
+  IMU models ``imu`` / ``gyro_odometry`` with ``imu_model`` (:func:`~lie_estimation.filter.imu.imu_filter_parts`);
+  and the
   ``sensor_pose_offset`` wrapper of both models with ``sensor_pose_sigma``.
 
 The state grows with the augmentations: Bundle(pose, calibration blocks...) or Bundle(pose, twist bias), and the
@@ -31,8 +33,9 @@ from ..sensors.polar import BiasedPolarLandmarkModel
 from ..sensors.sensor_offset import SensorPoseOffsetModel
 from .calibration import CALIBRATION_NAMES, OdometryCalibrationModel
 from .factory import make_eskf
+from .imu import imu_filter_parts
 from .mapping import mapping_filter
-from .params import pose_element
+from .params import IMU_MODELS, pose_element
 from .process import BiasedTwistModel, BodyTwistModel, process_model_class
 from .sensor_offset import GaussMarkovOffsetProcess, augment_state
 from .timeline import Estimate, Timeline
@@ -43,13 +46,16 @@ __all__ = ["make_filter", "process_name", "sensor_pose_parts", "twist_bias_parts
 
 def process_name(params: Any) -> str:
     """The registered name of the process model the parameters ask for (module docstring)."""
+    if getattr(params, "imu_model", None) is not None:  # the IMU models (filter/imu.py)
+        return params.imu_model
     if params.calibrated:
         return "odometry_calibration"
     return "biased_twist" if params.twist_bias_sigma is not None else "twist"
 
 
 def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.ndarray,
-                callback: Optional[Callable[[Estimate], None]] = None, *, model: str = "cartesian") -> Timeline:
+                callback: Optional[Callable[[Estimate], None]] = None, *, model: str = "cartesian",
+                imu_alignment: Any = None) -> Timeline:
     """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
 
     ``model`` is the registered name of the landmark model (:mod:`lie_estimation.sensors.base`), the one for the
@@ -58,6 +64,7 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
     any self-calibration parameter set (``params.calibrated``) the state is ``Bundle(pose, calibration
     blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0. ``sensor_pose_sigma`` appends the
     Gauss-Markov sensor-pose block last, to any of these states (:mod:`lie_estimation.filter.sensor_offset`).
+    ``imu_alignment``: a :class:`~lie_estimation.filter.imu.StaticAlignment` for ``imu_model: imu``.
     """
     extrinsic = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic")
     landmark_model = landmark_model_class(model).from_params(group, params, landmark_map, extrinsic)
@@ -71,6 +78,8 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
                                                                   landmark_model)
     elif name == "biased_twist":
         X0, P0, process = twist_bias_parts(group, params, X0, P0)
+    elif name in IMU_MODELS:
+        X0, P0, process = imu_filter_parts(group, params, X0, P0, imu_alignment)
     if params.sensor_pose_sigma is not None:
         X0, P0, process, landmark_model = sensor_pose_parts(group, params, X0, P0, process, landmark_model)
     eskf = make_eskf(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,

@@ -444,9 +444,9 @@ def mapping_filter(params: Any, X0: LieGroup, P0: Any, landmark_model: Any, land
     """The live-mapping filter of the parameters (``mapping``, ``max_landmarks``, ``mapping_min_separation``,
     ``gate_probability``); the self-calibration, twist-bias and sensor-pose states are not combined with it."""
     if getattr(params, "calibrated", False) or params.twist_bias_sigma is not None or \
-            params.sensor_pose_sigma is not None:
-        raise ValueError("mapping: true cannot be combined with the self-calibration, twist_bias_sigma or "
-                         "sensor_pose_sigma keys (the mapping state is the pose and the landmarks)")
+            params.sensor_pose_sigma is not None or getattr(params, "imu_model", None) is not None:
+        raise ValueError("mapping: true cannot be combined with the self-calibration, twist_bias_sigma, "
+                         "sensor_pose_sigma or imu_model keys (the mapping state is the pose and the landmarks)")
     dim = landmark_map.dim if landmark_map is not None else X0.dim
     return MappingFilter(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,
                          max_landmarks=params.max_landmarks, min_separation=params.mapping_min_separation, dim=dim)
