@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         out = result.report.to_dict()
         out = {"status": "error" if errors else "ok", "notes": first, "dead_reckoning_only":
                result.dead_reckoning_only, "rejections": dict(result.rejections, max_rejected=args.max_rejected),
-               **out}
+               "start": result.start, **out}
         if calibration is not None:
             out["calibration"] = calibration
         print(json.dumps(out, indent=2))

@@ -183,8 +183,10 @@ class FilterParams:
         is modelled as noise on those axes instead of being declared impossible by a zero variance.
     gate_probability: χ² gate of the landmark updates (1 or ``null`` disables it).
     lag: seconds a message may arrive late and still be applied in order.
-    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when there is none), ``identity``, or
-        explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
+    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when there is none), ``identity``,
+        ``auto`` (found from the landmark readings by :mod:`lie_estimation.filter.global_init`: nothing is estimated
+        before the commit, and the filter re-initialises when it is lost, :mod:`lie_estimation.filter.auto_start`),
+        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
     initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for
         SE3), or one number for all.
     sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
@@ -238,8 +240,9 @@ class FilterParams:
         0.5, lambda n, v, m: scalar(n, v, "a number of seconds in [0, 3600]", *_LAG),
         "seconds a message may arrive late and still be applied in order", bounds=_LAG)
     initial_pose: Any = param_field(
-        "ground_truth", lambda n, v, m: pose_value(n, v, m, ("ground_truth", "identity")),
-        "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity")
+        "ground_truth", lambda n, v, m: pose_value(n, v, m, ("ground_truth", "identity", "auto")),
+        "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity; auto: found "
+        "from the landmark readings (global initialisation)")
     initial_sigma: Any = param_field(
         (0.05, 0.05, 0.02), _initial_sigma,
         "standard deviations of the initial error in tangent order: 1 number, 3 (se2; for se3 spread as "
@@ -372,10 +375,11 @@ def initial_state(group: type, params: FilterParams, ground_truth: Any) -> tuple
     if isinstance(params.initial_pose, str):
         if params.initial_pose == "ground_truth":
             X0 = ground_truth.poses[0] if ground_truth is not None and len(ground_truth) else group.identity()
-        elif params.initial_pose == "identity":
+        elif params.initial_pose in ("identity", "auto"):  # auto: the identity is a placeholder until the commit
             X0 = group.identity()
         else:
-            raise ValueError(f"initial_pose must be 'ground_truth', 'identity' or a pose, got {params.initial_pose!r}")
+            raise ValueError(f"initial_pose must be 'ground_truth', 'identity', 'auto' or a pose, "
+                             f"got {params.initial_pose!r}")
     else:
         X0 = pose_element(group, params.initial_pose, "initial_pose")
     sigma = np.asarray(params.initial_sigma, dtype=np.float64).reshape(-1)

@@ -24,6 +24,7 @@ import numpy as np
 from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
 from ..filter.assembly import calibration_estimate, make_filter
+from ..filter.auto_start import describe_start, make_auto_filter
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..io import bagio
@@ -298,6 +299,9 @@ class ReplayResult:
     """Lines the report must show first (dead reckoning, a truncated bag)."""
     rejections: dict = dataclasses.field(default_factory=dict)
     """:func:`rejection_summary` of the run."""
+    start: dict = dataclasses.field(default_factory=dict)
+    """How the run started (:func:`lie_estimation.filter.auto_start.describe_start`): ``start`` and, for ``auto``,
+    ``commit_time_s``, ``relocalisations``, the lost and recovery times."""
 
 
 def rejection_summary(bag: BagEvents, counters: dict) -> dict:
@@ -380,9 +384,20 @@ def replay(
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model), progress)
-    dr = dead_reckoning(bag.events, X0, group)
+    auto = params.initial_pose == "auto"
+    timeline = (make_auto_filter(group, params, landmark_map, model) if auto
+                else make_filter(group, params, landmark_map, X0, P0, model=model))
+    run = run_filter(bag.events, timeline, progress)
+    start_line, start_info = describe_start(params.initial_pose, timeline,
+                                            bag.events[0].stamp_ns if bag.events else None)
+    notes.append(start_line)
+    if auto and len(run.estimates):  # dead reckoning from the commit: the same start as the estimate
+        t_c = int(run.estimates.stamps[0])
+        dr = dead_reckoning([e for e in bag.events if e.stamp_ns >= t_c], run.estimates.poses[0], group)
+    else:
+        dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
+    counters.update({k: v for k, v in start_info.items() if isinstance(v, (int, float)) and k != "start"})
     counters["malformed_messages"] = bag.counts["malformed"]
     total = time.perf_counter() - t0
     report = evaluate(
@@ -391,7 +406,7 @@ def replay(
         messages=bag.messages, run_time=total,
     )
     return ReplayResult(params, group, landmark_map, bag, run, dr, report, total, not bag.landmarks_read, notes,
-                        rejection_summary(bag, run.counters))
+                        rejection_summary(bag, run.counters), start_info)
 
 
 def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:

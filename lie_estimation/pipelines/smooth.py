@@ -35,8 +35,8 @@ from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
 from ..filter.params import initial_state, pose_element
 from ..sensors.base import landmark_model_class, model_for_field_set
-from ..sensors.polar import polar_to_cartesian
-from ..sensors.stereo import StereoCamera, triangulate
+from ..sensors.stereo import StereoCamera
+from ..filter.registration import point_form, spread, weighted_kabsch
 from .params import ReplayParams
 from .inputs import bag_landmark_dimension, choose_group
 from .replay import read_bag, run_filter
@@ -227,13 +227,11 @@ def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
 
 def _sensor_points(ys: np.ndarray, C: np.ndarray, polar: bool, stereo: Any) -> tuple[np.ndarray, np.ndarray]:
     """Readings (k, m) with covariances (k, m, m) as sensor-frame points (k, dim) with first-order covariances:
-    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are."""
+    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are
+    (:func:`lie_estimation.filter.registration.point_form`)."""
     if stereo is not None:
-        return triangulate(ys, StereoCamera.from_mapping(stereo), np.diagonal(C, axis1=-2, axis2=-1))
-    if polar:
-        q, J = polar_to_cartesian(ys)
-        return q, J @ C @ np.swapaxes(J, -1, -2)
-    return np.asarray(ys, dtype=np.float64), C
+        return point_form("stereo", ys, C, StereoCamera.from_mapping(stereo))
+    return point_form("polar" if polar else "cartesian", ys, C)
 
 
 def _body_points(group: type, ys: np.ndarray, extrinsic: Any, polar: bool, stereo: Any = None) -> np.ndarray:
@@ -280,17 +278,11 @@ def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrins
             q = S.act(q)
         b = np.array([landmark_map[int(j)] for j in ids[keep]])
         w = 1.0 / np.maximum(np.trace(C, axis1=1, axis2=2), 1e-12)
-        w = w / w.sum()
-        qm, bm = w @ q, w @ b
-        qc, bc = q - qm, b - bm
-        if np.linalg.svd(qc, compute_uv=False)[d - 2] / np.sqrt(len(q)) < min_spread:
+        if spread(q, w) < min_spread:
             continue  # 2D: points (nearly) coincident; 3D: (nearly) on one line: the rotation is undetermined
-        U, _, Vt = np.linalg.svd((qc * w[:, None]).T @ bc)
-        D = np.eye(d)
-        D[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T))
-        R = Vt.T @ D @ U.T
+        R, t = weighted_kabsch(q, b, w)
         M = np.eye(d + 1)
-        M[:d, :d], M[:d, d] = R, bm - R @ qm
+        M[:d, :d], M[:d, d] = R, t
         stamps.append(int(e.stamp_ns))
         mats.append(M)
     if not stamps:

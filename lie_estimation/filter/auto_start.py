@@ -1,0 +1,223 @@
+"""The filter that starts itself: global initialisation, tracking, lost detection and recovery, behind the
+:class:`~lie_estimation.filter.timeline.Timeline` interface (``add``, ``flush``, ``eskf``, ``stats``), so the
+replay and the live node run it exactly as they run a Timeline.
+
+States (``status``):
+
+* ``initialising``: events go to the :class:`~lie_estimation.filter.global_init.GlobalInitialiser`; nothing is
+  estimated, ``add`` returns no estimate. On commit a Timeline is built by ``factory(X, P)`` at the commit's
+  odometry stamp (its first odometry, which sets its clock and gives the first estimate), and the readings held
+  after that stamp are handed to it.
+* ``tracking``: events go to the Timeline; every message's corrections feed the
+  :class:`~lie_estimation.filter.lost.LostDetector`.
+* ``lost``: the detector fired: ``relocalisations`` is counted, and the initialiser is restarted on the recent
+  events since the first outlier of the detector's window (kept in a buffer of ``window`` seconds); no estimate
+  until it commits again, then ``tracking``.
+
+The counters of the filter and its timeline carry over from one Timeline to the next, so that a run's totals are
+its own whatever the number of restarts.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from ..sensors.base import landmark_model_class
+from .assembly import make_filter
+from .global_init import GlobalInitialiser, InitConfig, InitResult
+from .lost import LostDetector
+from .params import pose_element
+from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+
+__all__ = ["AutoStartTimeline", "make_auto_filter", "describe_start"]
+
+
+class AutoStartTimeline:
+    """Initialise from readings, track, detect lost, recover (module docstring).
+
+    ``factory(X0, P0)`` builds the tracking Timeline (:func:`~lie_estimation.filter.assembly.make_filter` with the
+    pose); ``initialiser`` and ``detector`` the two tests (``detector`` None: no lost detection);
+    ``callback`` is called with each :class:`Estimate` as a Timeline's would be.
+    """
+
+    def __init__(self, factory: Callable[[Any, np.ndarray], Timeline], initialiser: GlobalInitialiser,
+                 detector: Optional[LostDetector] = None, callback: Optional[Callable[[Estimate], None]] = None
+                 ) -> None:
+        self.factory, self.initialiser, self.detector, self.callback = factory, initialiser, detector, callback
+        G = initialiser.group
+        self._tl = factory(G.identity(), np.eye(G.DoF))  # a placeholder until the commit: counters, group
+        self.status = "initialising"
+        self.relocalisations = 0
+        self.commits: list[int] = []
+        """The stamps (ns) of every commit: the first is the start, the others recoveries."""
+        self.lost_at: list[int] = []
+        """The stamps (ns) at which the filter was declared lost."""
+        self._recent: collections.deque = collections.deque()
+
+    # --- the Timeline interface ----------------------------------------------------------------------------------
+    @property
+    def eskf(self) -> Any:
+        """The current filter (a placeholder at the identity before the first commit)."""
+        return self._tl.eskf
+
+    @property
+    def stats(self) -> Any:
+        """The current timeline's counters (carried over between restarts)."""
+        return self._tl.stats
+
+    @property
+    def timeline(self) -> Timeline:
+        """The tracking Timeline (the placeholder before the first commit)."""
+        return self._tl
+
+    @property
+    def tracking(self) -> bool:
+        """Whether a committed pose is being tracked."""
+        return self.status == "tracking"
+
+    def add(self, event: Any) -> list[Estimate]:
+        """Process one event; the estimates it produced (none while initialising or lost)."""
+        self._keep(event)
+        if self.status == "tracking":
+            out = self._tl.add(event)
+            self._watch(out)
+            return out
+        return self._initialise(event)
+
+    def flush(self) -> list[Estimate]:
+        """Apply the waiting readings (tracking only)."""
+        return self._tl.flush() if self.status == "tracking" else []
+
+    def feed(self, events: Any) -> list[Estimate]:
+        """``add`` each event; all the estimates."""
+        out: list[Estimate] = []
+        for e in events:
+            out.extend(self.add(e))
+        return out
+
+    def set_pose(self, stamp_ns: int, X: Any, P: np.ndarray) -> None:
+        """An operator's pose: tracking from it at once (the search stops)."""
+        self._start(int(stamp_ns), X, P, None)
+
+    def restart(self) -> None:
+        """Back to initialising (a reset), the held events forgotten."""
+        self.status = "initialising"
+        self.initialiser.reset()
+        self._recent.clear()
+        if self.detector is not None:
+            self.detector.reset()
+
+    @property
+    def last_result(self) -> Optional[InitResult]:
+        """The initialiser's last answer (held readings, scores, reason)."""
+        return self.initialiser.last
+
+    # --- internals -----------------------------------------------------------------------------------------------
+    def _keep(self, event: Any) -> None:
+        self._recent.append(event)
+        horizon = int(event.stamp_ns) - int(self.initialiser.config.window * 1e9)
+        while self._recent and self._recent[0].stamp_ns < horizon:
+            self._recent.popleft()
+
+    def _initialise(self, event: Any) -> list[Estimate]:
+        init = self.initialiser
+        if isinstance(event, LandmarkEvent):
+            init.landmarks(event.stamp_ns, event.ids, event.points, event.covariances)
+            return []
+        if not isinstance(event, OdometryEvent):
+            return []
+        res = init.odometry(event.stamp_ns, event.twist, event.covariance)
+        if res is None or not res.committed:
+            return []
+        return self._start(int(res.stamp_ns), res.X, res.P, event)
+
+    def _start(self, stamp_ns: int, X: Any, P: np.ndarray, event: Optional[OdometryEvent]) -> list[Estimate]:
+        old = self._tl
+        self._tl = self.factory(X, P)
+        if self.callback is not None:
+            self._tl.callback = self.callback
+        self._tl.eskf.stats.load(old.eskf.stats.as_tuple())
+        for name in old.stats.__slots__:
+            setattr(self._tl.stats, name, getattr(old.stats, name))
+        self.status = "tracking"
+        self.commits.append(stamp_ns)
+        if self.detector is not None:
+            self.detector.reset()
+        self.initialiser.reset()
+        out: list[Estimate] = []
+        if event is not None:
+            out.extend(self._tl.add(OdometryEvent(stamp_ns, event.twist, event.covariance)))
+            # the readings the initialiser held beyond the commit's stamp wait for their odometry in the Timeline
+            for e in list(self._recent):
+                if isinstance(e, LandmarkEvent) and e.stamp_ns > stamp_ns:
+                    out.extend(self._tl.add(e))
+        return out
+
+    def _watch(self, estimates: list[Estimate]) -> None:
+        det = self.detector
+        if det is None:
+            return
+        for est in estimates:
+            if est.revised or not est.corrections:
+                continue
+            if det.update(est.stamp_ns, est.corrections):
+                self._lost(est.stamp_ns)
+                return
+
+    def _lost(self, stamp_ns: int) -> None:
+        since = self.detector.outliers_since
+        self.status = "lost"
+        self.relocalisations += 1
+        self.lost_at.append(int(stamp_ns))
+        self.detector.reset()
+        self.initialiser.reset()
+        # re-run the initialisation on the recent events since the outliers began (before them: the old pose)
+        recent = [e for e in self._recent if since is None or e.stamp_ns >= since]
+        first_odom = next((i for i, e in enumerate(recent) if isinstance(e, OdometryEvent)), None)
+        if first_odom is not None and first_odom > 0:  # the odometry before the first reading anchors the clock
+            prior = [e for e in self._recent if isinstance(e, OdometryEvent) and e.stamp_ns < recent[0].stamp_ns]
+            if prior:
+                recent = [prior[-1]] + recent
+        for e in recent:
+            if self._initialise(e):
+                return  # committed on the recent window already
+
+
+def make_auto_filter(group: type, params: Any, landmark_map: Any, model: str, *,
+                     config: Optional[InitConfig] = None, lost: bool = True,
+                     callback: Optional[Callable[[Estimate], None]] = None) -> AutoStartTimeline:
+    """The self-starting filter of the parameters (the same Timeline as
+    :func:`~lie_estimation.filter.assembly.make_filter` once committed): the initialiser reads the ``model``
+    landmark model's readings (pose only, in the ``sensor_extrinsic`` frame)."""
+    extrinsic = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic")
+    pose_model = landmark_model_class(model).from_params(group, params, landmark_map, extrinsic)
+    init = GlobalInitialiser(group, landmark_map, pose_model, pose_model.field_set, extrinsic=extrinsic,
+                             noise=params.noise, config=config)
+    return AutoStartTimeline(lambda X0, P0: make_filter(group, params, landmark_map, X0, P0, model=model),
+                             init, LostDetector() if lost else None, callback)
+
+
+def describe_start(initial_pose: Any, timeline: Any, first_stamp_ns: Optional[int]) -> tuple[str, dict]:
+    """The report's line on how the run started, and its counters: ``start`` (auto, ground_truth, identity or
+    given), for ``auto`` the commit time after the first event (``commit_time_s``, None if it never committed),
+    ``relocalisations`` and the lost stamps."""
+    if not isinstance(timeline, AutoStartTimeline):
+        how = initial_pose if isinstance(initial_pose, str) else "given"
+        line = {"ground_truth": "start: ground_truth (the bag's first ground-truth pose)",
+                "identity": "start: identity"}.get(how, "start: the given initial_pose")
+        return line, {"start": how}
+    t0 = first_stamp_ns or 0
+    commit = (timeline.commits[0] - t0) * 1e-9 if timeline.commits else None
+    info = {"start": "auto", "commit_time_s": commit, "relocalisations": timeline.relocalisations,
+            "lost_at_s": [(t - t0) * 1e-9 for t in timeline.lost_at],
+            "recovered_at_s": [(t - t0) * 1e-9 for t in timeline.commits[1:]],
+            "init_unknown_ids": timeline.initialiser.unknown_ids}
+    if commit is None:
+        last = timeline.last_result
+        why = last.reason if last is not None else "no readings"
+        return (f"start: auto (global initialisation) never committed ({why}): nothing estimated", info)
+    return (f"start: auto (global initialisation), committed {commit:.2f} s after the first message; estimates and "
+            f"errors cover the committed part; relocalisations: {timeline.relocalisations}", info)
