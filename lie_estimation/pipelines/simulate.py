@@ -55,6 +55,7 @@ from ..lie import GROUPS
 from ..lie.kernels import PORTABLE as _P
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
+from .kidnap import Kidnap, kidnap_truth
 from .scenarios import SCENARIOS, norm, portable_exp, portable_log, true_trajectory
 
 __all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
@@ -215,6 +216,8 @@ class Simulation:
     mapped: np.ndarray
     """(M,) bool: the landmark is written to the map YAML."""
     readings: list[LandmarkObservation] = field(default_factory=list)
+    kidnap: Kidnap | None = None
+    """The kidnap applied to the true poses (:mod:`lie_estimation.pipelines.kidnap`), None without one."""
 
     def map_dict(self) -> dict:
         """The map YAML content: ``frame_id: map`` and the mapped landmarks."""
@@ -277,6 +280,8 @@ class Simulation:
             w.add_topic(bagio.LANDMARKS_TOPIC, bagio.POINT_CLOUD2)
             w.add_topic(bagio.GROUND_TRUTH_TOPIC, bagio.POSE_STAMPED)
             w.set_custom_data("localisation.simulate", json.dumps(dataclasses.asdict(cfg), sort_keys=True))
+            if self.kidnap is not None:
+                w.set_custom_data("localisation.simulate.kidnap", json.dumps(dataclasses.asdict(self.kidnap)))
             for t, _, _, topic, msgtype, data in events:
                 w.write_raw(topic, t, data, msgtype)
             return dict(w.counts)
@@ -349,8 +354,9 @@ def _landmark_field(cfg: SimulationConfig, G: type, truth: Any, rng: np.random.G
     return np.round(pts, 4) + 0.0
 
 
-def simulate(config: SimulationConfig) -> Simulation:
-    """Run a scenario; deterministic for a given config (including its seed)."""
+def simulate(config: SimulationConfig, kidnap: Kidnap | None = None) -> Simulation:
+    """Run a scenario; deterministic for a given config (including its seed). ``kidnap`` (off by default) moves the
+    true pose at its time without the odometry showing it (:mod:`lie_estimation.pipelines.kidnap`)."""
     cfg = config
     cfg.validate()
     G = GROUPS[cfg.group]
@@ -387,6 +393,8 @@ def simulate(config: SimulationConfig) -> Simulation:
     odom_published = streams["odom_dropout"].random(n + 1) >= cfg.odom_dropout
     odom_published[0] = True  # the anchor: without it a filter cannot know the first interval
     gt_ticks = k[:: cfg._ratio(cfg.ground_truth_rate or rate, "ground_truth_rate")]
+    if kidnap is not None:  # after the odometry, which does not see the jump; no random draw
+        truth = kidnap_truth(G, truth, t, kidnap.validated(cfg.duration))
 
     positions = _landmark_field(cfg, G, truth, streams["layout"])
     m = len(positions)
@@ -463,4 +471,5 @@ def simulate(config: SimulationConfig) -> Simulation:
         landmark_positions=positions,
         mapped=mapped,
         readings=readings,
+        kidnap=kidnap,
     )
