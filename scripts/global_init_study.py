@@ -1,0 +1,180 @@
+"""Measure the global initialisation and the kidnap recovery (issue 15) on simulated bags, and optionally on the
+imported real datasets; prints a table and writes the figures as JSON.
+
+    PYTHONPATH=. python scripts/global_init_study.py OUT.json [--seeds 20] [--duration 30] [--force]
+        [--real-2d DIR] [--real-3d DIR]
+
+Per seed and group (se2, se3; scenarios circle, figure8, random_walk in turn; a fresh random landmark layout):
+
+* ``replay`` started from the ground truth and with ``initial_pose: auto``: the commit time (s after the first
+  message), the error of the committed pose (position, angle), the ATE of the auto run over its committed part and
+  the ground-truth-started run's ATE over the same span; relocalisations on these clean runs (false ``lost``);
+* kidnapped (``Kidnap(12 s, jump)``, a jump of 1-3 m and 0.5-2.5 rad drawn from the seed): the detection delay
+  (lost − kidnap), the recovery delay (re-commit − kidnap), the error at the re-commit, and the ATE after the
+  recovery against the un-kidnapped auto run's over the same span.
+
+``--real-2d`` / ``--real-3d``: the directories written by ``localisation import utias-2d`` / ``utias-stereo``
+(replayed with their params.yaml, ``initial_pose`` ground_truth and auto).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lie_estimation.eval.trajectory import associate
+from lie_estimation.io.atomic import write_text
+from lie_estimation.pipelines.kidnap import Kidnap
+from lie_estimation.pipelines.replay import ReplayParams, replay
+from lie_estimation.pipelines.simulate import SimulationConfig, simulate
+
+SCENARIOS = ("circle", "figure8", "random_walk")
+KIDNAP_TIME = 12.0
+
+
+def ate_from(est, gt, t_from: int, max_dt: float = 0.2) -> float:
+    """Position RMSE of the estimate at the ground-truth stamps at or after ``t_from`` (ns)."""
+    keep = est.stamps >= t_from
+    if not keep.any():
+        return float("nan")
+    a = associate(est[np.flatnonzero(keep)], gt, max_dt)
+    if a.est is None:
+        return float("nan")
+    e = a.est.positions - a.gt.positions
+    return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+
+
+def pose_error(est, gt, t: int) -> tuple[float, float]:
+    """(position, angle) error of the first estimate at or after t against the ground truth at its stamp."""
+    i = int(np.searchsorted(est.stamps, t))
+    j = int(np.argmin(np.abs(gt.stamps - est.stamps[i])))
+    tau = gt.poses[j].between(est.poses[i]).log()
+    d = est.group.dim
+    return float(np.linalg.norm(est.positions[i] - gt.positions[j])), float(np.linalg.norm(tau[d:]))
+
+
+def run_bag(bag: Path, mp: Path, params: ReplayParams):
+    r = replay(bag, mp, params)
+    return r, r.run.estimates, r.bag.ground_truth
+
+
+def sim_case(tmp: Path, group: str, seed: int, duration: float) -> dict:
+    cfg = SimulationConfig(group=group, seed=seed, duration=duration, scenario=SCENARIOS[seed % 3])
+    sim = simulate(cfg)
+    bag, mp = tmp / f"{group}{seed}", tmp / f"{group}{seed}.yaml"
+    sim.write_bag(bag, overwrite=True)
+    sim.write_map(mp, overwrite=True)
+    _, est_gt, gt = run_bag(bag, mp, ReplayParams(mode=group, initial_pose="ground_truth"))
+    t0 = time.perf_counter()
+    r, est, _ = run_bag(bag, mp, ReplayParams(mode=group, initial_pose="auto"))
+    out = {"group": group, "seed": seed, "scenario": cfg.scenario, "auto_replay_s": time.perf_counter() - t0,
+           "commit_time_s": r.start.get("commit_time_s"), "relocalisations": r.start.get("relocalisations")}
+    if len(est):
+        t_c = int(est.stamps[0])
+        out["commit_error_m"], out["commit_error_rad"] = pose_error(est, gt, t_c)
+        out["ate_auto"] = ate_from(est, gt, t_c)
+        out["ate_gt_same_span"] = ate_from(est_gt, gt, t_c)
+        out["ate_ratio"] = out["ate_auto"] / out["ate_gt_same_span"]
+    # the kidnapped run
+    rng = np.random.default_rng(1000 + seed)
+    dist, ang = rng.uniform(1.0, 3.0), rng.uniform(0.5, 2.5) * rng.choice([-1, 1])
+    phi = rng.uniform(-np.pi, np.pi)
+    kid = Kidnap(KIDNAP_TIME, (dist * np.cos(phi), dist * np.sin(phi), ang))
+    ksim = simulate(cfg, kid)
+    kbag, kmp = tmp / f"k{group}{seed}", tmp / f"k{group}{seed}.yaml"
+    ksim.write_bag(kbag, overwrite=True)
+    ksim.write_map(kmp, overwrite=True)
+    kr, kest, kgt = run_bag(kbag, kmp, ReplayParams(mode=group, initial_pose="auto"))
+    lost, rec = kr.start.get("lost_at_s") or [], kr.start.get("recovered_at_s") or []
+    out["kidnap_jump"] = list(kid.jump)
+    out["kidnap_detect_s"] = lost[0] - KIDNAP_TIME if lost else None
+    out["kidnap_recover_s"] = rec[0] - KIDNAP_TIME if rec else None
+    out["kidnap_relocalisations"] = kr.start.get("relocalisations")
+    if rec:
+        t_r = int(ksim.stamps_ns[0] + rec[0] * 1e9)
+        out["recovery_error_m"], out["recovery_error_rad"] = pose_error(kest, kgt, t_r)
+        out["ate_after_recovery"] = ate_from(kest, kgt, t_r)
+        out["ate_clean_same_span"] = ate_from(est, gt, t_r)
+        out["kidnap_ate_ratio"] = out["ate_after_recovery"] / out["ate_clean_same_span"]
+    return out
+
+
+def real_case(directory: Path) -> dict:
+    bag = next(directory.glob("*.mcap"))
+    base = ReplayParams.from_yaml(directory / "params.yaml")
+    _, est_gt, gt = run_bag(bag, directory / "map.yaml", dataclasses.replace(base, initial_pose="ground_truth"))
+    r, est, _ = run_bag(bag, directory / "map.yaml", dataclasses.replace(base, initial_pose="auto"))
+    t_c = int(est.stamps[0])
+    out = {"bag": str(bag), "commit_time_s": r.start.get("commit_time_s"),
+           "relocalisations": r.start.get("relocalisations"),
+           "ate_gt_whole": ate_from(est_gt, gt, int(est_gt.stamps[0])), "ate_auto": ate_from(est, gt, t_c),
+           "ate_gt_same_span": ate_from(est_gt, gt, t_c)}
+    out["commit_error_m"], out["commit_error_rad"] = pose_error(est, gt, t_c)
+    out["ate_ratio"] = out["ate_auto"] / out["ate_gt_same_span"]
+    return out
+
+
+def summary(rows: list, group: str) -> dict:
+    rs = [r for r in rows if r["group"] == group]
+    ok = [r for r in rs if r["commit_time_s"] is not None]
+    within = [r for r in ok if r["commit_time_s"] <= 5.0]
+    wrong = [r for r in ok if r["commit_error_m"] > 0.5 or r["commit_error_rad"] > 0.2]
+    kid = [r for r in rs if r["kidnap_detect_s"] is not None]
+    krec = [r for r in rs if r["kidnap_recover_s"] is not None]
+    kwrong = [r for r in krec if r["recovery_error_m"] > 0.5 or r["recovery_error_rad"] > 0.2]
+    return {
+        "runs": len(rs), "committed_within_5s": len(within), "max_commit_time_s": max(r["commit_time_s"] for r in ok),
+        "wrong_commits": len(wrong), "max_ate_ratio": max(r["ate_ratio"] for r in ok),
+        "median_ate_ratio": float(np.median([r["ate_ratio"] for r in ok])),
+        "false_lost_clean_runs": sum(1 for r in rs if r["relocalisations"]),
+        "kidnaps_detected_within_5s": sum(1 for r in kid if r["kidnap_detect_s"] <= 5.0),
+        "kidnaps_recovered_within_10s": sum(1 for r in krec if r["kidnap_recover_s"] <= 10.0),
+        "max_detect_s": max((r["kidnap_detect_s"] for r in kid), default=None),
+        "max_recover_s": max((r["kidnap_recover_s"] for r in krec), default=None),
+        "wrong_recoveries": len(kwrong),
+        "max_kidnap_ate_ratio": max((r["kidnap_ate_ratio"] for r in krec), default=None),
+        "median_kidnap_ate_ratio": float(np.median([r["kidnap_ate_ratio"] for r in krec])) if krec else None,
+        "max_auto_replay_s": max(r["auto_replay_s"] for r in rs),
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("out", type=Path)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--groups", default="se2,se3")
+    ap.add_argument("--real-2d", type=Path)
+    ap.add_argument("--real-3d", type=Path)
+    ap.add_argument("--force", action="store_true")
+    a = ap.parse_args(argv)
+    if a.out.exists() and not a.force:
+        print(f"{a.out} exists (use --force)", file=sys.stderr)
+        return 2
+    rows = []
+    result: dict = {"command": " ".join(sys.argv), "rows": rows}
+    with tempfile.TemporaryDirectory() as tmp:
+        for group in a.groups.split(","):
+            for seed in range(a.seeds):
+                row = sim_case(Path(tmp), group, seed, a.duration)
+                rows.append(row)
+                print(json.dumps(row), flush=True)
+            result[f"summary_{group}"] = summary(rows, group)
+            print(group, json.dumps(result[f"summary_{group}"], indent=1), flush=True)
+    for name, d in (("real_2d", a.real_2d), ("real_3d", a.real_3d)):
+        if d is not None:
+            result[name] = real_case(d)
+            print(name, json.dumps(result[name], indent=1), flush=True)
+    write_text(a.out, json.dumps(result, indent=1, default=float), overwrite=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
