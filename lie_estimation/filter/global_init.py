@@ -39,8 +39,8 @@ from ..lie.base import LieGroup
 from .eskf import gate_threshold
 from .linalg import landmark_inputs
 from .process import twist_to_tangent
-from .registration import (gauss_newton, point_form, points_in_frame, refine_on_model, spread, transform_from_rt,
-                           weighted_kabsch)
+from .registration import (gauss_newton, kabsch_batch, point_form, points_in_frame, refine_on_model, spread,
+                           spread_batch, transform_from_rt)
 
 __all__ = ["InitConfig", "InitResult", "GlobalInitialiser", "check_map_for_auto"]
 
@@ -276,75 +276,81 @@ class GlobalInitialiser:
         return (math.sqrt(max(pos, 0.0)) <= self.config.max_position_sigma
                 and math.sqrt(max(ang, 0.0)) <= self.config.max_angle_sigma)
 
-    def _minimal_sets(self, ids: np.ndarray, b: np.ndarray) -> list:
-        """Index tuples of readings of distinct, spread landmarks: all (up to max_hypotheses), else a sample."""
+    def _minimal_sets(self, ids: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Index rows (H, dim) of readings of distinct, spread landmarks: all (up to max_hypotheses), else a
+        fixed-seed sample."""
         n, k, cfg = len(ids), self.dim, self.config
-        rng = np.random.default_rng(0)  # fixed: the same window gives the same answer
-        total = math.comb(n, k)
-        if total <= cfg.max_hypotheses:
-            cands = list(combinations(range(n), k))
+        if math.comb(n, k) <= 4 * cfg.max_hypotheses:
+            cands = np.array(list(combinations(range(n), k)), dtype=np.int64).reshape(-1, k)
         else:
-            cands = [tuple(rng.choice(n, size=k, replace=False)) for _ in range(3 * cfg.max_hypotheses)]
-        out = []
-        for c in cands:
-            c = list(c)
-            if len(set(ids[c].tolist())) == k and spread(b[c]) >= cfg.min_spread / math.sqrt(k):
-                out.append(c)
-                if len(out) >= cfg.max_hypotheses:
-                    break
-        return out
+            rng = np.random.default_rng(0)  # fixed: the same window gives the same answer
+            cands = np.sort(np.stack([rng.choice(n, size=k, replace=False) for _ in range(4 * cfg.max_hypotheses)]),
+                            axis=1)
+        ci = ids[cands]
+        distinct = ci[:, 0] != ci[:, 1]
+        if k == 3:
+            distinct &= (ci[:, 0] != ci[:, 2]) & (ci[:, 1] != ci[:, 2])
+        cands = cands[distinct]
+        if len(cands):
+            cands = cands[spread_batch(b[cands]) >= cfg.min_spread / math.sqrt(k)]
+        if len(cands) > cfg.max_hypotheses:  # a spread sample of the allowed ones, the same for the same window
+            cands = cands[np.linspace(0, len(cands) - 1, cfg.max_hypotheses).astype(np.int64)]
+        return cands
 
     def _modes(self, p: np.ndarray, Cp: np.ndarray, b: np.ndarray, ids: np.ndarray) -> list[_Mode]:
         sets = self._minimal_sets(ids, b)
-        if not sets:
+        if not len(sets):
             return []
-        G, c = self.group, self._c
+        G, c, d = self.group, self._c, self.dim
         W = np.linalg.inv(Cp)
-        Rs, ts = [], []
-        for s in sets:
-            R, t = weighted_kabsch(p[s], b[s])
-            Rs.append(R)
-            ts.append(t)
-        Rs, ts = np.array(Rs), np.array(ts)
+        Rs, ts = kabsch_batch(p[sets], b[sets])
         # e_hi = p_i − R_hᵀ (b_i − t_h), every hypothesis against every reading at once
         e = p[None] - np.einsum("hji,hnj->hni", Rs, b[None] - ts[:, None])
         d2 = np.einsum("hni,nij,hnj->hn", e, W, e)
         score = np.minimum(d2, c).sum(axis=1)
         modes: list[_Mode] = []
+        taken = np.zeros(len(sets), dtype=bool)  # hypotheses within reach of a mode found already
         for h in np.argsort(score, kind="stable"):
-            X0 = transform_from_rt(G, Rs[h], ts[h])
-            if any(self._same(X0, m.X, m.P, loose=True) for m in modes):
+            if taken[h]:
                 continue
             inl = d2[h] <= c
-            X, P, dd = gauss_newton(X0, p[inl], Cp[inl], b[inl])
+            if np.count_nonzero(inl) < d:
+                inl = np.zeros(len(p), dtype=bool)
+                inl[sets[h]] = True
+            X, P, dd = gauss_newton(transform_from_rt(G, Rs[h], ts[h]), p[inl], Cp[inl], b[inl])
             for _ in range(2):  # re-select the inliers at the refined pose
                 dd_all = self._d2(X, p, W, b)
                 inl = dd_all <= c
-                if np.count_nonzero(inl) < self.dim:
+                if np.count_nonzero(inl) < d:
                     break
                 X, P, dd = gauss_newton(X, p[inl], Cp[inl], b[inl], iterations=4)
             dd_all = self._d2(X, p, W, b)
-            mode = _Mode(X, P, dd_all, float(np.minimum(dd_all, c).sum()))
+            M = X.matrix()
+            taken |= self._near(Rs, ts, M[:d, :d], M[:d, d])
             if any(self._same(X, m.X, m.P + P) for m in modes):
                 continue
-            modes.append(mode)
+            modes.append(_Mode(X, P, dd_all, float(np.minimum(dd_all, c).sum())))
             if len(modes) >= self.config.max_modes:
                 break
         modes.sort(key=lambda m: m.score)
         return modes
 
     @staticmethod
+    def _near(Rs: np.ndarray, ts: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Which raw minimal fits (R_h, t_h) are within 0.5 m and 0.2 rad of the pose (R, t): their refinement would
+        join its mode."""
+        cos = (np.einsum("hij,ij->h", Rs, R) - (R.shape[0] - 2)) / 2  # cos of the relative angle (trace rule)
+        return (np.linalg.norm(ts - t, axis=1) < 0.5) & (cos > np.cos(0.2))
+
+    @staticmethod
     def _d2(X: LieGroup, p: np.ndarray, W: np.ndarray, b: np.ndarray) -> np.ndarray:
         e = p - X.inverse().act(b)
         return np.einsum("ni,nij,nj->n", e, W, e)
 
-    def _same(self, X: LieGroup, Y: LieGroup, P: np.ndarray, loose: bool = False) -> bool:
-        """Whether X is Y's mode: within the χ²(DoF) 0.999 bound under P (loose: a raw minimal fit, 0.5 m / 0.2
-        rad of a refined mode, which its refinement would join)."""
+    def _same(self, X: LieGroup, Y: LieGroup, P: np.ndarray) -> bool:
+        """Whether X is Y's mode: within the χ²(DoF) 0.999 bound under P (0.5 m / 0.2 rad when P is not finite)."""
         tau = X.rminus(Y)
         d = self.dim
-        if loose:
-            return bool(np.linalg.norm(tau[:d]) < 0.5 and np.linalg.norm(tau[d:]) < 0.2)
         if not np.all(np.isfinite(P)):
             return bool(np.linalg.norm(tau[:d]) < 0.5 and np.linalg.norm(tau[d:]) < 0.2)
         try:

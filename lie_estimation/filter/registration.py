@@ -33,7 +33,7 @@ from ..sensors.cartesian import observe
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import triangulate
 
-__all__ = ["weighted_kabsch", "point_form", "points_in_frame", "gauss_newton", "refine_on_model",
+__all__ = ["weighted_kabsch", "kabsch_batch", "spread_batch", "point_form", "points_in_frame", "gauss_newton", "refine_on_model",
            "transform_from_rt", "spread"]
 
 
@@ -53,6 +53,24 @@ def weighted_kabsch(q: np.ndarray, b: np.ndarray, w: Optional[np.ndarray] = None
     D[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
     R = Vt.T @ D @ U.T
     return R, bm - R @ qm
+
+
+def kabsch_batch(q: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`weighted_kabsch` (equal weights) of many point sets at once: q, b (H, k, d) → R (H, d, d), t (H, d)."""
+    qm, bm = q.mean(axis=1), b.mean(axis=1)
+    U, _, Vt = np.linalg.svd(np.swapaxes(q - qm[:, None], 1, 2) @ (b - bm[:, None]))
+    V, Ut = np.swapaxes(Vt, 1, 2), np.swapaxes(U, 1, 2)
+    sign = np.sign(np.linalg.det(V @ Ut))
+    V[..., -1] *= np.where(sign == 0, 1.0, sign)[:, None]
+    R = V @ Ut
+    return R, bm - np.einsum("hij,hj->hi", R, qm)
+
+
+def spread_batch(points: np.ndarray) -> np.ndarray:
+    """:func:`spread` (equal weights) of many point sets (H, k, d) at once."""
+    d = points.shape[-1]
+    c = points - points.mean(axis=1, keepdims=True)
+    return np.linalg.svd(c, compute_uv=False)[:, d - 2] / np.sqrt(points.shape[1])
 
 
 def spread(points: np.ndarray, w: Optional[np.ndarray] = None) -> float:
@@ -174,19 +192,15 @@ def refine_on_model(X: LieGroup, model: Any, D: list, b: np.ndarray, y: np.ndarr
     n = len(D)
     adj = [Di.inverse().adjoint() for Di in D]
     for it in range(iterations + 1):
-        A = np.zeros((X.DoF, X.DoF))
-        g = np.zeros(X.DoF)
-        d2 = np.zeros(n)
-        for i in range(n):
-            y_pred, H = model.predict(X @ D[i], b[i])
-            z = np.asarray(model.innovation(y[i], y_pred), dtype=np.float64)
-            Ri = R[i] if Sigma_D is None else R[i] + H @ Sigma_D[i] @ H.T
-            Wi = np.linalg.inv(Ri)
-            J = H @ adj[i]
-            JtW = J.T @ Wi
-            A += JtW @ J
-            g += JtW @ z
-            d2[i] = z @ Wi @ z
+        y_pred, H = _predict_each(model, X, D, b)
+        z = np.asarray(model.innovation(y, y_pred), dtype=np.float64)
+        Rt = R if Sigma_D is None else R + H @ Sigma_D @ np.swapaxes(H, -1, -2)
+        W = np.linalg.inv(Rt)
+        J = H @ np.stack(adj)
+        JtW = np.swapaxes(J, -1, -2) @ W
+        A = np.sum(JtW @ J, axis=0)
+        g = np.sum(JtW @ z[..., None], axis=0)[:, 0]
+        d2 = np.einsum("ni,nij,nj->n", z, W, z)
         if it == iterations or not np.all(np.isfinite(A)):
             break
         try:
@@ -194,3 +208,17 @@ def refine_on_model(X: LieGroup, model: Any, D: list, b: np.ndarray, y: np.ndarr
         except np.linalg.LinAlgError:
             break
     return X, _inverse_information(A), d2
+
+
+def _predict_each(model: Any, X: LieGroup, D: list, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The model's predictions at the poses X·D_i of the landmarks b_i: one batched call when the model takes a
+    batch of poses (the built-in ones do), one call each otherwise."""
+    poses = X @ type(X)(np.stack([Di.params for Di in D]))
+    try:
+        y, H = model.predict(poses, b)
+        if y.shape[0] == len(D) and H.shape[:2] == y.shape and H.ndim == 3:
+            return y, H
+    except (TypeError, ValueError, IndexError):
+        pass
+    out = [model.predict(X @ Di, bi) for Di, bi in zip(D, b)]
+    return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
