@@ -64,6 +64,7 @@ localisation:
     landmarks_topic: /landmarks        # sensor_msgs/PointCloud2 with x y (z) id and cov_* or sigma fields
     initialpose_topic: /initialpose    # PoseWithCovarianceStamped re-initialising the filter (RViz); "" = none
     initial_pose_from_topic: ""        # PoseStamped topic whose first message is the initial pose; inputs wait for it
+    global_localisation: false         # no initial pose/topic: find the pose from the readings, relocalise when lost
     input_qos: sensor_data             # sensor_data (best effort) or reliable
     input_queue_depth: 100
     landmarks_queue_depth: 1000        # the landmark readings that can wait through a stall (10 s at 100 Hz)

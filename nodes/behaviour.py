@@ -28,6 +28,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from visualization_msgs.msg import MarkerArray
 
 from lie_estimation.filter.assembly import make_filter
+from lie_estimation.filter.auto_start import AutoStartTimeline, make_auto_filter
 from lie_estimation.filter.eskf import gate_threshold, measurement_dim
 from lie_estimation.filter.timeline import Estimate, Timeline
 from lie_estimation.io.cdr import TwistDecoder
@@ -37,6 +38,7 @@ from lie_estimation.sensors.base import landmark_model_class
 from . import params as params_module
 from .diagnostics import Diagnostics
 from .early import EarlyReadings
+from .global_start import GlobalStart
 from .inputs import HELD_LIMIT, InputHandling
 from .markers import MapPublishing
 from .params import NodeConfig, ParameterError
@@ -94,7 +96,7 @@ class _ForwardToRos(logging.Handler):
             pass
 
 
-class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Control):
+class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Control, GlobalStart):
     """The node's behaviour on a given rclpy node, plain or lifecycle: configure, activate, deactivate, cleanup.
 
     Estimation is the Timeline's (``self.timeline``); this class turns messages into its events, its estimates
@@ -147,12 +149,22 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         """True while inputs are held for the first message of ``initial_pose_from_topic``."""
         return self._waiting
 
-    def _build_filter(self, X0: Any, P0: Any) -> None:
-        if self.timeline is not None:
-            self._counter_base.update(self.timeline.eskf.stats.as_dict())
-            self._counter_base.update({f"timeline_{k}": v for k, v in self.timeline.stats.as_dict().items()})
+    def _build_filter(self, X0: Any, P0: Any, start_auto: bool = False) -> None:
+        """A new filter at (X0, P0); with ``global_localisation`` the self-starting one, initialising
+        (``start_auto``) or tracking from (X0, P0) at once (a pose set from outside), its lost detection kept."""
         cfg = self.config
-        self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0, model=cfg.landmark_model)
+        if self._auto and not start_auto and isinstance(self.timeline, AutoStartTimeline):
+            self.timeline.set_pose(0, X0, P0)  # the search stops; counters carry over inside
+        else:
+            if self.timeline is not None:
+                self._counter_base.update(self.timeline.eskf.stats.as_dict())
+                self._counter_base.update({f"timeline_{k}": v for k, v in self.timeline.stats.as_dict().items()})
+            if self._auto and start_auto:
+                self.timeline = make_auto_filter(cfg.group, cfg.replay_params, cfg.landmark_map, cfg.landmark_model)
+            else:
+                self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
+                                            model=cfg.landmark_model)
+        self._auto_status = self.auto_status
         self._latest = None
         self._last_published = None
         self._last_odom_stamp: Optional[int] = None  # newest odometry given to this Timeline
@@ -190,7 +202,9 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         self._floored: tuple = (None, None)
         # without an extrinsic, clouds must be in the body frame (as `localisation replay` requires)
         self._body_frames = None if cfg.sensor_extrinsic else {"", cfg.base_link_frame}
-        self._build_filter(cfg.X0, cfg.P0)
+        self._auto = cfg.replay_params.initial_pose == "auto"
+        self.timeline = None
+        self._build_filter(cfg.X0, cfg.P0, start_auto=True)
         # The gate's χ² quantile imports scipy on first use (~1 s): pay it now, not on the first landmark reading
         # while the odometry queue overflows behind it.
         gate_threshold(cfg.replay_params.gate_probability,

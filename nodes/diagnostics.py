@@ -63,6 +63,9 @@ class Diagnostics:
         ]
         values += [(f"rejected.{k}", v) for k, v in sorted(self.rejections.items())]
         problems: list[tuple[int, str]] = []  # (level, text), all of them in the message, worst first
+        auto_values, auto_problems = self._auto_diagnostics()  # global_localisation (localisation.global_start)
+        values += auto_values
+        problems += auto_problems
         cfg = self.config
         if self.timeline is not None:
             P = self.timeline.eskf.P

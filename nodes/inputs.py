@@ -244,6 +244,8 @@ class InputHandling:
         tl = self.timeline
         resets = tl.stats.resets
         out = tl.add(event)
+        if self._auto:
+            self._watch_status()
         jumped = tl.stats.resets != resets
         if jumped:
             self._time_jumped(event.stamp_ns)

@@ -86,6 +86,9 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("initial_pose_from_topic", "", "string",
          "geometry_msgs/PoseStamped topic whose first message is the initial pose (inputs are held until it "
          "arrives); empty for none"),
+    Spec("global_localisation", False, "bool",
+         "with no initial_pose and no initial_pose_from_topic: find the pose from the landmark readings (nothing is "
+         "published until it is found; diagnostics initialising/tracking/lost) and relocalise when lost"),
     Spec("landmark_map_file", "", "string",
          "landmark map YAML: package://<pkg>/<path>, absolute, or relative (to the working directory, then to "
          "share/localisation); empty to use landmarks.ids/landmarks.positions"),

@@ -29,6 +29,7 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lie_estimation.filter.global_init import check_map_for_auto
 from lie_estimation.filter.params import ParameterValueError, check_field, initial_state, pose_value
 from lie_estimation.lie import GROUPS
 from lie_estimation.pipelines.params import ReplayParams
@@ -458,6 +459,12 @@ def validate(values: dict) -> NodeConfig:
             pose_value("initial_pose", initial_pose, mode)
         except ParameterValueError as err:
             raise ParameterError("initial_pose", err.problem) from None
+    auto = bool(values["global_localisation"]) and initial_pose is None and not values["initial_pose_from_topic"]
+    if auto:
+        try:
+            check_map_for_auto(landmark_map, group.dim)
+        except ValueError as err:
+            raise ParameterError("global_localisation", str(err)) from None
     extrinsic = values["sensor_extrinsic"] or None
     _check("sensor_extrinsic", extrinsic, mode)
     sigma = values["initial_sigma"]
@@ -474,7 +481,7 @@ def validate(values: dict) -> NodeConfig:
             twist_variance_floor=tuple(floor) if floor else None,
             gate_probability=gate,
             lag=values["lag"],
-            initial_pose=list(initial_pose) if initial_pose is not None else "identity",
+            initial_pose="auto" if auto else list(initial_pose) if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
             stereo_camera=camera,

@@ -74,7 +74,7 @@ class Control:
     def reset(self, reason: str = "requested") -> None:
         """Back to the configured initial state (or waiting again for ``initial_pose_from_topic``)."""
         cfg = self.config
-        self._build_filter(cfg.X0, cfg.P0)
+        self._build_filter(cfg.X0, cfg.P0, start_auto=True)  # global_localisation: initialising again
         self.received["reset"] += 1
         self._last_twist = None
         self._last_twist_stamp = None
@@ -93,7 +93,8 @@ class Control:
                 return response
             self.reset("~/reset service")
             response.success = True
-            response.message = "filter reset to the initial state" + (
+            response.message = ("global localisation restarted (initialising)" if self._auto else
+                                "filter reset to the initial state") + (
                 f"; waiting for {self.config.initial_pose_from_topic}" if self._waiting else "")
         except Exception as err:  # pragma: no cover - defensive
             response.success, response.message = False, f"{type(err).__name__}: {err}"
@@ -107,7 +108,8 @@ class Control:
             return f"already {'enabled' if enabled else 'disabled'}"
         if enabled and self.timeline is not None and not self._waiting:
             eskf = self.timeline.eskf
-            self._build_filter(eskf.X, eskf.P)
+            searching = self._auto and self.auto_status != "tracking"  # no pose to restart from: search again
+            self._build_filter(eskf.X, eskf.P, start_auto=searching)
             self._last_twist_stamp = None
         self.enabled = enabled
         self.node.get_logger().info("enabled" if enabled else "disabled: inputs are ignored until ~/enable")

@@ -106,7 +106,7 @@ def test_the_node_and_params_refuse_a_bad_value_with_the_same_words(name, node_v
     assert params_err.value.name == name
     expected = params_err.value.problem
     if name == "initial_pose":  # the node's form has no words: [] is the identity, there is no ground truth
-        expected = expected.replace("'ground_truth' or 'identity' or ", "")
+        expected = expected.replace("'ground_truth' or 'identity' or 'auto' or ", "")  # auto: global_localisation
     assert node_err.value.problem == expected
 
 

@@ -68,6 +68,12 @@ class AutoStartTimeline:
         """The current timeline's counters (carried over between restarts)."""
         return self._tl.stats
 
+    def __getattr__(self, name: str) -> Any:
+        """The current Timeline's other attributes (``time_ns``, ``pending``, ``history``, ``lag_ns``, ...)."""
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return getattr(self._tl, name)
+
     @property
     def timeline(self) -> Timeline:
         """The tracking Timeline (the placeholder before the first commit)."""
