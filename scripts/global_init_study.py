@@ -11,7 +11,8 @@ Per seed and group (se2, se3; scenarios circle, figure8, random_walk in turn; a 
   the ground-truth-started run's ATE over the same span; relocalisations on these clean runs (false ``lost``);
 * kidnapped (``Kidnap(12 s, jump)``, a jump of 1-3 m and 0.5-2.5 rad drawn from the seed): the detection delay
   (lost − kidnap), the recovery delay (re-commit − kidnap), the error at the re-commit, and the ATE after the
-  recovery against the un-kidnapped auto run's over the same span.
+  recovery against the same kidnapped bag's filter restarted from the true pose at the kidnap (a perfect
+  relocalisation; the un-kidnapped run is reported too, but after the jump it sees other landmarks).
 
 ``--real-2d`` / ``--real-3d``: the directories written by ``localisation import utias-2d`` / ``utias-stereo``
 (replayed with their params.yaml, ``initial_pose`` ground_truth and auto).
@@ -32,7 +33,11 @@ import numpy as np
 from lie_estimation.eval.trajectory import associate
 from lie_estimation.io.atomic import write_text
 from lie_estimation.pipelines.kidnap import Kidnap
-from lie_estimation.pipelines.replay import ReplayParams, replay
+from lie_estimation.filter.assembly import make_filter
+from lie_estimation.filter.params import initial_state
+from lie_estimation.lie import GROUPS
+from lie_estimation.pipelines.replay import ReplayParams, read_bag, replay, run_filter
+from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.pipelines.simulate import SimulationConfig, simulate
 
 SCENARIOS = ("circle", "figure8", "random_walk")
@@ -58,6 +63,19 @@ def pose_error(est, gt, t: int) -> tuple[float, float]:
     tau = gt.poses[j].between(est.poses[i]).log()
     d = est.group.dim
     return float(np.linalg.norm(est.positions[i] - gt.positions[j])), float(np.linalg.norm(tau[d:]))
+
+
+def oracle_from(bag: Path, mp: Path, params: ReplayParams, t_from: int):
+    """The filter started from the ground truth at the first ground-truth stamp at or after ``t_from`` on the
+    events from there: what a perfect relocalisation at that instant would give."""
+    group = GROUPS[params.mode]
+    lm = LandmarkMap.from_yaml(mp)
+    ev = read_bag(bag, lm, params, group)
+    gt = ev.ground_truth
+    j = int(np.searchsorted(gt.stamps, t_from))
+    _, P0 = initial_state(group, params, gt)
+    events = [e for e in ev.events if e.stamp_ns >= gt.stamps[j]]
+    return run_filter(events, make_filter(group, params, lm, gt.poses[j], P0)).estimates
 
 
 def run_bag(bag: Path, mp: Path, params: ReplayParams):
@@ -102,7 +120,12 @@ def sim_case(tmp: Path, group: str, seed: int, duration: float) -> dict:
         out["recovery_error_m"], out["recovery_error_rad"] = pose_error(kest, kgt, t_r)
         out["ate_after_recovery"] = ate_from(kest, kgt, t_r)
         out["ate_clean_same_span"] = ate_from(est, gt, t_r)
-        out["kidnap_ate_ratio"] = out["ate_after_recovery"] / out["ate_clean_same_span"]
+        # the un-kidnapped run sees other landmarks after the jump: the like-for-like baseline is the same
+        # kidnapped bag with the filter restarted from the true pose at the kidnap (a perfect relocalisation)
+        t_k = int(ksim.stamps_ns[0] + KIDNAP_TIME * 1e9)
+        out["ate_oracle_same_span"] = ate_from(oracle_from(kbag, kmp, ReplayParams(mode=group), t_k), kgt, t_r)
+        out["kidnap_ate_ratio"] = out["ate_after_recovery"] / out["ate_oracle_same_span"]
+        out["kidnap_ate_ratio_vs_clean_run"] = out["ate_after_recovery"] / out["ate_clean_same_span"]
     return out
 
 
@@ -141,6 +164,7 @@ def summary(rows: list, group: str) -> dict:
         "wrong_recoveries": len(kwrong),
         "max_kidnap_ate_ratio": max((r["kidnap_ate_ratio"] for r in krec), default=None),
         "median_kidnap_ate_ratio": float(np.median([r["kidnap_ate_ratio"] for r in krec])) if krec else None,
+        "max_kidnap_ate_ratio_vs_clean_run": max((r["kidnap_ate_ratio_vs_clean_run"] for r in krec), default=None),
         "max_auto_replay_s": max(r["auto_replay_s"] for r in rs),
     }
 

@@ -89,8 +89,7 @@ class AutoStartTimeline:
         self._keep(event)
         if self.status == "tracking":
             out = self._tl.add(event)
-            self._watch(out)
-            return out
+            return out + self._watch(out)
         return self._initialise(event)
 
     def flush(self) -> list[Estimate]:
@@ -156,24 +155,31 @@ class AutoStartTimeline:
         out: list[Estimate] = []
         if event is not None:
             out.extend(self._tl.add(OdometryEvent(stamp_ns, event.twist, event.covariance)))
-            # the readings the initialiser held beyond the commit's stamp wait for their odometry in the Timeline
-            for e in list(self._recent):
+            # what the commit did not use, to the Timeline in arrival order: the readings held beyond its stamp
+            # (waiting for their odometry) and, after a relocalisation on the recent window, every event since. Estimates it gives again
+            # for stamps already estimated by the lost filter replace those (a later estimate of a stamp wins).
+            recent = list(self._recent)
+            at = next((i for i in range(len(recent) - 1, -1, -1) if recent[i] is event), len(recent) - 1)
+            for e in recent[:at]:
                 if isinstance(e, LandmarkEvent) and e.stamp_ns > stamp_ns:
                     out.extend(self._tl.add(e))
+            for e in recent[at + 1:]:
+                out.extend(self._tl.add(e))
         return out
 
-    def _watch(self, estimates: list[Estimate]) -> None:
+    def _watch(self, estimates: list[Estimate]) -> list[Estimate]:
+        """Feed the detector; on lost, the relocalisation's estimates (none until it commits)."""
         det = self.detector
         if det is None:
-            return
+            return []
         for est in estimates:
             if est.revised or not est.corrections:
                 continue
             if det.update(est.stamp_ns, est.corrections):
-                self._lost(est.stamp_ns)
-                return
+                return self._lost(est.stamp_ns)
+        return []
 
-    def _lost(self, stamp_ns: int) -> None:
+    def _lost(self, stamp_ns: int) -> list[Estimate]:
         since = self.detector.outliers_since
         self.status = "lost"
         self.relocalisations += 1
@@ -188,8 +194,10 @@ class AutoStartTimeline:
             if prior:
                 recent = [prior[-1]] + recent
         for e in recent:
-            if self._initialise(e):
-                return  # committed on the recent window already
+            out = self._initialise(e)
+            if self.status == "tracking":
+                return out  # committed on the recent window already; _start fed it the rest
+        return []
 
 
 def make_auto_filter(group: type, params: Any, landmark_map: Any, model: str, *,
