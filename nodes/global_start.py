@@ -37,8 +37,11 @@ class GlobalStart:
         log = self.node.get_logger()
         if status == "tracking":
             X = tl.eskf.X
+            res = tl.commit_result
+            held = res.held if res is not None else 0
+            scores = "n/a" if res is None else f"{res.scores[0]:.3g} (best) / {res.scores[1]:.3g} (second)"
             log.info(f"global localisation committed ({'recovery' if tl.relocalisations else 'start'}): "
-                     f"{self._describe(X)}, after {tl.initialiser.held} held readings")
+                     f"{self._describe(X)}, from {held} held readings, scores {scores}")
         elif status == "lost":
             self._latest = None
             log.warning(f"filter lost (windowed innovation test): relocalising ({tl.relocalisations} so far)")

@@ -56,6 +56,8 @@ class AutoStartTimeline:
         self.lost_at: list[int] = []
         """The stamps (ns) at which the filter was declared lost."""
         self._recent: collections.deque = collections.deque()
+        self.commit_result: Optional[InitResult] = None
+        """The initialiser's answer of the last commit (held readings, scores)."""
 
     # --- the Timeline interface ----------------------------------------------------------------------------------
     @property
@@ -137,6 +139,7 @@ class AutoStartTimeline:
         res = init.odometry(event.stamp_ns, event.twist, event.covariance)
         if res is None or not res.committed:
             return []
+        self.commit_result = res
         return self._start(int(res.stamp_ns), res.X, res.P, event)
 
     def _start(self, stamp_ns: int, X: Any, P: np.ndarray, event: Optional[OdometryEvent]) -> list[Estimate]:
