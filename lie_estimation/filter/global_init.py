@@ -72,8 +72,12 @@ class InitConfig:
     max_angle_sigma: float = 0.05
     min_spread: float = 0.2
     """Metres: the least spread of a minimal set's landmarks (coincident / collinear sets are skipped)."""
-    max_hypotheses: int = 200
+    max_hypotheses: int = 120
     max_modes: int = 6
+    max_refinements: int = 4
+    """Minimal fits refined by Gauss-Newton per registration (the best-scoring ones not already in a mode)."""
+    max_readings: int = 100
+    """The most recent readings registered (older ones in the window are dropped first): a bound on the cost."""
     min_inlier_fraction: float = 0.6
 
 
@@ -219,7 +223,7 @@ class GlobalInitialiser:
     def _solve(self) -> InitResult:
         self._new = False
         horizon = self._t - int(self.config.window * 1e9)
-        self._placed = [r for r in self._placed if r.stamp_ns >= horizon]
+        self._placed = [r for r in self._placed if r.stamp_ns >= horizon][-self.config.max_readings:]
         rs = self._placed
         G = self.group
         if not rs:
@@ -284,8 +288,8 @@ class GlobalInitialiser:
             cands = np.array(list(combinations(range(n), k)), dtype=np.int64).reshape(-1, k)
         else:
             rng = np.random.default_rng(0)  # fixed: the same window gives the same answer
-            cands = np.sort(np.stack([rng.choice(n, size=k, replace=False) for _ in range(4 * cfg.max_hypotheses)]),
-                            axis=1)
+            cands = np.sort(rng.integers(0, n, (4 * cfg.max_hypotheses, k)), axis=1)
+            cands = cands[np.all(np.diff(cands, axis=1) > 0, axis=1)]  # no reading twice
         ci = ids[cands]
         distinct = ci[:, 0] != ci[:, 1]
         if k == 3:
@@ -310,20 +314,22 @@ class GlobalInitialiser:
         score = np.minimum(d2, c).sum(axis=1)
         modes: list[_Mode] = []
         taken = np.zeros(len(sets), dtype=bool)  # hypotheses within reach of a mode found already
+        refined = 0
         for h in np.argsort(score, kind="stable"):
             if taken[h]:
                 continue
+            if refined >= self.config.max_refinements:
+                break
+            refined += 1
             inl = d2[h] <= c
             if np.count_nonzero(inl) < d:
                 inl = np.zeros(len(p), dtype=bool)
                 inl[sets[h]] = True
-            X, P, dd = gauss_newton(transform_from_rt(G, Rs[h], ts[h]), p[inl], Cp[inl], b[inl])
-            for _ in range(2):  # re-select the inliers at the refined pose
-                dd_all = self._d2(X, p, W, b)
-                inl = dd_all <= c
-                if np.count_nonzero(inl) < d:
-                    break
-                X, P, dd = gauss_newton(X, p[inl], Cp[inl], b[inl], iterations=4)
+            X, P, dd = gauss_newton(transform_from_rt(G, Rs[h], ts[h]), p[inl], Cp[inl], b[inl], iterations=4)
+            dd_all = self._d2(X, p, W, b)
+            inl2 = dd_all <= c
+            if np.count_nonzero(inl2) >= d and np.any(inl2 != inl):  # re-select the inliers at the refined pose
+                X, P, dd = gauss_newton(X, p[inl2], Cp[inl2], b[inl2], iterations=3)
             dd_all = self._d2(X, p, W, b)
             M = X.matrix()
             taken |= self._near(Rs, ts, M[:d, :d], M[:d, d])
@@ -344,7 +350,9 @@ class GlobalInitialiser:
 
     @staticmethod
     def _d2(X: LieGroup, p: np.ndarray, W: np.ndarray, b: np.ndarray) -> np.ndarray:
-        e = p - X.inverse().act(b)
+        M = X.matrix()
+        d = M.shape[0] - 1
+        e = p - (b - M[:d, d]) @ M[:d, :d]
         return np.einsum("ni,nij,nj->n", e, W, e)
 
     def _same(self, X: LieGroup, Y: LieGroup, P: np.ndarray) -> bool:

@@ -5,7 +5,7 @@ Two solvers, one for the first guess and one for the answer:
 * :func:`weighted_kabsch`: the rigid transform minimising Σ w_i ‖R·q_i + t − b_i‖² in closed form (SVD of the
   weighted cross-covariance; the determinant fix keeps R a rotation). It needs points, and scalar weights.
 * :func:`gauss_newton`: the weighted least squares Σ e_iᵀ C_i⁻¹ e_i on the residuals e_i = p_i − X⁻¹·b_i (the
-  Cartesian model, eq. 95, batched through :func:`lie_estimation.sensors.cartesian.observe`), iterated with
+  Cartesian model, eq. 95, with its Jacobian [−I, [y]×] (eqs. 41a, 62, 65)), iterated with
   X ← X ⊕ δ (eq. 25); its information A = Σ H_iᵀ C_i⁻¹ H_i gives the covariance A⁻¹ of the local error, the
   estimate's own, not a constant. :func:`refine_on_model` does the same on a measurement model's own residuals
   (y ⊖ h(X·D_i, b_i), with the model's innovation and Jacobian), so that polar and stereo readings are weighted by
@@ -29,7 +29,6 @@ from typing import Any, Optional
 import numpy as np
 
 from ..lie.base import LieGroup
-from ..sensors.cartesian import observe
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import triangulate
 
@@ -151,8 +150,9 @@ def gauss_newton(X: LieGroup, p: np.ndarray, C: np.ndarray, b: np.ndarray, itera
 
     P is infinite (inf on the diagonal) when A is singular (too few or degenerate points)."""
     W = np.linalg.inv(C)
+    G = type(X)
     for _ in range(iterations):
-        y, H = observe(X, b)
+        y, H = _inverse_action(G, X, b)
         e = p - y
         HtW = np.swapaxes(H, -1, -2) @ W
         A = np.sum(HtW @ H, axis=0)
@@ -164,11 +164,21 @@ def gauss_newton(X: LieGroup, p: np.ndarray, C: np.ndarray, b: np.ndarray, itera
         X = X.rplus(delta)
         if float(delta @ delta) < tol:
             break
-    y, H = observe(X, b)
+    y, H = _inverse_action(G, X, b)
     e = p - y
     d2 = np.einsum("ni,nij,nj->n", e, W, e)
     A = np.sum(np.swapaxes(H, -1, -2) @ W @ H, axis=0)
     return X, _inverse_information(A), d2
+
+
+def _inverse_action(G: type, X: LieGroup, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """y = X⁻¹·b and ∂y/∂δx = [−I, [y]×] (3D) / [−I, (y_y, −y_x)] (2D) for a single pose X and points b (n, d):
+    :func:`~lie_estimation.sensors.cartesian.observe` without an extrinsic, written on the matrix (the same
+    numbers; this runs in the initialiser's inner loop)."""
+    M = X.matrix()
+    d = M.shape[0] - 1
+    y = (b - M[:d, d]) @ M[:d, :d]
+    return y, -_point_jacobian(G, y)
 
 
 def _inverse_information(A: np.ndarray) -> np.ndarray:
