@@ -185,3 +185,14 @@ def test_kidnap_detected_and_recovered(tmp_path):
     err = sim.truth[j].rminus(est.poses[i])
     assert np.linalg.norm(err[:2]) < 0.5 and abs(err[2]) < 0.2
     assert isinstance(make_auto_filter(SE2, FilterParams(), _map(SE2), "cartesian"), AutoStartTimeline)
+
+
+def test_smoothing_with_auto_start_needs_no_pose(tmp_path):
+    from lie_estimation.pipelines.smooth import smooth_bag
+
+    _, bag, mp = _sim_bag(tmp_path, "sm", SimulationConfig(group="se2", seed=5, duration=6.0))
+    ate = {ip: smooth_bag(bag, mp, ReplayParams(initial_pose=ip)).report.to_dict()["ate"]["position_rmse_m"]
+           for ip in ("ground_truth", "auto")}
+    assert ate["auto"] <= 1.05 * ate["ground_truth"] + 1e-3
+    with pytest.raises(ValueError, match="needs a landmark map"):
+        smooth_bag(bag, None, ReplayParams(initial_pose="auto", mode="se2"))

@@ -30,6 +30,7 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..filter.assembly import make_filter
+from ..filter.auto_start import make_auto_filter
 from ..filter.process import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
@@ -54,6 +55,8 @@ from ..smoothing.solver import Linearization, SolverOptions, SolverResult, margi
 __all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "register_poses"]
 
 BIAS_PRIOR_SIGMA = 10.0
+AUTO_PRIOR_SIGMA = (100.0, np.pi)
+"""Position [m] and angle [rad] σ of the first pose's prior with ``initial_pose: auto`` (:func:`_auto_prior`)."""
 BATCHED_MODELS = ("cartesian", "polar", "stereo")
 """The landmark models with batched analytic factors (:mod:`lie_estimation.smoothing.factors`); any other
 registered model is smoothed through :class:`~lie_estimation.smoothing.model_factors.ModelLandmarkFactors`."""
@@ -368,6 +371,21 @@ def _tridiagonal_marginals(T: Any, d: int) -> np.ndarray:
     return S
 
 
+def _auto_prior(group: type, params: ReplayParams, landmark_map: Optional[LandmarkMap], events: list,
+                model: str) -> tuple:
+    """The first pose's prior for ``initial_pose: auto``: the mean is the global initialisation's committed pose
+    (:func:`~lie_estimation.filter.auto_start.make_auto_filter`, the replay's code path), the covariance wide
+    (σ 100 m, π rad: the landmarks, not the prior, fix the trajectory; the commit is some readings later than
+    the first node)."""
+    if landmark_map is None:
+        raise ValueError("initial_pose auto finds the pose from the landmark readings: it needs a landmark map")
+    est = run_filter(events, make_auto_filter(group, params, landmark_map, model)).estimates
+    if not len(est):
+        raise ValueError("initial_pose auto: the readings never determined the pose; give initial_pose")
+    sigma = np.array([AUTO_PRIOR_SIGMA[0]] * group.dim + [AUTO_PRIOR_SIGMA[1]] * (group.DoF - group.dim))
+    return est.poses[0], np.diag(sigma**2)
+
+
 def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[ReplayParams] = None,
                calibrate: bool = False, options: Optional[SolverOptions] = None, mode: Optional[str] = None,
                callback: Any = None) -> SmoothResult:
@@ -407,6 +425,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             raise ValueError(_no_map_message(name))
         model = landmark_model_class(name).from_params(group, params, landmark_map, extrinsic)
     X0, P0 = initial_state(group, params, bag.ground_truth)
+    if params.initial_pose == "auto":
+        X0, P0 = _auto_prior(group, params, landmark_map, bag.events, name)
     initial = anchors = None
     if model is not None:
         # register_poses knows the built-in readings only: the filter's run through the model is the start
