@@ -196,3 +196,27 @@ def test_smoothing_with_auto_start_needs_no_pose(tmp_path):
     assert ate["auto"] <= 1.05 * ate["ground_truth"] + 1e-3
     with pytest.raises(ValueError, match="needs a landmark map"):
         smooth_bag(bag, None, ReplayParams(initial_pose="auto", mode="se2"))
+
+
+def test_backwards_clock_jump_returns_to_initialising():
+    """A bag played in a loop: the self-starting filter searches again instead of resuming from the old commit."""
+    lm = _map(SE2)
+    tl = make_auto_filter(SE2, FilterParams(initial_pose="auto"), lm, "cartesian")
+    X = SE2.from_xytheta(1.0, 2.0, 0.3)
+    model = CartesianLandmarkModel()
+
+    def feed(t0):
+        for i in range(6):
+            t = t0 + i * NS // 10
+            tl.add(OdometryEvent(t, np.zeros(3), np.eye(3) * 1e-4))
+            ids = lm.ids[:4]
+            y = np.array([model.predict(X, lm[j])[0] for j in ids])
+            tl.add(LandmarkEvent(t, ids, y, np.broadcast_to(np.eye(2) * 1e-4, (4, 2, 2))))
+
+    feed(100 * NS)
+    assert tl.tracking and len(tl.commits) == 1
+    tl.add(OdometryEvent(10 * NS, np.zeros(3), np.eye(3) * 1e-4))  # 90 s back
+    assert tl.status == "initialising"
+    feed(10 * NS + 1)
+    assert tl.tracking and len(tl.commits) == 2
+    assert np.max(np.abs(tl.eskf.X.rminus(X))) < 1e-3

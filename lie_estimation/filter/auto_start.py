@@ -88,9 +88,17 @@ class AutoStartTimeline:
 
     def add(self, event: Any) -> list[Estimate]:
         """Process one event; the estimates it produced (none while initialising or lost)."""
+        if self._recent and event.stamp_ns < self._recent[-1].stamp_ns - self._tl.lag_ns:
+            self._recent.clear()  # a backwards jump of the clock (a bag played in a loop): the window is void
         self._keep(event)
         if self.status == "tracking":
+            resets = self._tl.stats.resets
             out = self._tl.add(event)
+            if self._tl.stats.resets != resets:
+                # the Timeline went back to its start, the pose of the last commit: not this loop's; search again
+                self.restart()
+                self._keep(event)
+                return self._initialise(event)
             return out + self._watch(out)
         return self._initialise(event)
 

@@ -181,7 +181,10 @@ class GlobalInitialiser:
                 self._place(st, keep, self._T, self._S)
             self._pending = []
             return self._solve() if self._new else None
-        if stamp_ns <= self._t:
+        if stamp_ns < self._t:  # the clock went back (a bag loop, a restart): the held window is void
+            self.reset()
+            return self.odometry(stamp_ns, twist, cov)
+        if stamp_ns == self._t:
             return None
         v, Sig = twist_to_tangent(self.group, twist, cov)
         if not (np.all(np.isfinite(v)) and np.all(np.isfinite(Sig))):
