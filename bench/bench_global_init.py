@@ -30,6 +30,7 @@ from lie_estimation.sensors.base import model_for_field_set
 from lie_estimation.sensors.landmarks import LandmarkMap
 
 REPO = Path(__file__).resolve().parent.parent
+RESULTS_PATH = Path(__file__).resolve().parent / "results" / "global_init.json"
 TARGET_MS = 50.0
 
 
@@ -55,23 +56,33 @@ def measure(bag: Path, mp: Path, params: ReplayParams, seconds: float, config: I
             "max_ms": float(t.max()), "met": bool(np.percentile(t, 99) <= TARGET_MS)}
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=15.0)
-    ap.add_argument("--real", type=Path, action="append", default=[])
-    a = ap.parse_args(argv)
+def run(*, write_json: bool = True, seconds: float = 15.0, real: tuple = ()) -> dict:
+    """Every case (module docstring); prints one line each, writes ``bench/results/global_init.json``."""
     rows = []
     never = InitConfig(max_position_sigma=0.0)  # no commit: the steady cost of a full window
     for mode, name in (("se2", "se2_circle"), ("se3", "se3_figure8")):
         bag, mp = REPO / "bags" / f"{name}.mcap", REPO / "bags" / f"{name}_map.yaml"
         for label, cfg in (("commits", None), ("full window, never commits", never)):
-            rows.append({"case": label, **measure(bag, mp, ReplayParams(mode=mode), a.seconds, cfg)})
-    for d in a.real:
+            rows.append({"case": label, **measure(bag, mp, ReplayParams(mode=mode), seconds, cfg)})
+    for d in real:
         params = dataclasses.replace(ReplayParams.from_yaml(d / "params.yaml"), initial_pose="auto")
         rows.append({"case": "real data", **measure(next(d.glob("*.mcap")), d / "map.yaml", params, 60.0, None)})
     for r in rows:
         print(json.dumps(r))
-    return 0 if all(r["met"] for r in rows) else 1
+    result = {"target_p99_ms": TARGET_MS, "rows": rows, "met": all(r["met"] for r in rows)}
+    if write_json:
+        RESULTS_PATH.parent.mkdir(exist_ok=True)
+        RESULTS_PATH.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    return result
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--real", type=Path, action="append", default=[])
+    ap.add_argument("--no-json", action="store_true", help="do not write bench/results/global_init.json")
+    a = ap.parse_args(argv)
+    return 0 if run(write_json=not a.no_json, seconds=a.seconds, real=tuple(a.real))["met"] else 1
 
 
 if __name__ == "__main__":
