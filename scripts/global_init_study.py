@@ -83,8 +83,8 @@ def run_bag(bag: Path, mp: Path, params: ReplayParams):
     return r, r.run.estimates, r.bag.ground_truth
 
 
-def sim_case(tmp: Path, group: str, seed: int, duration: float) -> dict:
-    cfg = SimulationConfig(group=group, seed=seed, duration=duration, scenario=SCENARIOS[seed % 3])
+def sim_case(tmp: Path, group: str, seed: int, duration: float, **sensor) -> dict:
+    cfg = SimulationConfig(group=group, seed=seed, duration=duration, scenario=SCENARIOS[seed % 3], **sensor)
     sim = simulate(cfg)
     bag, mp = tmp / f"{group}{seed}", tmp / f"{group}{seed}.yaml"
     sim.write_bag(bag, overwrite=True)
@@ -178,6 +178,8 @@ def main(argv=None) -> int:
     ap.add_argument("--real-2d", type=Path)
     ap.add_argument("--real-3d", type=Path)
     ap.add_argument("--force", action="store_true")
+    ap.add_argument("--range-max", type=float, help="the simulated sensor's range (default the simulator's, 8 m)")
+    ap.add_argument("--fov", type=float, help="its field of view in degrees (default 180)")
     a = ap.parse_args(argv)
     if a.out.exists() and not a.force:
         print(f"{a.out} exists (use --force)", file=sys.stderr)
@@ -187,7 +189,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for group in a.groups.split(","):
             for seed in range(a.seeds):
-                row = sim_case(Path(tmp), group, seed, a.duration)
+                sensor = {k: v for k, v in (("range_max", a.range_max), ("fov", a.fov)) if v is not None}
+                row = sim_case(Path(tmp), group, seed, a.duration, **sensor)
                 rows.append(row)
                 print(json.dumps(row), flush=True)
             result[f"summary_{group}"] = summary(rows, group)
