@@ -220,3 +220,23 @@ def test_backwards_clock_jump_returns_to_initialising():
     feed(10 * NS + 1)
     assert tl.tracking and len(tl.commits) == 2
     assert np.max(np.abs(tl.eskf.X.rminus(X))) < 1e-3
+
+
+def test_registration_exact_on_noiseless_stereo_pixels():
+    """Stereo pixel readings (one landmark per message), triangulated by their own model and polished on the
+    pixel residuals: the committed pose is the true one."""
+    from lie_estimation.sensors.stereo import StereoLandmarkModel
+
+    rng = np.random.default_rng(2)
+    pts = np.column_stack([rng.uniform(4, 9, 8), rng.uniform(-2, 2, 8), rng.uniform(-1, 1, 8)])
+    lm = LandmarkMap.from_arrays(np.arange(8), pts)
+    optical = np.eye(4)
+    optical[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # z forward = body x
+    S = SE3.from_matrix(optical)
+    model = StereoLandmarkModel(dict(fu=480.0, fv=480.0, cu=320.0, cv=240.0, baseline=0.3), S)
+    X0 = SE3.exp(np.array([0.3, -0.2, 0.1, 0.02, -0.03, 0.1]))
+    twist = np.array([0.5, 0.0, 0.0, 0.0, 0.0, 0.05])
+    init = GlobalInitialiser(SE3, lm, model, "stereo", extrinsic=S, noise="density")
+    res = [r for r in _run(init, lambda s: X0.rplus(twist * s), lm, model, SE3, twist, sigma=1e-3) if r.committed]
+    assert res, "never committed"
+    assert np.max(np.abs(res[0].X.rminus(X0.rplus(twist * res[0].stamp_ns / NS)))) < 1e-4
