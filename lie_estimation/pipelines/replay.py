@@ -24,6 +24,7 @@ import numpy as np
 from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
 from ..filter.assembly import calibration_estimate, make_filter
+from ..filter.auto_start import describe_start, make_auto_filter
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..io import bagio
@@ -313,6 +314,9 @@ class ReplayResult:
     filter: Any = None
     """The filter at the end of the run (with ``mapping``, a :class:`~lie_estimation.filter.mapping.MappingFilter`
     holding the landmarks it built)."""
+    start: dict = dataclasses.field(default_factory=dict)
+    """How the run started (:func:`lie_estimation.filter.auto_start.describe_start`): ``start`` and, for ``auto``,
+    ``commit_time_s``, ``relocalisations``, the lost and recovery times."""
 
 
 def rejection_summary(bag: BagEvents, counters: dict) -> dict:
@@ -404,10 +408,22 @@ def replay(
         notes.append("static alignment: " + ("no stationary first second, the priors are used" if alignment is None
                                               else f"roll {alignment.roll:.4f}, pitch {alignment.pitch:.4f} rad and "
                                               f"the gyro bias from {alignment.n} readings"))
-    timeline = make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment)
+    auto = params.initial_pose == "auto"
+    timeline = (make_auto_filter(group, params, landmark_map, model) if auto
+                else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment))
     run = run_filter(bag.events, timeline, progress)
-    dr = None if params.imu_model is not None else dead_reckoning(bag.events, X0, group)  # IMU events: no twists
+    start_line, start_info = describe_start(params.initial_pose, timeline,
+                                            bag.events[0].stamp_ns if bag.events else None)
+    notes.append(start_line)
+    if params.imu_model is not None:  # IMU events: no twists to dead-reckon
+        dr = None
+    elif auto and len(run.estimates):  # dead reckoning from the commit: the same start as the estimate
+        t_c = int(run.estimates.stamps[0])
+        dr = dead_reckoning([e for e in bag.events if e.stamp_ns >= t_c], run.estimates.poses[0], group)
+    else:
+        dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
+    counters.update({k: v for k, v in start_info.items() if isinstance(v, (int, float)) and k != "start"})
     if params.mapping:  # live mapping's counters and the landmarks it holds (lie_estimation.filter.mapping)
         counters.update(timeline.eskf.counts, landmarks_in_state=len(timeline.eskf.landmark_ids))
     counters["malformed_messages"] = bag.counts["malformed"]
@@ -418,7 +434,7 @@ def replay(
         messages=bag.messages, run_time=total,
     )
     return ReplayResult(params, group, landmark_map, bag, run, dr, report, total, not bag.landmarks_read, notes,
-                        rejection_summary(bag, run.counters), timeline.eskf)
+                        rejection_summary(bag, run.counters), timeline.eskf, start_info)
 
 
 def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:

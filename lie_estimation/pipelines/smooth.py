@@ -30,13 +30,14 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..filter.assembly import make_filter
+from ..filter.auto_start import make_auto_filter
 from ..filter.process import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
 from ..filter.params import initial_state, pose_element
 from ..sensors.base import landmark_model_class, model_for_field_set
-from ..sensors.polar import polar_to_cartesian
-from ..sensors.stereo import StereoCamera, triangulate
+from ..sensors.stereo import StereoCamera
+from ..filter.registration import point_form, spread, weighted_kabsch
 from .params import ReplayParams
 from .inputs import bag_landmark_dimension, choose_group
 from .replay import read_bag, run_filter
@@ -56,6 +57,8 @@ __all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "regis
 BIAS_PRIOR_SIGMA = 10.0
 PARTIAL_PRIOR_SIGMA = 100.0
 """σ (tangent units) of the first pose's prior when a partial map's landmarks anchor the frame (``partial``)."""
+AUTO_PRIOR_SIGMA = (100.0, np.pi)
+"""Position [m] and angle [rad] σ of the first pose's prior with ``initial_pose: auto`` (:func:`_auto_prior`)."""
 BATCHED_MODELS = ("cartesian", "polar", "stereo")
 """The landmark models with batched analytic factors (:mod:`lie_estimation.smoothing.factors`); any other
 registered model is smoothed through :class:`~lie_estimation.smoothing.model_factors.ModelLandmarkFactors`."""
@@ -237,13 +240,11 @@ def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
 
 def _sensor_points(ys: np.ndarray, C: np.ndarray, polar: bool, stereo: Any) -> tuple[np.ndarray, np.ndarray]:
     """Readings (k, m) with covariances (k, m, m) as sensor-frame points (k, dim) with first-order covariances:
-    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are."""
+    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are
+    (:func:`lie_estimation.filter.registration.point_form`)."""
     if stereo is not None:
-        return triangulate(ys, StereoCamera.from_mapping(stereo), np.diagonal(C, axis1=-2, axis2=-1))
-    if polar:
-        q, J = polar_to_cartesian(ys)
-        return q, J @ C @ np.swapaxes(J, -1, -2)
-    return np.asarray(ys, dtype=np.float64), C
+        return point_form("stereo", ys, C, StereoCamera.from_mapping(stereo))
+    return point_form("polar" if polar else "cartesian", ys, C)
 
 
 def _body_points(group: type, ys: np.ndarray, extrinsic: Any, polar: bool, stereo: Any = None) -> np.ndarray:
@@ -290,17 +291,11 @@ def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrins
             q = S.act(q)
         b = np.array([landmark_map[int(j)] for j in ids[keep]])
         w = 1.0 / np.maximum(np.trace(C, axis1=1, axis2=2), 1e-12)
-        w = w / w.sum()
-        qm, bm = w @ q, w @ b
-        qc, bc = q - qm, b - bm
-        if np.linalg.svd(qc, compute_uv=False)[d - 2] / np.sqrt(len(q)) < min_spread:
+        if spread(q, w) < min_spread:
             continue  # 2D: points (nearly) coincident; 3D: (nearly) on one line: the rotation is undetermined
-        U, _, Vt = np.linalg.svd((qc * w[:, None]).T @ bc)
-        D = np.eye(d)
-        D[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T))
-        R = Vt.T @ D @ U.T
+        R, t = weighted_kabsch(q, b, w)
         M = np.eye(d + 1)
-        M[:d, :d], M[:d, d] = R, bm - R @ qm
+        M[:d, :d], M[:d, d] = R, t
         stamps.append(int(e.stamp_ns))
         mats.append(M)
     if not stamps:
@@ -386,6 +381,21 @@ def _tridiagonal_marginals(T: Any, d: int) -> np.ndarray:
     return S
 
 
+def _auto_prior(group: type, params: ReplayParams, landmark_map: Optional[LandmarkMap], events: list,
+                model: str) -> tuple:
+    """The first pose's prior for ``initial_pose: auto``: the mean is the global initialisation's committed pose
+    (:func:`~lie_estimation.filter.auto_start.make_auto_filter`, the replay's code path), the covariance wide
+    (σ 100 m, π rad: the landmarks, not the prior, fix the trajectory; the commit is some readings later than
+    the first node)."""
+    if landmark_map is None:
+        raise ValueError("initial_pose auto finds the pose from the landmark readings: it needs a landmark map")
+    est = run_filter(events, make_auto_filter(group, params, landmark_map, model)).estimates
+    if not len(est):
+        raise ValueError("initial_pose auto: the readings never determined the pose; give initial_pose")
+    sigma = np.array([AUTO_PRIOR_SIGMA[0]] * group.dim + [AUTO_PRIOR_SIGMA[1]] * (group.DoF - group.dim))
+    return est.poses[0], np.diag(sigma**2)
+
+
 def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[ReplayParams] = None,
                calibrate: bool = False, options: Optional[SolverOptions] = None, mode: Optional[str] = None,
                callback: Any = None, partial: bool = False, relabel: Any = None) -> SmoothResult:
@@ -428,6 +438,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             raise ValueError(_no_map_message(name))
         model = landmark_model_class(name).from_params(group, params, landmark_map, extrinsic)
     X0, P0 = initial_state(group, params, bag.ground_truth)
+    if params.initial_pose == "auto":
+        X0, P0 = _auto_prior(group, params, landmark_map, bag.events, name)
     if partial and landmark_map is not None:
         P0 = np.eye(group.DoF) * PARTIAL_PRIOR_SIGMA**2
     if relabel is not None:
