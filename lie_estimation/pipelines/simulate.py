@@ -57,10 +57,11 @@ from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..filter.association import NO_ID
 from .kidnap import Kidnap, kidnap_truth
-from .sim_clutter import clutter_points as _clutter
+from .sim_clutter import with_clutter
 from .scenarios import SCENARIOS, norm, portable_exp, portable_log, true_trajectory
 
-__all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "IdlessSimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
+__all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "IdlessSimulationConfig", "LandmarkObservation", "Simulation",
+           "simulate", "map_yaml"]
 
 _STREAMS = ("layout", "motion", "odometry", "landmark_noise", "outliers", "dropout", "odom_dropout", "unmapped",
             "clutter")  # spawned children depend on their index only: appending leaves the others' draws alone
@@ -180,7 +181,6 @@ class SimulationConfig:
     def ticks(self) -> int:
         """Number N of odometry intervals (N + 1 odometry messages before dropouts)."""
         return int(round(self.duration * self.odom_rate))
-
 
 
 @dataclass(frozen=True)
@@ -466,14 +466,7 @@ def simulate(config: SimulationConfig, kidnap: Kidnap | None = None) -> Simulati
             dirs = out_dir[idx][outlier]
             dirs /= norm(dirs)[:, None]
             y[outlier] = pv[outlier] + cfg.outlier_magnitude * dirs
-        rids, n_clutter = ids[idx], 0
-        if getattr(cfg, "clutter", 0.0) > 0:  # drawn only when on: the other streams never see it
-            yc = _clutter(cfg, d, len(idx), streams["clutter"])
-            n_clutter = len(yc)
-            rids = np.concatenate([rids, np.full(n_clutter, NO_ID, dtype=np.uint32)])
-            y = np.concatenate([y, yc])
-            R = np.concatenate([R, np.broadcast_to(st * st * eye, (n_clutter, d, d))])
-            outlier = np.concatenate([outlier, np.zeros(n_clutter, dtype=bool)])
+        rids, y, R, outlier, n_clutter = with_clutter(cfg, d, ids[idx], y, R, outlier, st, streams["clutter"])
         readings.append(
             LandmarkObservation(
                 stamp_ns=int(stamps[tick]),
