@@ -43,7 +43,7 @@ localisation:
     gate_probability: 0.999         # chi-square gate of landmark updates, in (0, 1]; 1 disables the gate
     lag: 0.5                        # s: a message this late is still applied in stamp order; older ones are dropped
     sensor_extrinsic: []            # base_link->sensor pose of the landmark clouds (same form as initial_pose)
-    initial_pose: []                # [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); [] = identity
+    initial_pose: []                # [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); [] = none given
     initial_sigma: [0.05, 0.05, 0.02]  # std devs of the initial error: 1, 3 (se2; se3 spreads rho, rho, theta) or 6
 
     # --- landmark map: a YAML file, or inline ids + flat positions (2 or 3 numbers per id) ---------------------
@@ -64,7 +64,9 @@ localisation:
     landmarks_topic: /landmarks        # sensor_msgs/PointCloud2 with x y (z) id and cov_* or sigma fields
     initialpose_topic: /initialpose    # PoseWithCovarianceStamped re-initialising the filter (RViz); "" = none
     initial_pose_from_topic: ""        # PoseStamped topic whose first message is the initial pose; inputs wait for it
-    global_localisation: false         # no initial pose/topic: find the pose from the readings, relocalise when lost
+    global_localisation: true          # no initial pose/topic: find the pose from the readings, relocalise when lost;
+                                       # false: start at the identity. Set here (not left to the default), a map
+                                       # too small for a fix stops the node with an error instead of falling back
     input_qos: sensor_data             # sensor_data (best effort) or reliable
     input_queue_depth: 100
     landmarks_queue_depth: 1000        # the landmark readings that can wait through a stall (10 s at 100 Hz)

@@ -301,7 +301,10 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         node.get_logger().info(
             f"configured: mode {cfg.mode}, {len(cfg.landmark_map)} landmarks from {source}, odometry "
             f"{cfg.odom_topic} ({cfg.odom_type}), landmarks {cfg.landmarks_topic}, lag {cfg.replay_params.lag:g} s"
-            + (f", waiting for the initial pose on {cfg.initial_pose_from_topic}" if self._waiting else ""))
+            + (f", waiting for the initial pose on {cfg.initial_pose_from_topic}" if self._waiting else "")
+            + (", global localisation (initialising)" if self._auto else ""))
+        if cfg.start_note:
+            node.get_logger().warning(cfg.start_note)
 
     def _add(self, destroy: Callable, entity: Any) -> Any:
         self._entities.append((destroy, entity))

@@ -57,7 +57,7 @@ def node_form(value: Any) -> Any:
 def filter_spec(name: str, kind: str, default: Any = _SAME) -> Spec:
     """The node parameter of the FilterParams field ``name``: its doc line, choices and range, and its default in
     the node's form (``default`` only where the node has no equivalent of the library's: ``mode`` None, "from
-    the map", is se2; ``initial_pose`` ground_truth, which a live node has not, is the identity, [])."""
+    the map", is se2)."""
     field = schema(FilterParams)[name]
     low, high = field.bounds if field.bounds is not None else (None, None)
     return Spec(name, node_form(field.default) if default is _SAME else default, kind, field.doc, low=low, high=high,
@@ -86,16 +86,18 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("initial_pose_from_topic", "", "string",
          "geometry_msgs/PoseStamped topic whose first message is the initial pose (inputs are held until it "
          "arrives); empty for none"),
-    Spec("global_localisation", False, "bool",
+    Spec("global_localisation", True, "bool",
          "with no initial_pose and no initial_pose_from_topic: find the pose from the landmark readings (nothing is "
-         "published until it is found; diagnostics initialising/tracking/lost) and relocalise when lost"),
+         "published until it is found; diagnostics initialising/tracking/lost) and relocalise when lost; by default "
+         "a map too small for a fix starts at the identity with a warning, given true it is an error; false: start "
+         "at the identity"),
     Spec("landmark_map_file", "", "string",
          "landmark map YAML: package://<pkg>/<path>, absolute, or relative (to the working directory, then to "
          "share/localisation); empty to use landmarks.ids/landmarks.positions"),
     Spec("landmarks.ids", [], "int_array", "inline landmark map: the ids"),
     Spec("landmarks.positions", [], "double_array",
          "inline landmark map: positions, flat, 2 (se2) or 3 (se3) numbers per id"),
-    filter_spec("initial_pose", "double_array", default=[]),
+    filter_spec("initial_pose", "double_array"),  # null, "auto where possible": []
     filter_spec("initial_sigma", "double_array"),
     filter_spec("noise", "string"),
     filter_spec("twist_covariance", "double_array"),

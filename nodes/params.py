@@ -29,13 +29,13 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
-from lie_estimation.filter.global_init import check_map_for_auto
 from lie_estimation.filter.params import ParameterValueError, check_field, initial_state, pose_value
 from lie_estimation.lie import GROUPS
 from lie_estimation.pipelines.params import ReplayParams
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
+from .global_start import node_start
 from .param_specs import ODOM_TYPES, PARAMETERS, SPECS, Spec
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .paths import PackagePathError, resolve_file
@@ -315,6 +315,7 @@ class NodeConfig:
     P0: np.ndarray
     odom_type: str
     default_twist_covariance: Optional[np.ndarray]
+    start_note: Optional[str] = None  # why the default global localisation is not used: logged as a warning
 
     def __getattr__(self, name: str) -> Any:
         try:
@@ -409,20 +410,22 @@ def _landmark_map(values: dict, group: type) -> LandmarkMap:
 def read(node: Any) -> NodeConfig:
     """The node's parameters, validated; raises :class:`ParameterError` for the first bad one."""
     values = {spec.name: _get(node, spec) for spec in PARAMETERS}
+    given = set(getattr(node, "_parameter_overrides", None) or ())  # rclpy keeps them here; no public accessor
     path = values.get("landmark_map_file")
     if not path:
-        return validate(values)
+        return validate(values, given)
     # a large map takes a while: say so before and after (with the count and the time)
     node.get_logger().info(f"loading the landmark map {path} ...")
     t0 = time.perf_counter()
-    cfg = validate(values)
+    cfg = validate(values, given)
     node.get_logger().info(
         f"landmark map: {len(cfg.landmark_map)} landmarks from {path} in {time.perf_counter() - t0:.2f} s")
     return cfg
 
 
-def validate(values: dict) -> NodeConfig:
-    """Validate a full set of parameter values (see :func:`read`); also usable without a node."""
+def validate(values: dict, given: Any = ()) -> NodeConfig:
+    """Validate a full set of parameter values (see :func:`read`), also without a node; ``given``: the names the
+    user set (params file, ``-p``), which tell an explicit ``global_localisation`` (:func:`node_start`)."""
     values = dict(values)
     mode = values["mode"]
     _check("mode", mode, mode)
@@ -459,12 +462,10 @@ def validate(values: dict) -> NodeConfig:
             pose_value("initial_pose", initial_pose, mode)
         except ParameterValueError as err:
             raise ParameterError("initial_pose", err.problem) from None
-    auto = bool(values["global_localisation"]) and initial_pose is None and not values["initial_pose_from_topic"]
-    if auto:
-        try:
-            check_map_for_auto(landmark_map, group.dim)
-        except ValueError as err:
-            raise ParameterError("global_localisation", str(err)) from None
+    try:
+        auto, start_note = node_start(values, initial_pose is not None, landmark_map, group.dim, given)
+    except ValueError as err:
+        raise ParameterError("global_localisation", str(err)) from None
     extrinsic = values["sensor_extrinsic"] or None
     _check("sensor_extrinsic", extrinsic, mode)
     sigma = values["initial_sigma"]
@@ -496,5 +497,4 @@ def validate(values: dict) -> NodeConfig:
         name = "initial_sigma" if "initial_sigma" in str(err) else "initial_pose"
         raise ParameterError(name, str(err).removeprefix(f"{name} ")) from None
     default_cov = np.diag(tc) if tc else None
-    return NodeConfig(values, group, rp, landmark_map, X0, P0, odom_type, default_cov)
-
+    return NodeConfig(values, group, rp, landmark_map, X0, P0, odom_type, default_cov, start_note)

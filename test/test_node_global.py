@@ -25,7 +25,8 @@ from test_param_schema import _node_values  # noqa: E402
 
 
 def test_node_initialises_from_readings_then_tracks(harness):  # noqa: F811
-    h = harness(global_localisation=True)
+    h = harness()  # the default: no initial_pose, no initial_pose_from_topic, global_localisation true
+    assert h.loc.config.global_localisation is True and h.loc.config.replay_params.initial_pose == "auto"
     assert h.loc.auto_status == "initialising"
     raw = bag_prefix(BAG2, 1.0)
     first = next(i for i, r in enumerate(raw) if r[0] == "/landmarks")  # the first reading, not yet covered
@@ -57,7 +58,28 @@ def test_node_refuses_a_map_too_small_for_global_localisation():
     values = _node_values(global_localisation=True, landmark_map_file="", **{"landmarks.ids": [3],
                                                                              "landmarks.positions": [1.0, 2.0]})
     with pytest.raises(node_params.ParameterError) as err:
-        node_params.validate(values)
+        node_params.validate(values, given={"global_localisation"})  # asked for: an error
     assert err.value.name == "global_localisation" and "at least 2 landmarks" in str(err.value)
     # with an initial pose the search is off and the small map is fine
-    node_params.validate({**values, "initial_pose": [0.0, 0.0, 0.0]})
+    node_params.validate({**values, "initial_pose": [0.0, 0.0, 0.0]}, given={"global_localisation"})
+
+
+def test_node_default_start_falls_back_to_the_identity_on_a_map_too_small_and_says_so():
+    small = {"landmark_map_file": "", "landmarks.ids": [3], "landmarks.positions": [1.0, 2.0]}
+    cfg = node_params.validate(_node_values(**small))  # global_localisation left to its default (true)
+    assert cfg.replay_params.initial_pose == "identity" and cfg.X0 == SE2.identity()
+    assert "at least 2 landmarks" in cfg.start_note and "identity" in cfg.start_note
+    # false: the identity start, nothing to say; a map big enough: auto, nothing to say
+    off = node_params.validate(_node_values(global_localisation=False, **small), given={"global_localisation"})
+    assert off.replay_params.initial_pose == "identity" and off.start_note is None
+    cfg = node_params.validate(_node_values())
+    assert cfg.replay_params.initial_pose == "auto" and cfg.start_note is None
+
+
+def test_node_given_global_localisation_with_a_map_too_small_fails_at_start_up(context, harness):  # noqa: F811
+    small = {"landmark_map_file": "", "landmarks.ids": [3], "landmarks.positions": [1.0, 2.0]}
+    with pytest.raises(node_params.ParameterError) as err:  # -p global_localisation:=true (a parameter override)
+        harness(global_localisation=True, **small)
+    assert err.value.name == "global_localisation" and "the map has 1" in str(err.value)
+    h = harness(**small)  # the default: the identity start, tracking at once, and a warning
+    assert h.loc.auto_status == "tracking" and h.loc.config.start_note

@@ -28,8 +28,8 @@ MAP3 = REPO / "bags" / "se3_figure8_map.yaml"
 FILTER_FIELDS = [f.name for f in dataclasses.fields(FilterParams)]
 NODE_FIELDS = [n for n in FILTER_FIELDS if n not in param_specs.NOT_NODE_PARAMETERS]
 # where the node's default is not the library's in the node's form, and why (docs/node.md says so too)
-NODE_DEFAULTS = {"mode": "se2",        # the library's None is "from the map"; a node's mode is declared
-                 "initial_pose": []}   # the library's ground_truth: a live node has none, [] is the identity
+# (initial_pose: the library's null, "auto where possible", is the node's [], no pose given: global_localisation decides)
+NODE_DEFAULTS = {"mode": "se2"}        # the library's None is "from the map"; a node's mode is declared
 
 
 def test_every_filter_field_is_a_node_parameter_or_said_not_to_be():

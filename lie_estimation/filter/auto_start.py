@@ -27,12 +27,12 @@ import numpy as np
 
 from ..sensors.base import landmark_model_class
 from .assembly import make_filter
-from .global_init import GlobalInitialiser, InitConfig, InitResult
+from .global_init import GlobalInitialiser, InitConfig, InitResult, check_map_for_auto
 from .lost import LostDetector
 from .params import pose_element
 from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 
-__all__ = ["AutoStartTimeline", "make_auto_filter", "describe_start"]
+__all__ = ["AutoStartTimeline", "make_auto_filter", "describe_start", "auto_unsupported", "resolve_start"]
 
 
 class AutoStartTimeline:
@@ -246,3 +246,43 @@ def describe_start(initial_pose: Any, timeline: Any, first_stamp_ns: Optional[in
         return (f"start: auto (global initialisation) never committed ({why}): nothing estimated", info)
     return (f"start: auto (global initialisation), committed {commit:.2f} s after the first message; estimates and "
             f"errors cover the committed part; relocalisations: {timeline.relocalisations}", info)
+
+
+def auto_unsupported(params: Any, landmark_map: Any, dim: int, landmarks: bool = True) -> Optional[str]:
+    """Why ``initial_pose: auto`` cannot start this run (None: it can): live mapping (the map is being built),
+    ``imu_model`` (the state is not a pose alone), no landmark readings to register (no map, or ``landmarks``
+    False: no landmark topic, a dead-reckoning run), or a map too small or degenerate for a fix
+    (:func:`~lie_estimation.filter.global_init.check_map_for_auto`)."""
+    if getattr(params, "mapping", False):
+        return "mapping: true builds the map during the run, there is no map to register the readings on"
+    if getattr(params, "imu_model", None) is not None:
+        return f"imu_model {params.imu_model!r}: the state is not a pose alone"
+    if landmark_map is None or not landmarks:
+        return ("no landmark " + ("map" if landmark_map is None else "readings") +
+                " (dead reckoning): no readings to find the pose from")
+    try:
+        check_map_for_auto(landmark_map, dim)
+    except ValueError as err:
+        return str(err).removeprefix("initial_pose auto: ").removeprefix("initial_pose auto ")
+    return None
+
+
+def resolve_start(params: Any, landmark_map: Any, dim: int, *, landmarks: bool = True,
+                  fallback: str = "ground_truth") -> tuple[Any, Optional[str]]:
+    """The start a run uses, and the note saying why the default was not ``auto`` (None if no note).
+
+    ``initial_pose`` None (the default: "auto where possible") is ``auto`` when :func:`auto_unsupported` finds
+    nothing against it, otherwise ``fallback`` (replay: ``ground_truth``, which is the identity without ground
+    truth; the node: ``identity``) with a note. An explicit ``auto`` that cannot work raises ValueError naming the
+    reason; every other value is returned as it is."""
+    value = params.initial_pose
+    if value is not None and not (isinstance(value, str) and value == "auto"):
+        return value, None
+    why = auto_unsupported(params, landmark_map, dim, landmarks)
+    if why is None:
+        return "auto", None
+    if value is not None:
+        raise ValueError(f"initial_pose auto cannot start this run: {why}; give initial_pose (ground_truth, "
+                         "identity or a pose) instead")
+    return fallback, (f"note: the default start (initial_pose auto) is not possible here ({why}): "
+                      f"initial_pose {fallback} instead")

@@ -218,7 +218,12 @@ class FilterParams:
     initial_pose: ``ground_truth`` (the first ground-truth pose; identity when there is none), ``identity``,
         ``auto`` (found from the landmark readings by :mod:`lie_estimation.filter.global_init`: nothing is estimated
         before the commit, and the filter re-initialises when it is lost, :mod:`lie_estimation.filter.auto_start`),
-        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
+        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3). The default, ``null``, is
+        "auto where possible": the replay (and the node) start with ``auto`` unless it cannot work there (live
+        mapping, ``imu_model``, no map or no landmark readings, a map too small for a fix), then with the old start
+        (``ground_truth``; the node's identity) and a note saying why (:func:`~lie_estimation.filter.auto_start.
+        resolve_start`); an explicit ``auto`` that cannot work is an error. Where no global initialisation is
+        run (``smooth`` without ``auto``, the study), ``null`` is ``ground_truth``.
     initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for
         SE3), or one number for all.
     sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
@@ -292,9 +297,9 @@ class FilterParams:
         0.5, lambda n, v, m: scalar(n, v, "a number of seconds in [0, 3600]", *_LAG),
         "seconds a message may arrive late and still be applied in order", bounds=_LAG)
     initial_pose: Any = param_field(
-        "ground_truth", lambda n, v, m: pose_value(n, v, m, ("ground_truth", "identity", "auto")),
-        "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity; auto: found "
-        "from the landmark readings (global initialisation)")
+        None, lambda n, v, m: None if v is None else pose_value(n, v, m, ("ground_truth", "identity", "auto")),
+        "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3), ground_truth, identity or auto "
+        "(found from the landmark readings); null/empty (default): auto where possible, else the old start")
     initial_sigma: Any = param_field(
         (0.05, 0.05, 0.02), _initial_sigma,
         "standard deviations of the initial error in tangent order: 1 number, 3 (se2; for se3 spread as "
@@ -475,8 +480,8 @@ def initial_state(group: type, params: FilterParams, ground_truth: Any) -> tuple
     """X0 and P0 from the parameters (``initial_pose``, ``initial_sigma``); ``ground_truth`` is a
     :class:`~lie_estimation.eval.trajectory.Trajectory` (its first pose is ``initial_pose: ground_truth``) or
     None."""
-    if isinstance(params.initial_pose, str):
-        if params.initial_pose == "ground_truth":
+    if params.initial_pose is None or isinstance(params.initial_pose, str):
+        if params.initial_pose in (None, "ground_truth"):  # None: resolve_start's fallback where auto is not run
             X0 = ground_truth.poses[0] if ground_truth is not None and len(ground_truth) else group.identity()
         elif params.initial_pose in ("identity", "auto"):  # auto: the identity is a placeholder until the commit
             X0 = group.identity()

@@ -24,7 +24,7 @@ import numpy as np
 from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
 from ..filter.assembly import calibration_estimate, make_filter
-from ..filter.auto_start import describe_start, make_auto_filter
+from ..filter.auto_start import describe_start, make_auto_filter, resolve_start
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..io import bagio
@@ -373,7 +373,11 @@ def replay(
     group = choose_group(params, landmark_map, map_path, cloud, params.landmarks_topic)
     if params.mapping and landmark_map is None:  # live mapping from nothing: every landmark is new
         landmark_map = LandmarkMap([], dim=group.dim)
+    # the start: the default (initial_pose null) is auto where it can work; an explicit auto that cannot fails here,
+    # before the bag is read, and again once it is known whether any landmark reading was decoded
+    resolve_start(params, landmark_map, group.dim)
     bag = read_bag(bag_path, landmark_map, params, group, progress)
+    start, start_note = resolve_start(params, landmark_map, group.dim, landmarks=bag.landmarks_read)
     notes: list = []
     if bag.truncation:
         notes.append(f"warning: {bag.truncation}")
@@ -399,7 +403,7 @@ def replay(
             f"landmark clouds are in frame(s) {', '.join(sorted(sensor_frames))}, not {bagio.BASE_FRAME}: "
             "set sensor_extrinsic (the base_link -> sensor pose) in the parameters"
         )
-    X0, P0 = initial_state(group, params, bag.ground_truth)
+    X0, P0 = initial_state(group, dataclasses.replace(params, initial_pose=start), bag.ground_truth)
     model = model_for_field_set(bag.field_set)
     alignment = None
     notes += imu_notes(bag.counts) if params.imu_model is not None else []
@@ -408,13 +412,14 @@ def replay(
         notes.append("static alignment: " + ("no stationary first second, the priors are used" if alignment is None
                                               else f"roll {alignment.roll:.4f}, pitch {alignment.pitch:.4f} rad and "
                                               f"the gyro bias from {alignment.n} readings"))
-    auto = params.initial_pose == "auto"
+    auto = start == "auto"
     timeline = (make_auto_filter(group, params, landmark_map, model) if auto
                 else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment))
     run = run_filter(bag.events, timeline, progress)
-    start_line, start_info = describe_start(params.initial_pose, timeline,
-                                            bag.events[0].stamp_ns if bag.events else None)
-    notes.append(start_line)
+    start_line, start_info = describe_start(start, timeline, bag.events[0].stamp_ns if bag.events else None)
+    notes += [start_line] + ([start_note] if start_note else [])
+    if start_note:
+        start_info["fallback"] = start_note
     if params.imu_model is not None:  # IMU events: no twists to dead-reckon
         dr = None
     elif auto and len(run.estimates):  # dead reckoning from the commit: the same start as the estimate
