@@ -35,10 +35,10 @@ from lie_estimation.pipelines.params import ReplayParams
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
-from .global_start import node_start
 from .param_specs import ODOM_TYPES, PARAMETERS, SPECS, Spec
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .paths import PackagePathError, resolve_file
+from .start import node_start
 
 __all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "ParameterError", "ArgumentError", "NodeConfig", "declare",
            "read", "validate", "defaults", "descriptor", "ParamsFile", "check_ros_arguments", "read_params_file",

@@ -143,7 +143,7 @@ def _run(args: argparse.Namespace, node: subprocess.Popen, mode: str, landmark_m
 
     # The offline run of the same bag gives the ground truth and the reference the live poses must match.
     t_offline = time.perf_counter()
-    offline = replay(args.bag, landmark_map, ReplayParams(mode=mode))
+    offline = replay(args.bag, landmark_map, ReplayParams(mode=mode, initial_pose="ground_truth"))  # as the node
     t_offline = time.perf_counter() - t_offline
     gt, group = offline.bag.ground_truth, offline.group
     with bagio.open_bag(args.bag) as bag:

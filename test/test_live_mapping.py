@@ -82,8 +82,8 @@ def _polar_inverse(y):
 
 def test_with_every_landmark_known_it_is_the_plain_filter(run):
     bag, truth = run
-    plain = replay(bag, truth, ReplayParams())
-    live = replay(bag, truth, ReplayParams(mapping=True))
+    plain = replay(bag, truth, ReplayParams(initial_pose="ground_truth"))
+    live = replay(bag, truth, ReplayParams(mapping=True))  # its default start falls back to ground_truth (mapping)
     assert live.report.counters["landmarks_in_state"] == 0 and live.report.counters["added"] == 0
     a, b = plain.run.estimates, live.run.estimates
     assert np.array_equal(a.stamps, b.stamps)

@@ -80,8 +80,9 @@ def test_an_odometry_flood_sheds_odometry_never_landmark_readings(session, tmp_p
     from nav_msgs.msg import Odometry
     from sensor_msgs.msg import PointCloud2
 
+    # global_localisation false: the identity start, every reading applied at once (none held to initialise)
     params = write_params(tmp_path / "params.yaml", mode="se2", landmark_map_file=str(MAP), executor=executor,
-                          input_qos="reliable", diagnostics_period=0.2, publish_tf=False)
+                          input_qos="reliable", diagnostics_period=0.2, publish_tf=False, global_localisation=False)
     node = session.node
     odom_pub = node.create_publisher(Odometry, "/odom", reliable_qos(N_ODOM))
     cloud_pub = node.create_publisher(PointCloud2, "/landmarks", reliable_qos(N_ODOM // EVERY))

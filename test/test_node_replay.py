@@ -192,8 +192,8 @@ def test_live_estimates_equal_offline_replay(session, clock, offline, tmp_path, 
     assert rep.ate_position == pytest.approx(off.report.ate_position, rel=1e-9, abs=1e-12)
     assert rep.ate_rotation == pytest.approx(off.report.ate_rotation, rel=1e-9, abs=1e-12)
     assert rep.ate_position <= 0.2 * rep.dead_reckoning_ate_position
-    # The offline replay from the ground truth's own first pose (its default) is the same run.
-    default = replay(*BAGS[mode])
+    # The offline replay from the ground truth's own first pose (initial_pose: ground_truth) is the same run.
+    default = replay(*BAGS[mode], ReplayParams(initial_pose="ground_truth"))
     assert rep.ate_position == pytest.approx(default.report.ate_position, rel=1e-6)
 
 

@@ -130,7 +130,7 @@ def _installed_node_runs_from_its_own_config(install: Path, exe: Path, config: P
     env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', VENV=sys.prefix,
                INSTALL=str(install), EXE=str(exe), CONFIG=str(config))
     script = ('. "$VENV/bin/activate" && export AMENT_PREFIX_PATH="$VENV" && . "$INSTALL/setup.bash" && '
-              'exec "$EXE" --ros-args --params-file "$CONFIG"')
+              'exec "$EXE" --ros-args --params-file "$CONFIG" -p global_localisation:=false')  # poses from odometry alone
     log = cwd / 'node.log'
     with open(log, 'w') as out:
         proc = subprocess.Popen(['bash', '-c', script], cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT,

@@ -22,8 +22,10 @@ BUNDLED = {
     "se2": (BAGS / "se2_circle.mcap", BAGS / "se2_circle_map.yaml"),
     "se3": (BAGS / "se3_figure8.mcap", BAGS / "se3_figure8_map.yaml"),
 }
-# The bundled bags' figures with the default parameters (deterministic: same bag, same code, same numbers).
-# Changing the filter changes them; re-measure with `localisation replay BAG --map MAP --json` and update.
+# The bundled bags' figures with the default parameters started from the ground truth (deterministic: same bag,
+# same code, same numbers; the default start, auto, covers the committed part only and dead-reckons from the
+# commit). Changing the filter changes them; re-measure with `localisation replay BAG --map MAP --params P --json`,
+# P holding `initial_pose: ground_truth`, and update.
 PINNED = {
     "se2": {"ate": 0.01745, "dr_ate": 0.5443},
     "se3": {"ate": 0.0201, "dr_ate": 0.4579},
@@ -37,7 +39,7 @@ def _ate(report: dict) -> float:
 @pytest.fixture(scope="module", params=sorted(BUNDLED))
 def bundled(request):
     bag, mp = BUNDLED[request.param]
-    return request.param, replay(bag, mp)
+    return request.param, replay(bag, mp, ReplayParams(initial_pose="ground_truth"))
 
 
 def test_bundled_bags_beat_dead_reckoning_fivefold_and_match_pinned_figures(bundled):

@@ -28,7 +28,8 @@ def _paths(name):
 def test_smoother_beats_the_filter_and_is_consistent(name):
     bag, lmap = _paths(name)
     s = smooth_bag(bag, lmap).report.to_dict()
-    f = replay(bag, lmap).report.to_dict()
+    # the smoother's default start is the ground truth (it runs no global initialisation): the filter's too
+    f = replay(bag, lmap, ReplayParams(initial_pose="ground_truth")).report.to_dict()
     assert s["samples"]["associated"] == f["samples"]["associated"]
     assert s["ate"]["position_rmse_m"] <= f["ate"]["position_rmse_m"]
     key = "heading_rmse_rad" if "heading_rmse_rad" in s["ate"] else "rotation_rmse_rad"
