@@ -41,10 +41,17 @@ def _fallback(r, reason):
     assert "start: ground_truth (the bag's first ground-truth pose)" in r.notes
 
 
-def test_replay_default_without_map_or_readings_falls_back_to_ground_truth_and_explicit_auto_fails():
+def test_replay_default_without_map_or_readings_falls_back_to_ground_truth_and_explicit_auto_fails(tmp_path, capsys):
     _fallback(replay(BAG2, None, ReplayParams()), "no landmark map (dead reckoning)")
-    with pytest.raises(ValueError, match="initial_pose auto cannot start this run: no landmark map"):
+    with pytest.raises(ValueError, match="initial_pose: auto cannot start this run: no landmark map"):
         replay(BAG2, None, ReplayParams(initial_pose="auto"))
+    # the command: a usage error (exit status 2), one line naming the parameter and the reason
+    (tmp_path / "p.yaml").write_text("initial_pose: auto\n")
+    assert main(["replay", str(BAG2), "--params", str(tmp_path / "p.yaml")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["localisation replay: error: initial_pose: auto cannot start this run: no landmark map (dead "
+                   "reckoning): no readings to find the pose from; give initial_pose (ground_truth, identity or a "
+                   "pose) instead"]
     # a map, but no landmark topic in the bag: dead reckoning too
     no_topic = ReplayParams(landmarks_topic="/no_such_topic")
     _fallback(replay(BAG2, MAP2, no_topic), "no landmark readings (dead reckoning)")
@@ -58,7 +65,7 @@ def test_replay_default_with_a_map_no_fix_can_come_from_falls_back_and_explicit_
     one_place = LandmarkMap(list(zip(good.ids, [good.positions[0]] * len(good))), dim=2)
     r = replay(BAG2, one_place, ReplayParams())
     _fallback(r, "all at one place")
-    with pytest.raises(ValueError, match="initial_pose auto cannot start this run: the map's .* all at one place"):
+    with pytest.raises(ValueError, match="initial_pose: auto cannot start this run: the map's .* all at one place"):
         replay(BAG2, one_place, ReplayParams(initial_pose="auto"))
     # a map of one landmark: the shortfall is named (refused before the bag is read, so before its unknown ids)
     single = LandmarkMap([(int(good.ids[0]), good.positions[0])], dim=2)
@@ -81,7 +88,7 @@ def test_mapping_and_imu_default_falls_back_and_explicit_auto_fails(given, reaso
     assert resolve_start(ReplayParams(**given), mp, dim, fallback="identity")[0] == "identity"
     # explicit: refused by replay before the bag is read
     bag = BAGS / ("se3_figure8.mcap" if dim == 3 else "se2_circle.mcap")
-    with pytest.raises(ValueError, match="initial_pose auto cannot start this run: " + reason.split(":")[0]):
+    with pytest.raises(ValueError, match="initial_pose: auto cannot start this run: " + reason.split(":")[0]):
         replay(bag, mp, ReplayParams(initial_pose="auto", **given))
     # every other start is taken as it is, without a note
     for value in ("ground_truth", "identity", [0.0, 0.0, 0.0] if dim == 2 else [0, 0, 0, 0, 0, 0, 1.0]):

@@ -21,7 +21,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         description="Run the error-state Kalman filter over a bag of the localisation schema (docs/bag_schema.md) "
         "as fast as it can, and evaluate it against /ground_truth: ATE, RPE, final error, NEES/NIS consistency, "
         "gated/dropped/late counts and throughput. Without --map (or without a landmark topic in the bag) the "
-        "filter runs on the odometry alone: a dead-reckoning replay, said so in the report.",
+        "filter runs on the odometry alone: a dead-reckoning replay, said so in the report. The start is found "
+        "from the landmark readings where possible (initial_pose auto, the default; initial_pose: ground_truth in "
+        "--params starts from the first ground-truth pose); the report's start: line says which start was used.",
         epilog="exit status: 0 success; 1 an input could not be read (a missing or damaged bag or file); 2 usage "
         "error (including a parameter or map file's content, and a map that does not fit the bag's clouds); "
         f"{EXIT_REJECTED} the run finished but rejected more than --max-rejected of its inputs, or accepted no "

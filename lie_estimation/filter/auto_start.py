@@ -29,7 +29,7 @@ from ..sensors.base import landmark_model_class
 from .assembly import make_filter
 from .global_init import GlobalInitialiser, InitConfig, InitResult, check_map_for_auto
 from .lost import LostDetector
-from .params import pose_element
+from .params import ParameterValueError, pose_element
 from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 
 __all__ = ["AutoStartTimeline", "make_auto_filter", "describe_start", "auto_unsupported", "resolve_start"]
@@ -273,8 +273,9 @@ def resolve_start(params: Any, landmark_map: Any, dim: int, *, landmarks: bool =
 
     ``initial_pose`` None (the default: "auto where possible") is ``auto`` when :func:`auto_unsupported` finds
     nothing against it, otherwise ``fallback`` (replay: ``ground_truth``, which is the identity without ground
-    truth; the node: ``identity``) with a note. An explicit ``auto`` that cannot work raises ValueError naming the
-    reason; every other value is returned as it is."""
+    truth; the node: ``identity``) with a note. An explicit ``auto`` that cannot work raises
+    :class:`~lie_estimation.filter.params.ParameterValueError` (``initial_pose``) naming the reason (the CLI's exit
+    status 2); every other value is returned as it is."""
     value = params.initial_pose
     if value is not None and not (isinstance(value, str) and value == "auto"):
         return value, None
@@ -282,7 +283,7 @@ def resolve_start(params: Any, landmark_map: Any, dim: int, *, landmarks: bool =
     if why is None:
         return "auto", None
     if value is not None:
-        raise ValueError(f"initial_pose auto cannot start this run: {why}; give initial_pose (ground_truth, "
-                         "identity or a pose) instead")
+        raise ParameterValueError("initial_pose", f"auto cannot start this run: {why}; give initial_pose "
+                                  "(ground_truth, identity or a pose) instead")
     return fallback, (f"note: the default start (initial_pose auto) is not possible here ({why}): "
                       f"initial_pose {fallback} instead")
