@@ -42,6 +42,10 @@ localisation:
     stereo_camera: []               # fu fv cu cv baseline (px px px px m) for landmark_model stereo
     gate_probability: 0.999         # chi-square gate of landmark updates, in (0, 1]; 1 disables the gate
     lag: 0.5                        # s: a message this late is still applied in stamp order; older ones are dropped
+    noise_adaptation: none          # none, auto, matching or vb: noise scales estimated from the innovations (eskf.md)
+    noise_adaptation_window: 500    # adaptation memory in landmark updates (forgetting factor 1 - 1/window)
+    odometry_noise_scale: 1.0       # factor on the stated odometry twist covariance (adaptation: its start value)
+    landmark_noise_scale: 1.0       # factor on the stated landmark covariances (adaptation: its start value)
     sensor_extrinsic: []            # base_link->sensor pose of the landmark clouds (same form as initial_pose)
     initial_pose: []                # [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); [] = identity
     initial_sigma: [0.05, 0.05, 0.02]  # std devs of the initial error: 1, 3 (se2; se3 spreads rho, rho, theta) or 6

@@ -152,7 +152,8 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             self._counter_base.update(self.timeline.eskf.stats.as_dict())
             self._counter_base.update({f"timeline_{k}": v for k, v in self.timeline.stats.as_dict().items()})
         cfg = self.config
-        self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0, model=cfg.landmark_model)
+        self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0, model=cfg.landmark_model,
+                                    monitor=True)
         self._latest = None
         self._last_published = None
         self._last_odom_stamp: Optional[int] = None  # newest odometry given to this Timeline

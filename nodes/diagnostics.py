@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
+from lie_estimation.filter.adaptation import noise_diagnostics
 from lie_estimation.io.messages import header_message
 
 __all__ = ["Diagnostics"]
@@ -76,6 +77,10 @@ class Diagnostics:
                 ("pending", self.timeline.pending),
                 ("history", self.timeline.history),
             ]
+            # noise scales in use and innovation whiteness (lie_estimation/filter/adaptation.py, issue 19)
+            noise_values, noise_warnings = noise_diagnostics(self.timeline.eskf)
+            values += noise_values
+            problems += [(DiagnosticStatus.WARN, text) for text in noise_warnings]
             if not finite:
                 problems.append((DiagnosticStatus.ERROR, "the filter state or covariance is not finite"))
             elif cfg.max_position_sigma > 0 and sigma > cfg.max_position_sigma:

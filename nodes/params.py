@@ -448,6 +448,10 @@ def validate(values: dict) -> NodeConfig:
         raise ParameterError("twist_covariance", "odom_type TwistStamped carries no covariance: set 6 variances")
     gate = values["gate_probability"]
     _check("gate_probability", gate, mode)
+    adaptation = {k: values[k] for k in ("noise_adaptation", "noise_adaptation_window", "odometry_noise_scale",
+                                         "landmark_noise_scale")}
+    for name, value in adaptation.items():
+        _check(name, value, mode)
     if values["marker_scale"] <= 0.0:
         raise ParameterError("marker_scale", f"must be > 0, got {values['marker_scale']!r}")
     landmark_map = _landmark_map(values, group)
@@ -478,6 +482,7 @@ def validate(values: dict) -> NodeConfig:
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
             stereo_camera=camera,
+            **adaptation,
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)

@@ -89,6 +89,10 @@ SAME_BAD_VALUE = [
      {"mode": "se3", "landmark_map_file": str(MAP3)}),
     ("stereo_camera", [*CAMERA.values(), 0.0], {**CAMERA, "baseline": 0.0},
      {"mode": "se3", "landmark_map_file": str(MAP3), "landmark_model": "stereo"}),
+    ("noise_adaptation", "kalman", "kalman", {}),
+    ("noise_adaptation_window", 5, 5, {}),
+    ("odometry_noise_scale", 0.0, 0.0, {}),
+    ("landmark_noise_scale", -1.0, -1.0, {}),
     ("initial_pose", [1.0, 2.0], [1.0, 2.0], {}),
     ("initial_pose", [0.0, 0.0, math.inf], [0.0, 0.0, math.inf], {}),
 ]

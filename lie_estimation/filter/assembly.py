@@ -29,6 +29,7 @@ from ..sensors.calibrated import CalibratedPolarLandmarkModel
 from ..sensors.cartesian import CartesianLandmarkModel
 from ..sensors.polar import BiasedPolarLandmarkModel
 from ..sensors.sensor_offset import SensorPoseOffsetModel
+from .adaptation import adaptation_options
 from .calibration import CALIBRATION_NAMES, OdometryCalibrationModel
 from .factory import make_eskf
 from .params import pose_element
@@ -48,7 +49,8 @@ def process_name(params: Any) -> str:
 
 
 def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.ndarray,
-                callback: Optional[Callable[[Estimate], None]] = None, *, model: str = "cartesian") -> Timeline:
+                callback: Optional[Callable[[Estimate], None]] = None, *, model: str = "cartesian",
+                monitor: bool = False) -> Timeline:
     """The ESKF inside its Timeline, configured from the parameters; the live node builds the same.
 
     ``model`` is the registered name of the landmark model (:mod:`lie_estimation.sensors.base`), the one for the
@@ -57,6 +59,8 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
     any self-calibration parameter set (``params.calibrated``) the state is ``Bundle(pose, calibration
     blocks...)`` (:func:`calibrated_filter_parts`); the pose is block 0. ``sensor_pose_sigma`` appends the
     Gauss-Markov sensor-pose block last, to any of these states (:mod:`lie_estimation.filter.sensor_offset`).
+    ``noise_adaptation`` and the noise scales (:mod:`lie_estimation.filter.adaptation`), or ``monitor`` (the
+    innovation whiteness monitor of replay and node), make the filter the adaptive subclass.
     """
     extrinsic = pose_element(group, params.sensor_extrinsic, "sensor_extrinsic")
     landmark_model = landmark_model_class(model).from_params(group, params, landmark_map, extrinsic)
@@ -70,7 +74,7 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
     if params.sensor_pose_sigma is not None:
         X0, P0, process, landmark_model = sensor_pose_parts(group, params, X0, P0, process, landmark_model)
     eskf = make_eskf(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,
-                     process_model=process)
+                     process_model=process, adaptation=adaptation_options(params), whiteness=monitor)
     return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
 
 

@@ -153,6 +153,11 @@ class ESKF:
         implementation); this class is always the generic one.
     """
 
+    _innovation_hook: Any = None
+    """Called as hook(z, Z⁻¹, R, d²) by every gated or accepted update when set (filter/adaptation.py)."""
+    _innovation_hook2: Any = None
+    """The scalar SE2 path's: hook(z0, z1, Z⁻¹00, Z⁻¹01, Z⁻¹11, R00, R01, R11, d²)."""
+
     def __init__(
         self,
         X0: LieGroup,
@@ -323,6 +328,8 @@ class ESKF:
             return Correction(False, "invalid", math.nan, m, id)
         Ziz = Zi @ z
         d2 = float(z @ Ziz)
+        if self._innovation_hook is not None:  # noise adaptation / whiteness (filter/adaptation.py)
+            self._innovation_hook(z, Zi, R, d2)
         if d2 > self._gate(m):
             stats.gated += 1
             return Correction(False, "gated", d2, m, id)

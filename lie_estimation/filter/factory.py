@@ -8,19 +8,25 @@ know its subclass.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
 from ..lie.base import LieGroup
 from ..lie.se2 import SE2
+from .adaptation import adaptive_class
 from .eskf import ESKF
 from .scalar_se2 import ScalarSE2ESKF
 
 __all__ = ["make_eskf"]
 
 
-def make_eskf(X0: LieGroup, P0: Any, *, fast: bool = True, **options: Any) -> ESKF:
+def make_eskf(X0: LieGroup, P0: Any, *, fast: bool = True, adaptation: Optional[dict] = None,
+              whiteness: bool = False, **options: Any) -> ESKF:
     """An ESKF for X0, P0: the scalar implementation :class:`~lie_estimation.filter.scalar_se2.ScalarSE2ESKF` when
     ``fast`` and X0 is a plain SE2, else the generic one. ``options`` are the ESKF's keyword arguments
-    (``gate_probability``, ``process_model``, ``landmark_model``: :class:`~lie_estimation.filter.eskf.ESKF`)."""
+    (``gate_probability``, ``process_model``, ``landmark_model``: :class:`~lie_estimation.filter.eskf.ESKF`).
+    ``adaptation`` (:func:`lie_estimation.filter.adaptation.adaptation_options`) or ``whiteness`` (the innovation
+    whiteness monitor alone) put :class:`~lie_estimation.filter.adaptation.NoiseAdaptationMixin` in front."""
     cls = ScalarSE2ESKF if fast and type(X0) is SE2 else ESKF
+    if adaptation is not None or whiteness:
+        return adaptive_class(cls)(X0, P0, fast=fast, adaptation=adaptation, **options)
     return cls(X0, P0, fast=fast, **options)

@@ -25,6 +25,7 @@ from ..lie import GROUPS
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..sensors.stereo import StereoCamera
+from .adaptation import ADAPTATION_METHODS
 from .calibration import CALIBRATION_NAMES
 
 __all__ = ["FilterParams", "ParameterValueError", "FieldRule", "param_field", "schema", "check_field", "validate",
@@ -162,6 +163,17 @@ def param_field(default: Any, rule: Optional[Rule], doc: str, *, choices: tuple 
                                                         "bounds": bounds})
 
 
+_ADAPTATION = ADAPTATION_METHODS
+_WINDOW = (10, 1000000)
+_SCALE = (0.0, 1e6)
+
+
+def _integer(name: str, value: Any, low: int, high: int) -> None:
+    """An integer (not a bool, not a float) in [low, high]."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= int(value) <= high:
+        raise bad(name, f"an integer in [{low}, {high}]", value)
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # The table
 # ----------------------------------------------------------------------------------------------------------------
@@ -212,6 +224,15 @@ class FilterParams:
         first-order Gauss-Markov state of time constant ``sensor_pose_tau``
         (:mod:`lie_estimation.filter.sensor_offset`). ``null``: off. Combines with every other key.
     sensor_pose_tau: that error's time constant [s] (> 0; the correlation over a lag Δ is exp(−Δ/τ)).
+    noise_adaptation: online estimation of the noise scales from the innovations alone
+        (:mod:`lie_estimation.filter.adaptation`; docs/eskf.md, "Noise adaptation"): ``none`` (the stated noise
+        times the two scales below, fixed), ``auto`` (the recommended method), ``matching`` (windowed covariance
+        matching) or ``vb`` (variational Bayes for the landmark noise, matching for the odometry noise).
+    noise_adaptation_window: the adaptation's memory in landmark updates (forgetting factor 1 − 1/window).
+    odometry_noise_scale: the odometry twist covariance in use is this times the stated one (with adaptation, the
+        starting value).
+    landmark_noise_scale: the landmark reading covariance in use is this times the stated one, for every landmark
+        model (with adaptation, the starting value of each model's own scale).
     stereo_camera: the intrinsics ``{fu, fv, cu, cv, baseline}`` of a rectified pair for landmark clouds in the
         stereo pixel field set (``docs/bag_schema.md``), read by
         :class:`lie_estimation.sensors.stereo.StereoLandmarkModel`; ``sensor_extrinsic`` is then the left camera's
@@ -276,6 +297,20 @@ class FilterParams:
         None, _stereo_camera,
         "fu fv cu cv baseline of the rectified stereo pair (px px px px m) for landmark_model stereo; "
         "sensor_extrinsic is then the left camera's optical frame")
+
+    # noise adaptation (issue 19; lie_estimation/filter/adaptation.py)
+    noise_adaptation: str = param_field(
+        "none", None, "online noise adaptation from the innovations: none, auto (the recommended method), "
+        "matching (windowed covariance matching) or vb (variational Bayes)", choices=_ADAPTATION)
+    noise_adaptation_window: int = param_field(
+        500, lambda n, v, m: _integer(n, v, *_WINDOW),
+        "noise adaptation memory in landmark updates (forgetting factor 1 - 1/window)", bounds=_WINDOW)
+    odometry_noise_scale: float = param_field(
+        1.0, lambda n, v, m: scalar(n, v, "a factor in (0, 1e6]", *_SCALE, open_low=True),
+        "factor on the stated odometry twist covariance (the starting value with noise_adaptation)", bounds=_SCALE)
+    landmark_noise_scale: float = param_field(
+        1.0, lambda n, v, m: scalar(n, v, "a factor in (0, 1e6]", *_SCALE, open_low=True),
+        "factor on the stated landmark covariances (the starting value with noise_adaptation)", bounds=_SCALE)
 
     CHECK_ORDER: ClassVar[tuple] = ()
     """The order in which the fields are checked (the first bad one is reported); empty: declaration order."""

@@ -229,6 +229,7 @@ class ScalarSE2ESKF(ESKF):
         get = landmark_map._tuples.get if type(landmark_map) is LandmarkMap else landmark_map.get
         out = []
         isfinite = math.isfinite
+        hook = self._innovation_hook2  # noise adaptation / whiteness (filter/adaptation.py); None: plain filter
         for lid, (y0, y1), r in zip(ids, pts, covs):
             b = get(lid)
             if b is None:
@@ -291,6 +292,8 @@ class ScalarSE2ESKF(ESKF):
             v0, v1 = y0 - e0, y1 - e1
             w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1  # Z⁻¹ z
             d2 = v0 * w0 + v1 * w1
+            if hook is not None:
+                hook(v0, v1, i00, i01, i11, r00, r01, r11, d2)
             if d2 > gate:
                 stats.gated += 1
                 out.append(new_tuple(Correction, (False, "gated", d2, 2, lid)))

@@ -54,7 +54,8 @@ class ReplayParams(FilterParams):
         "twist_variance_floor", "gate_probability", "lag", "initial_pose", "initial_sigma", "sensor_extrinsic",
         "max_dt", "rpe_distance", "alignment", "odometry_calibration", "odometry_calibration_density",
         "sensor_offset_sigma", "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
-        "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera")
+        "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera",
+        "noise_adaptation", "noise_adaptation_window", "odometry_noise_scale", "landmark_noise_scale")
     """The order the fields were always checked in (the first bad one is reported)."""
 
     def filter_params(self) -> FilterParams:

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
+from ..filter.adaptation import noise_summary
 from ..filter.assembly import calibration_estimate, make_filter
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
@@ -214,6 +215,9 @@ class FilterRun:
     raw: list
     calibration: Optional[dict] = None
     """The self-calibration states at the end (:func:`calibration_estimate`), None without them."""
+    noise: Optional[dict] = None
+    """The noise scales in use at the end and the innovation whiteness (:func:`noise_summary`), None if the
+    filter has no monitor."""
 
 
 def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) -> FilterRun:
@@ -253,7 +257,7 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
     counters = dict(timeline.eskf.stats.as_dict())
     counters.update({f"timeline_{k}": v for k, v in timeline.stats.as_dict().items()})
     return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out,
-                     calibration_estimate(timeline))
+                     calibration_estimate(timeline), noise_summary(timeline.eskf))
 
 
 def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajectory]:
@@ -380,7 +384,8 @@ def replay(
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model), progress)
+    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model, monitor=True),
+                     progress)
     dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
     counters["malformed_messages"] = bag.counts["malformed"]
