@@ -11,7 +11,7 @@ from typing import Iterator
 
 from ..eval.plots import plot_run  # numpy only: matplotlib waits for a --plot
 from ..eval.trajectory import write_tum
-from . import COMMANDS, CommandError, add_result_options, check_inputs
+from . import COMMANDS, CommandError, add_result_options, check_inputs, output_plan
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -38,6 +38,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    "fails on the share, a run accepting no reading still does)" % (EXIT_REJECTED,
                                                                                     DEFAULT_MAX_REJECTED))
     add_result_options(p, "estimated")
+    p.add_argument("--write-params", type=Path, metavar="OUT.yaml",
+                   help="write the --params file (or the defaults) with the noise scales in use at the end of the run "
+                   "(adapted with noise_adaptation), frozen: noise_adaptation none, odometry_noise_scale, "
+                   "landmark_noise_scale (docs/eskf.md, \"Noise adaptation\"); refuses an existing file without --force")
     return p
 
 
@@ -98,10 +102,13 @@ def input_errors() -> Iterator[None]:
 def run(args: argparse.Namespace) -> int:
     # deferred: yaml and the filter pipeline (rosbags on the first read), not loaded for `replay --help`
     from lie_estimation.pipelines.replay import ReplayParams, replay, write_output
+    from lie_estimation.pipelines.noise_params import frozen_params, noise_lines, write_params  # deferred: yaml
 
     with input_errors():
         params = ReplayParams.from_yaml(args.params) if args.params else ReplayParams()
     check_inputs(args, args.bag, args.map)
+    if args.write_params is not None:
+        output_plan(args.force, [args.bag, args.map, args.params], [(args.write_params, "--write-params", False)])
     progress = _Progress() if sys.stderr.isatty() and not args.json else None
     with input_errors():
         result = replay(args.bag, args.map, params, progress=progress)
@@ -111,6 +118,12 @@ def run(args: argparse.Namespace) -> int:
         write_output(result, args.bag, args.output, overwrite=args.force)
     if args.tum is not None:
         write_tum(args.tum, result.run.estimates, overwrite=args.force)
+    if args.write_params is not None and result.run.noise is not None:
+        try:
+            frozen = frozen_params(result.run.noise, args.params)
+        except ValueError as err:
+            raise CommandError(str(err)) from None
+        write_params(args.write_params, frozen, overwrite=args.force)
     if args.plot is not None:
         kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
@@ -126,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
                **out}
         if calibration is not None:
             out["calibration"] = calibration
+        if result.run.noise is not None:
+            out["noise"] = result.run.noise
         print(json.dumps(out, indent=2))
     else:
         for line in first:
@@ -133,7 +148,10 @@ def run(args: argparse.Namespace) -> int:
         print(result.report.table())
         if calibration is not None:
             print(_calibration_table(calibration))
-        for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot")):
+        for line in noise_lines(result.run.noise):
+            print(line)
+        for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot"),
+                           (args.write_params, "parameters")):
             if path is not None:
                 print(f"wrote {what}: {path}")
     if errors:
