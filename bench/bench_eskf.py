@@ -4,7 +4,9 @@ Targets (from the project's ESKF/replay issue), measured in the same run:
 
 * ``replay`` throughput on the bundled SE2 bag at least 0.5x the throughput of merely reading and deserialising
   the same bag with rosbags;
-* one SE2 predict + one landmark update at most the cost of deserialising one nav_msgs/Odometry with rosbags.
+* one SE2 predict + one landmark update at most the cost of deserialising one nav_msgs/Odometry with rosbags;
+* the same step with online noise adaptation (``noise_adaptation: auto``) at most 1.5x the step without it (issue
+  19; "peer" is then the step without adaptation), on the scalar SE2 path and on the generic one.
 
 Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_eskf.py``.
 """
@@ -70,12 +72,20 @@ def _single_step_costs() -> dict:
     ids, pts, covs = np.array([1], dtype=np.uint32), np.array([[2.9, 1.1]]), np.array([[[0.01, 0.0], [0.0, 0.01]]])
     f = make_eskf(SE2.identity(), np.eye(3) * 0.01, gate_probability=None)
     state = f.save_state()
+    # noise adaptation on (issue 19), scales away from 1 so that every covariance is scaled: the scalar SE2 path
+    # and the generic one (fast=False), each against itself without adaptation
+    adapt = {"method": "auto", "window": 500, "q0": 2.0, "s0": 2.0}
+    fa = make_eskf(SE2.identity(), np.eye(3) * 0.01, gate_probability=None, adaptation=adapt)
+    fg = make_eskf(SE2.identity(), np.eye(3) * 0.01, gate_probability=None, fast=False)
+    fga = make_eskf(SE2.identity(), np.eye(3) * 0.01, gate_probability=None, fast=False, adaptation=adapt)
 
-    def step(c: np.ndarray) -> Callable[[], None]:
+    def step(c: np.ndarray, flt: Any = f) -> Callable[[], None]:
+        s0 = flt.save_state()
+
         def run() -> None:
-            f.restore_state(state)  # the same step every time: the cost does not drift with the estimate
-            f.predict_twist(twist, c, 0.01, noise="sample")
-            f.correct_landmarks(ids, pts, covs, lm_map)
+            flt.restore_state(s0)  # the same step every time: the cost does not drift with the estimate
+            flt.predict_twist(twist, c, 0.01, noise="sample")
+            flt.correct_landmarks(ids, pts, covs, lm_map)
         return run
 
     best = _interleaved_best({
@@ -83,11 +93,18 @@ def _single_step_costs() -> dict:
         "restore": lambda: f.restore_state(state),
         "reused": step(cov_reused),
         "fresh": step(cov),
+        "adaptive": step(cov_reused, fa),
+        "adaptive_fresh": step(cov, fa),
+        "generic": step(cov_reused, fg),
+        "generic_adaptive": step(cov_reused, fga),
     }, number=1000, rounds=3 * REPEATS)
     bag.close()
+    us = {k: (v - best["restore"]) * 1e6 for k, v in best.items()}
     return {"deserialise_odometry_us": best["deserialise"] * 1e6,
-            "predict_plus_update_us": (best["reused"] - best["restore"]) * 1e6,
-            "predict_plus_update_fresh_covariance_us": (best["fresh"] - best["restore"]) * 1e6}
+            "predict_plus_update_us": us["reused"],
+            "predict_plus_update_fresh_covariance_us": us["fresh"],
+            "adaptive_us": us["adaptive"], "adaptive_fresh_covariance_us": us["adaptive_fresh"],
+            "generic_us": us["generic"], "generic_adaptive_us": us["generic_adaptive"]}
 
 
 def _interleaved_best(fns: dict[str, Callable[[], Any]], number: int, rounds: int) -> dict[str, float]:
@@ -130,6 +147,13 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict:
         "metric": "  same, new covariance array each step", "ours": c["predict_plus_update_fresh_covariance_us"],
         "peer": c["deserialise_odometry_us"], "ratio": r2, "target": "info", "met": None,
     })
+    for label, a, b in (("SE2 step, noise_adaptation auto / none", "adaptive_us", "predict_plus_update_us"),
+                        ("  same, new covariance array each step", "adaptive_fresh_covariance_us",
+                         "predict_plus_update_fresh_covariance_us"),
+                        ("  generic path (fast=False), auto / none", "generic_adaptive_us", "generic_us")):
+        r3 = c[a] / c[b]
+        rows.append({"metric": label, "ours": c[a], "peer": c[b], "ratio": r3, "target": "<= 1.5",
+                     "met": r3 <= 1.5})
     if not quiet:
         print(f"ESKF bench | peer: rosbags read + deserialise (I/O limit) | load avg {result['load_average']:.2f}")
         print(_fmt_row(["metric", "ours", "rosbags", "ratio", "target", "result"]))
