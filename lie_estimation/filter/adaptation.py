@@ -45,6 +45,8 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ..sensors.cartesian import CartesianLandmarkModel
+from .process import BodyTwistModel
 from .whiteness import WhitenessMonitor
 
 __all__ = ["ADAPTATION_METHODS", "NoiseScaleEstimator", "NoiseAdaptationMixin", "adaptive_class", "sensor_key",
@@ -81,8 +83,8 @@ class NoiseScaleEstimator:
         self.q = float(q0)               # the process scale in use
         self.s: dict = {}                # sensor -> the measurement scale in use
         self._q_acc = [0.0, 0.0]         # forgotten sums: Σ q·wᵀAw, Σ tr(Z⁻¹A)
-        self._s_acc: dict = {}           # sensor -> forgotten sums (num, den)
-        self.updates: dict = {}          # sensor -> updates seen
+        self._s_acc: dict = {}           # sensor -> [forgotten sums num, den; updates seen]
+        self._vb = method == "vb"
 
     def scale(self, sensor: str) -> float:
         """The measurement scale in use for ``sensor`` (s0 before its first update)."""
@@ -90,37 +92,50 @@ class NoiseScaleEstimator:
 
     def observe(self, sensor: str, m: int, d2: float, num_r: float, den_r: float, q: float, s: float) -> None:
         """One update of ``sensor``: d² = zᵀZ⁻¹z, num_r = wᵀRw, den_r = tr(Z⁻¹R) (w = Z⁻¹z, R the scaled noise),
-        with the process scale q and the measurement scale s that the update ran with."""
-        num_a = max(d2 - num_r, 0.0)
-        den_a = max(m - den_r, 0.0)
-        if d2 > _CAP * m:
-            c = _CAP * m / d2
-            num_r, num_a = num_r * c, num_a * c
-        lam = self.forget
-        s_now = self.s.get(sensor, self.s0)
+        with the process scale q and the measurement scale s that the update ran with. (Written for speed: it runs
+        once per landmark update, next to the scalar SE2 update's few microseconds.)"""
         acc = self._s_acc.get(sensor)
         if acc is None:
-            acc = self._s_acc[sensor] = [0.0, 0.0]
-        if self.method == "vb":  # β and α of the inverse-gamma posterior (module docstring)
-            acc[0] = lam * acc[0] + 0.5 * s * (num_r + den_a)
-            acc[1] = lam * acc[1] + 0.5 * m
-            ready = 2.0 * acc[1] >= _MIN_DOF
+            acc = self._s_acc[sensor] = [0.0, 0.0, 0]
+        num_a = d2 - num_r
+        if num_a < 0.0:
+            num_a = 0.0
+        den_a = m - den_r
+        if den_a < 0.0:
+            den_a = 0.0
+        cap = _CAP * m
+        if d2 > cap:
+            c = cap / d2
+            num_r *= c
+            num_a *= c
+        lam = self.forget
+        if self._vb:  # β and α of the inverse-gamma posterior (module docstring)
+            n = acc[0] = lam * acc[0] + 0.5 * s * (num_r + den_a)
+            d = acc[1] = lam * acc[1] + 0.5 * m
         else:
-            acc[0] = lam * acc[0] + s * num_r
-            acc[1] = lam * acc[1] + den_r
-            ready = acc[1] >= _MIN_DOF * 0.5
-        self.updates[sensor] = self.updates.get(sensor, 0) + 1
-        if ready and acc[1] > 0.0:
-            s_new = min(max(acc[0] / acc[1], _BOUNDS[0]), _BOUNDS[1])
-            if abs(s_new - s_now) > _APPLY * s_now:
-                self.s[sensor] = s_new
+            n = acc[0] = lam * acc[0] + s * num_r
+            d = acc[1] = lam * acc[1] + den_r
+        acc[2] += 1
+        lo, hi = _BOUNDS
+        if d >= 0.5 * _MIN_DOF:
+            new = n / d
+            new = lo if new < lo else hi if new > hi else new
+            now = self.s.get(sensor, self.s0)
+            if abs(new - now) > _APPLY * now:
+                self.s[sensor] = new
         qa = self._q_acc
-        qa[0] = lam * qa[0] + q * num_a
-        qa[1] = lam * qa[1] + den_a
-        if qa[1] >= _MIN_DOF * 0.5:
-            q_new = min(max(qa[0] / qa[1], _BOUNDS[0]), _BOUNDS[1])
-            if abs(q_new - self.q) > _APPLY * self.q:
-                self.q = q_new
+        n = qa[0] = lam * qa[0] + q * num_a
+        d = qa[1] = lam * qa[1] + den_a
+        if d >= 0.5 * _MIN_DOF:
+            new = n / d
+            new = lo if new < lo else hi if new > hi else new
+            if abs(new - self.q) > _APPLY * self.q:
+                self.q = new
+
+    @property
+    def updates(self) -> dict:
+        """Updates seen, per sensor."""
+        return {k: v[2] for k, v in self._s_acc.items()}
 
 
 def adaptation_options(params: Any) -> Optional[dict]:
@@ -148,11 +163,15 @@ class NoiseAdaptationMixin:
         self._fixed = (float(opts["q0"]), float(opts["s0"]))
         self.whiteness = WhitenessMonitor(whiteness_window)
         self._sensor = "landmarks"
+        self._last_model: Any = None
         self._used = (float(opts["q0"]), float(opts["s0"]))  # (q, s) the current landmark update runs with
         self._scaled_cov: tuple = (None, None, None)  # (cov argument, q, q·cov read-only)
         super().__init__(*args, **kwargs)
         self._innovation_hook = self._observe
         self._innovation_hook2 = self._observe2
+        # the scalar SE2 class scales in its own branches: with the plain body-twist model for the odometry
+        self._native_q = bool(getattr(self, "_scales_natively", False)
+                              and type(self.process_model) is BodyTwistModel)  # type: ignore[attr-defined]
 
     # --- the scales in use ------------------------------------------------------------------------------------
     @property
@@ -176,12 +195,16 @@ class NoiseAdaptationMixin:
     # --- the scaled filter steps ------------------------------------------------------------------------------
     def predict_twist(self, twist: Any, cov: Any, dt: float, *, noise: str = "density",
                       interval: Optional[float] = None) -> bool:
-        """The plain ``predict_twist`` with the twist covariance times q."""
-        q = self.odometry_noise_scale
-        if q != 1.0:
+        """The plain ``predict_twist`` with the twist covariance times q (the scalar SE2 branch applies q itself,
+        through ``_q_scale``: no array is made)."""
+        est = self.estimator
+        q = est.q if est is not None else self._fixed[0]
+        if self._native_q:
+            self._q_scale = q
+        elif q != 1.0:
             c_arg, c_q, c_scaled = self._scaled_cov
             if cov is c_arg and q == c_q:
-                cov = c_scaled  # the same read-only array again: the scalar path's conversion cache still hits
+                cov = c_scaled
             else:
                 scaled = np.asarray(cov, dtype=np.float64) * q
                 scaled.flags.writeable = False
@@ -192,12 +215,23 @@ class NoiseAdaptationMixin:
 
     def correct_landmarks(self, ids: Any, points: Any, covs: Any, landmark_map: Any, *,
                           model: Any = None) -> list:
-        """The plain ``correct_landmarks`` with the covariances times s_j (σ forms times √s_j)."""
+        """The plain ``correct_landmarks`` with the covariances times s_j (σ forms times √s_j; the scalar SE2
+        branch applies s_j itself, through ``_r_scale``)."""
         m = self.landmark_model if model is None else model  # type: ignore[attr-defined]
-        self._sensor = sensor = sensor_key(m)
-        s = self.landmark_noise_scale(sensor)
-        self._used = (self.odometry_noise_scale, s)
-        if s != 1.0:
+        if m is self._last_model:
+            sensor = self._sensor
+        else:
+            self._sensor = sensor = sensor_key(m)
+            self._last_model = m
+        est = self.estimator
+        if est is not None:
+            q, s = est.q, est.s.get(sensor, est.s0)
+        else:
+            q, s = self._fixed
+        self._used = (q, s)
+        if self._scales_natively and type(m) is CartesianLandmarkModel and landmark_map.dim == 2:
+            self._r_scale = s
+        elif s != 1.0:
             c = np.asarray(covs, dtype=np.float64)
             covs = c * (math.sqrt(s) if c.ndim <= 1 else s)  # scalar σ or (k,) σ; else covariances
         return super().correct_landmarks(ids, points, covs, landmark_map, model=model)  # type: ignore[misc]
@@ -210,22 +244,23 @@ class NoiseAdaptationMixin:
             u = (np.linalg.cholesky(Zi).T @ z).tolist()
         except np.linalg.LinAlgError:
             return
-        self._record(z.shape[0], d2, float(w @ R @ w), float(np.sum(Zi * R)), u)
+        self.whiteness.observe(self._sensor, d2, u)
+        if self.estimator is not None:
+            self.estimator.observe(self._sensor, z.shape[0], d2, float(w @ R @ w), float(np.sum(Zi * R)),
+                                   *self._used)
 
     def _observe2(self, v0: float, v1: float, i00: float, i01: float, i11: float, r00: float, r01: float,
                   r11: float, d2: float) -> None:
         """Scalar 2D update: z = (v0, v1), Z⁻¹ and R by their upper triangles, d²."""
-        w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1
-        num = w0 * (r00 * w0 + r01 * w1) + w1 * (r01 * w0 + r11 * w1)
-        den = i00 * r00 + 2.0 * i01 * r01 + i11 * r11
         a = math.sqrt(i00)
-        u = (a * v0 + i01 / a * v1, math.sqrt(max(i11 - i01 * i01 / i00, 0.0)) * v1)  # Lᵀz, Z⁻¹ = L Lᵀ
-        self._record(2, d2, num, den, u)
-
-    def _record(self, m: int, d2: float, num_r: float, den_r: float, u: Any) -> None:
-        self.whiteness.observe(self._sensor, d2, u)
-        if self.estimator is not None:
-            self.estimator.observe(self._sensor, m, d2, num_r, den_r, *self._used)
+        b = i11 - i01 * i01 / i00
+        # Lᵀz with Z⁻¹ = L Lᵀ: the normalised innovation
+        self.whiteness.observe2(self._sensor, d2, a * v0 + i01 / a * v1, math.sqrt(b) * v1 if b > 0.0 else 0.0)
+        est = self.estimator
+        if est is not None:
+            w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1
+            est.observe(self._sensor, 2, d2, w0 * (r00 * w0 + r01 * w1) + w1 * (r01 * w0 + r11 * w1),
+                        i00 * r00 + 2.0 * i01 * r01 + i11 * r11, *self._used)
 
 
 def noise_summary(eskf: Any) -> Optional[dict]:

@@ -157,6 +157,10 @@ class ESKF:
     """Called as hook(z, Z⁻¹, R, d²) by every gated or accepted update when set (filter/adaptation.py)."""
     _innovation_hook2: Any = None
     """The scalar SE2 path's: hook(z0, z1, Z⁻¹00, Z⁻¹01, Z⁻¹11, R00, R01, R11, d²)."""
+    _q_scale: float = 1.0
+    _r_scale: float = 1.0
+    """Noise scales the scalar SE2 path applies in its own branches (filter/adaptation.py); unused here."""
+    _scales_natively: bool = False
 
     def __init__(
         self,

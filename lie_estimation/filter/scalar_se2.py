@@ -57,6 +57,9 @@ def _sym3_to_array(p: tuple) -> np.ndarray:
 class ScalarSE2ESKF(ESKF):
     """:class:`~lie_estimation.filter.eskf.ESKF` for a plain SE2 state on Python floats (see the module docstring)."""
 
+    _scales_natively = True
+    """Its scalar branches apply ``_q_scale`` and ``_r_scale`` themselves (filter/adaptation.py sets them)."""
+
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._cov_cache: tuple = (_NO_COVARIANCE, None, None, None)  # (array, Σ, scale, W = Σ·scale or None)
         super().__init__(*args, **kwargs)
@@ -125,6 +128,7 @@ class ScalarSE2ESKF(ESKF):
             sc = dt * (dt if interval is None else float(interval))
         else:
             raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
+        sc *= self._q_scale  # the process noise scale of filter/adaptation.py (1.0: exactly sc)
         t = twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)
         t = t.tolist() if t.ndim == 1 else t.ravel().tolist()
         cached, w, cached_sc, ws = self._cov_cache
@@ -230,6 +234,7 @@ class ScalarSE2ESKF(ESKF):
         out = []
         isfinite = math.isfinite
         hook = self._innovation_hook2  # noise adaptation / whiteness (filter/adaptation.py); None: plain filter
+        rs = self._r_scale  # and its landmark noise scale (1.0: R as given)
         for lid, (y0, y1), r in zip(ids, pts, covs):
             b = get(lid)
             if b is None:
@@ -251,6 +256,8 @@ class ScalarSE2ESKF(ESKF):
                 stats.invalid += 1
                 out.append(new_tuple(Correction, (False, "invalid", math.nan, 2, lid)))
                 continue
+            if rs != 1.0:
+                r00, r01, r11 = r00 * rs, r01 * rs, r11 * rs
             if S is not None:
                 y0, y1 = sx + sc * y0 - ss * y1, sy + ss * y0 + sc * y1
                 t00 = sc * r00 - ss * r01

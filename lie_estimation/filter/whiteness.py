@@ -21,10 +21,9 @@ hook of :mod:`lie_estimation.filter.adaptation`. Replay's report and the node's 
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import Any, Optional, Sequence
 
-__all__ = ["WhitenessMonitor", "nis_interval", "whiteness_verdict"]
+__all__ = ["WhitenessMonitor", "nis_interval", "whiteness_verdict", "format_whiteness"]
 
 _RHO_Z = 2.576  # two-sided 99 % normal quantile: the bound |ρ₁| ≤ 2.576/√n of a white stream
 
@@ -50,21 +49,23 @@ def whiteness_verdict(mean_nis: float, interval: tuple, rho1: float, rho_bound: 
 
 
 class _Stream:
-    """One sensor's window: (d², m) per update and the normalised innovation components in order."""
+    """One sensor's sums over the current block of updates, and the last complete block's."""
 
-    __slots__ = ("nis", "u", "total")
+    __slots__ = ("n", "d2", "m", "uu", "ul", "last", "total", "done")
 
-    def __init__(self, window: int, max_dim: int) -> None:
-        self.nis: deque = deque(maxlen=window)
-        self.u: deque = deque(maxlen=window * max_dim)
-        self.total = 0
+    def __init__(self) -> None:
+        self.n = self.m = self.total = 0
+        self.d2 = self.uu = self.ul = self.last = 0.0
+        self.done: Optional[tuple] = None
 
 
 class WhitenessMonitor:
-    """Sliding-window NIS and lag-1 autocorrelation of the normalised innovations, per sensor (module docstring).
+    """Windowed NIS and lag-1 autocorrelation of the normalised innovations, per sensor (module docstring).
 
-    ``window``: the number of updates per sensor the statistics cover (≥ 10). Gated updates are counted too (their
-    innovations are the evidence of over-confidence); invalid ones never reach the monitor.
+    ``window``: the number of updates per sensor a window covers (≥ 10). The windows are consecutive blocks: the
+    report shows the last complete block, or the current one while it holds more than half a window (or while the
+    first one fills). Running sums, not a stored history: the monitor costs a few additions per update. Gated
+    updates are counted too (their innovations are the evidence of over-confidence); invalid ones never reach it.
     """
 
     def __init__(self, window: int = 200) -> None:
@@ -73,42 +74,71 @@ class WhitenessMonitor:
         self.window = window
         self._streams: dict = {}
 
-    def observe(self, sensor: str, d2: float, u: Sequence[float]) -> None:
-        """One update of ``sensor``: its NIS d² and normalised innovation u (length m)."""
+    def _stream(self, sensor: str) -> _Stream:
         s = self._streams.get(sensor)
         if s is None:
-            s = self._streams[sensor] = _Stream(self.window, 8)
-        s.nis.append((d2, len(u)))
-        s.u.extend(u)
+            s = self._streams[sensor] = _Stream()
+        return s
+
+    def observe(self, sensor: str, d2: float, u: Sequence[float]) -> None:
+        """One update of ``sensor``: its NIS d² and normalised innovation u (length m)."""
+        s = self._stream(sensor)
+        last, uu, ul = s.last, s.uu, s.ul
+        for x in u:
+            uu += x * x
+            ul += x * last
+            last = x
+        s.last, s.uu, s.ul = last, uu, ul
+        s.n += 1
+        s.m += len(u)
+        s.d2 += d2
         s.total += 1
+        if s.n >= self.window:
+            self._close(s)
+
+    def observe2(self, sensor: str, d2: float, u0: float, u1: float) -> None:
+        """:meth:`observe` for a 2-vector u = (u0, u1), written out (the scalar SE2 update's)."""
+        s = self._streams.get(sensor) or self._stream(sensor)
+        s.uu += u0 * u0 + u1 * u1
+        s.ul += u0 * s.last + u1 * u0
+        s.last = u1
+        s.n += 1
+        s.m += 2
+        s.d2 += d2
+        s.total += 1
+        if s.n >= self.window:
+            self._close(s)
+
+    @staticmethod
+    def _close(s: _Stream) -> None:
+        s.done = (s.n, s.d2, s.m, s.uu, s.ul)
+        s.n = s.m = 0
+        s.d2 = s.uu = s.ul = 0.0
 
     def report(self, sensor: Optional[str] = None) -> dict:
         """Per sensor (or the one named): ``n`` (updates in the window), ``total``, ``mean_nis``, ``dof`` (mean
         m), ``nis_interval`` (95 %), ``rho1``, ``rho_bound`` and ``verdict`` (:func:`whiteness_verdict`)."""
         names = sorted(self._streams) if sensor is None else [sensor]
-        return {name: self._one(self._streams[name]) for name in names if name in self._streams}
-
-    @staticmethod
-    def _one(s: _Stream) -> dict:
-        n = len(s.nis)
-        dof_sum = sum(m for _, m in s.nis)
-        mean_nis = sum(d for d, _ in s.nis) / n
-        interval = nis_interval(n, dof_sum)
-        u = list(s.u)
-        rho1 = _lag1(u)
-        bound = _RHO_Z / math.sqrt(max(len(u) - 1, 1))
-        return {"n": n, "total": s.total, "mean_nis": mean_nis, "dof": dof_sum / n, "nis_interval": interval,
-                "rho1": rho1, "rho_bound": bound, "verdict": whiteness_verdict(mean_nis, interval, rho1, bound)}
+        out = {}
+        for name in names:
+            s = self._streams.get(name)
+            if s is None:
+                continue
+            block = (s.n, s.d2, s.m, s.uu, s.ul)
+            if s.done is not None and 2 * s.n <= self.window:
+                block = s.done
+            if block[0] > 0:
+                out[name] = _summary(*block, s.total)
+        return out
 
 
-def _lag1(u: Sequence[float]) -> float:
-    """Lag-1 autocorrelation about zero (the innovations' known mean): Σ u_k u_{k+1} / Σ u_k²."""
-    if len(u) < 2:
-        return 0.0
-    den = sum(x * x for x in u)
-    if den <= 0.0:
-        return 0.0
-    return sum(a * b for a, b in zip(u, u[1:] if isinstance(u, list) else list(u)[1:])) / den
+def _summary(n: int, d2: float, m: int, uu: float, ul: float, total: int) -> dict:
+    mean_nis = d2 / n
+    interval = nis_interval(n, m)
+    rho1 = ul / uu if uu > 0.0 else 0.0  # about zero, the innovations' known mean
+    bound = _RHO_Z / math.sqrt(max(m - 1, 1))
+    return {"n": n, "total": total, "mean_nis": mean_nis, "dof": m / n, "nis_interval": interval, "rho1": rho1,
+            "rho_bound": bound, "verdict": whiteness_verdict(mean_nis, interval, rho1, bound)}
 
 
 def format_whiteness(report: dict[str, Any]) -> list[str]:
