@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from lie_estimation.cli import main
-from lie_estimation.filter.adaptation import NoiseAdaptationMixin, adaptation_options, adaptive_class, noise_diagnostics
+from lie_estimation.filter.adaptation import AUTO_METHOD, NoiseAdaptationMixin, adaptation_options, adaptive_class, noise_diagnostics
 from lie_estimation.filter.assembly import make_filter
 from lie_estimation.filter.eskf import ESKF
 from lie_estimation.filter.timeline import Timeline
@@ -52,7 +52,7 @@ def test_adaptation_recovers_a_mis_scaled_noise(sim_bag, true_ate, stated):
     and the NEES is its expected 3 (the mis-stated filter's whiteness verdict is tested below)."""
     fixed = _replay(sim_bag, noise_adaptation="auto", odometry_noise_scale=stated, landmark_noise_scale=stated)
     a = fixed.run.noise["adaptation"]
-    assert a["resolved_method"] == "matching"
+    assert a["resolved_method"] == AUTO_METHOD == "vb"
     s = a["landmark_noise_scale"]["cartesian"]
     q = a["odometry_noise_scale"]
     assert 0.85 < s < 1.15, s  # the landmark noise: recovered within 15 %
@@ -62,9 +62,9 @@ def test_adaptation_recovers_a_mis_scaled_noise(sim_bag, true_ate, stated):
     assert report["ate"]["position_rmse_m"] <= 1.1 * true_ate
 
 
-def test_vb_recovers_the_landmark_scale(sim_bag):
-    a = _replay(sim_bag, noise_adaptation="vb", landmark_noise_scale=4.0).run.noise["adaptation"]
-    assert a["resolved_method"] == "vb" and 0.85 < a["landmark_noise_scale"]["cartesian"] < 1.15
+def test_matching_recovers_the_landmark_scale(sim_bag):
+    a = _replay(sim_bag, noise_adaptation="matching", landmark_noise_scale=4.0).run.noise["adaptation"]
+    assert a["resolved_method"] == "matching" and 0.85 < a["landmark_noise_scale"]["cartesian"] < 1.15
 
 
 def _filter(bag, lmap_path, monitor=True, **keys):

@@ -18,7 +18,9 @@ Split the NIS d² = wᵀZw = wᵀRw + wᵀAw into its R and A parts and their ex
   ε = R Z⁻¹ z, i.e. ½·s(wᵀRw + tr(Z⁻¹A)); ŝ = β/α. It has the same fixed point and moves more slowly while A is
   large (the tr(Z⁻¹A) term is the posterior's uncertainty). The process scale q is estimated as in ``matching``
   (the scalar analogue of Huang et al. 2018's P⁻ adaptation; their inverse-Wishart form is not implemented).
-* ``auto``: ``matching`` (docs/eskf.md, "Noise adaptation", gives the measurements that chose it).
+* ``auto``: ``vb`` (docs/eskf.md, "Noise adaptation", gives the measurements that chose it: on simulated bags
+  with the noise stated ×0.25 or ×4 both methods meet the targets, ``vb`` with the NEES and ATE closer to the
+  filter given the true noise).
 
 λ = 1 − 1/``noise_adaptation_window``. Each update's contribution is capped at d² = 25·m, so that a gross outlier
 (a mis-associated landmark, gated anyway) cannot throw the scale by orders of magnitude; gated updates are counted
@@ -56,7 +58,7 @@ __all__ = ["ADAPTATION_METHODS", "NoiseScaleEstimator", "NoiseAdaptationMixin", 
 ADAPTATION_METHODS = ("none", "auto", "matching", "vb")
 """Values of the ``noise_adaptation`` parameter."""
 
-AUTO_METHOD = "matching"
+AUTO_METHOD = "vb"
 """What ``auto`` means (chosen by the measurements in docs/eskf.md, "Noise adaptation")."""
 
 _CAP = 25.0            # an update's NIS counts at most 25·m

@@ -226,8 +226,9 @@ class FilterParams:
     sensor_pose_tau: that error's time constant [s] (> 0; the correlation over a lag Δ is exp(−Δ/τ)).
     noise_adaptation: online estimation of the noise scales from the innovations alone
         (:mod:`lie_estimation.filter.adaptation`; docs/eskf.md, "Noise adaptation"): ``none`` (the stated noise
-        times the two scales below, fixed), ``auto`` (the recommended method), ``matching`` (windowed covariance
-        matching) or ``vb`` (variational Bayes for the landmark noise, matching for the odometry noise).
+        times the two scales below, fixed), ``auto`` (the recommended method, today ``vb``), ``matching``
+        (windowed covariance matching) or ``vb`` (variational Bayes for the landmark noise, matching for the
+        odometry noise).
     noise_adaptation_window: the adaptation's memory in landmark updates (forgetting factor 1 − 1/window).
     odometry_noise_scale: the odometry twist covariance in use is this times the stated one (with adaptation, the
         starting value).
@@ -300,7 +301,7 @@ class FilterParams:
 
     # noise adaptation (issue 19; lie_estimation/filter/adaptation.py)
     noise_adaptation: str = param_field(
-        "none", None, "online noise adaptation from the innovations: none, auto (the recommended method), "
+        "none", None, "online noise adaptation from the innovations: none, auto (the recommended method: vb), "
         "matching (windowed covariance matching) or vb (variational Bayes)", choices=_ADAPTATION)
     noise_adaptation_window: int = param_field(
         500, lambda n, v, m: _integer(n, v, *_WINDOW),
