@@ -166,6 +166,8 @@ class NoiseAdaptationMixin:
         self.whiteness = WhitenessMonitor(whiteness_window)
         self._sensor = "landmarks"
         self._last_model: Any = None
+        self._last_map: Any = None
+        self._native_r = False
         self._used = (float(opts["q0"]), float(opts["s0"]))  # (q, s) the current landmark update runs with
         self._scaled_cov: tuple = (None, None, None)  # (cov argument, q, q·cov read-only)
         super().__init__(*args, **kwargs)
@@ -174,6 +176,12 @@ class NoiseAdaptationMixin:
         # the scalar SE2 class scales in its own branches: with the plain body-twist model for the odometry
         self._native_q = bool(getattr(self, "_scales_natively", False)
                               and type(self.process_model) is BodyTwistModel)  # type: ignore[attr-defined]
+        self._plain_correct = super().correct_landmarks  # type: ignore[misc]  # bound once: no super() per call
+        if self._native_q:
+            # the scalar branch reads q from _q_scale, which the hooks keep current: the plain predict_twist is
+            # called directly (an instance attribute shadows this class's override: no extra call per prediction)
+            self._q_scale = self.odometry_noise_scale
+            self.predict_twist = super().predict_twist  # type: ignore[method-assign]
 
     # --- the scales in use ------------------------------------------------------------------------------------
     @property
@@ -197,13 +205,11 @@ class NoiseAdaptationMixin:
     # --- the scaled filter steps ------------------------------------------------------------------------------
     def predict_twist(self, twist: Any, cov: Any, dt: float, *, noise: str = "density",
                       interval: Optional[float] = None) -> bool:
-        """The plain ``predict_twist`` with the twist covariance times q (the scalar SE2 branch applies q itself,
-        through ``_q_scale``: no array is made)."""
+        """The plain ``predict_twist`` with the twist covariance times q (not called for the scalar SE2 branch,
+        which applies q itself through ``_q_scale``: no array is made)."""
         est = self.estimator
         q = est.q if est is not None else self._fixed[0]
-        if self._native_q:
-            self._q_scale = q
-        elif q != 1.0:
+        if q != 1.0:
             c_arg, c_q, c_scaled = self._scaled_cov
             if cov is c_arg and q == c_q:
                 cov = c_scaled
@@ -220,23 +226,25 @@ class NoiseAdaptationMixin:
         """The plain ``correct_landmarks`` with the covariances times s_j (σ forms times √s_j; the scalar SE2
         branch applies s_j itself, through ``_r_scale``)."""
         m = self.landmark_model if model is None else model  # type: ignore[attr-defined]
-        if m is self._last_model:
-            sensor = self._sensor
-        else:
+        if m is self._last_model and landmark_map is self._last_map:
+            sensor, native = self._sensor, self._native_r
+        else:  # the sensor's key, and whether the scalar SE2 branch will run (it applies s itself)
             self._sensor = sensor = sensor_key(m)
-            self._last_model = m
+            self._native_r = native = (self._scales_natively and type(m) is CartesianLandmarkModel
+                                       and landmark_map.dim == 2)
+            self._last_model, self._last_map = m, landmark_map
         est = self.estimator
         if est is not None:
             q, s = est.q, est.s.get(sensor, est.s0)
         else:
             q, s = self._fixed
         self._used = (q, s)
-        if self._scales_natively and type(m) is CartesianLandmarkModel and landmark_map.dim == 2:
+        if native:
             self._r_scale = s
         elif s != 1.0:
             c = np.asarray(covs, dtype=np.float64)
             covs = c * (math.sqrt(s) if c.ndim <= 1 else s)  # scalar σ or (k,) σ; else covariances
-        return super().correct_landmarks(ids, points, covs, landmark_map, model=model)  # type: ignore[misc]
+        return self._plain_correct(ids, points, covs, landmark_map, model=model)
 
     # --- the hooks -----------------------------------------------------------------------------------------------
     def _observe(self, z: np.ndarray, Zi: np.ndarray, R: np.ndarray, d2: float) -> None:
@@ -247,9 +255,11 @@ class NoiseAdaptationMixin:
         except np.linalg.LinAlgError:
             return
         self.whiteness.observe(self._sensor, d2, u)
-        if self.estimator is not None:
-            self.estimator.observe(self._sensor, z.shape[0], d2, float(w @ R @ w), float(np.sum(Zi * R)),
-                                   *self._used)
+        est = self.estimator
+        if est is not None:
+            q, s = self._used
+            est.observe(self._sensor, z.shape[0], d2, float(w @ R @ w), float(np.sum(Zi * R)), q, s)
+            self._q_scale = est.q
 
     def _observe2(self, v0: float, v1: float, i00: float, i01: float, i11: float, r00: float, r01: float,
                   r11: float, d2: float) -> None:
@@ -261,8 +271,10 @@ class NoiseAdaptationMixin:
         est = self.estimator
         if est is not None:
             w0, w1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1
+            q, s = self._used
             est.observe(self._sensor, 2, d2, w0 * (r00 * w0 + r01 * w1) + w1 * (r01 * w0 + r11 * w1),
-                        i00 * r00 + 2.0 * i01 * r01 + i11 * r11, *self._used)
+                        i00 * r00 + 2.0 * i01 * r01 + i11 * r11, q, s)
+            self._q_scale = est.q  # what the scalar prediction reads
 
 
 def noise_summary(eskf: Any) -> Optional[dict]:
