@@ -11,10 +11,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Optional
 
+from lie_estimation.filter.adaptation import ADAPTATION_KEYS
 from lie_estimation.filter.params import FilterParams, schema
 from lie_estimation.sensors.base import field_set_model_names
 
-__all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
+__all__ = ["ADAPTATION_KEYS", "Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
 
 ODOM_TYPES = {
     "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
@@ -86,6 +87,9 @@ PARAMETERS: tuple[Spec, ...] = (
     Spec("initial_pose_from_topic", "", "string",
          "geometry_msgs/PoseStamped topic whose first message is the initial pose (inputs are held until it "
          "arrives); empty for none"),
+    Spec("global_localisation", False, "bool",
+         "with no initial_pose and no initial_pose_from_topic: find the pose from the landmark readings (nothing is "
+         "published until it is found; diagnostics initialising/tracking/lost) and relocalise when lost"),
     Spec("landmark_map_file", "", "string",
          "landmark map YAML: package://<pkg>/<path>, absolute, or relative (to the working directory, then to "
          "share/localisation); empty to use landmarks.ids/landmarks.positions"),
@@ -161,6 +165,11 @@ SPECS = {s.name: s for s in PARAMETERS}
 
 NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "sensor_offset_sigma",
                        "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
-                       "sensor_pose_sigma", "sensor_pose_tau")
+                       "sensor_pose_sigma", "sensor_pose_tau",
+                       "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
+                       "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma",
+                       "imu_gravity", "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit",
+                       "imu_static_alignment",
+                       "mapping", "max_landmarks", "mapping_min_separation")  # live mapping: replay only so far
 """The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
 prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

@@ -29,13 +29,14 @@ from typing import Any, Optional, Sequence
 
 import numpy as np
 
+from lie_estimation.filter.global_init import check_map_for_auto
 from lie_estimation.filter.params import ParameterValueError, check_field, initial_state, pose_value
 from lie_estimation.lie import GROUPS
 from lie_estimation.pipelines.params import ReplayParams
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
-from .param_specs import ODOM_TYPES, PARAMETERS, SPECS, Spec
+from .param_specs import ADAPTATION_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .paths import PackagePathError, resolve_file
 
@@ -448,10 +449,6 @@ def validate(values: dict) -> NodeConfig:
         raise ParameterError("twist_covariance", "odom_type TwistStamped carries no covariance: set 6 variances")
     gate = values["gate_probability"]
     _check("gate_probability", gate, mode)
-    adaptation = {k: values[k] for k in ("noise_adaptation", "noise_adaptation_window", "odometry_noise_scale",
-                                         "landmark_noise_scale")}
-    for name, value in adaptation.items():
-        _check(name, value, mode)
     if values["marker_scale"] <= 0.0:
         raise ParameterError("marker_scale", f"must be > 0, got {values['marker_scale']!r}")
     landmark_map = _landmark_map(values, group)
@@ -462,6 +459,12 @@ def validate(values: dict) -> NodeConfig:
             pose_value("initial_pose", initial_pose, mode)
         except ParameterValueError as err:
             raise ParameterError("initial_pose", err.problem) from None
+    auto = bool(values["global_localisation"]) and initial_pose is None and not values["initial_pose_from_topic"]
+    if auto:
+        try:
+            check_map_for_auto(landmark_map, group.dim)
+        except ValueError as err:
+            raise ParameterError("global_localisation", str(err)) from None
     extrinsic = values["sensor_extrinsic"] or None
     _check("sensor_extrinsic", extrinsic, mode)
     sigma = values["initial_sigma"]
@@ -478,11 +481,10 @@ def validate(values: dict) -> NodeConfig:
             twist_variance_floor=tuple(floor) if floor else None,
             gate_probability=gate,
             lag=values["lag"],
-            initial_pose=list(initial_pose) if initial_pose is not None else "identity",
+            initial_pose="auto" if auto else list(initial_pose) if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
-            stereo_camera=camera,
-            **adaptation,
+            stereo_camera=camera, **{k: values[k] for k in ADAPTATION_KEYS},  # checked by ReplayParams' rules
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)

@@ -42,6 +42,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="write the --params file (or the defaults) with the noise scales in use at the end of the run "
                    "(adapted with noise_adaptation), frozen: noise_adaptation none, odometry_noise_scale, "
                    "landmark_noise_scale (docs/eskf.md, \"Noise adaptation\"); refuses an existing file without --force")
+    p.add_argument("--map-output", type=Path, metavar="MAP.yaml",
+                   help="with mapping: true in --params, write the map the filter built (the --map landmarks, fixed, "
+                   "and the new ones with their covariance and readings; docs/mapping.md)")
     return p
 
 
@@ -109,6 +112,8 @@ def run(args: argparse.Namespace) -> int:
     check_inputs(args, args.bag, args.map)
     if args.write_params is not None:
         output_plan(args.force, [args.bag, args.map, args.params], [(args.write_params, "--write-params", False)])
+    if args.map_output is not None and not params.mapping:
+        raise CommandError("--map-output needs live mapping: set mapping: true in --params", status=2)
     progress = _Progress() if sys.stderr.isatty() and not args.json else None
     with input_errors():
         result = replay(args.bag, args.map, params, progress=progress)
@@ -124,6 +129,15 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as err:
             raise CommandError(str(err)) from None
         write_params(args.write_params, frozen, overwrite=args.force)
+    if args.map_output is not None:
+        from lie_estimation.filter.mapping import map_text  # deferred: only for --map-output
+        from lie_estimation.io.atomic import write_text  # deferred: only for --map-output
+
+        n = len(result.filter.landmark_ids)
+        write_text(args.map_output, map_text(
+            result.filter, result.landmark_map if len(result.landmark_map) else None,
+            header=f"# Landmark map built live by `localisation replay` from {args.bag.name}: {n} estimated"),
+            overwrite=args.force)
     if args.plot is not None:
         kind = "dead reckoning (no landmarks)" if result.dead_reckoning_only else "ESKF"
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
@@ -136,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
         out = result.report.to_dict()
         out = {"status": "error" if errors else "ok", "notes": first, "dead_reckoning_only":
                result.dead_reckoning_only, "rejections": dict(result.rejections, max_rejected=args.max_rejected),
-               **out}
+               "start": result.start, **out}
         if calibration is not None:
             out["calibration"] = calibration
         if result.run.noise is not None:
@@ -151,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
         for line in noise_lines(result.run.noise):
             print(line)
         for path, what in ((args.output, "bag"), (args.tum, "trajectory"), (args.plot, "plot"),
-                           (args.write_params, "parameters")):
+                           (args.map_output, "map"), (args.write_params, "parameters")):
             if path is not None:
                 print(f"wrote {what}: {path}")
     if errors:

@@ -52,11 +52,24 @@ from .process import BodyTwistModel
 from .whiteness import WhitenessMonitor
 
 __all__ = ["ADAPTATION_METHODS", "NoiseScaleEstimator", "NoiseAdaptationMixin", "adaptive_class", "sensor_key",
-           "adaptation_options", "AUTO_METHOD", "noise_summary",
+           "adaptation_options", "AUTO_METHOD", "ADAPTATION_KEYS", "WINDOW", "SCALE",
+           "ADAPTATION_DOCS", "noise_summary",
            "noise_diagnostics"]
 
 ADAPTATION_METHODS = ("none", "auto", "matching", "vb")
 """Values of the ``noise_adaptation`` parameter."""
+ADAPTATION_KEYS = ("noise_adaptation", "noise_adaptation_window", "odometry_noise_scale", "landmark_noise_scale")
+"""The parameters of this module (FilterParams fields, node parameters)."""
+WINDOW, SCALE = (10, 1_000_000), (0.0, 1e6)
+"""Bounds of ``noise_adaptation_window`` and of the two scales (the scales: open at 0)."""
+ADAPTATION_DOCS = (
+    "online noise adaptation from the innovations: none, auto (the recommended method: vb), matching (windowed "
+    "covariance matching) or vb (variational Bayes)",
+    "noise adaptation memory in landmark updates (forgetting factor 1 - 1/window)",
+    "factor on the stated odometry twist covariance (the starting value with noise_adaptation)",
+    "factor on the stated landmark covariances (the starting value of each model's with noise_adaptation)",
+    "a factor in (0, 1e6]")
+"""The doc lines of the four FilterParams fields (filter/params.py) and the scales' rule text."""
 
 AUTO_METHOD = "vb"
 """What ``auto`` means (chosen by the measurements in docs/eskf.md, "Noise adaptation")."""

@@ -25,11 +25,12 @@ from ..lie import GROUPS
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..sensors.stereo import StereoCamera
-from .adaptation import ADAPTATION_METHODS
+from .adaptation import ADAPTATION_DOCS as _AD, ADAPTATION_METHODS, SCALE, WINDOW
 from .calibration import CALIBRATION_NAMES
+from .imu import STANDARD_GRAVITY
 
 __all__ = ["FilterParams", "ParameterValueError", "FieldRule", "param_field", "schema", "check_field", "validate",
-           "bad", "numbers", "scalar", "choice", "pose_value", "pose_element", "initial_state"]
+           "bad", "numbers", "scalar", "choice", "pose_value", "pose_element", "initial_state", "IMU_MODELS"]
 
 Rule = Callable[[str, Any, Optional[str]], None]
 """A field's check: ``rule(name, value, mode)`` raises :class:`ParameterValueError`; ``mode`` (se2, se3 or None:
@@ -133,6 +134,37 @@ def _stereo_camera(name: str, value: Any, mode: Optional[str]) -> None:
             raise ParameterValueError(name, str(err).removeprefix("stereo_camera: ")) from None
 
 
+IMU_MODELS = ("imu", "gyro_odometry")
+"""The values of ``imu_model`` (:mod:`lie_estimation.filter.imu`)."""
+
+
+def _imu_model(name: str, value: Any, mode: Optional[str]) -> None:
+    choice(name, value, IMU_MODELS, optional=True)
+    need = {"imu": "se3", "gyro_odometry": "se2"}.get(value)
+    if need is not None and mode is not None and mode != need:
+        raise ParameterValueError(name, f"{value} needs mode {need}, got mode {mode}")
+
+
+def _flag(name: str, value: Any) -> None:
+    if not isinstance(value, (bool, np.bool_)):
+        raise bad(name, "true or false", value)
+
+
+def _count(name: str, value: Any, bounds: tuple) -> None:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or not (
+            bounds[0] <= value <= bounds[1]):
+        raise bad(name, f"an integer in [{bounds[0]}, {bounds[1]}]", value)
+
+
+_MAX_LANDMARKS = (0, 100_000)
+
+
+def _nonneg(unit: str) -> Rule:
+    def rule(name: str, value: Any, mode: Optional[str]) -> None:
+        scalar(name, value, f"a number >= 0 [{unit}]", 0.0)
+    return rule
+
+
 _NC = len(CALIBRATION_NAMES)
 _GATE = (0.0, 1.0)
 _LAG = (0.0, 3600.0)
@@ -163,17 +195,6 @@ def param_field(default: Any, rule: Optional[Rule], doc: str, *, choices: tuple 
                                                         "bounds": bounds})
 
 
-_ADAPTATION = ADAPTATION_METHODS
-_WINDOW = (10, 1000000)
-_SCALE = (0.0, 1e6)
-
-
-def _integer(name: str, value: Any, low: int, high: int) -> None:
-    """An integer (not a bool, not a float) in [low, high]."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or not low <= int(value) <= high:
-        raise bad(name, f"an integer in [{low}, {high}]", value)
-
-
 # ----------------------------------------------------------------------------------------------------------------
 # The table
 # ----------------------------------------------------------------------------------------------------------------
@@ -195,8 +216,10 @@ class FilterParams:
         is modelled as noise on those axes instead of being declared impossible by a zero variance.
     gate_probability: χ² gate of the landmark updates (1 or ``null`` disables it).
     lag: seconds a message may arrive late and still be applied in order.
-    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when there is none), ``identity``, or
-        explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
+    initial_pose: ``ground_truth`` (the first ground-truth pose; identity when there is none), ``identity``,
+        ``auto`` (found from the landmark readings by :mod:`lie_estimation.filter.global_init`: nothing is estimated
+        before the commit, and the filter re-initialises when it is lost, :mod:`lie_estimation.filter.auto_start`),
+        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3).
     initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for
         SE3), or one number for all.
     sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
@@ -224,20 +247,30 @@ class FilterParams:
         first-order Gauss-Markov state of time constant ``sensor_pose_tau``
         (:mod:`lie_estimation.filter.sensor_offset`). ``null``: off. Combines with every other key.
     sensor_pose_tau: that error's time constant [s] (> 0; the correlation over a lag Δ is exp(−Δ/τ)).
-    noise_adaptation: online estimation of the noise scales from the innovations alone
-        (:mod:`lie_estimation.filter.adaptation`; docs/eskf.md, "Noise adaptation"): ``none`` (the stated noise
-        times the two scales below, fixed), ``auto`` (the recommended method, today ``vb``), ``matching``
-        (windowed covariance matching) or ``vb`` (variational Bayes for the landmark noise, matching for the
-        odometry noise).
-    noise_adaptation_window: the adaptation's memory in landmark updates (forgetting factor 1 − 1/window).
-    odometry_noise_scale: the odometry twist covariance in use is this times the stated one (with adaptation, the
-        starting value).
-    landmark_noise_scale: the landmark reading covariance in use is this times the stated one, for every landmark
-        model (with adaptation, the starting value of each model's own scale).
     stereo_camera: the intrinsics ``{fu, fv, cu, cv, baseline}`` of a rectified pair for landmark clouds in the
         stereo pixel field set (``docs/bag_schema.md``), read by
         :class:`lie_estimation.sensors.stereo.StereoLandmarkModel`; ``sensor_extrinsic`` is then the left camera's
         optical frame. Required for such clouds, ignored otherwise.
+
+    IMU (``docs/eskf.md``, "IMU"; off by default, replay only: the node does not read an IMU yet).
+
+    imu_model: ``imu`` (mode se3: state Bundle(SE23, gyro bias, accel bias), the IMU drives the prediction and the
+        odometry is not used) or ``gyro_odometry`` (mode se2: wheel speed from the odometry, yaw rate from the
+        IMU's gyro, with a gyro bias state); ``null``: off (:mod:`lie_estimation.filter.imu`).
+    imu_gyro_noise_density, imu_accel_noise_density: white-noise densities (rad/s/√Hz, m/s²/√Hz), used when the
+        message gives no covariance (−1 in element 0, or all zero).
+    imu_gyro_bias_density, imu_accel_bias_density: bias random-walk densities (rad/s²/√Hz, m/s³/√Hz).
+    imu_gyro_bias_sigma, imu_accel_bias_sigma: prior σ of the biases (rad/s, m/s²); imu_velocity_sigma: prior σ of
+        the velocity (m/s, starting at rest).
+    imu_gravity: magnitude of gravity along −z of ``map`` (m/s²).
+    imu_extrinsic: base_link -> imu_link pose [x, y, z, qx, qy, qz, qw]; ``null``: the IMU is at base_link.
+    imu_max_gap: longest gap (s) between IMU readings bridged by one prediction; a longer gap is counted and
+        predicted over with the covariance inflated by the gap's length.
+    imu_gyro_limit, imu_accel_limit: a reading with a component at or beyond these magnitudes (rad/s, m/s²) is
+        saturated and rejected (counted).
+    imu_static_alignment: with ``imu``, take roll, pitch and the gyro bias from the first second of readings when
+        it is detected stationary (:func:`lie_estimation.filter.imu.static_alignment`; yaw stays the initial
+        pose's); otherwise, or when not stationary (a note says so), the priors.
     """
 
     mode: Optional[str] = param_field(
@@ -260,8 +293,9 @@ class FilterParams:
         0.5, lambda n, v, m: scalar(n, v, "a number of seconds in [0, 3600]", *_LAG),
         "seconds a message may arrive late and still be applied in order", bounds=_LAG)
     initial_pose: Any = param_field(
-        "ground_truth", lambda n, v, m: pose_value(n, v, m, ("ground_truth", "identity")),
-        "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity")
+        "ground_truth", lambda n, v, m: pose_value(n, v, m, ("ground_truth", "identity", "auto")),
+        "initial pose [x, y, theta] (se2) or [x, y, z, qx, qy, qz, qw] (se3); empty for the identity; auto: found "
+        "from the landmark readings (global initialisation)")
     initial_sigma: Any = param_field(
         (0.05, 0.05, 0.02), _initial_sigma,
         "standard deviations of the initial error in tangent order: 1 number, 3 (se2; for se3 spread as "
@@ -298,21 +332,59 @@ class FilterParams:
         None, _stereo_camera,
         "fu fv cu cv baseline of the rectified stereo pair (px px px px m) for landmark_model stereo; "
         "sensor_extrinsic is then the left camera's optical frame")
+    # live mapping (lie_estimation.filter.mapping, docs/mapping.md)
+    mapping: bool = param_field(
+        False, lambda n, v, m: _flag(n, v),
+        "live mapping: readings of ids not in the map add the landmark to the state (EKF-SLAM); false: unknown "
+        "ids are skipped")
+    max_landmarks: int = param_field(
+        500, lambda n, v, m: _count(n, v, _MAX_LANDMARKS),
+        "live mapping: most landmarks in the state; readings of new ids beyond it are refused (counted map_full)",
+        bounds=_MAX_LANDMARKS)
+    mapping_min_separation: float = param_field(
+        0.0, lambda n, v, m: scalar(n, v, "a distance >= 0 [m]", 0.0),
+        "live mapping: a new landmark closer than this (m) to another id's is counted too_close (still added); "
+        "0: off")
 
-    # noise adaptation (issue 19; lie_estimation/filter/adaptation.py)
-    noise_adaptation: str = param_field(
-        "none", None, "online noise adaptation from the innovations: none, auto (the recommended method: vb), "
-        "matching (windowed covariance matching) or vb (variational Bayes)", choices=_ADAPTATION)
-    noise_adaptation_window: int = param_field(
-        500, lambda n, v, m: _integer(n, v, *_WINDOW),
-        "noise adaptation memory in landmark updates (forgetting factor 1 - 1/window)", bounds=_WINDOW)
-    odometry_noise_scale: float = param_field(
-        1.0, lambda n, v, m: scalar(n, v, "a factor in (0, 1e6]", *_SCALE, open_low=True),
-        "factor on the stated odometry twist covariance (the starting value with noise_adaptation)", bounds=_SCALE)
-    landmark_noise_scale: float = param_field(
-        1.0, lambda n, v, m: scalar(n, v, "a factor in (0, 1e6]", *_SCALE, open_low=True),
-        "factor on the stated landmark covariances (the starting value with noise_adaptation)", bounds=_SCALE)
+    # --- IMU (docs/eskf.md, "IMU") ---------------------------------------------------------------------------
+    imu_model: Optional[str] = param_field(
+        None, lambda n, v, m: _imu_model(n, v, m),
+        "IMU process model: imu (se3, the IMU drives the prediction) or gyro_odometry (se2, wheel speed + gyro "
+        "yaw rate); null: off", choices=IMU_MODELS)
+    imu_gyro_noise_density: float = param_field(
+        1e-3, _nonneg("rad/s/sqrt(Hz)"), "gyro white-noise density (rad/s/sqrt(Hz)) when a message has none")
+    imu_accel_noise_density: float = param_field(
+        1e-2, _nonneg("m/s^2/sqrt(Hz)"), "accelerometer white-noise density (m/s^2/sqrt(Hz)) when a message has none")
+    imu_gyro_bias_density: float = param_field(
+        1e-5, _nonneg("rad/s^2/sqrt(Hz)"), "gyro bias random-walk density (rad/s^2/sqrt(Hz))")
+    imu_accel_bias_density: float = param_field(
+        1e-4, _nonneg("m/s^3/sqrt(Hz)"), "accelerometer bias random-walk density (m/s^3/sqrt(Hz))")
+    imu_gyro_bias_sigma: float = param_field(1e-2, _nonneg("rad/s"), "prior sigma of the gyro bias (rad/s)")
+    imu_accel_bias_sigma: float = param_field(1e-1, _nonneg("m/s^2"), "prior sigma of the accelerometer bias (m/s^2)")
+    imu_velocity_sigma: float = param_field(0.1, _nonneg("m/s"), "prior sigma of the initial velocity (m/s; imu)")
+    imu_gravity: float = param_field(
+        STANDARD_GRAVITY, lambda n, v, m: scalar(n, v, "a magnitude > 0 [m/s^2]", 0.0, open_low=True),
+        "gravity (m/s^2) along -z of map")
+    imu_extrinsic: Any = param_field(
+        None, lambda n, v, m: None if v is None else pose_value(n, v, "se3"),
+        "base_link->imu_link pose [x, y, z, qx, qy, qz, qw]; null: the IMU is at base_link")
+    imu_max_gap: float = param_field(
+        0.1, lambda n, v, m: scalar(n, v, "a number of seconds > 0", 0.0, open_low=True),
+        "longest IMU gap (s) bridged as usual; longer gaps are counted and their covariance inflated")
+    imu_gyro_limit: float = param_field(
+        35.0, lambda n, v, m: scalar(n, v, "a rate > 0 [rad/s]", 0.0, open_low=True),
+        "gyro saturation (rad/s): a reading at or beyond it is rejected")
+    imu_accel_limit: float = param_field(
+        160.0, lambda n, v, m: scalar(n, v, "an acceleration > 0 [m/s^2]", 0.0, open_low=True),
+        "accelerometer saturation (m/s^2): a reading at or beyond it is rejected")
+    imu_static_alignment: bool = param_field(
+        False, lambda n, v, m: _flag(n, v),
+        "imu: roll, pitch and gyro bias from the first second if stationary (detected); false: the priors")
 
+    noise_adaptation: str = param_field("none", None, _AD[0], choices=ADAPTATION_METHODS)  # issue 19: adaptation.py
+    noise_adaptation_window: int = param_field(500, lambda n, v, m: _count(n, v, WINDOW), _AD[1], bounds=WINDOW)
+    odometry_noise_scale: float = param_field(1.0, lambda n, v, m: scalar(n, v, _AD[4], *SCALE, True), _AD[2])
+    landmark_noise_scale: float = param_field(1.0, lambda n, v, m: scalar(n, v, _AD[4], *SCALE, True), _AD[3])
     CHECK_ORDER: ClassVar[tuple] = ()
     """The order in which the fields are checked (the first bad one is reported); empty: declaration order."""
 
@@ -382,6 +454,9 @@ def validate(p: FilterParams) -> None:
         rules[name](name, getattr(p, name), p.mode)
     if p.twist_bias_sigma is not None and p.calibrated:
         raise ParameterValueError("twist_bias_sigma", "cannot be combined with the self-calibration keys")
+    if p.imu_model is not None and (p.calibrated or p.twist_bias_sigma is not None or p.sensor_pose_sigma is not None):
+        raise ParameterValueError("imu_model", "cannot be combined with the self-calibration, twist bias or sensor "
+                                  "pose keys")
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -408,10 +483,11 @@ def initial_state(group: type, params: FilterParams, ground_truth: Any) -> tuple
     if isinstance(params.initial_pose, str):
         if params.initial_pose == "ground_truth":
             X0 = ground_truth.poses[0] if ground_truth is not None and len(ground_truth) else group.identity()
-        elif params.initial_pose == "identity":
+        elif params.initial_pose in ("identity", "auto"):  # auto: the identity is a placeholder until the commit
             X0 = group.identity()
         else:
-            raise ValueError(f"initial_pose must be 'ground_truth', 'identity' or a pose, got {params.initial_pose!r}")
+            raise ValueError(f"initial_pose must be 'ground_truth', 'identity', 'auto' or a pose, "
+                             f"got {params.initial_pose!r}")
     else:
         X0 = pose_element(group, params.initial_pose, "initial_pose")
     sigma = np.asarray(params.initial_sigma, dtype=np.float64).reshape(-1)

@@ -25,6 +25,7 @@ from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
 from ..filter.adaptation import noise_summary
 from ..filter.assembly import calibration_estimate, make_filter
+from ..filter.auto_start import describe_start, make_auto_filter
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..io import bagio
@@ -33,9 +34,11 @@ from ..io.clouds import decode_landmarks
 from ..io.messages import MessageError, MessageTypes, pose_from_message, pose_with_covariance_stamped
 from ..lie.bundle import Bundle
 from ..lie.se2 import SE2
+from ..lie.se23 import SE23
 from ..lie.se3 import SE3
 from ..sensors.base import model_for_field_set
 from ..sensors.landmarks import LandmarkMap
+from .imu_inputs import alignment_of, imu_events, imu_notes
 from .inputs import bag_landmark_dimension, choose_group, cloud_dimension
 from .params import InputMismatchError, ReplayParams
 
@@ -99,13 +102,14 @@ def read_bag(
     bag = bagio.open_bag(path)
     with bag:
         topics = bag.topics
-        if params.odom_topic not in topics:
+        imu_only = params.imu_model == "imu"  # the IMU drives the prediction: no odometry needed (imu_inputs.py)
+        if params.odom_topic not in topics and not imu_only:
             raise ValueError(f"{path}: required topic {params.odom_topic} not in the bag (it has: {_have(topics)})"
                              + (f"; {bag.truncation}" if bag.truncation else ""))
         use_landmarks = landmark_map is not None and params.landmarks_topic in topics
         if landmark_map is None:
             landmark_map = LandmarkMap([], dim=group.dim)
-        odom_type = topics[params.odom_topic].msgtype
+        odom_type = topics[params.odom_topic].msgtype if params.odom_topic in topics else bagio.ODOMETRY
         if odom_type not in (bagio.ODOMETRY, bagio.TWIST_WITH_COVARIANCE_STAMPED, bagio.TWIST_STAMPED):
             raise ValueError(f"{path}: {params.odom_topic} has type {odom_type}, not an odometry or twist message")
         default_cov = None if params.twist_covariance is None else np.diag(params.twist_covariance)
@@ -114,7 +118,8 @@ def read_bag(
         decode_twist = bagio.TwistDecoder(odom_type, default_cov)
         gt_topic = params.ground_truth_topic if params.ground_truth_topic in topics else None
         gt_type = topics[gt_topic].msgtype if gt_topic else None
-        wanted = ([params.odom_topic] + ([params.landmarks_topic] if use_landmarks else [])
+        wanted = ([params.odom_topic] * (params.odom_topic in topics)
+                  + ([params.landmarks_topic] if use_landmarks else [])
                   + ([gt_topic] if gt_topic else []))
         counts = {"odometry": 0, "landmark_messages": 0, "ground_truth": 0, "malformed": 0,
                   "malformed_odometry": 0, "malformed_landmarks": 0, "malformed_ground_truth": 0}
@@ -176,6 +181,9 @@ def read_bag(
                 counts["malformed_" + ("odometry" if raw.topic == params.odom_topic else
                                        "landmarks" if raw.topic == params.landmarks_topic else "ground_truth")] += 1
         truncation = bag.truncation
+    if params.imu_model is not None:  # the IMU's predictions in place of the odometry's (pipelines/imu_inputs.py)
+        events, imu_counts = imu_events(path, params, events)
+        counts.update(imu_counts)
     ground_truth = None
     if gt_stamps:
         stamps = np.asarray(gt_stamps, dtype=np.int64)
@@ -241,7 +249,12 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
                     nis_dofs.append(c.dof)
     stamps = [e.stamp_ns for e in out]
     group = timeline.eskf.group
-    if issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
+    if issubclass(group, Bundle) and group.types[0] is SE23:  # the IMU filter: the SE3 pose of the extended pose
+        group, idx = SE3, [0, 1, 2, 6, 7, 8]
+        if out:
+            poses = SE3(np.stack([e.X.elements[0].params[:7] for e in out]))
+            covs = np.stack([e.P[np.ix_(idx, idx)] for e in out])
+    elif issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
         group = group.types[0]
         k = group.DoF
         if out:
@@ -302,6 +315,12 @@ class ReplayResult:
     """Lines the report must show first (dead reckoning, a truncated bag)."""
     rejections: dict = dataclasses.field(default_factory=dict)
     """:func:`rejection_summary` of the run."""
+    filter: Any = None
+    """The filter at the end of the run (with ``mapping``, a :class:`~lie_estimation.filter.mapping.MappingFilter`
+    holding the landmarks it built)."""
+    start: dict = dataclasses.field(default_factory=dict)
+    """How the run started (:func:`lie_estimation.filter.auto_start.describe_start`): ``start`` and, for ``auto``,
+    ``commit_time_s``, ``relocalisations``, the lost and recovery times."""
 
 
 def rejection_summary(bag: BagEvents, counters: dict) -> dict:
@@ -356,6 +375,8 @@ def replay(
     t0 = time.perf_counter()  # after the map: its loading is not part of the messages/s
     cloud = bag_landmark_dimension(bag_path, params)
     group = choose_group(params, landmark_map, map_path, cloud, params.landmarks_topic)
+    if params.mapping and landmark_map is None:  # live mapping from nothing: every landmark is new
+        landmark_map = LandmarkMap([], dim=group.dim)
     bag = read_bag(bag_path, landmark_map, params, group, progress)
     notes: list = []
     if bag.truncation:
@@ -367,9 +388,9 @@ def replay(
         notes.append(f"dead reckoning: {why}; the estimate is the odometry integrated from the initial pose")
         if landmark_map is None:
             landmark_map = LandmarkMap([], dim=group.dim)
-    if bag.counts["odometry"] == 0:
+    if bag.counts["odometry"] == 0 and not (params.imu_model == "imu" and bag.counts.get("imu")):
         raise ValueError(f"{bag_path}: no valid odometry message on {params.odom_topic}")
-    if bag.unknown_ids:
+    if bag.unknown_ids and not params.mapping:
         ids = sorted(bag.unknown_ids)
         shown = ", ".join(map(str, ids[:10])) + (" ..." if len(ids) > 10 else "")
         raise ValueError(
@@ -384,10 +405,32 @@ def replay(
         )
     X0, P0 = initial_state(group, params, bag.ground_truth)
     model = model_for_field_set(bag.field_set)
-    run = run_filter(bag.events, make_filter(group, params, landmark_map, X0, P0, model=model, monitor=True),
-                     progress)
-    dr = dead_reckoning(bag.events, X0, group)
+    alignment = None
+    notes += imu_notes(bag.counts) if params.imu_model is not None else []
+    if params.imu_model == "imu" and params.imu_static_alignment:  # docs/eskf.md, "IMU"
+        alignment = alignment_of(bag.events, params)
+        notes.append("static alignment: " + ("no stationary first second, the priors are used" if alignment is None
+                                              else f"roll {alignment.roll:.4f}, pitch {alignment.pitch:.4f} rad and "
+                                              f"the gyro bias from {alignment.n} readings"))
+    auto = params.initial_pose == "auto"
+    timeline = (make_auto_filter(group, params, landmark_map, model) if auto
+                else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment,
+                                 monitor=True))
+    run = run_filter(bag.events, timeline, progress)
+    start_line, start_info = describe_start(params.initial_pose, timeline,
+                                            bag.events[0].stamp_ns if bag.events else None)
+    notes.append(start_line)
+    if params.imu_model is not None:  # IMU events: no twists to dead-reckon
+        dr = None
+    elif auto and len(run.estimates):  # dead reckoning from the commit: the same start as the estimate
+        t_c = int(run.estimates.stamps[0])
+        dr = dead_reckoning([e for e in bag.events if e.stamp_ns >= t_c], run.estimates.poses[0], group)
+    else:
+        dr = dead_reckoning(bag.events, X0, group)
     counters = dict(run.counters)
+    counters.update({k: v for k, v in start_info.items() if isinstance(v, (int, float)) and k != "start"})
+    if params.mapping:  # live mapping's counters and the landmarks it holds (lie_estimation.filter.mapping)
+        counters.update(timeline.eskf.counts, landmarks_in_state=len(timeline.eskf.landmark_ids))
     counters["malformed_messages"] = bag.counts["malformed"]
     total = time.perf_counter() - t0
     report = evaluate(
@@ -396,7 +439,7 @@ def replay(
         messages=bag.messages, run_time=total,
     )
     return ReplayResult(params, group, landmark_map, bag, run, dr, report, total, not bag.landmarks_read, notes,
-                        rejection_summary(bag, run.counters))
+                        rejection_summary(bag, run.counters), timeline.eskf, start_info)
 
 
 def write_output(result: ReplayResult, bag_path: str | Path, out_path: str | Path, overwrite: bool = True) -> None:

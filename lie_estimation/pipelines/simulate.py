@@ -55,11 +55,16 @@ from ..lie import GROUPS
 from ..lie.kernels import PORTABLE as _P
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
+from ..filter.association import NO_ID
+from .kidnap import Kidnap, kidnap_truth
+from .sim_clutter import with_clutter
 from .scenarios import SCENARIOS, norm, portable_exp, portable_log, true_trajectory
 
-__all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "LandmarkObservation", "Simulation", "simulate", "map_yaml"]
+__all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "IdlessSimulationConfig", "LandmarkObservation", "Simulation",
+           "simulate", "map_yaml"]
 
-_STREAMS = ("layout", "motion", "odometry", "landmark_noise", "outliers", "dropout", "odom_dropout", "unmapped")
+_STREAMS = ("layout", "motion", "odometry", "landmark_noise", "outliers", "dropout", "odom_dropout", "unmapped",
+            "clutter")  # spawned children depend on their index only: appending leaves the others' draws alone
 
 
 @dataclass(frozen=True)
@@ -178,6 +183,22 @@ class SimulationConfig:
         return int(round(self.duration * self.odom_rate))
 
 
+@dataclass(frozen=True)
+class IdlessSimulationConfig(SimulationConfig):
+    """A :class:`SimulationConfig` with the id-less and clutter options (docs/mapping.md). A subclass, so that every
+    plain config, its draws and its bag (whose provenance is ``asdict`` of the config) are as they always were."""
+
+    clutter: float = 0.0
+    """False readings per message, as a fraction of its true ones (Poisson mean), uniform in range and field of
+    view, isotropic nominal noise, id NO_ID; appended after the true readings."""
+    no_ids: bool = False
+    """Write every reading's id as NO_ID (2³²−1: a reading without id); the truth stays in ``readings``."""
+
+    def validate(self) -> None:
+        super().validate()
+        if not (math.isfinite(self.clutter) and 0.0 <= self.clutter <= 10.0):
+            raise ValueError(f"clutter must be in [0, 10] (false readings per true reading), got {self.clutter}")
+
 @dataclass
 class LandmarkObservation:
     """One landmark reading as simulated (``published`` False if it was dropped)."""
@@ -190,6 +211,8 @@ class LandmarkObservation:
     covariances: np.ndarray
     outlier: np.ndarray
     published: bool
+    clutter: int = 0
+    """How many of the last readings are clutter (false readings, id NO_ID)."""
 
 
 @dataclass
@@ -215,6 +238,8 @@ class Simulation:
     mapped: np.ndarray
     """(M,) bool: the landmark is written to the map YAML."""
     readings: list[LandmarkObservation] = field(default_factory=list)
+    kidnap: Kidnap | None = None
+    """The kidnap applied to the true poses (:mod:`lie_estimation.pipelines.kidnap`), None without one."""
 
     def map_dict(self) -> dict:
         """The map YAML content: ``frame_id: map`` and the mapped landmarks."""
@@ -261,11 +286,12 @@ class Simulation:
         for r in self.readings:
             if not r.published:
                 continue
+            rids = np.full(len(r.ids), NO_ID, dtype=np.uint32) if getattr(cfg, "no_ids", False) else r.ids
             if cfg.landmark_covariance == "full":
-                msg = clouds.landmark_cloud(r.ids, r.points, r.covariances, stamp_ns=r.stamp_ns, types=types)
+                msg = clouds.landmark_cloud(rids, r.points, r.covariances, stamp_ns=r.stamp_ns, types=types)
             else:
                 msg = clouds.landmark_cloud(
-                    r.ids, r.points, sigma=cfg.landmark_sigma, stamp_ns=r.stamp_ns, types=types
+                    rids, r.points, sigma=cfg.landmark_sigma, stamp_ns=r.stamp_ns, types=types
                 )
             data = ser(msg, bagio.POINT_CLOUD2)
             events.append((r.log_time_ns, 2, seq, bagio.LANDMARKS_TOPIC, bagio.POINT_CLOUD2, data))
@@ -277,6 +303,8 @@ class Simulation:
             w.add_topic(bagio.LANDMARKS_TOPIC, bagio.POINT_CLOUD2)
             w.add_topic(bagio.GROUND_TRUTH_TOPIC, bagio.POSE_STAMPED)
             w.set_custom_data("localisation.simulate", json.dumps(dataclasses.asdict(cfg), sort_keys=True))
+            if self.kidnap is not None:
+                w.set_custom_data("localisation.simulate.kidnap", json.dumps(dataclasses.asdict(self.kidnap)))
             for t, _, _, topic, msgtype, data in events:
                 w.write_raw(topic, t, data, msgtype)
             return dict(w.counts)
@@ -349,8 +377,9 @@ def _landmark_field(cfg: SimulationConfig, G: type, truth: Any, rng: np.random.G
     return np.round(pts, 4) + 0.0
 
 
-def simulate(config: SimulationConfig) -> Simulation:
-    """Run a scenario; deterministic for a given config (including its seed)."""
+def simulate(config: SimulationConfig, kidnap: Kidnap | None = None) -> Simulation:
+    """Run a scenario; deterministic for a given config (including its seed). ``kidnap`` (off by default) moves the
+    true pose at its time without the odometry showing it (:mod:`lie_estimation.pipelines.kidnap`)."""
     cfg = config
     cfg.validate()
     G = GROUPS[cfg.group]
@@ -387,6 +416,8 @@ def simulate(config: SimulationConfig) -> Simulation:
     odom_published = streams["odom_dropout"].random(n + 1) >= cfg.odom_dropout
     odom_published[0] = True  # the anchor: without it a filter cannot know the first interval
     gt_ticks = k[:: cfg._ratio(cfg.ground_truth_rate or rate, "ground_truth_rate")]
+    if kidnap is not None:  # after the odometry, which does not see the jump; no random draw
+        truth = kidnap_truth(G, truth, t, kidnap.validated(cfg.duration))
 
     positions = _landmark_field(cfg, G, truth, streams["layout"])
     m = len(positions)
@@ -435,16 +466,18 @@ def simulate(config: SimulationConfig) -> Simulation:
             dirs = out_dir[idx][outlier]
             dirs /= norm(dirs)[:, None]
             y[outlier] = pv[outlier] + cfg.outlier_magnitude * dirs
+        rids, y, R, outlier, n_clutter = with_clutter(cfg, d, ids[idx], y, R, outlier, st, streams["clutter"])
         readings.append(
             LandmarkObservation(
                 stamp_ns=int(stamps[tick]),
                 log_time_ns=int(stamps[tick]) + latency,
                 tick=tick,
-                ids=ids[idx],
+                ids=rids,
                 points=y,
                 covariances=R,
                 outlier=outlier,
                 published=published,
+                clutter=n_clutter,
             )
         )
 
@@ -463,4 +496,5 @@ def simulate(config: SimulationConfig) -> Simulation:
         landmark_positions=positions,
         mapped=mapped,
         readings=readings,
+        kidnap=kidnap,
     )

@@ -30,13 +30,14 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..filter.assembly import make_filter
+from ..filter.auto_start import make_auto_filter
 from ..filter.process import twist_to_tangent
 from ..sensors.landmarks import LandmarkMap
 from ..lie import GROUPS
 from ..filter.params import initial_state, pose_element
 from ..sensors.base import landmark_model_class, model_for_field_set
-from ..sensors.polar import polar_to_cartesian
-from ..sensors.stereo import StereoCamera, triangulate
+from ..sensors.stereo import StereoCamera
+from ..filter.registration import point_form, spread, weighted_kabsch
 from .params import ReplayParams
 from .inputs import bag_landmark_dimension, choose_group
 from .replay import read_bag, run_filter
@@ -54,6 +55,10 @@ from ..smoothing.solver import Linearization, SolverOptions, SolverResult, margi
 __all__ = ["SmoothResult", "build_graph", "smooth_bag", "pose_marginals", "register_poses"]
 
 BIAS_PRIOR_SIGMA = 10.0
+PARTIAL_PRIOR_SIGMA = 100.0
+"""σ (tangent units) of the first pose's prior when a partial map's landmarks anchor the frame (``partial``)."""
+AUTO_PRIOR_SIGMA = (100.0, np.pi)
+"""Position [m] and angle [rad] σ of the first pose's prior with ``initial_pose: auto`` (:func:`_auto_prior`)."""
 BATCHED_MODELS = ("cartesian", "polar", "stereo")
 """The landmark models with batched analytic factors (:mod:`lie_estimation.smoothing.factors`); any other
 registered model is smoothed through :class:`~lie_estimation.smoothing.model_factors.ModelLandmarkFactors`."""
@@ -74,6 +79,8 @@ class SmoothResult:
     counts: dict
     messages: int
     total_time: float
+    graph: Optional[Graph] = None
+    """The optimised graph (poses ("x", i), landmarks ("b", id)), e.g. for landmark marginals (mapping)."""
 
 
 def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
@@ -92,8 +99,8 @@ def _covariances(covs: Any, k: int, dim: int) -> np.ndarray:
 def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], X0: Any, P0: np.ndarray,
                 noise: str = "sample", calibrate: bool = False,
                 initial: Optional[Trajectory] = None, *, extrinsic: Any = None, polar: bool = False,
-                anchors: Optional[Trajectory] = None, stereo: Any = None, model: Any = None
-                ) -> tuple[Graph, np.ndarray, dict]:
+                anchors: Optional[Trajectory] = None, stereo: Any = None, model: Any = None,
+                partial: bool = False) -> tuple[Graph, np.ndarray, dict]:
     """The smoothing graph of a bag's events; returns (graph, node stamps, info) with the poses keyed ("x", i),
     landmarks ("b", id), the bias "c".
 
@@ -104,7 +111,8 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
     ``stereo`` (a :class:`~lie_estimation.sensors.stereo.StereoCamera` or its mapping) that they are stereo pixels
     (ul, vl, ur, vr) of that camera (:class:`StereoLandmarkFactors`). ``model`` (a registered landmark model,
     :mod:`lie_estimation.sensors.base`) says that they are that model's measurements (:class:`ModelLandmarkFactors`,
-    landmarks of the map only; readings the model finds invalid are dropped).
+    landmarks of the map only; readings the model finds invalid are dropped). With ``partial`` the map may miss
+    some of the ids seen: those are estimated like landmarks without a map, the map's ones stay fixed.
     """
     if stereo is not None and polar:
         raise ValueError("polar and stereo readings are exclusive")
@@ -182,21 +190,26 @@ def build_graph(group: type, events: list, landmark_map: Optional[LandmarkMap], 
             ok &= np.array([model.valid(y) for y in ys.tolist()], dtype=bool)
         L = Rn.of(dim)
         seen = sorted({b[1] for b in bk})
-        if landmark_map is not None and len(landmark_map):
-            missing = [j for j in seen if j not in landmark_map]
-            if missing:
-                raise ValueError(f"the map is missing landmark id(s) seen in the bag: {missing[:10]}")
-            g.add_variables([("b", j) for j in seen], L(np.array([landmark_map[j] for j in seen])), fixed=True)
-        else:
+        mapped = landmark_map is not None and len(landmark_map) > 0
+        known = {j for j in seen if j in landmark_map} if mapped else set()
+        missing = [j for j in seen if j not in known]
+        if mapped and missing and not partial:
+            raise ValueError(f"the map is missing landmark id(s) seen in the bag: {missing[:10]}")
+        if known:
+            fixed = sorted(known)
+            g.add_variables([("b", j) for j in fixed], L(np.array([landmark_map[j] for j in fixed])), fixed=True)
+        if len(known) < len(seen):
             # first observation through the initial pose as the landmark's initial guess
             body = _body_points(group, ys, extrinsic, polar, stereo)
             first = {}
             for p, b, y, good in zip(pi, bk, body, ok):
-                if good and b not in first:
+                if good and b not in first and b[1] not in known:
                     first[b] = group(P[p[1]]).act(y)
             keys = sorted(first, key=lambda b: b[1])
             g.add_variables(keys, L(np.array([first[b] for b in keys])))
             info["estimated_landmarks"] = len(keys)
+            # a landmark with no valid reading has no variable: drop its (invalid) readings' keys
+            ok &= np.array([b[1] in known or b in first for b in bk], dtype=bool)
         sel = np.flatnonzero(ok)
         S = _sensor_pose(group, extrinsic)
         if model is not None:
@@ -227,13 +240,11 @@ def _sensor_pose(group: type, extrinsic: Any) -> Optional[LieGroup]:
 
 def _sensor_points(ys: np.ndarray, C: np.ndarray, polar: bool, stereo: Any) -> tuple[np.ndarray, np.ndarray]:
     """Readings (k, m) with covariances (k, m, m) as sensor-frame points (k, dim) with first-order covariances:
-    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are."""
+    polar → Cartesian, stereo pixels → triangulated (their diagonal variances), Cartesian as they are
+    (:func:`lie_estimation.filter.registration.point_form`)."""
     if stereo is not None:
-        return triangulate(ys, StereoCamera.from_mapping(stereo), np.diagonal(C, axis1=-2, axis2=-1))
-    if polar:
-        q, J = polar_to_cartesian(ys)
-        return q, J @ C @ np.swapaxes(J, -1, -2)
-    return np.asarray(ys, dtype=np.float64), C
+        return point_form("stereo", ys, C, StereoCamera.from_mapping(stereo))
+    return point_form("polar" if polar else "cartesian", ys, C)
 
 
 def _body_points(group: type, ys: np.ndarray, extrinsic: Any, polar: bool, stereo: Any = None) -> np.ndarray:
@@ -280,17 +291,11 @@ def register_poses(group: type, events: list, landmark_map: LandmarkMap, extrins
             q = S.act(q)
         b = np.array([landmark_map[int(j)] for j in ids[keep]])
         w = 1.0 / np.maximum(np.trace(C, axis1=1, axis2=2), 1e-12)
-        w = w / w.sum()
-        qm, bm = w @ q, w @ b
-        qc, bc = q - qm, b - bm
-        if np.linalg.svd(qc, compute_uv=False)[d - 2] / np.sqrt(len(q)) < min_spread:
+        if spread(q, w) < min_spread:
             continue  # 2D: points (nearly) coincident; 3D: (nearly) on one line: the rotation is undetermined
-        U, _, Vt = np.linalg.svd((qc * w[:, None]).T @ bc)
-        D = np.eye(d)
-        D[-1, -1] = np.sign(np.linalg.det(Vt.T @ U.T))
-        R = Vt.T @ D @ U.T
+        R, t = weighted_kabsch(q, b, w)
         M = np.eye(d + 1)
-        M[:d, :d], M[:d, d] = R, bm - R @ qm
+        M[:d, :d], M[:d, d] = R, t
         stamps.append(int(e.stamp_ns))
         mats.append(M)
     if not stamps:
@@ -376,13 +381,31 @@ def _tridiagonal_marginals(T: Any, d: int) -> np.ndarray:
     return S
 
 
+def _auto_prior(group: type, params: ReplayParams, landmark_map: Optional[LandmarkMap], events: list,
+                model: str) -> tuple:
+    """The first pose's prior for ``initial_pose: auto``: the mean is the global initialisation's committed pose
+    (:func:`~lie_estimation.filter.auto_start.make_auto_filter`, the replay's code path), the covariance wide
+    (σ 100 m, π rad: the landmarks, not the prior, fix the trajectory; the commit is some readings later than
+    the first node)."""
+    if landmark_map is None:
+        raise ValueError("initial_pose auto finds the pose from the landmark readings: it needs a landmark map")
+    est = run_filter(events, make_auto_filter(group, params, landmark_map, model)).estimates
+    if not len(est):
+        raise ValueError("initial_pose auto: the readings never determined the pose; give initial_pose")
+    sigma = np.array([AUTO_PRIOR_SIGMA[0]] * group.dim + [AUTO_PRIOR_SIGMA[1]] * (group.DoF - group.dim))
+    return est.poses[0], np.diag(sigma**2)
+
+
 def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[ReplayParams] = None,
                calibrate: bool = False, options: Optional[SolverOptions] = None, mode: Optional[str] = None,
-               callback: Any = None) -> SmoothResult:
+               callback: Any = None, partial: bool = False, relabel: Any = None) -> SmoothResult:
     """Read a bag, smooth it, and evaluate the result like ``replay`` (:func:`lie_estimation.eval.metrics.evaluate`).
 
     ``map_path`` a map YAML or LandmarkMap (landmarks fixed), or None to estimate the landmarks (then ``mode``
-    or ``params.mode`` gives the group).
+    or ``params.mode`` gives the group). With ``partial`` the map may miss ids of the bag: those landmarks are
+    estimated, the map's ones anchor the frame; the prior on the first pose is then weakened to
+    :data:`PARTIAL_PRIOR_SIGMA` so that it does not compete with them. ``relabel(events, group, X0, P0, map, model)``,
+    if given, returns the events to smooth in place of the bag's (the id-less readings given ids: mapping).
     """
     t0 = time.perf_counter()
     params = params or ReplayParams()
@@ -415,6 +438,12 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             raise ValueError(_no_map_message(name))
         model = landmark_model_class(name).from_params(group, params, landmark_map, extrinsic)
     X0, P0 = initial_state(group, params, bag.ground_truth)
+    if params.initial_pose == "auto":
+        X0, P0 = _auto_prior(group, params, landmark_map, bag.events, name)
+    if partial and landmark_map is not None:
+        P0 = np.eye(group.DoF) * PARTIAL_PRIOR_SIGMA**2
+    if relabel is not None:
+        bag = dataclasses.replace(bag, events=relabel(bag.events, group, X0, P0, landmark_map, name))
     initial = anchors = None
     if model is not None:
         # register_poses knows the built-in readings only: the filter's run through the model is the start
@@ -430,7 +459,7 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
             initial = run_filter(bag.events, eskf).estimates
     graph, stamps, info = build_graph(group, bag.events, landmark_map, X0, P0, params.noise, calibrate, initial,
                                       extrinsic=extrinsic, polar=bag.polar, anchors=anchors, stereo=stereo,
-                                      model=model)
+                                      model=model, partial=partial)
     res = optimize(graph, options or SolverOptions(), callback=callback)
     poses = [("x", i) for i in range(len(stamps))]
     if landmark_map is None:
@@ -452,4 +481,4 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     report = evaluate(est, bag.ground_truth, max_dt=params.max_dt, rpe_distance=params.rpe_distance,
                       alignment=params.alignment, counters=counters, messages=bag.messages, run_time=total)
     return SmoothResult(group, est, bag.ground_truth, landmarks, bias, bias_cov, res, report, bag.counts,
-                        bag.messages, total)
+                        bag.messages, total, graph)
