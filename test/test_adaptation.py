@@ -175,3 +175,17 @@ def test_parameter_errors_name_the_key(key, value, words):
     with pytest.raises(ParameterValueError) as err:
         FilterParams(**{key: value})
     assert err.value.name == key and words in err.value.problem
+
+
+def test_the_3d_whitening_on_floats_is_numpy_s_cholesky():
+    """The monitor's normalised 3D innovation Lᵀz (Z⁻¹ = L Lᵀ) on floats equals numpy's; not PD gives None."""
+    from lie_estimation.filter.adaptation import _whitened3
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        A = rng.normal(size=(3, 3))
+        Zi = A @ A.T + 1e-3 * np.eye(3)
+        z = rng.normal(size=3)
+        np.testing.assert_allclose(_whitened3(z, Zi), np.linalg.cholesky(Zi).T @ z, rtol=1e-9, atol=1e-12)
+    assert _whitened3(np.ones(3), -np.eye(3)) is None
+    assert _whitened3(np.ones(3), np.diag([1.0, 1.0, 0.0])) is None

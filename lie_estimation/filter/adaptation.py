@@ -262,14 +262,16 @@ class NoiseAdaptationMixin:
     # --- the hooks -----------------------------------------------------------------------------------------------
     def _observe(self, z: np.ndarray, Zi: np.ndarray, R: np.ndarray, d2: float) -> None:
         """Generic update: z (m,), Z⁻¹ (m, m), R (m, m), d²."""
-        w = Zi @ z
-        try:
-            u = (np.linalg.cholesky(Zi).T @ z).tolist()
-        except np.linalg.LinAlgError:
-            return
+        u = _whitened3(z, Zi) if z.shape[0] == 3 else None
+        if u is None:
+            try:
+                u = (np.linalg.cholesky(Zi).T @ z).tolist()
+            except np.linalg.LinAlgError:
+                return
         self.whiteness.observe(self._sensor, d2, u)
         est = self.estimator
         if est is not None:
+            w = Zi @ z
             q, s = self._used
             est.observe(self._sensor, z.shape[0], d2, float(w @ R @ w), float(np.sum(Zi * R)), q, s)
             self._q_scale = est.q
@@ -288,6 +290,26 @@ class NoiseAdaptationMixin:
             est.observe(self._sensor, 2, d2, w0 * (r00 * w0 + r01 * w1) + w1 * (r01 * w0 + r11 * w1),
                         i00 * r00 + 2.0 * i01 * r01 + i11 * r11, q, s)
             self._q_scale = est.q  # what the scalar prediction reads
+
+
+def _whitened3(z: np.ndarray, Zi: np.ndarray) -> Optional[list]:
+    """Lᵀz for Z⁻¹ = L Lᵀ (Cholesky, L lower) of a 3x3 Z⁻¹, on floats: the 3D update's normalised innovation at a
+    tenth of numpy's Cholesky call (every replay runs the monitor). None if Z⁻¹ is not positive definite."""
+    (a00, a01, a02), (_, a11, a12), (_, _, a22) = Zi.tolist()
+    z0, z1, z2 = z.tolist()
+    if not a00 > 0.0:
+        return None
+    l00 = math.sqrt(a00)
+    l10, l20 = a01 / l00, a02 / l00
+    d1 = a11 - l10 * l10
+    if not d1 > 0.0:
+        return None
+    l11 = math.sqrt(d1)
+    l21 = (a12 - l20 * l10) / l11
+    d2 = a22 - l20 * l20 - l21 * l21
+    if not d2 > 0.0:
+        return None
+    return [l00 * z0 + l10 * z1 + l20 * z2, l11 * z1 + l21 * z2, math.sqrt(d2) * z2]
 
 
 def noise_summary(eskf: Any) -> Optional[dict]:
