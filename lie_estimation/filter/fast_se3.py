@@ -27,7 +27,7 @@ from ..sensors.cartesian import CartesianLandmarkModel
 from ..sensors.landmarks import LandmarkMap
 from .eskf import ESKF, Correction, FilterState
 from .linalg import inverse_pd, isfinite, landmark_inputs, new_tuple, psd, readonly
-from .process import NOISE_MODELS, BodyTwistModel
+from .process import BodyTwistModel, noise_scale
 
 __all__ = ["FastSE3ESKF"]
 
@@ -104,12 +104,7 @@ class FastSE3ESKF(ESKF):
         dt = float(dt)
         if not dt >= 0.0 or not isfinite(dt):
             raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
-        if noise == "density":
-            sc = dt
-        elif noise == "sample":
-            sc = dt * (dt if interval is None else float(interval))
-        else:
-            raise ValueError(f"noise must be one of {NOISE_MODELS}, got {noise!r}")
+        sc = noise_scale(noise, dt, interval)
         t = twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)
         if t.size != 6:
             raise ValueError(f"twist for SE3 must have 6 entries, got {t.shape}")
