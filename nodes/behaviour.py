@@ -166,7 +166,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
                 self.timeline = make_auto_filter(cfg.group, cfg.replay_params, cfg.landmark_map, cfg.landmark_model)
             else:
                 self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
-                                            model=cfg.landmark_model)
+                                            model=cfg.landmark_model, monitor=True)
         self._auto_status = self.auto_status
         self._latest = None
         self._last_published = None

@@ -11,10 +11,11 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Optional
 
+from lie_estimation.filter.adaptation import ADAPTATION_KEYS
 from lie_estimation.filter.params import FilterParams, schema
 from lie_estimation.sensors.base import field_set_model_names
 
-__all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
+__all__ = ["ADAPTATION_KEYS", "Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
 
 ODOM_TYPES = {
     "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
@@ -109,6 +110,10 @@ PARAMETERS: tuple[Spec, ...] = (
     filter_spec("stereo_camera", "double_array"),
     filter_spec("gate_probability", "double"),
     filter_spec("lag", "double"),
+    filter_spec("noise_adaptation", "string"),
+    filter_spec("noise_adaptation_window", "int"),
+    filter_spec("odometry_noise_scale", "double"),
+    filter_spec("landmark_noise_scale", "double"),
     filter_spec("sensor_extrinsic", "double_array"),
     Spec("publish_rate", 0.0, "double",
          "0: publish every update; > 0: publish at this rate (Hz), predicted to the current ROS time",

@@ -35,7 +35,7 @@ from lie_estimation.pipelines.params import ReplayParams
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
-from .param_specs import ODOM_TYPES, PARAMETERS, SPECS, Spec
+from .param_specs import ADAPTATION_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .paths import PackagePathError, resolve_file
 from .start import node_start
@@ -485,7 +485,7 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
             initial_pose="auto" if auto else list(initial_pose) if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
-            stereo_camera=camera,
+            stereo_camera=camera, **{k: values[k] for k in ADAPTATION_KEYS},  # checked by ReplayParams' rules
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)

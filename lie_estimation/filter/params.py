@@ -25,6 +25,7 @@ from ..lie import GROUPS
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from ..sensors.stereo import StereoCamera
+from .adaptation import ADAPTATION_DOCS as _AD, ADAPTATION_METHODS, SCALE, WINDOW
 from .calibration import CALIBRATION_NAMES
 from .imu import STANDARD_GRAVITY
 
@@ -385,6 +386,10 @@ class FilterParams:
         False, lambda n, v, m: _flag(n, v),
         "imu: roll, pitch and gyro bias from the first second if stationary (detected); false: the priors")
 
+    noise_adaptation: str = param_field("none", None, _AD[0], choices=ADAPTATION_METHODS)  # issue 19: adaptation.py
+    noise_adaptation_window: int = param_field(500, lambda n, v, m: _count(n, v, WINDOW), _AD[1], bounds=WINDOW)
+    odometry_noise_scale: float = param_field(1.0, lambda n, v, m: scalar(n, v, _AD[4], *SCALE, True), _AD[2])
+    landmark_noise_scale: float = param_field(1.0, lambda n, v, m: scalar(n, v, _AD[4], *SCALE, True), _AD[3])
     CHECK_ORDER: ClassVar[tuple] = ()
     """The order in which the fields are checked (the first bad one is reported); empty: declaration order."""
 

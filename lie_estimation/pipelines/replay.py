@@ -23,6 +23,7 @@ import numpy as np
 
 from ..eval.metrics import evaluate
 from ..eval.trajectory import Trajectory
+from ..filter.adaptation import noise_summary
 from ..filter.assembly import calibration_estimate, make_filter
 from ..filter.auto_start import describe_start, make_auto_filter, resolve_start
 from ..filter.params import ParameterValueError, initial_state
@@ -222,6 +223,9 @@ class FilterRun:
     raw: list
     calibration: Optional[dict] = None
     """The self-calibration states at the end (:func:`calibration_estimate`), None without them."""
+    noise: Optional[dict] = None
+    """The noise scales in use at the end and the innovation whiteness (:func:`noise_summary`), None if the
+    filter has no monitor."""
 
 
 def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) -> FilterRun:
@@ -266,7 +270,7 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
     counters = dict(timeline.eskf.stats.as_dict())
     counters.update({f"timeline_{k}": v for k, v in timeline.stats.as_dict().items()})
     return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out,
-                     calibration_estimate(timeline))
+                     calibration_estimate(timeline), noise_summary(timeline.eskf))
 
 
 def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajectory]:
@@ -414,7 +418,8 @@ def replay(
                                               f"the gyro bias from {alignment.n} readings"))
     auto = start == "auto"
     timeline = (make_auto_filter(group, params, landmark_map, model) if auto
-                else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment))
+                else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment,
+                                 monitor=True))
     run = run_filter(bag.events, timeline, progress)
     start_line, start_info = describe_start(start, timeline, bag.events[0].stamp_ns if bag.events else None)
     notes += [start_line] + ([start_note] if start_note else [])
