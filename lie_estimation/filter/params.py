@@ -219,12 +219,7 @@ class FilterParams:
     initial_pose: ``ground_truth`` (the first ground-truth pose; identity when there is none), ``identity``,
         ``auto`` (found from the landmark readings by :mod:`lie_estimation.filter.global_init`: nothing is estimated
         before the commit, and the filter re-initialises when it is lost, :mod:`lie_estimation.filter.auto_start`),
-        or explicit parameters ([x, y, θ] for SE2, [x, y, z, qx, qy, qz, qw] for SE3). The default, ``null``, is
-        "auto where possible": the replay (and the node) start with ``auto`` unless it cannot work there (live
-        mapping, ``imu_model``, no map or no landmark readings, a map too small for a fix), then with the old start
-        (``ground_truth``; the node's identity) and a note saying why (:func:`~lie_estimation.filter.auto_start.
-        resolve_start`); an explicit ``auto`` that cannot work is an error. Where no global initialisation is
-        run (``smooth`` without ``auto``, the study), ``null`` is ``ground_truth``.
+        a pose ([x, y, θ] SE2, [x, y, z, qx, qy, qz, qw] SE3); default ``null``, auto where possible (resolve_start).
     initial_sigma: standard deviations of the initial error, in tangent order ((ρ, θ): 3 numbers for SE2, 6 for
         SE3), or one number for all.
     sensor_extrinsic: base_link -> sensor pose for landmark clouds not in ``base_link`` (same form as
