@@ -413,7 +413,7 @@ def test_se3_covariance_and_planar_variance(harness):
     _, ref = reference(h.loc, events[: len(raw)])
     assert_same_estimates(h.poses, ref)
     h.close()
-    h2 = harness(planar_variance=0.25)
+    h2 = harness(planar_variance=0.25, global_localisation=False)  # the identity start: a pose on the first message
     h2.feed(bag_prefix(BAG2, 0.05))
     cov = np.asarray(h2.poses[-1].pose.covariance).reshape(6, 6)
     assert cov[2, 2] == cov[3, 3] == cov[4, 4] == 0.25
@@ -542,7 +542,9 @@ def _pose_with_cov(X, P, stamp_ns=0, frame="map"):
 
 @pytest.mark.parametrize("topic", ["set_pose", "initialpose"])
 def test_set_pose_reinitialises_the_filter(harness, topic):
-    h = harness()
+    # the plain filter (identity start, no lost detection: the pose set is far off the bag's on purpose); with
+    # global localisation, test_node_global.py
+    h = harness(global_localisation=False)
     raw = bag_prefix(BAG2, 0.3)
     h.feed(raw[:5])
     X = SE2.from_xytheta(2.0, -1.0, 0.4)
