@@ -93,3 +93,41 @@ def test_mapping_and_imu_default_falls_back_and_explicit_auto_fails(given, reaso
     # every other start is taken as it is, without a note
     for value in ("ground_truth", "identity", [0.0, 0.0, 0.0] if dim == 2 else [0, 0, 0, 0, 0, 0, 1.0]):
         assert resolve_start(ReplayParams(initial_pose=value, **given), mp, dim) == (value, None)
+
+
+@pytest.fixture(scope="module")
+def never_commits(tmp_path_factory) -> tuple[Path, Path]:
+    """A bag whose sensor (0.6 m range) never sees enough landmarks at once for a fix: auto never commits."""
+    from lie_estimation.pipelines.simulate import SimulationConfig, simulate
+
+    d = tmp_path_factory.mktemp("never")
+    sim = simulate(SimulationConfig(duration=5.0, seed=3, range_max=0.6))
+    sim.write_bag(d / "b.mcap")
+    sim.write_map(d / "m.yaml")
+    return d / "b.mcap", d / "m.yaml"
+
+
+def test_a_start_that_never_commits_is_an_error_not_a_report_of_nothing(never_commits, capsys):
+    """No pose estimated is not a result: replay exits 3 with an error line first (its outputs still written), and
+    an experiment task of that bag fails with the reason instead of a row of n/a figures."""
+    from lie_estimation.experiments.runner import run_task
+    from lie_estimation.filter.auto_start import start_failure
+
+    bag, lmap = never_commits
+    r = replay(bag, lmap, ReplayParams())
+    assert r.start["start"] == "auto" and r.start["commit_time_s"] is None and len(r.run.estimates) == 0
+    why = start_failure(r.start)
+    assert why is not None and why.startswith("the global initialisation never committed (")
+    assert main(["replay", str(bag), "--map", str(lmap), "--json"]) == 3
+    cap = capsys.readouterr()
+    out = json.loads(cap.out)
+    assert out["status"] == "error" and out["notes"][0] == f"error: {why}"
+    assert cap.err.strip() == f"localisation replay: error: {why}"
+    # a run that did commit says nothing of the kind
+    assert start_failure(replay(BAG2, MAP2, ReplayParams()).start) is None
+    assert start_failure({"start": "ground_truth"}) is None
+    # the experiment runner: the task fails, with the reason
+    from lie_estimation.experiments.experiment import Source, Task
+
+    rec = run_task(Task("k", "replay", {}, Source("never", bag=str(bag), map=str(lmap)), "default", {}))
+    assert rec["status"] == "failed" and rec["error"] == f"RuntimeError: {why}"

@@ -11,6 +11,7 @@ from typing import Iterator
 
 from ..eval.plots import plot_run  # numpy only: matplotlib waits for a --plot
 from ..eval.trajectory import write_tum
+from ..filter.auto_start import start_failure
 from . import COMMANDS, CommandError, add_result_options, check_inputs, output_plan
 
 
@@ -27,7 +28,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         epilog="exit status: 0 success; 1 an input could not be read (a missing or damaged bag or file); 2 usage "
         "error (including a parameter or map file's content, and a map that does not fit the bag's clouds); "
         f"{EXIT_REJECTED} the run finished but rejected more than --max-rejected of its inputs, or accepted no "
-        "landmark reading at all (the report says which, in its first lines; outputs are still written).",
+        "landmark reading at all, or (initial_pose auto) never found its start (the report says which, in its first "
+        "lines; outputs are still written).",
     )
     p.add_argument("bag", type=Path, help="rosbag2 directory (metadata.yaml + .mcap) or a bare .mcap file")
     p.add_argument("--map", type=Path, metavar="MAP",
@@ -145,7 +147,9 @@ def run(args: argparse.Namespace) -> int:
         plot_run(args.plot, result.run.estimates, result.bag.ground_truth, report=result.report,
                  dead_reckoning=result.dead_reckoning, title=f"{args.bag.name}: {result.group.__name__} {kind}",
                  overwrite=args.force)
-    errors = rejection_verdict(result.rejections, args.max_rejected)
+    failed_start = start_failure(result.start)  # after the rejections: unreadable readings are its likely cause
+    errors = rejection_verdict(result.rejections, args.max_rejected) + ([f"error: {failed_start}"] if failed_start
+                                                                        else [])
     first = errors + result.notes  # what the reader must see before any figure
     calibration = result.run.calibration
     if args.json:

@@ -32,6 +32,7 @@ import numpy as np
 from .. import __version__
 from ..eval.metrics import nees
 from ..eval.trajectory import associate
+from ..filter.auto_start import start_failure
 from ..pipelines.params import ReplayParams
 from ..pipelines.replay import replay
 from ..pipelines.simulate import SimulationConfig, simulate
@@ -98,6 +99,9 @@ def _estimate(task: Task, bag: str, lmap: Optional[str]) -> tuple[dict, Optional
     params = ReplayParams.from_dict(task.params, source=f"parameter set {task.param_set}")
     if task.estimator == "replay":
         res = replay(bag, lmap, params)
+        failed_start = start_failure(res.start)
+        if failed_start:  # no pose estimated: a failed task, not a row of n/a figures
+            raise RuntimeError(failed_start)
         est, gt = res.run.estimates, res.bag.ground_truth
     elif task.estimator == "smooth":
         # deferred: scipy (the smoother's sparse solver), loaded only by a worker that runs a smoothing task

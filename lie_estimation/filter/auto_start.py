@@ -32,7 +32,8 @@ from .lost import LostDetector
 from .params import ParameterValueError, pose_element
 from .timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 
-__all__ = ["AutoStartTimeline", "make_auto_filter", "describe_start", "auto_unsupported", "resolve_start"]
+__all__ = ["AutoStartTimeline", "make_auto_filter", "describe_start", "start_failure", "auto_unsupported",
+           "resolve_start"]
 
 
 class AutoStartTimeline:
@@ -242,10 +243,20 @@ def describe_start(initial_pose: Any, timeline: Any, first_stamp_ns: Optional[in
             "init_unknown_ids": timeline.initialiser.unknown_ids}
     if commit is None:
         last = timeline.last_result
-        why = last.reason if last is not None else "no readings"
+        info["never_committed"] = why = last.reason if last is not None else "no readings"
         return (f"start: auto (global initialisation) never committed ({why}): nothing estimated", info)
     return (f"start: auto (global initialisation), committed {commit:.2f} s after the first message; estimates and "
             f"errors cover the committed part; relocalisations: {timeline.relocalisations}", info)
+
+
+def start_failure(info: dict) -> Optional[str]:
+    """The error of a run whose ``auto`` start never committed (None otherwise): it estimated no pose, which a
+    report must not pass off as a result (``localisation replay`` exits non-zero, an experiment task fails)."""
+    why = info.get("never_committed")
+    if why is None:
+        return None
+    return (f"the global initialisation never committed ({why}): no pose was estimated; give initial_pose "
+            "(or ground_truth), or check that the readings see enough landmarks of the map")
 
 
 def auto_unsupported(params: Any, landmark_map: Any, dim: int, landmarks: bool = True) -> Optional[str]:
