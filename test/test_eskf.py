@@ -227,6 +227,27 @@ def test_landmark_update_equals_generic_correct_with_chain_rule_H(G, landmarks, 
     np.testing.assert_allclose(f.P, ref.P, atol=1e-15)
 
 
+def _mixed_reading(rng: np.random.Generator, step: int, pts: np.ndarray) -> object:
+    """The covariances of a reading (k, d) in each form in turn (one σ, σ per landmark, a full covariance per
+    landmark, one shared covariance); now and then an outlier and a NaN point, put into ``pts``."""
+    k, d = pts.shape
+    kind = step % 4
+    if kind == 0:
+        covs = 0.02
+    elif kind == 1:
+        covs = np.full(k, 0.02)
+    elif kind == 2:
+        A = rng.normal(size=(k, d, d)) * 0.02
+        covs = A @ np.swapaxes(A, 1, 2) + 1e-5 * np.eye(d)
+    else:
+        covs = np.diag([4e-4, 9e-4, 1e-3][:d])
+    if step % 25 == 3:
+        pts[0] += 5.0  # outlier
+    if step % 40 == 7:
+        pts[1, 0] = np.nan
+    return covs
+
+
 def test_scalar_se2_path_agrees_with_generic_path() -> None:
     """A long mixed run: predictions, readings with all covariance forms, extrinsic, outliers, unknown ids, NaNs."""
     rng = np.random.default_rng(21)
@@ -246,20 +267,7 @@ def test_scalar_se2_path_agrees_with_generic_path() -> None:
             f.predict_twist(twist, C6, 0.05, noise="density" if step % 2 else "sample", interval=0.1)
         ids = rng.choice(10, size=4, replace=False)  # 8, 9 are unknown
         pts = np.array([observe(X_true, lm.get(i) or (0.0, 0.0), S)[0] for i in ids]) + rng.normal(size=(4, 2)) * 0.02
-        kind = step % 4
-        if kind == 0:
-            covs = 0.02
-        elif kind == 1:
-            covs = np.full(4, 0.02)
-        elif kind == 2:
-            A = rng.normal(size=(4, 2, 2)) * 0.02
-            covs = A @ np.swapaxes(A, 1, 2) + 1e-5 * np.eye(2)
-        else:
-            covs = np.diag([4e-4, 9e-4])
-        if step % 25 == 3:
-            pts[0] += 5.0  # outlier
-        if step % 40 == 7:
-            pts[1, 0] = np.nan
+        covs = _mixed_reading(rng, step, pts)
         ra = fa.correct_landmarks(ids, pts, covs, lm)
         rg = ge.correct_landmarks(ids, pts, covs, lm)
         assert [r.reason for r in ra] == [r.reason for r in rg]
@@ -298,20 +306,7 @@ def test_lean_se3_path_is_the_generic_path_bit_for_bit() -> None:
                             interval=0.1)
         ids = rng.choice(10, size=4, replace=False)  # 8, 9 are unknown
         pts = np.array([observe(X_true, lm.get(i) or (0.0, 0.0, 0.0))[0] for i in ids]) + rng.normal(size=(4, 3)) * 0.02
-        kind = step % 4
-        if kind == 0:
-            covs = 0.02
-        elif kind == 1:
-            covs = np.full(4, 0.02)
-        elif kind == 2:
-            A = rng.normal(size=(4, 3, 3)) * 0.02
-            covs = A @ np.swapaxes(A, 1, 2) + 1e-5 * np.eye(3)
-        else:
-            covs = np.diag([4e-4, 9e-4, 1e-3])
-        if step % 25 == 3:
-            pts[0] += 5.0  # outlier
-        if step % 40 == 7:
-            pts[1, 0] = np.nan
+        covs = _mixed_reading(rng, step, pts)
         ra = fa.correct_landmarks(ids, pts, covs, lm)
         rg = ge.correct_landmarks(ids, pts, covs, lm)
         assert ra == rg
