@@ -8,7 +8,11 @@ rclpy's EventsExecutor handed each cloud over only after the odometry had moved 
 clouds were dropped as too late. Nothing here is timed: a slower machine takes longer, the counters are the same.
 
 Inputs are reliable here (the node's ``input_qos: reliable``) so that the transport cannot lose a cloud; the
-publishers' histories hold the whole burst.
+publishers' histories hold the whole burst. DDS does not order samples across topics: on a loaded machine a cloud
+whose first delivery failed is repaired (re-sent) only after later odometry, and then it is too late through no
+fault of the node (5 of 100 in a CI run). So the burst waits for each cloud's acknowledgement before it publishes
+on: every cloud is in the node's queue before any later odometry is sent, whatever the load, while the odometry
+still outruns the node.
 """
 
 from __future__ import annotations
@@ -78,6 +82,7 @@ def _burst_messages() -> tuple[list, list]:
 @pytest.mark.parametrize("executor", ["events", "single_threaded"])
 def test_an_odometry_flood_sheds_odometry_never_landmark_readings(session, tmp_path, executor):
     from nav_msgs.msg import Odometry
+    from rclpy.duration import Duration
     from sensor_msgs.msg import PointCloud2
 
     # global_localisation false: the identity start, every reading applied at once (none held to initialise)
