@@ -32,7 +32,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from lie_estimation.eval.maps import map_error  # noqa: E402
+from lie_estimation.eval.consistency import nees, nees_monte_carlo  # noqa: E402
+from lie_estimation.eval.maps import map_error, match_by_position  # noqa: E402
+from lie_estimation.eval.trajectory import associate  # noqa: E402
+from lie_estimation.lie import GROUPS  # noqa: E402
 from lie_estimation.lie.se2 import SE2  # noqa: E402
 from lie_estimation.pipelines.mapping import map_bag  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
@@ -176,6 +179,8 @@ def sim_seed(group: str, seed: int, work: Path, use_gtsam: bool, duration: float
     row["live_rmse"] = map_error(est, ref).rmse
     row["live_nees"] = live.report.to_dict()["nees"]["mean"]
     row["live_ate"] = live.report.ate_position
+    assoc = associate(live.run.estimates, live.bag.ground_truth, live_params.max_dt)
+    row["_nees"] = nees(assoc.est.poses, assoc.est.covariances, assoc.gt.poses)  # per epoch, for the MC test
     return row
 
 
@@ -191,13 +196,19 @@ def run_sim(args: argparse.Namespace) -> dict:
         for seed in range(args.seeds):
             row = sim_seed(args.group, seed, Path(d), use_gtsam, args.duration)
             rows.append(row)
-            print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
+            print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()
+                              if not k.startswith("_")}), flush=True)
+    # the Monte Carlo NEES test (eval/consistency.py): the runs share their epochs (same duration and rates)
+    k = min(len(r["_nees"]) for r in rows)
+    mc = nees_monte_carlo(np.stack([r.pop("_nees")[:k] for r in rows]), GROUPS[args.group].DoF)
     off = np.array([r["offline_rmse"] for r in rows])
     live = np.array([r["live_rmse"] for r in rows])
     out = {"group": args.group, "seeds": args.seeds, "offline_rmse_mean": float(off.mean()),
            "live_rmse_mean": float(live.mean()), "live_over_offline_mean": float((live / off).mean()),
            "live_over_offline_max": float((live / off).max()),
-           "live_nees_mean": float(np.mean([r["live_nees"] for r in rows]))}
+           "live_nees_mean": float(np.mean([r["live_nees"] for r in rows])),
+           "live_nees_mc": {"mean": mc.overall.mean, "interval": [mc.lower, mc.upper], "verdict":
+                            mc.overall.verdict, "fraction_of_epochs_inside": mc.fraction_inside, "epochs": k}}
     if use_gtsam:
         g = np.array([r["gtsam_rmse"] for r in rows])
         out.update(gtsam_rmse_mean=float(g.mean()), ours_over_gtsam_mean=float((off / g).mean()),
@@ -210,9 +221,40 @@ def run_sim(args: argparse.Namespace) -> dict:
 # ---------------------------------------------------------------------------------------------------------------
 # Real data
 # ---------------------------------------------------------------------------------------------------------------
+def strip_ids(bag: Path, out: Path, topic: str) -> int:
+    """A copy of ``bag`` whose landmark readings on ``topic`` carry no id (the id field set to NO_ID in every
+    point, the rest of each cloud byte for byte); returns the number of clouds changed."""
+    from rosbags.highlevel import AnyReader
+
+    from lie_estimation.filter.association import NO_ID
+    from lie_estimation.io.bag_write import BagWriter
+
+    n = 0
+    with AnyReader([bag]) as reader, BagWriter(out) as writer:
+        for c in reader.connections:
+            writer.add_topic(c.topic, c.msgtype)
+        for c, t, raw in reader.messages():
+            if c.topic == topic:
+                msg = reader.deserialize(raw, c.msgtype)
+                off = next(f.offset for f in msg.fields if f.name == "id")
+                data = np.array(msg.data, dtype=np.uint8).reshape(-1, msg.point_step)
+                data[:, off:off + 4] = np.frombuffer(np.uint32(NO_ID).tobytes(), dtype=np.uint8)
+                msg.data = data.reshape(-1)
+                raw = reader.typestore.serialize_cdr(msg, c.msgtype)
+                n += 1
+            writer.write_raw(c.topic, t, raw, c.msgtype)
+    return n
+
+
 def run_real(args: argparse.Namespace) -> dict:
     params = ReplayParams.from_yaml(args.params)
     survey = LandmarkMap.from_file(args.map)
+    original = args.bag
+    if args.no_ids:  # the same run, the ids removed: association on (docs/mapping.md)
+        work = Path(tempfile.mkdtemp())
+        stripped = work / "no_ids.mcap"
+        print(f"{strip_ids(args.bag, stripped, params.landmarks_topic)} clouds stripped of their ids", flush=True)
+        args = argparse.Namespace(**{**vars(args), "bag": stripped})
     align = "se2" if survey.dim == 2 else "se3"
     t = time.perf_counter()
     off = map_bag(args.bag, params, reference=survey)
@@ -223,14 +265,22 @@ def run_real(args: argparse.Namespace) -> dict:
         saved = Path(d) / "map.yaml"
         off.write(saved)
         ev = dataclasses.replace(params, alignment=align)
-        on_saved = replay(args.bag, saved, ev).report.ate_position
-        on_survey = replay(args.bag, survey, ev).report.ate_position
+        # id-less readings are associated against a map only with mapping on (known landmarks stay fixed)
+        on = dataclasses.replace(ev, mapping=True) if args.no_ids else ev
+        on_saved = replay(args.bag, saved, on).report.ate_position
+        on_survey = replay(original, survey, ev).report.ate_position  # the run with ids on the survey
         out.update(ate_on_saved=on_saved, ate_on_survey=on_survey, ate_ratio=on_saved / on_survey)
+        if args.no_ids:
+            out["ate_on_survey_no_ids"] = replay(args.bag, survey, on).report.ate_position
     if not args.no_live:
         live_params = dataclasses.replace(params, mapping=True)
         t = time.perf_counter()
         live = replay(args.bag, LandmarkMap({}, dim=survey.dim), live_params)
         est = dict(zip(live.filter.landmark_ids, live.filter.landmarks))
+        if args.no_ids:  # automatic ids: matched to the survey's by position (the frame is the survey's)
+            match = match_by_position(est, survey)
+            est = {match[k]: v for k, v in est.items() if k in match}
+            out.update(live_spurious=len(live.filter.landmark_ids) - len(est), live_counts=live.filter.counts)
         e = map_error(est, survey)
         out.update(live_rmse=e.rmse, live_landmarks=e.common, live_s=time.perf_counter() - t,
                    live_ate=live.report.ate_position)
@@ -241,11 +291,33 @@ def run_real(args: argparse.Namespace) -> dict:
 # ---------------------------------------------------------------------------------------------------------------
 # Id-less readings with clutter
 # ---------------------------------------------------------------------------------------------------------------
+def _delayed(events: list) -> list:
+    """The events with each landmark id's readings in its first CONFIRMATIONS-1 messages removed."""
+    from lie_estimation.filter.association import CONFIRMATIONS
+    from lie_estimation.filter.timeline import LandmarkEvent
+
+    seen: dict = {}
+    out = []
+    for e in events:
+        if not isinstance(e, LandmarkEvent):
+            out.append(e)
+            continue
+        ids = np.asarray(e.ids).reshape(-1)
+        keep = np.array([seen.get(int(j), 0) >= CONFIRMATIONS - 1 for j in ids], dtype=bool)
+        for j in ids:
+            seen[int(j)] = seen.get(int(j), 0) + 1
+        if keep.any():
+            C = np.asarray(e.covariances)
+            cov = C[keep] if C.ndim >= 1 and C.shape[:1] == (len(ids),) else C
+            out.append(LandmarkEvent(e.stamp_ns, ids[keep], np.asarray(e.points)[keep], cov))
+    return out
+
+
 def idless_seed(group: str, seed: int, work: Path, clutter: float, duration: float) -> dict:
     """One simulated world driven with ids and without (plus clutter): association correctness, spurious
     landmarks, ATE ratio. A reading is correct when it updates the landmark it came from (an automatic id counts
     as the true landmark most of its readings came from), or, for clutter, when it updates nothing."""
-    from lie_estimation.filter.association import NO_ID
+    from lie_estimation.filter.association import NO_ID, TENTATIVE_TIMEOUT
     from lie_estimation.filter.assembly import make_filter
     from lie_estimation.pipelines.replay import initial_state, read_bag, run_filter
 
@@ -274,25 +346,48 @@ def idless_seed(group: str, seed: int, work: Path, clutter: float, duration: flo
         row[f"{name}_landmarks"] = len(f.landmark_ids)
         if name == "ids":
             row["ids_map_rmse"] = map_error(dict(zip(f.landmark_ids, f.landmarks)), ref).rmse
+            # the control: the same run with ids, less each landmark's first CONFIRMATIONS-1 sightings (what the
+            # id-less run spends in the tentative list), to tell the association's cost from that delay's
+            ctl = make_filter(G, params, LandmarkMap({}, dim=G.dim), X0, P0)
+            row["delayed_ate"] = evaluate(run_filter(_delayed(ev.events), ctl).estimates,
+                                          ev.ground_truth).ate_position
         else:
             readings = [r for r in sim.readings if r.published]
+            alive = set(f.landmark_ids)
             votes: dict = {}
-            pairs = []
-            for r, e in zip(readings, got):
+            pairs = []  # (truth, landmark it updated or created, message, reason)
+            added_at: dict = {}
+            for n, (r, e) in enumerate(zip(readings, got)):
                 truth = list(r.ids[:len(r.ids) - r.clutter]) + [-1] * r.clutter
                 for t, c in zip(truth, e.corrections):
                     assigned = c.id if c.reason in ("accepted", "gated", "added") and c.id != NO_ID else None
-                    pairs.append((int(t), assigned))
+                    if assigned is not None and assigned not in alive:  # a landmark removed again (pruned)
+                        assigned = None
+                    if c.reason == "added" and assigned is not None:
+                        added_at[assigned] = n
+                    pairs.append((int(t), assigned, n, c.reason))
                     if assigned is not None and t >= 0:
                         votes.setdefault(assigned, {}).setdefault(int(t), 0)
                         votes[assigned][int(t)] += 1
             owner = {a: max(v, key=v.get) for a, v in votes.items()}
-            ok = sum(1 for t, a in pairs if (a is None and t < 0) or (a is not None and owner.get(a) == t))
-            used = [(t, a) for t, a in pairs if a is not None]
-            row["readings"], row["clutter_readings"] = len(pairs), sum(1 for t, _ in pairs if t < 0)
+            first_added = {}  # truth -> message at which its landmark entered the state
+            for a, t in owner.items():
+                first_added[t] = min(first_added.get(t, 1 << 60), added_at.get(a, 1 << 60))
+
+            def deferred(t: int, n: int, reason: str) -> bool:
+                """A true reading held in the tentative list is associated correctly when its own landmark is
+                promoted from there: it enters the state at this message or within TENTATIVE_TIMEOUT after."""
+                return reason == "tentative" and t >= 0 and 0 <= first_added.get(t, -1) - n <= TENTATIVE_TIMEOUT
+
+            ok_strict = sum(1 for t, a, _, _ in pairs if (a is None and t < 0) or (a is not None and owner.get(a) == t))
+            ok = ok_strict + sum(1 for t, a, n, why in pairs if a is None and deferred(t, n, why))
+            used = [(t, a) for t, a, _, _ in pairs if a is not None]
+            row["readings"], row["clutter_readings"] = len(pairs), sum(1 for t, *_ in pairs if t < 0)
             row["correct_fraction_all"] = ok / len(pairs)
+            row["correct_fraction_strict"] = ok_strict / len(pairs)
             row["correct_fraction_used"] = sum(1 for t, a in used if owner.get(a) == t) / max(1, len(used))
-            row["unused_true_readings"] = sum(1 for t, a in pairs if a is None and t >= 0)
+            row["unused_true_readings"] = sum(1 for t, a, n, why in pairs if a is None and t >= 0
+                                              and not deferred(t, n, why))
             row["spurious_landmarks"] = sum(1 for a in f.landmark_ids
                                             if a not in owner or sum(votes.get(a, {}).values()) < 3)
             row["duplicate_landmarks"] = len(owner) - len(set(owner.values()))
@@ -300,6 +395,7 @@ def idless_seed(group: str, seed: int, work: Path, clutter: float, duration: flo
             est = {owner[a]: b for a, b in zip(f.landmark_ids, f.landmarks) if a in owner}
             row["idless_map_rmse"] = map_error(est, ref).rmse
     row["ate_ratio"] = row["idless_ate"] / row["ids_ate"]
+    row["ate_ratio_vs_delayed"] = row["idless_ate"] / row["delayed_ate"]
     return row
 
 
@@ -310,12 +406,15 @@ def run_idless(args: argparse.Namespace) -> dict:
             row = idless_seed(args.group, seed, Path(d), args.clutter, args.duration)
             rows.append(row)
             print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
-    keys = ("correct_fraction_all", "correct_fraction_used", "ate_ratio", "spurious_landmarks",
+    keys = ("correct_fraction_all", "correct_fraction_strict", "correct_fraction_used", "ate_ratio",
+            "ate_ratio_vs_delayed", "spurious_landmarks",
             "duplicate_landmarks", "idless_map_rmse", "ids_map_rmse")
     out = {"group": args.group, "seeds": args.seeds, "clutter": args.clutter,
            **{f"{k}_mean": float(np.mean([r[k] for r in rows])) for k in keys},
            "correct_fraction_all_min": float(min(r["correct_fraction_all"] for r in rows)),
            "ate_ratio_max": float(max(r["ate_ratio"] for r in rows)),
+           "ate_ratio_vs_delayed_max": float(max(r["ate_ratio_vs_delayed"] for r in rows)),
+           "ate_ratio_pooled": float(sum(r["idless_ate"] for r in rows) / sum(r["ids_ate"] for r in rows)),
            "spurious_landmarks_total": int(sum(r["spurious_landmarks"] for r in rows))}
     print(json.dumps(out, indent=2))
     return {"summary": out, "rows": rows}
@@ -341,6 +440,7 @@ def main() -> int:
     r.add_argument("--params", type=Path, required=True)
     r.add_argument("--map", type=Path, required=True)
     r.add_argument("--no-live", action="store_true")
+    r.add_argument("--no-ids", action="store_true", help="strip the readings' ids first (association on)")
     r.add_argument("--json", type=Path)
     args = ap.parse_args()
     result = {"sim": run_sim, "idless": run_idless, "real": run_real}[args.what](args)

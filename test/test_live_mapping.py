@@ -220,3 +220,33 @@ def test_id_less_readings_with_clutter_build_the_map_without_spurious_landmarks(
     off = map_bag(tmp_path / "noid.mcap", ReplayParams(mode="se2"), reference=truth)
     assert len(off.ids) == len(off_ids.ids) and off.error.common == off_ids.error.common
     assert off.error.rmse <= 1.5 * off_ids.error.rmse, (off.error.rmse, off_ids.error.rmse)
+
+
+def test_a_promoted_landmark_never_seen_again_is_removed_exactly_and_its_id_not_reused():
+    from lie_estimation.filter.association import NO_ID, TENTATIVE_TIMEOUT
+
+    f = MappingFilter(SE2.identity(), np.eye(3) * 1e-6, dim=2)
+    empty = LandmarkMap({}, dim=2)
+    true = np.array([[2.0, 0.0], [0.0, 2.0], [3.0, 3.0]])
+    clutter = np.array([[-2.0, -2.0]])
+
+    def message(points):
+        f.correct_landmarks(np.full(len(points), NO_ID, dtype=np.uint32), points, 0.05, empty)
+
+    for _ in range(3):  # three sightings of each: the true landmarks and a clutter point promoted together
+        message(np.vstack([true, clutter]))
+    ids = f.landmark_ids
+    assert len(ids) == 4 and f.counts["promoted"] == 4
+    gone = ids[int(np.argmin(np.linalg.norm(f.landmarks - clutter[0], axis=1)))]
+    for _ in range(TENTATIVE_TIMEOUT):  # the true ones stay in view, the clutter is never seen again
+        message(true)
+    assert f.landmark_ids == ids and f.counts["pruned"] == 0
+    before = f.full_covariance()
+    keep = [k for k, j in enumerate(ids) if j != gone]
+    cols = np.concatenate([np.arange(3)] + [3 + 2 * k + np.arange(2) for k in keep])
+    message(np.array([[-6.0, 5.0]]))  # one message later: a far point (tentative only, no update)
+    assert f.counts["pruned"] == 1 and gone not in f.landmark_ids and len(f.landmark_ids) == 3
+    assert np.array_equal(f.full_covariance(), before[np.ix_(cols, cols)])  # marginalised out, nothing else moved
+    for _ in range(2):
+        message(np.array([[-6.0, 5.0]]))
+    assert len(f.landmark_ids) == 4 and f.landmark_ids[-1] > gone  # a new landmark, a new id

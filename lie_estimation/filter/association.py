@@ -23,7 +23,8 @@ import numpy as np
 from ..lie.base import LieGroup
 from .eskf import gate_threshold
 
-__all__ = ["NO_ID", "jcbb", "associate", "CONFIRMATIONS", "TENTATIVE_TIMEOUT"]
+__all__ = ["NO_ID", "jcbb", "associate", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "confirm_provisional",
+           "expired_provisional"]
 
 NO_ID = 2**32 - 1
 """The id of a reading that has none (the largest UINT32)."""
@@ -31,7 +32,8 @@ NO_ID = 2**32 - 1
 CONFIRMATIONS = 3
 """Sightings (in distinct messages) a tentative landmark needs before it enters the map."""
 TENTATIVE_TIMEOUT = 20
-"""Landmark messages after its last sighting at which an unconfirmed tentative landmark is dropped."""
+"""Landmark messages after its last sighting at which an unconfirmed tentative landmark is dropped; also the
+messages after its promotion within which a promoted landmark must be seen again (:func:`expired_provisional`)."""
 
 
 def jcbb(individual: np.ndarray, joint: Callable[[Sequence[tuple[int, int]]], float],
@@ -173,3 +175,22 @@ def drop_stale(tentative: tuple, message: int) -> tuple[tuple, int]:
     """The entries seen within :data:`TENTATIVE_TIMEOUT` messages, and how many were dropped."""
     kept = tuple(e for e in tentative if message - e[3] <= TENTATIVE_TIMEOUT)
     return kept, len(tentative) - len(kept)
+
+
+# A promoted landmark is *provisional* until it is associated again in a later message. Three clutter points that
+# happen to fall within one gate pass the tentative list (once in ten 30-s runs at 5 % clutter), but clutter does
+# not come back where it was: the landmark it made is never seen again, whereas a real one stays in view for the
+# messages after its promotion. A provisional landmark not seen again within TENTATIVE_TIMEOUT messages is removed
+# from the state. Removing it is exact: it never updated the filter (the reading that created it did not either), so
+# deleting its rows and columns (marginalising it out) leaves the rest of the state and covariance as they were.
+def confirm_provisional(provisional: tuple, seen: set, message: int) -> tuple:
+    """The provisional entries ((id, promotion message), ...) less those whose id was associated in ``seen``
+    during a later ``message`` than their promotion."""
+    return tuple(e for e in provisional if not (e[0] in seen and message > e[1]))
+
+
+def expired_provisional(provisional: tuple, message: int) -> tuple[tuple, list]:
+    """(the provisional entries still in time, the ids of those not seen again within TENTATIVE_TIMEOUT messages
+    of their promotion)."""
+    kept = tuple(e for e in provisional if message - e[1] <= TENTATIVE_TIMEOUT)
+    return kept, [e[0] for e in provisional if message - e[1] > TENTATIVE_TIMEOUT]

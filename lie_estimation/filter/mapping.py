@@ -50,7 +50,7 @@ from ..sensors.cartesian import CartesianLandmarkModel
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import triangulate
 from ..io.map_estimates import estimated_map_text
-from .association import NO_ID, associate, drop_stale, tentative_sighting
+from .association import NO_ID, associate, confirm_provisional, drop_stale, expired_provisional, tentative_sighting
 from .eskf import Correction, FilterStats, gate_threshold, measurement_dim
 from .linalg import inverse_pd, landmark_inputs
 from .process import BodyTwistModel, ProcessModel
@@ -59,11 +59,12 @@ __all__ = ["MappingFilter", "MappingState", "MAPPING_COUNTERS", "AUTO_ID_START",
            "mapping_filter", "map_text"]
 
 MAPPING_COUNTERS = ("added", "map_full", "too_close", "init_failed", "associated", "tentative", "promoted",
-                    "tentative_dropped")
+                    "tentative_dropped", "pruned")
 """Counters of the mapping: landmarks added to the state, new ids refused at ``max_landmarks``, new landmarks
 closer than ``min_separation`` to another, readings from which no landmark could be initialised; for id-less
 readings (:mod:`lie_estimation.filter.association`): associated by JCBB, left to the tentative list, tentative
-landmarks promoted to the map (with a new id from :data:`AUTO_ID_START`), tentative ones dropped unconfirmed."""
+landmarks promoted to the map (with a new id from :data:`AUTO_ID_START`), tentative ones dropped unconfirmed,
+promoted ones removed again because they were never seen after their promotion (clutter)."""
 AUTO_ID_START = 1_000_000_000
 """The first id given to a landmark found among id-less readings (above every map id in use: max + 1)."""
 
@@ -90,6 +91,10 @@ class MappingState(NamedTuple):
     """Unconfirmed landmarks from id-less readings: (position, covariance, sightings, last message)."""
     messages: int = 0
     """Landmark messages processed (the tentative list's clock)."""
+    provisional: tuple = ()
+    """Promoted landmarks not yet seen again: (id, promotion message) (:func:`~.association.confirm_provisional`)."""
+    last_auto: int = AUTO_ID_START - 1
+    """The last id given to a promoted landmark: ids are never reused, not even those of removed landmarks."""
 
 
 def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
@@ -280,7 +285,12 @@ class MappingFilter:
         s = self._s
         tentative, dropped = drop_stale(s.tentative, s.messages)
         self._counts[7] += dropped
-        self._s = s = s._replace(tentative=tentative)
+        provisional, expired = expired_provisional(s.provisional, s.messages)
+        self._s = s = s._replace(tentative=tentative, provisional=provisional)
+        if expired:
+            self._s = s = _without(s, expired, self.dof, self.dim)
+            self._index = {j: i for i, j in enumerate(s.ids)}
+            self._counts[8] += len(expired)
         fixed = [] if landmark_map is None else [j for j in landmark_map.ids.tolist() if j != NO_ID]
         cand = fixed + list(s.ids)
         pos = np.array([landmark_map[j] for j in fixed] + list(s.b), dtype=np.float64).reshape(len(cand), self.dim)
@@ -298,12 +308,14 @@ class MappingFilter:
             k = self._index.get(lid)
             b = np.array(landmark_map[lid]) if k is None else self._s.b[k]
             out.append(self._update(model, y, R, lid, b, k))
+        seen = {cand[a] for a in pairing if a >= 0}
+        self._s = self._s._replace(provisional=confirm_provisional(self._s.provisional, seen, s.messages))
         return out
 
     def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list) -> Correction:
         """An unassociated id-less reading into the tentative list; a confirmed entry becomes a landmark."""
         s = self._s
-        init = self._initial_landmark(model, y, R, s.x)
+        init = _initial_landmark(model, y, R, s.x, self.dim)
         A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
         if A is None:
             self._counts[3] += 1
@@ -316,7 +328,11 @@ class MappingFilter:
             self._counts[5] += 1
             return Correction(False, "tentative", math.nan, len(y), NO_ID)
         self._counts[6] += 1
-        return self._augment(model, y, R, max([AUTO_ID_START - 1] + ids + list(self._s.ids)) + 1, landmark_map)
+        lid = max([s.last_auto] + ids + list(self._s.ids)) + 1
+        c = self._augment(model, y, R, lid, landmark_map)
+        if c.reason == "added":
+            self._s = self._s._replace(provisional=self._s.provisional + ((lid, s.messages),), last_auto=lid)
+        return c
 
     def _update(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, b: np.ndarray,
                 k: Optional[int]) -> Correction:
@@ -360,36 +376,13 @@ class MappingFilter:
         self.stats.accepted += 1
         return Correction(True, "accepted", d2, m, lid)
 
-    def _initial_landmark(self, model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup) -> Optional[tuple]:
-        """(b, H_x, H_b) at the refined inverse observation of ``y``, or None when it fails."""
-        S = getattr(model, "extrinsic", None)
-        Y = X if S is None else X @ S
-        q = _sensor_point(model, y)
-        if q.shape != (self.dim,) or not np.isfinite(q).all():
-            return None
-        b = Y.act(q)
-        Ri = inverse_pd(R)
-        if Ri is None:
-            return None
-        for _ in range(_GN_ITERATIONS):  # exact after one step for the Cartesian model; refines the others
-            y_pred, Hx = model.predict(X, b)
-            Hb = landmark_jacobian(X, Hx)
-            A = inverse_pd(Hb.T @ Ri @ Hb)
-            if A is None:
-                return None
-            b = b + A @ Hb.T @ Ri @ model.innovation(y, y_pred)
-        y_pred, Hx = model.predict(X, b)
-        if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
-            return None
-        return b, Hx, landmark_jacobian(X, Hx), Ri
-
     def _augment(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, landmark_map: Any) -> Correction:
         m = y.shape[0]
         if len(self._s.ids) >= self.max_landmarks:
             self._counts[1] += 1
             return Correction(False, "map_full", math.nan, m, lid)
         s = self._s
-        init = self._initial_landmark(model, y, R, s.x)
+        init = _initial_landmark(model, y, R, s.x, self.dim)
         A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
         if A is None:
             self._counts[3] += 1
@@ -415,6 +408,38 @@ class MappingFilter:
         self._counts[0] += 1
         return Correction(False, "added", math.nan, m, lid)
 
+
+def _initial_landmark(model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup, dim: int) -> Optional[tuple]:
+    """(b, H_x, H_b, R⁻¹) at the refined inverse observation of ``y`` from pose X, or None when it fails."""
+    S = getattr(model, "extrinsic", None)
+    Y = X if S is None else X @ S
+    q = _sensor_point(model, y)
+    if q.shape != (dim,) or not np.isfinite(q).all():
+        return None
+    b = Y.act(q)
+    Ri = inverse_pd(R)
+    if Ri is None:
+        return None
+    for _ in range(_GN_ITERATIONS):  # exact after one step for the Cartesian model; refines the others
+        y_pred, Hx = model.predict(X, b)
+        Hb = landmark_jacobian(X, Hx)
+        A = inverse_pd(Hb.T @ Ri @ Hb)
+        if A is None:
+            return None
+        b = b + A @ Hb.T @ Ri @ model.innovation(y, y_pred)
+    y_pred, Hx = model.predict(X, b)
+    if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
+        return None
+    return b, Hx, landmark_jacobian(X, Hx), Ri
+
+
+def _without(s: MappingState, ids: list, D: int, d: int) -> MappingState:
+    """The state less the estimated landmarks ``ids``: their rows and columns of P deleted (marginalised out)."""
+    gone = {s.ids.index(j) for j in ids}
+    keep = [k for k in range(len(s.ids)) if k not in gone]
+    cols = np.concatenate([np.arange(D)] + [D + d * k + np.arange(d) for k in keep]).astype(np.int64)
+    return s._replace(p=s.p[np.ix_(cols, cols)], b=s.b[keep].reshape(-1, d), ids=tuple(s.ids[k] for k in keep),
+                      readings=tuple(s.readings[k] for k in keep))
 
 
 def _too_close(b: np.ndarray, estimated: np.ndarray, landmark_map: Any, distance: float) -> bool:

@@ -115,7 +115,8 @@ def associate_events(params: ReplayParams) -> Any:
     """The ``relabel`` of :func:`~lie_estimation.pipelines.smooth.smooth_bag` for id-less readings: when a bag has
     readings with id NO_ID, the live-mapping filter (``mapping: true``: JCBB and the tentative list,
     docs/mapping.md) runs over it once and each id-less reading takes the id of the landmark it updated (or
-    created); readings it left unassociated (clutter, tentative sightings) are dropped from the graph."""
+    created); readings it left unassociated (clutter, tentative sightings), and those of landmarks it removed again
+(provisional ones never seen after their promotion), are dropped from the graph."""
 
     def relabel(events: list, group: type, X0: Any, P0: Any, landmark_map: Any, model: str) -> list:
         if not any(isinstance(e, LandmarkEvent) and np.any(np.asarray(e.ids) == NO_ID) for e in events):
@@ -126,6 +127,9 @@ def associate_events(params: ReplayParams) -> Any:
         timeline = make_filter(group, mapping, lmap, X0, P0, model=model, callback=lambda e: done.setdefault(
             e.stamp_ns, []).append(e.corrections) if e.kind == "landmarks" and not e.revised else None)
         run_filter(events, timeline)
+        # a landmark the filter removed again (a provisional one never seen after its promotion: clutter) is not
+        # in the graph either
+        alive = set(timeline.eskf.landmark_ids) | {int(j) for j in lmap.ids.tolist()}
         out = []
         for e in events:
             if not isinstance(e, LandmarkEvent) or not np.any(np.asarray(e.ids) == NO_ID):
@@ -136,7 +140,7 @@ def associate_events(params: ReplayParams) -> Any:
             ids = np.asarray(e.ids).reshape(-1).astype(np.int64)
             new = np.array([c.id if c.id is not None and c.reason in ("accepted", "gated", "added") else NO_ID
                             for c in corrections] if len(corrections) == len(ids) else ids, dtype=np.int64)
-            keep = new != NO_ID
+            keep = (new != NO_ID) & np.isin(new, np.fromiter(alive, dtype=np.int64, count=len(alive)))
             if keep.any():
                 C = np.asarray(e.covariances)
                 cov = C[keep] if C.ndim >= 1 and C.shape[:1] == (len(ids),) else C
