@@ -55,7 +55,7 @@ from .factors import BetweenFactors, FactorBatch, sqrt_info_of
 from .losses import Loss
 
 __all__ = ["PreintegrationParams", "Preintegrated", "preintegrate", "interval_readings", "ImuFactors",
-           "bias_random_walk_factors", "PositionFactors", "BIAS_GROUP"]
+           "bias_random_walk_factors", "PositionFactors", "BIAS_GROUP", "add_imu_chain"]
 
 BIAS_GROUP = Rn.of(6)
 """The bias variable: R⁶ = (b_g, b_a), gyro first (the filter's state order, :func:`~lie_estimation.filter.imu.imu_state`)."""
@@ -332,3 +332,15 @@ class PositionFactors(FactorBatch):
         J = np.zeros((self.count, 3, X.DoF))
         J[:, :, 0:3] = X.rotation.matrix()
         return r, [J]
+
+
+def add_imu_chain(graph: Any, pose_keys: Sequence[Hashable], bias_keys: Sequence[Hashable], pim: Preintegrated,
+                  *, loss: Optional[Loss] = None) -> tuple:
+    """Add to ``graph`` the IMU factors between consecutive keyframes (``pim`` holds their K − 1 intervals) and
+    the bias random walks between consecutive bias variables (one per keyframe); returns the two batches."""
+    pose_keys, bias_keys = list(pose_keys), list(bias_keys)
+    if len(pose_keys) != len(pim) + 1 or len(bias_keys) != len(pose_keys):
+        raise ValueError(f"{len(pim)} intervals need {len(pim) + 1} pose and bias keys")
+    imu = graph.add(ImuFactors(pose_keys[:-1], bias_keys[:-1], pose_keys[1:], pim, loss=loss))
+    walk = graph.add(bias_random_walk_factors(bias_keys[:-1], bias_keys[1:], pim.T, pim.params))
+    return imu, walk
