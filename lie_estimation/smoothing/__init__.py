@@ -4,6 +4,7 @@
 * :mod:`.factors`: factor types (prior, motion, self-calibrated motion, relative pose, landmark observation),
   each evaluated for all its factors at once with the library's batched Jacobians;
 * :mod:`.model_factors`: the factor of any registered landmark model (map landmarks), a per-factor fallback;
+* :mod:`.imu_factors`: preintegrated IMU factors on SE_2(3) (Forster et al. 2017), bias random walks, position fixes;
 * :mod:`.losses`: robust losses (Huber, Cauchy);
 * :mod:`.solver`: Gauss-Newton and Levenberg-Marquardt over the sparse normal equations, marginal covariances;
 * :mod:`.g2o`: g2o pose-graph files; :mod:`.init`: odometry and LAGO initialisation (smoothing a bag:
