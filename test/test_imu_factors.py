@@ -1,6 +1,7 @@
 """Preintegrated IMU factors (lie_estimation.smoothing.imu_factors): Jacobians and covariance against finite
-differences on the manifold, the first-order bias correction, agreement with GTSAM (when importable), and a
-smoother that recovers a simulated figure-eight's trajectory and biases."""
+differences on the manifold, the first-order bias correction, agreement with GTSAM (when importable), a smoother
+that recovers a simulated figure-eight's trajectory and biases, and ``smooth_bag`` with a bag's /imu
+(lie_estimation.pipelines.smooth_imu)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from lie_estimation.lie.se3 import SE3
 from lie_estimation.lie.se23 import SE23
+from lie_estimation.pipelines.imu_bag import write_imu_bag
+from lie_estimation.pipelines.replay import ReplayParams, replay
 from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_imu_3d
+from lie_estimation.pipelines.smooth import smooth_bag
+from lie_estimation.pipelines.smooth_imu import keyframe_readings
+from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.smoothing import Graph, PriorFactors, marginal_covariances, optimize
 from lie_estimation.smoothing.imu_factors import (BIAS_GROUP, ImuFactors, PositionFactors, PreintegrationParams,
                                                   add_imu_chain, bias_random_walk_factors, interval_readings,
@@ -222,3 +229,41 @@ def test_smoother_recovers_the_simulated_trajectory_and_biases():
     cov = marginal_covariances(g, [bs[-1]])[bs[-1]]
     b_est = g.value(bs[-1]).params
     assert np.all(np.abs(b_est - run.bias[kf[-1]]) <= 3.0 * np.sqrt(np.diag(cov)))
+
+
+def test_keyframe_readings_split_the_holds():
+    """Reading k holds over (t_{k−1}, t_k]; a keyframe inside a hold splits it, and every interval's durations add
+    up to its length."""
+    stamps = np.array([0, 10, 20, 30, 40], dtype=np.int64) * 1_000_000
+    readings = np.arange(30.0).reshape(5, 6)
+    r, dt = keyframe_readings(stamps, readings, np.array([0, 15, 40]) * 1_000_000)
+    assert np.allclose(dt.sum(axis=1), [0.015, 0.025])
+    assert np.allclose(dt[0, :2], [0.01, 0.005]) and np.allclose(dt[1, :3], [0.005, 0.01, 0.01])
+    assert np.array_equal(r[0, 1], readings[2]) and np.array_equal(r[1, 0], readings[2])  # the split reading
+    with pytest.raises(ValueError, match="within the IMU"):
+        keyframe_readings(stamps, readings, np.array([0, 50]) * 1_000_000)
+
+
+def test_smooth_bag_with_the_imu(tmp_path):
+    """``smooth_bag`` with ``imu_model: imu`` on a simulated 3D IMU bag: preintegrated factors between the landmark
+    readings' keyframes; more accurate than the IMU filter's replay of the same bag, χ² near its dof."""
+    cfg = ImuSimConfig(duration=4.0, imu_rate=100.0, seed=2)
+    run = simulate_imu_3d(cfg)
+    write_imu_bag(run, tmp_path / "a.mcap")
+    lmap = LandmarkMap.from_arrays(np.arange(len(run.landmarks)), run.landmarks)
+    params = ReplayParams(imu_model="imu", mode="se3", imu_gyro_noise_density=cfg.gyro_noise_density,
+                          imu_accel_noise_density=cfg.accel_noise_density, imu_gyro_bias_density=cfg.gyro_bias_density,
+                          imu_accel_bias_density=cfg.accel_bias_density, imu_gyro_bias_sigma=cfg.gyro_bias_sigma,
+                          imu_accel_bias_sigma=cfg.accel_bias_sigma, gate_probability=None, imu_velocity_sigma=3.0,
+                          initial_sigma=[0.1, 0.1, 0.1, 0.02, 0.02, 0.02])
+    res = smooth_bag(tmp_path / "a.mcap", lmap, params)
+    filt = replay(tmp_path / "a.mcap", lmap, params)
+    K = len(res.estimates)
+    assert K == 41 and res.group is SE3 and res.solver.converged
+    obs = sum(len(ids) for ids, _ in run.observations.values())
+    dof = 15 * (K - 1) + 3 * obs + 15 - 15 * K
+    assert chi2.ppf(0.001, dof) < res.solver.chi2 < chi2.ppf(0.999, dof)
+    assert res.report.ate_position < filt.report.ate_position and res.report.ate_position < 0.03
+    assert res.estimates.covariances.shape == (K, 6, 6)
+    with pytest.raises(ValueError, match="needs a landmark map"):
+        smooth_bag(tmp_path / "a.mcap", None, params)

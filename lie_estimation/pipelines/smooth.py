@@ -41,6 +41,7 @@ from ..filter.registration import point_form, spread, weighted_kabsch
 from .params import ReplayParams
 from .inputs import bag_landmark_dimension, choose_group
 from .replay import read_bag, run_filter
+from .smooth_imu import smooth_imu
 from ..lie.rn import Rn
 from ..lie.se2 import SE2
 from ..filter.timeline import LandmarkEvent, OdometryEvent
@@ -416,6 +417,8 @@ def smooth_bag(bag_path: str | Path, map_path: Any = None, params: Optional[Repl
     # the map, the mode and the bag's clouds must agree (an error naming them otherwise)
     group = choose_group(dataclasses.replace(params, mode=mode or params.mode), landmark_map, map_path,
                          bag_landmark_dimension(bag_path, params), params.landmarks_topic)
+    if params.imu_model == "imu":  # preintegrated IMU factors between keyframes (pipelines/smooth_imu.py)
+        return SmoothResult(**smooth_imu(bag_path, landmark_map, params, options, callback))
     reader_map = landmark_map if landmark_map is not None else LandmarkMap({}, dim=group.dim)
     bag = read_bag(bag_path, reader_map, params, group)
     if bag.counts["odometry"] == 0:
