@@ -39,7 +39,7 @@ from ..smoothing.factors import LandmarkFactors, PriorFactors
 from ..smoothing.graph import Graph
 from ..smoothing.imu_factors import BIAS_GROUP, PreintegrationParams, add_imu_chain, preintegrate
 from ..smoothing.solver import SolverOptions, marginal_covariances, optimize
-from .imu_inputs import alignment_of
+from .imu_inputs import IMU_COUNTS, alignment_of
 from .params import ReplayParams
 from .replay import read_bag, run_filter
 
@@ -159,6 +159,9 @@ def smooth_imu(bag_path: str | Path, landmark_map: LandmarkMap, params: ReplayPa
     traj = Trajectory(key_ns, poses, cov[:, _POSE][:, :, _POSE])
     counters = {"nodes": K, "observations": len(lm_keys), "iterations": len(res.iterations),
                 "malformed_messages": bag.counts["malformed"], "imu_factors": K - 1}
+    counters.update({k: bag.counts[k] for k in IMU_COUNTS if bag.counts.get(k)})  # the replay's IMU rejections
+    if bag.counts.get("imu_clock_offset_s"):
+        counters["imu_clock_offset_s"] = bag.counts["imu_clock_offset_s"]
     total = time.perf_counter() - t0
     report = evaluate(traj, bag.ground_truth, max_dt=params.max_dt, rpe_distance=params.rpe_distance,
                       alignment=params.alignment, counters=counters, messages=bag.messages, run_time=total)
