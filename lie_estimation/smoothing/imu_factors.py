@@ -33,8 +33,9 @@ p̂ = p_i + v_i T + ½ g T² + R_i Δp: Forster eq. 33), and the residual is
 
 (X_j = X̂_j·Exp(η) with η the preintegration error). Its Jacobians, by the chain rule (paper eqs. 41-58):
 ∂r/∂X_j = Jr⁻¹(r), ∂r/∂X̂ = −Jr⁻¹(r) Ad_{Exp(r)⁻¹}, ∂X̂/∂X_i = Ad_{ΔX(b)⁻¹} F_T, ∂X̂/∂b = the right perturbation of
-ΔX(b): (ΔR(b)ᵀ ∂Δp/∂b, ΔR(b)ᵀ ∂Δv/∂b, Jr(∂ΔR/∂b_g δb_g) ∂ΔR/∂b_g). This is GTSAM's ImuFactor with its default
-(Logmap) error, up to the sign of r, which χ² does not see (bench/bench_imu_preint.py compares them).
+ΔX(b): (ΔR(b)ᵀ ∂Δp/∂b, ΔR(b)ᵀ ∂Δv/∂b, Jr(∂ΔR/∂b_g δb_g) ∂ΔR/∂b_g). The preintegration is GTSAM's on-manifold
+one (PreintegratedImuMeasurementsManifold) and r is its ImuFactor's default (Logmap) error up to the sign, which χ²
+does not see (test/test_imu_factors.py and bench/bench_imu_preint.py compare them).
 
 The bias random walk is :func:`bias_random_walk_factors` (r = b_j − b_i, covariance diag(N_bg², N_ba²)·T, a
 :class:`~.factors.BetweenFactors` on R⁶); :class:`PositionFactors` (r = p − z) anchors positions (GNSS-like fixes).
