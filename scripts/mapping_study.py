@@ -335,10 +335,11 @@ def idless_seed(group: str, seed: int, work: Path, clutter: float, duration: flo
         G = SE2 if group == "se2" else __import__("lie_estimation.lie.se3", fromlist=["SE3"]).SE3
         ev = read_bag(bag, LandmarkMap({}, dim=G.dim), params, G)
         X0, P0 = initial_state(G, params, ev.ground_truth)
-        got: list = []
+        final: dict = {}  # event key -> its last estimate (relabelling revises the sightings' corrections)
         tl = make_filter(G, params, LandmarkMap({}, dim=G.dim), X0, P0,
-                         callback=lambda e: got.append(e) if e.kind == "landmarks" and not e.revised else None)
+                         callback=lambda e: final.__setitem__(e.event_key, e) if e.kind == "landmarks" else None)
         run = run_filter(ev.events, tl)
+        got = [final[k] for k in sorted(final)]
         f = tl.eskf
         from lie_estimation.eval.metrics import evaluate
         rep = evaluate(run.estimates, ev.ground_truth)

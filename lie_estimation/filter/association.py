@@ -23,7 +23,7 @@ import numpy as np
 from ..lie.base import LieGroup
 from .eskf import gate_threshold
 
-__all__ = ["NO_ID", "jcbb", "associate", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "confirm_provisional",
+__all__ = ["NO_ID", "jcbb", "associate", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "PROBATION", "confirm_provisional",
            "expired_provisional"]
 
 NO_ID = 2**32 - 1
@@ -33,7 +33,7 @@ CONFIRMATIONS = 3
 """Sightings (in distinct messages) a tentative landmark needs before it enters the map."""
 TENTATIVE_TIMEOUT = 20
 """Landmark messages after its last sighting at which an unconfirmed tentative landmark is dropped; also the
-messages after its promotion within which a promoted landmark must be seen again (:func:`expired_provisional`)."""
+messages within which a provisional landmark must be seen again (:func:`expired_provisional`)."""
 
 
 def jcbb(individual: np.ndarray, joint: Callable[[Sequence[tuple[int, int]]], float],
@@ -143,14 +143,15 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
 
 
 def tentative_sighting(tentative: tuple, message: int, b: np.ndarray, C: np.ndarray,
-                       probability: Optional[float] = 0.99) -> tuple[tuple, bool, Optional[tuple]]:
+                       probability: Optional[float] = 0.99, where: tuple = ()) -> tuple[tuple, bool, Optional[tuple]]:
     """One unassociated reading's world-frame point ``b`` with covariance ``C`` against the tentative list
-    ``tentative`` (entries (position, covariance, sightings, last message)): fused (information-weighted) into
-    the nearest entry within the χ²(d) gate not already seen in this ``message``, or added as a new entry.
+    ``tentative`` (entries (position, covariance, sightings, last message, where)): fused (information-weighted)
+    into the nearest entry within the χ²(d) gate not already seen in this ``message``, or added as a new entry.
+    ``where`` identifies the reading ((message, index in it)); an entry keeps those of its sightings.
     Returns (new list, whether an entry reached :data:`CONFIRMATIONS` — it is then removed —, that entry)."""
     gate = gate_threshold(probability, len(b))
     best, best_d2 = -1, np.inf
-    for t, (pos, cov, _, last) in enumerate(tentative):
+    for t, (pos, cov, _, last, _) in enumerate(tentative):
         if last == message:
             continue
         diff = b - pos
@@ -161,10 +162,10 @@ def tentative_sighting(tentative: tuple, message: int, b: np.ndarray, C: np.ndar
         if d2 <= gate and d2 < best_d2:
             best, best_d2 = t, d2
     if best < 0:
-        return tentative + ((b, C, 1, message),), False, None
-    pos, cov, hits, _ = tentative[best]
+        return tentative + ((b, C, 1, message, (where,)),), False, None
+    pos, cov, hits, _, seen = tentative[best]
     K = cov @ np.linalg.inv(cov + C)
-    entry = (pos + K @ (b - pos), cov - K @ cov, hits + 1, message)
+    entry = (pos + K @ (b - pos), cov - K @ cov, hits + 1, message, seen + (where,))
     rest = tentative[:best] + tentative[best + 1:]
     if entry[2] >= CONFIRMATIONS:
         return rest, True, entry
@@ -177,20 +178,33 @@ def drop_stale(tentative: tuple, message: int) -> tuple[tuple, int]:
     return kept, len(tentative) - len(kept)
 
 
-# A promoted landmark is *provisional* until it is associated again in a later message. Three clutter points that
-# happen to fall within one gate pass the tentative list (once in ten 30-s runs at 5 % clutter), but clutter does
-# not come back where it was: the landmark it made is never seen again, whereas a real one stays in view for the
-# messages after its promotion. A provisional landmark not seen again within TENTATIVE_TIMEOUT messages is removed
-# from the state. Removing it is exact: it never updated the filter (the reading that created it did not either), so
-# deleting its rows and columns (marginalising it out) leaves the rest of the state and covariance as they were.
+# A promoted landmark is *provisional* until it is associated again in PROBATION later messages. Clutter points
+# that happen to fall within one gate pass the tentative list (once in ten 30-s runs at 5 % clutter, for three
+# sightings), but clutter does not come back where it was: the landmark it made is not seen again, whereas a real
+# one stays in view for the messages after its promotion. A provisional landmark not seen for TENTATIVE_TIMEOUT
+# messages is removed from the state: marginalised out (its rows and columns of P deleted, exact for a Gaussian),
+# so what its readings did to the pose stays and nothing else moves.
+PROBATION = 1
+"""Later messages in which a promoted landmark must be associated again to stay in the state."""
+
+
 def confirm_provisional(provisional: tuple, seen: set, message: int) -> tuple:
-    """The provisional entries ((id, promotion message), ...) less those whose id was associated in ``seen``
-    during a later ``message`` than their promotion."""
-    return tuple(e for e in provisional if not (e[0] in seen and message > e[1]))
+    """The provisional entries ((id, last message seen, sightings since promotion, promotion message), ...) after
+    ``message``, whose updated ids are ``seen``: those seen count a sighting when it is after their promotion
+    (the sightings that promoted it do not count), those with PROBATION sightings leave."""
+    out = []
+    for lid, last, hits, promoted in provisional:
+        if lid in seen and message > last:
+            last, hits = message, hits + (message > promoted)
+        if hits < PROBATION:
+            out.append((lid, last, hits, promoted))
+    return tuple(out)
 
 
 def expired_provisional(provisional: tuple, message: int) -> tuple[tuple, list]:
-    """(the provisional entries still in time, the ids of those not seen again within TENTATIVE_TIMEOUT messages
-    of their promotion)."""
-    kept = tuple(e for e in provisional if message - e[1] <= TENTATIVE_TIMEOUT)
-    return kept, [e[0] for e in provisional if message - e[1] > TENTATIVE_TIMEOUT]
+    """(the provisional entries still in time, the ids of those not seen for more than TENTATIVE_TIMEOUT
+    messages, counted from their promotion at the earliest)."""
+    def late(e: tuple) -> bool:
+        return message - max(e[1], e[3]) > TENTATIVE_TIMEOUT
+
+    return tuple(e for e in provisional if not late(e)), [e[0] for e in provisional if late(e)]

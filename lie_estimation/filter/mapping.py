@@ -92,9 +92,8 @@ class MappingState(NamedTuple):
     messages: int = 0
     """Landmark messages processed (the tentative list's clock)."""
     provisional: tuple = ()
-    """Promoted landmarks not yet seen again: (id, promotion message) (:func:`~.association.confirm_provisional`)."""
-    last_auto: int = AUTO_ID_START - 1
-    """The last id given to a promoted landmark: ids are never reused, not even those of removed landmarks."""
+    """Promoted landmarks on probation: (id, last message seen, sightings since promotion, promotion message)
+    (:func:`~.association.confirm_provisional`)."""
 
 
 def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
@@ -153,6 +152,11 @@ class MappingFilter:
         self._s = MappingState(X0, P0, None, P0.copy(), np.zeros((0, d)), (), self.stats.as_tuple(),
                                tuple(self._counts))
         self._index: dict = {}
+        # Not state (a rewind keeps them): ids are never given twice, not even a removed landmark's; the message
+        # at which each automatic id was promoted; and the relabelling requests of the last message, which a
+        # Timeline takes (Timeline._relabel) to apply a promoted landmark's earlier sightings as its readings.
+        self._promoted: dict = {}
+        self.relabels: list = []
 
     # --- state ---------------------------------------------------------------------------------------------------
     @property
@@ -198,8 +202,7 @@ class MappingFilter:
 
     def full_covariance(self) -> np.ndarray:
         """The covariance (DoF + d·N)² of the composite error (δx, δb_1, ..., δb_N)."""
-        s = self._s
-        return self._full(s)
+        return self._full(self._s)
 
     def _full(self, s: MappingState) -> np.ndarray:
         """A new array: the full covariance with the pose block and the pose-landmark block brought up to date."""
@@ -255,6 +258,10 @@ class MappingFilter:
         model = self.landmark_model if model is None else model
         dim = measurement_dim(model, landmark_map)
         ids_l, pts_l, covs_l = landmark_inputs(ids, points, covs, dim, False)
+        self.relabels.clear()
+        self._s, pruned = _expire(self._s, self.dof, self.dim)
+        if pruned:  # the order of the others is kept, their indices are not
+            self._index, self._counts[8] = {j: i for i, j in enumerate(self._s.ids)}, self._counts[8] + pruned
         out: list = []
         idless = []
         for lid, y, R in zip(ids_l, pts_l, covs_l):
@@ -273,11 +280,19 @@ class MappingFilter:
                 out.append(self._update(model, y, R, lid, self._s.b[self._index[lid]], self._index[lid]))
             else:
                 out.append(self._augment(model, y, R, lid, landmark_map))
+                if lid in self._promoted and out[-1].reason == "added":  # a promoted one's first sighting, again
+                    self._probation(lid, self._promoted[lid])
         if idless:
             for (n, _, _), c in zip(idless, self._idless(model, idless, landmark_map)):
                 out[n] = c
-        self._s = self._s._replace(messages=self._s.messages + 1)
+        seen, m = {c.id for c in out if c.reason in ("accepted", "gated")}, self._s.messages
+        self._s = self._s._replace(messages=m + 1, provisional=confirm_provisional(self._s.provisional, seen, m))
         return out
+
+    @property
+    def message_index(self) -> int:
+        """Landmark messages processed so far: the index the next one gets (its sightings' ``relabels``)."""
+        return self._s.messages
 
     def _idless(self, model: Any, readings: list, landmark_map: Any) -> list[Correction]:
         """JCBB of the id-less readings against every landmark, updates with the pairings, the tentative list for
@@ -285,12 +300,7 @@ class MappingFilter:
         s = self._s
         tentative, dropped = drop_stale(s.tentative, s.messages)
         self._counts[7] += dropped
-        provisional, expired = expired_provisional(s.provisional, s.messages)
-        self._s = s = s._replace(tentative=tentative, provisional=provisional)
-        if expired:
-            self._s = s = _without(s, expired, self.dof, self.dim)
-            self._index = {j: i for i, j in enumerate(s.ids)}
-            self._counts[8] += len(expired)
+        self._s = s = s._replace(tentative=tentative)
         fixed = [] if landmark_map is None else [j for j in landmark_map.ids.tolist() if j != NO_ID]
         cand = fixed + list(s.ids)
         pos = np.array([landmark_map[j] for j in fixed] + list(s.b), dtype=np.float64).reshape(len(cand), self.dim)
@@ -299,20 +309,19 @@ class MappingFilter:
         Rs = np.array([R for _, _, R in readings])
         pairing = associate(s.x, self._full(s), model, ys, Rs, pos, cols, self.gate_probability)
         out = []
-        for (_, y, R), a in zip(readings, pairing):
+        for (n, y, R), a in zip(readings, pairing):
             if a < 0:
-                out.append(self._sighting(model, y, R, landmark_map, cand))
+                out.append(self._sighting(model, y, R, landmark_map, cand, n))
                 continue
             lid = cand[a]
             self._counts[4] += 1
             k = self._index.get(lid)
             b = np.array(landmark_map[lid]) if k is None else self._s.b[k]
             out.append(self._update(model, y, R, lid, b, k))
-        seen = {cand[a] for a in pairing if a >= 0}
-        self._s = self._s._replace(provisional=confirm_provisional(self._s.provisional, seen, s.messages))
         return out
 
-    def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list) -> Correction:
+    def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list,
+                  n: int) -> Correction:
         """An unassociated id-less reading into the tentative list; a confirmed entry becomes a landmark."""
         s = self._s
         init = _initial_landmark(model, y, R, s.x, self.dim)
@@ -322,17 +331,23 @@ class MappingFilter:
             return Correction(False, "invalid", math.nan, len(y), NO_ID)
         b, Hx, Hb, Ri = init
         Gx = -A @ Hb.T @ Ri @ Hx
-        tentative, confirmed, _ = tentative_sighting(s.tentative, s.messages, b, Gx @ s.pxx @ Gx.T + A)
+        tentative, confirmed, entry = tentative_sighting(s.tentative, s.messages, b, Gx @ s.pxx @ Gx.T + A,
+                                                         where=(s.messages, n))
         self._s = s._replace(tentative=tentative)
         if not confirmed:
             self._counts[5] += 1
             return Correction(False, "tentative", math.nan, len(y), NO_ID)
-        self._counts[6] += 1
-        lid = max([s.last_auto] + ids + list(self._s.ids)) + 1
+        lid = max([AUTO_ID_START - 1, *self._promoted] + ids + list(self._s.ids)) + 1
         c = self._augment(model, y, R, lid, landmark_map)
         if c.reason == "added":
-            self._s = self._s._replace(provisional=self._s.provisional + ((lid, s.messages),), last_auto=lid)
+            self._promoted[lid] = s.messages
+            self._probation(lid, s.messages)
+            self.relabels.append((lid, entry[4]))
         return c
+
+    def _probation(self, lid: int, promoted: int) -> None:
+        self._counts[6] += 1
+        self._s = self._s._replace(provisional=self._s.provisional + ((lid, self._s.messages, 0, promoted),))
 
     def _update(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, b: np.ndarray,
                 k: Optional[int]) -> Correction:
@@ -431,6 +446,14 @@ def _initial_landmark(model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup, dim
     if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
         return None
     return b, Hx, landmark_jacobian(X, Hx), Ri
+
+
+def _expire(s: MappingState, D: int, d: int) -> tuple[MappingState, int]:
+    """The state less its provisional landmarks not seen for too long (:func:`~.association.expired_provisional`),
+    and how many they were."""
+    provisional, expired = expired_provisional(s.provisional, s.messages)
+    s = s._replace(provisional=provisional)
+    return (_without(s, expired, D, d) if expired else s), len(expired)
 
 
 def _without(s: MappingState, ids: list, D: int, d: int) -> MappingState:

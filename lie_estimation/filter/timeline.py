@@ -30,98 +30,19 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from typing import Any, Callable, Iterable, NamedTuple, Optional, Union
+from typing import Any, Callable, Iterable, NamedTuple, Optional
 
 import numpy as np
 
 from ..lie.base import LieGroup
 from .eskf import ESKF, measurement_dim
+from .events import Event, LandmarkEvent, OdometryEvent, coalesce_odometry
 
 __all__ = ["Timeline", "OdometryEvent", "LandmarkEvent", "Estimate", "TimelineStats", "coalesce_odometry"]
 
 log = logging.getLogger(__name__)
 
 _ODOM, _LANDMARKS = 0, 1  # sort rank at equal stamps
-
-
-class OdometryEvent(NamedTuple):
-    """A body twist stamped ``stamp_ns``, the motion since the previous odometry: (DoF,) or ROS (6,) with its
-    covariance ((DoF, DoF), ROS 6x6 or 36 entries)."""
-
-    stamp_ns: int
-    twist: Any
-    covariance: Any
-
-
-class LandmarkEvent(NamedTuple):
-    """One landmark reading: ids (k,), points (k, dim) in the body (or sensor) frame, covariances as accepted by
-    :meth:`ESKF.correct_landmarks <lie_estimation.filter.eskf.ESKF.correct_landmarks>`."""
-
-    stamp_ns: int
-    ids: Any
-    points: Any
-    covariances: Any
-
-
-Event = Union[OdometryEvent, LandmarkEvent]
-
-
-def coalesce_odometry(events: list, t_prev: Optional[int], noise: str = "density") -> tuple[list, int]:
-    """Merge each run of consecutive odometry events (no landmark reading between them) into one; for a
-    consumer that cannot keep up (the live node sheds odometry this way, never landmark readings).
-
-    ``events`` are in stamp order; ``t_prev`` is the stamp of the last odometry already given to the Timeline
-    (None: the first odometry of the run only sets the clock and is kept alone). A run t_prev < t_1 < ... < t_n
-    with twists ξ_k over (t_{k-1}, t_k] becomes one event at t_n over (t_prev, t_n], Δt = t_n - t_prev, with the
-    time-weighted mean twist ξ̄ = Σ w_k ξ_k, w_k = (t_k - t_{k-1}) / Δt. The motion is exact when the twist is
-    constant over the run (Exp(ξ a)·Exp(ξ b) = Exp(ξ (a + b))), first order otherwise. The covariance keeps
-    the integrated displacement's: Σ̄ = Σ w_k² Σ_k for ``"sample"`` noise (W = Σ·dt·interval) and
-    Σ̄ = Σ w_k Σ_k for ``"density"`` (W = Σ·dt). Odometry out of order is left as it is.
-
-    Returns (the new event list, the number of odometry events merged away).
-    """
-    out: list = []
-    merged = 0
-    run: list = []
-
-    def close() -> None:
-        nonlocal merged, t_prev
-        if not run:
-            return
-        if t_prev is None:  # the clock's first odometry: no interval to merge into
-            out.append(run.pop(0))
-            t_prev = out[-1].stamp_ns
-        if len(run) == 1:
-            out.append(run[0])
-        elif run:
-            span = run[-1].stamp_ns - t_prev
-            twist = 0.0
-            cov = 0.0
-            t0 = t_prev
-            shape = np.shape(run[0].covariance)
-            for e in run:
-                w = (e.stamp_ns - t0) / span
-                t0 = e.stamp_ns
-                twist = twist + w * np.asarray(e.twist, dtype=np.float64)
-                cov = cov + (w * w if noise == "sample" else w) * np.asarray(e.covariance, dtype=np.float64).reshape(shape)
-            out.append(OdometryEvent(run[-1].stamp_ns, twist, cov))
-            merged += len(run) - 1
-        t_prev = run[-1].stamp_ns if run else t_prev
-        run.clear()
-
-    for e in events:
-        if isinstance(e, OdometryEvent):
-            last = run[-1].stamp_ns if run else t_prev
-            if last is not None and e.stamp_ns <= last:  # out of order: not part of a run
-                close()
-                out.append(e)
-                continue
-            run.append(e)
-        else:
-            close()
-            out.append(e)
-    close()
-    return out, merged
 
 
 class Estimate:
@@ -133,7 +54,7 @@ class Estimate:
     same event was emitted before); ``corrections`` holds the landmark updates' results.
     """
 
-    __slots__ = ("stamp_ns", "kind", "revised", "corrections", "_state", "_eskf", "_X", "_P")
+    __slots__ = ("stamp_ns", "kind", "revised", "corrections", "_state", "_eskf", "_X", "_P", "event_key")
 
     def __init__(
         self, stamp_ns: int, kind: str, state: Any, eskf: ESKF, revised: bool, corrections: tuple = ()
@@ -145,6 +66,8 @@ class Estimate:
         self._state = state
         self._eskf = eskf
         self._X = self._P = None
+        self.event_key: Optional[tuple] = None
+        """(stamp, rank, arrival number) of the event: the same for its revisions, unique since the last start."""
 
     def _load(self) -> None:
         self._X, self._P = self._eskf.state_estimate(self._state)
@@ -181,7 +104,8 @@ class TimelineStats:
 
     def as_dict(self) -> dict:
         """The counters by name: events received (``odometry``, ``landmarks``), ``too_late`` (dropped),
-        ``resets`` (backwards jumps), ``rewinds`` (late events re-applied in order), ``extrapolated`` (landmark
+        ``resets`` (backwards jumps), ``rewinds`` (late events re-applied in order, or readings re-applied with the
+        ids the live-mapping filter found for them afterwards), ``extrapolated`` (landmark
         readings applied without covering odometry), ``invalid_odometry`` (non-finite twist or covariance,
         dropped as if not received)."""
         return {name: getattr(self, name) for name in self.__slots__}
@@ -203,13 +127,14 @@ _START = _Clock(None, None, None, None)
 
 
 class _Entry:
-    __slots__ = ("key", "event", "state", "emitted")
+    __slots__ = ("key", "event", "state", "emitted", "message")
 
     def __init__(self, key: tuple, event: Event) -> None:
         self.key = key
         self.event = event
         self.state: Optional[tuple] = None  # (FilterState, _Clock) after processing; None while pending
         self.emitted = False
+        self.message: Optional[int] = None  # the filter's landmark-message index when processed (relabelling)
 
 
 class Timeline:
@@ -450,6 +375,7 @@ class Timeline:
                     else:
                         return  # wait for the odometry that covers it
                 self._clock = _Clock(stamp, t_odom, twist, cov)
+                entry.message = getattr(eskf, "message_index", None)
                 corrections = tuple(
                     eskf.correct_landmarks(ev.ids, ev.points, ev.covariances, self.landmark_map,
                                            model=self.landmark_model)
@@ -458,11 +384,36 @@ class Timeline:
             state = eskf.save_state()
             entry.state = (state, self._clock)
             est = Estimate(stamp, kind, state, eskf, entry.emitted, corrections)
+            est.event_key = entry.key
             entry.emitted = True
             self._done += 1
             out.append(est)
             if self.callback is not None:
                 self.callback(est)
+            if kind == "landmarks" and getattr(eskf, "relabels", None):
+                self._relabel(eskf.relabels)
+
+    def _relabel(self, requests: list) -> None:
+        """Give id-less readings the ids the filter found for them afterwards and process again from the first:
+        ``requests`` [(id, ((message index, reading index), ...)), ...] from a filter with ``relabels`` (the
+        live-mapping filter, when a tentative landmark is promoted: its earlier sightings then count as readings
+        of it, as with ids). Sightings older than the history are left as they were."""
+        where = {e.message: i for i, e in enumerate(self._log[:self._done]) if e.message is not None}
+        first = None
+        for lid, sightings in requests:
+            for message, k in sightings:
+                i = where.get(message)
+                if i is None:
+                    continue
+                ev = self._log[i].event
+                ids = np.array(ev.ids, dtype=np.int64).reshape(-1)
+                ids[k] = lid
+                self._log[i].event = ev._replace(ids=ids)
+                first = i if first is None else min(first, i)
+        requests.clear()
+        if first is not None and first < self._done - 1:  # the last entry made the landmark from its reading
+            self.stats.rewinds += 1
+            self._rewind(first)
 
     def _prune(self) -> None:
         """Forget processed entries older than the lag, keeping the last odometry before the window."""

@@ -122,11 +122,14 @@ def associate_events(params: ReplayParams) -> Any:
         if not any(isinstance(e, LandmarkEvent) and np.any(np.asarray(e.ids) == NO_ID) for e in events):
             return events
         lmap = landmark_map if landmark_map is not None else LandmarkMap({}, dim=group.dim)
-        done: dict = {}
+        final: dict = {}  # event key -> its last corrections (a relabelling rewind revises them)
         mapping = dataclasses.replace(params, mapping=True)
-        timeline = make_filter(group, mapping, lmap, X0, P0, model=model, callback=lambda e: done.setdefault(
-            e.stamp_ns, []).append(e.corrections) if e.kind == "landmarks" and not e.revised else None)
+        timeline = make_filter(group, mapping, lmap, X0, P0, model=model, callback=lambda e: final.__setitem__(
+            e.event_key, e.corrections) if e.kind == "landmarks" else None)
         run_filter(events, timeline)
+        done: dict = {}  # stamp -> the corrections of its landmark events, in arrival order
+        for key in sorted(final):
+            done.setdefault(key[0], []).append(final[key])
         # a landmark the filter removed again (a provisional one never seen after its promotion: clutter) is not
         # in the graph either
         alive = set(timeline.eskf.landmark_ids) | {int(j) for j in lmap.ids.tolist()}
