@@ -40,14 +40,21 @@ def estimated_map_text(frame_id: str, ids: Any, positions: Any, covariances: Opt
                        readings: Optional[dict] = None, header: str = "") -> str:
     """The YAML text of a map: ``ids`` (n,), ``positions`` (n, dim); ``covariances`` {id: (dim, dim)} and
     ``readings`` {id: int} for the landmarks that have them (the others are written with id and position only).
-    ``header`` (comment lines, each starting with ``#``) goes first."""
+    ``header`` (comment lines, each starting with ``#``) goes first. An empty map (no ids; ``positions`` of shape
+    (0, dim)) is written with the key ``dim`` (``docs/bag_schema.md``), so that it reads back."""
     import yaml  # deferred: yaml (quoting the frame id)
 
     covariances = covariances or {}
     readings = readings or {}
     frame = yaml.safe_dump(frame_id, default_flow_style=True).splitlines()[0]
     lines = [header.rstrip("\n")] if header else []
-    lines += [f"frame_id: {frame}", "landmarks:" if len(ids) else "landmarks: []"]
+    lines.append(f"frame_id: {frame}")
+    if not len(ids):  # an empty map has no position to give its dimension: say it (LandmarkMap.from_dict reads it)
+        shape = np.shape(positions)
+        if len(shape) != 2 or shape[1] not in (2, 3):
+            raise ValueError(f"an empty map's positions must be (0, 2) or (0, 3) to give its dimension, got {shape}")
+        lines.append(f"dim: {shape[1]}")
+    lines.append("landmarks:" if len(ids) else "landmarks: []")
     for lid, row in zip(np.asarray(ids).reshape(-1).tolist(), np.asarray(positions, dtype=np.float64).tolist()):
         lines.append(f"- id: {int(lid)}")
         lines.append(f"  position: [{_numbers(row)}]")

@@ -14,7 +14,8 @@ with 2-D positions for SE(2) and 3-D ones for SE(3), all of one dimension. Large
     ids: [1, 2]
     positions: [2.0, 0.0, 2.0, 1.0]
 
-and an ``.npz`` file (arrays ``ids`` (n,), ``positions`` (n, dim), optional ``frame_id``), chosen by its suffix.
+an empty map says its dimension (``dim: 2`` or ``dim: 3``, with ``landmarks: []``; what live mapping writes before
+it has mapped anything), and an ``.npz`` file (arrays ``ids`` (n,), ``positions`` (n, dim), optional ``frame_id``), chosen by its suffix.
 :meth:`LandmarkMap.from_file` reads any of them (:meth:`from_yaml` too). A file in the canonical form that
 :meth:`to_yaml` writes (one ``- {id: N, position: [x, y]}`` per line, plain decimal numbers), or a columnar one, is
 read without building YAML nodes (the readers are in :mod:`lie_estimation.io.map_files`); anything else goes through
@@ -243,10 +244,13 @@ class LandmarkMap:
             entries = []
         if not isinstance(entries, list):
             raise ValueError(f"{source}: 'landmarks' must be a list, got {type(entries).__name__}")
-        if not entries:  # the constructor would ask for dim=, which a file cannot give
-            raise ValueError(f"{source}: no landmarks (a map needs at least one; its positions give the map's "
-                             "dimension). To run on odometry alone, give no map")
         frame_id = data.get("frame_id", "map")
+        if not entries:  # no positions to give the dimension: an empty map file says it (`dim: 2` or `dim: 3`)
+            dim = data.get("dim")
+            if isinstance(dim, int) and not isinstance(dim, bool) and dim in (2, 3):
+                return cls([], frame_id=frame_id, dim=dim)
+            raise ValueError(f"{source}: no landmarks (a map needs at least one, or, empty, the key 'dim: 2' or "
+                             "'dim: 3' for its dimension). To run on odometry alone, give no map")
         try:
             fast = entry_columns(entries)
             if fast is not None:
