@@ -6,7 +6,7 @@ live estimates equal the offline ones on the same bag. This class holds the stat
 (configure, activate, deactivate, cleanup); its parts are rooms of their own: inputs (:mod:`localisation.inputs`,
 with the early readings of :mod:`localisation.early`), outputs and TF (:mod:`localisation.publishing`), the map
 (:mod:`localisation.markers`), diagnostics (:mod:`localisation.diagnostics`) and the controls
-(:mod:`localisation.services`).
+(:mod:`localisation.services`) and live mapping (:mod:`localisation.mapping`).
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ from .diagnostics import Diagnostics
 from .early import EarlyReadings
 from .global_start import GlobalStart
 from .inputs import HELD_LIMIT, InputHandling
+from .mapping import LiveMapping
 from .markers import MapPublishing
 from .params import NodeConfig, ParameterError
 from .paths import resolve_file
@@ -99,7 +100,7 @@ class _ForwardToRos(logging.Handler):
             pass
 
 
-class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Control, GlobalStart):
+class Localisation(InputHandling, Publishing, MapPublishing, LiveMapping, Diagnostics, Control, GlobalStart):
     """The node's behaviour on a given rclpy node, plain or lifecycle: configure, activate, deactivate, cleanup.
 
     Estimation is the Timeline's (``self.timeline``); this class turns messages into its events, its estimates
@@ -159,6 +160,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         if self._auto and not start_auto and isinstance(self.timeline, AutoStartTimeline):
             self.timeline.set_pose(0, X0, P0)  # the search stops; counters carry over inside
         else:
+            old = self.timeline
             if self.timeline is not None:
                 self._counter_base.update(self.timeline.eskf.stats.as_dict())
                 self._counter_base.update({f"timeline_{k}": v for k, v in self.timeline.stats.as_dict().items()})
@@ -167,6 +169,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             else:
                 self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
                                             model=cfg.landmark_model, monitor=True)
+                self._keep_map(old, X0, P0, fresh=start_auto)  # live mapping: ~/reset drops the mapped landmarks
         self._auto_status = self.auto_status
         self._latest = None
         self._last_published = None
@@ -283,6 +286,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             self._initial_pose_sub = self._subscribe_initial_pose()
         self._add(node.destroy_service, node.create_service(Trigger, "~/reset", self._on_reset))
         self._add(node.destroy_service, node.create_service(SetBool, "~/enable", self._on_enable))
+        self._configure_mapping()  # ~/save_map, and with mapping the throttled map updates (localisation.mapping)
         if cfg.diagnostics_period > 0:
             self._add(node.destroy_timer, node.create_timer(cfg.diagnostics_period, self._on_diagnostics))
         if cfg.publish_rate > 0:
@@ -302,7 +306,8 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             f"configured: mode {cfg.mode}, {len(cfg.landmark_map)} landmarks from {source}, odometry "
             f"{cfg.odom_topic} ({cfg.odom_type}), landmarks {cfg.landmarks_topic}, lag {cfg.replay_params.lag:g} s"
             + (f", waiting for the initial pose on {cfg.initial_pose_from_topic}" if self._waiting else "")
-            + (", global localisation (initialising)" if self._auto else ""))
+            + (", global localisation (initialising)" if self._auto else "")
+            + (f", live mapping (max_landmarks {cfg.replay_params.max_landmarks})" if cfg.replay_params.mapping else ""))
         if cfg.start_note:
             node.get_logger().warning(cfg.start_note)
 

@@ -67,6 +67,9 @@ class Diagnostics:
         auto_values, auto_problems = self._auto_diagnostics()  # global_localisation (localisation.global_start)
         values += auto_values
         problems += auto_problems
+        mapping_values, mapping_problems = self._mapping_diagnostics()  # live mapping (localisation.mapping)
+        values += mapping_values
+        problems += mapping_problems
         cfg = self.config
         if self.timeline is not None:
             P = self.timeline.eskf.P

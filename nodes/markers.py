@@ -1,5 +1,6 @@
 """The landmark map as messages: the ``~/landmark_map`` cloud and the ``~/landmark_markers`` for RViz/Foxglove,
-latched and republished every ``map_republish_period``."""
+latched and republished every ``map_republish_period`` (with live mapping, also rebuilt as the map grows:
+:mod:`localisation.mapping`)."""
 
 from __future__ import annotations
 
@@ -41,16 +42,17 @@ def landmark_markers(ids: Sequence[int], positions: np.ndarray, stamp_ns: int, f
 
 
 class MapPublishing:
-    """A part of :class:`localisation.behaviour.Localisation`: sends the map (built once, restamped after)."""
+    """A part of :class:`localisation.behaviour.Localisation`: sends the map (built once, restamped after; rebuilt
+    when live mapping changes it)."""
 
     def _publish_map(self) -> None:
         cfg = self.config
         stamp = self.node.get_clock().now().nanoseconds
-        if self._map_messages is None:
-            m = cfg.landmark_map
+        if self._map_messages is None:  # the map now: with mapping, the mapped landmarks too (localisation.mapping)
+            ids, positions = self._map_points()
             self._map_messages = (
-                landmark_map_cloud(m.ids, m.positions, stamp, cfg.map_frame, self._types),
-                landmark_markers(m.ids, m.positions, stamp, cfg.map_frame, cfg.marker_scale, self._types))
+                landmark_map_cloud(ids, positions, stamp, cfg.map_frame, self._types),
+                landmark_markers(ids, positions, stamp, cfg.map_frame, cfg.marker_scale, self._types))
         cloud, markers = self._map_messages
         # built once (the markers take milliseconds); a republication only restamps them
         now = time_message(stamp, self._types)

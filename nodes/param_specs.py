@@ -115,6 +115,13 @@ PARAMETERS: tuple[Spec, ...] = (
     filter_spec("odometry_noise_scale", "double"),
     filter_spec("landmark_noise_scale", "double"),
     filter_spec("sensor_extrinsic", "double_array"),
+    # live mapping (localisation.mapping, docs/node.md "Live mapping", docs/mapping.md)
+    filter_spec("mapping", "bool"),
+    filter_spec("max_landmarks", "int"),
+    filter_spec("mapping_min_separation", "double"),
+    Spec("map_output_file", "", "string",
+         "where ~/save_map writes the map (known and mapped landmarks, YAML with covariance and readings), "
+         "atomically; absolute or relative to the working directory; empty: ~/save_map refuses"),
     Spec("publish_rate", 0.0, "double",
          "0: publish every update; > 0: publish at this rate (Hz), predicted to the current ROS time",
          low=0.0, high=1000.0),
@@ -171,7 +178,6 @@ NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "
                        "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
                        "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma",
                        "imu_gravity", "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit",
-                       "imu_static_alignment",
-                       "mapping", "max_landmarks", "mapping_min_separation")  # live mapping: replay only so far
+                       "imu_static_alignment")
 """The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
 prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

@@ -36,8 +36,8 @@ from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
 from .param_specs import ADAPTATION_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
+from .map_params import MAPPING_KEYS, landmark_map as map_of, map_output_path, mapping_start
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
-from .paths import PackagePathError, resolve_file
 from .start import node_start
 
 __all__ = ["Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "ParameterError", "ArgumentError", "NodeConfig", "declare",
@@ -367,46 +367,6 @@ def _stereo_camera(values: dict, landmark_map: LandmarkMap) -> Optional[dict]:
     return StereoCamera.from_mapping(camera).to_dict()
 
 
-def _landmark_map(values: dict, group: type) -> LandmarkMap:
-    path, ids, positions = values["landmark_map_file"], values["landmarks.ids"], values["landmarks.positions"]
-    if path and (ids or positions):
-        raise ParameterError("landmark_map_file", "give either a map file or landmarks.ids/positions, not both")
-    if path:
-        try:
-            p = resolve_file(path)  # package://, absolute, or relative to the cwd, then to share/localisation
-        except PackagePathError as err:
-            raise ParameterError("landmark_map_file", str(err)) from None
-        try:
-            m = LandmarkMap.from_yaml(p)
-        except (OSError, ValueError) as err:
-            raise ParameterError("landmark_map_file", " ".join(str(err).split())) from None
-        where = "landmark_map_file"
-    else:
-        if not ids:
-            raise ParameterError(
-                "landmark_map_file", "no landmark map: set it, or landmarks.ids and landmarks.positions"
-            )
-        dim = group.dim
-        if len(positions) != dim * len(ids):
-            raise ParameterError(
-                "landmarks.positions",
-                f"must hold {dim} numbers per id ({dim * len(ids)} for {len(ids)} ids in mode "
-                f"{values['mode']}), got {len(positions)}",
-            )
-        try:
-            m = LandmarkMap(zip(ids, np.reshape(positions, (len(ids), dim))), frame_id=values["map_frame"], dim=dim)
-        except ValueError as err:
-            raise ParameterError("landmarks.ids", str(err).removeprefix("landmark map: ")) from None
-        where = "landmarks.positions"
-    if m.dim != group.dim:
-        raise ParameterError(where, f"the map is {m.dim}D but mode {values['mode']} needs {group.dim}D landmarks")
-    if m.frame_id != values["map_frame"]:
-        raise ParameterError(
-            where, f"the map is in frame {m.frame_id!r} but map_frame is {values['map_frame']!r}"
-        )
-    return m
-
-
 def read(node: Any) -> NodeConfig:
     """The node's parameters, validated; raises :class:`ParameterError` for the first bad one."""
     values = {spec.name: _get(node, spec) for spec in PARAMETERS}
@@ -454,7 +414,12 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
     _check("gate_probability", gate, mode)
     if values["marker_scale"] <= 0.0:
         raise ParameterError("marker_scale", f"must be > 0, got {values['marker_scale']!r}")
-    landmark_map = _landmark_map(values, group)
+    try:  # the map (empty with mapping), the live-mapping start and map_output_file (localisation.map_params)
+        landmark_map = map_of(values, group)
+        map_output_path(values)
+        start = mapping_start(values, bool(values["initial_pose"]), given)
+    except ParameterValueError as err:
+        raise ParameterError(err.name, err.problem) from None
     camera = _stereo_camera(values, landmark_map)
     initial_pose = values["initial_pose"] or None
     if initial_pose is not None:  # the node's form has no ground_truth/identity words: [] is the identity
@@ -463,7 +428,7 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
         except ParameterValueError as err:
             raise ParameterError("initial_pose", err.problem) from None
     try:
-        auto, start_note = node_start(values, initial_pose is not None, landmark_map, group.dim, given)
+        auto, start_note = start or node_start(values, initial_pose is not None, landmark_map, group.dim, given)
     except ValueError as err:
         raise ParameterError("global_localisation", str(err)) from None
     extrinsic = values["sensor_extrinsic"] or None
@@ -485,7 +450,7 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
             initial_pose="auto" if auto else list(initial_pose) if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
-            stereo_camera=camera, **{k: values[k] for k in ADAPTATION_KEYS},  # checked by ReplayParams' rules
+            stereo_camera=camera, **{k: values[k] for k in ADAPTATION_KEYS + MAPPING_KEYS},  # checked by ReplayParams' rules
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)
