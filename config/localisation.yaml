@@ -56,6 +56,14 @@ localisation:
       ids: []
       positions: []
 
+    # --- live mapping (docs/node.md "Live mapping"): off here; true adds readings of unknown ids to the state ---
+    # With mapping: true the map may be empty (landmark_map_file: "" and no inline landmarks) or partial; the start
+    # is initial_pose / initial_pose_from_topic / the identity (no global localisation); ~/save_map writes the map.
+    mapping: false                  # true: EKF-SLAM, the filter `localisation replay` runs with mapping: true
+    max_landmarks: 500              # most mapped landmarks in the state; new ids beyond it are refused (map_full)
+    mapping_min_separation: 0.0     # m: a new landmark closer than this to another id's is counted too_close; 0 = off
+    map_output_file: ""             # where ~/save_map writes the map (atomically); "" = ~/save_map refuses
+
     # --- frames (REP-105) ---------------------------------------------------------------------------------------
     map_frame: map                  # the map's, the estimate's and every output's frame
     odom_frame: odom                # TF map->odom goes from map_frame to this frame

@@ -131,7 +131,8 @@ class LiveMapping:
             return False, "map_output_file is not set: give the node a map_output_file parameter to save the map to"
         path = Path(cfg.map_output_file).expanduser()
         if not path.parent.is_dir():
-            return False, f"cannot write {path}: the directory {path.parent} does not exist"
+            why = "is not a directory" if path.parent.exists() else "does not exist"
+            return False, f"cannot write {path}: the directory {path.parent} {why}"
         m, f = cfg.landmark_map, self.mapping_filter
         header = f"# Landmark map saved by the localisation node ({self.node.get_fully_qualified_name()})"
         try:
