@@ -7,7 +7,7 @@ message) and an update with one reading of an estimated landmark are timed, each
 O(n²·m) with n = 3 + 2N (the covariance downdate), the prediction O(1) in N (the pose block and the accumulated
 F; docs/mapping.md). The real-time load is the share of one core for 200 Hz odometry plus 20 Hz readings of 5
 landmarks each: 200·t_predict + 100·t_update per second; target < 0.5 at 100 landmarks (the node's
-budget beside its ROS work). This measures the filter; the node does not map live yet.
+budget beside its ROS work). This measures the filter; `bench_node_mapping.py` measures the mapping node.
 
 Called by ``bench/run.py`` through :func:`run`; ``python bench/bench_mapping.py`` runs it alone.
 """

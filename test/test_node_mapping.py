@@ -191,14 +191,17 @@ def test_save_map_refuses_clearly_and_the_node_runs_on(harness, world, tmp_path)
     assert not r.success and "map_output_file is not set" in r.message, r.message
     h.close()
     target = tmp_path / "not_yet" / "map.yaml"
-    h = mapping_node(harness, world, map_output_file=str(target), max_landmarks=4)
+    h = mapping_node(harness, world, map_output_file=str(target), max_landmarks=4, mapping_min_separation=5.0)
     r = save(h)
     assert not r.success and "does not exist" in r.message and str(target.parent) in r.message, r.message
     assert not target.exists()
     h.feed(world["raw"][:120])  # a few seconds: more than 4 landmarks in view
-    values, status = h.latest_diagnostics()
+    values, _ = h.latest_diagnostics()
     assert int(values["landmarks_mapped"]) == 4 and int(values["mapping.map_full"]) > 0, values
-    assert "max_landmarks (4) reached" in status.message, status.message
+    # the grid is 4 m apart: a new landmark beside one already mapped is closer than 5 m to it, counted and added
+    assert 1 <= int(values["mapping.too_close"]) <= 3, values
+    messages = " ".join(m.status[0].message for m in h.diagnostics)  # each WARN is in the period it happened
+    assert "max_landmarks (4) reached" in messages and "closer than mapping_min_separation" in messages, messages
     target.parent.mkdir()
     r = save(h)  # the node ran on: once the directory is there, the save works
     assert r.success and "4 landmarks (0 known, 4 mapped)" in r.message, r.message
