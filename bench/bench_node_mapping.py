@@ -13,7 +13,8 @@ state (``landmarks_mapped`` in /diagnostics); then ``SECONDS`` of the same strea
 Measured over the window, from the node's /diagnostics counters (before/after deltas) and a consumer process
 (``bench_node.py --peer soak-consumer``: it takes the node's outputs and times each cloud → corrected pose):
 messages sent vs received per topic, odometry coalesced, readings dropped too late or rejected, readings accepted
-vs sent, the node's CPU share (utime + stime of its process tree over the window) and the latency p50/p99.
+vs sent, the node's CPU share (utime + stime of its process tree over the window) and the latency p50/p99 (over
+every cloud of the run, the set-up's included).
 Target: nothing lost or shed (received = sent, coalesced = dropped = rejected = 0), every reading accepted, 100
 landmarks in the state throughout. The same stream into the plain filter on a map of the same 100 landmarks
 (``mapping: false``) is measured alongside, for scale.
@@ -98,6 +99,25 @@ def _cpu_s(pid: int) -> float:
     return total / tick
 
 
+def settled(diags: Any, proc: Any) -> dict:
+    """The values of the first /diagnostics status whose received counters equal the previous status's: the node
+    has taken everything sent (it has drained)."""
+    from ros_player import fresh_diagnostics
+
+    seen: dict = {}
+
+    def key(v: dict) -> tuple:
+        return v.get("odometry_received"), v.get("landmark_messages_received"), v.get("poses_published")
+
+    def same(v: dict) -> bool:
+        if v is seen.get("v"):  # the same status, polled again
+            return False
+        prev, seen["v"] = seen.get("v"), v
+        return prev is not None and key(prev) == key(v)
+
+    return fresh_diagnostics(diags, same, 60, alive=proc)
+
+
 def measure(mapping: bool, seconds: float = SECONDS) -> dict:
     """One run (``mapping`` true: no map, the node maps the grid; false: the grid as its map)."""
     from bench_node import Stamps
@@ -168,15 +188,6 @@ def measure(mapping: bool, seconds: float = SECONDS) -> dict:
                         k += 1
                     time.sleep(max(t0 + k / ODOM_RATE - time.perf_counter(), 0.001))
 
-            def values_after(t: float) -> dict:
-                deadline = time.monotonic() + 20
-                while time.monotonic() < deadline:
-                    for ts, name, level, message, values in reversed(list(diags.history)[-5:]):
-                        if ts > t and name.startswith("localisation"):
-                            return dict(values, _level=level, _message=message)
-                    time.sleep(0.02)
-                raise TimeoutError("no /diagnostics from the node")
-
             # set-up: the grid's landmarks into the state (mapping) / the filter warmed up (known map)
             def ready() -> bool:
                 latest = diags.latest("localisation")
@@ -186,31 +197,25 @@ def measure(mapping: bool, seconds: float = SECONDS) -> dict:
             stream(2.0)
             if not ready():
                 raise RuntimeError(f"the node did not reach {LANDMARKS} landmarks in the state")
-            before = values_after(time.monotonic() + 0.6)  # a status after the set-up stream's last messages
+            before = settled(diags, procs["node"])  # the set-up stream's last messages taken
             sent0 = dict(sent)
             cpu0, t0 = _cpu_s(procs["node"].pid), time.perf_counter()
             stream(seconds)
             t1 = time.perf_counter()
-            last = None
-            while True:  # drained when the counters stop moving
-                after = values_after(time.monotonic() + 0.6)
-                key = (after["odometry_received"], after["landmark_messages_received"])
-                if key == last:
-                    break
-                last = key
+            after = settled(diags, procs["node"])
             cpu1 = _cpu_s(procs["node"].pid)
             # the CPU is counted until the drain: a node behind the stream spends it there
             levels = [lv for ts, name, lv, _, _ in list(diags.history) if name.startswith("localisation")]
             alive = procs["node"].poll() is None
     finally:
-        codes = {k: stop_process(p, timeout=10) for k, p in procs.items()}
-        node_err = read_log(procs["node"])[1] if "node" in procs else ""
-    consumer = json.loads(consumer_out.read_text()) if consumer_out.is_file() else {"latencies_ns": []}
-
-    def delta(key: str) -> int:
-        return int(float(after.get(key, 0))) - int(float(before.get(key, 0)))
-
-    lat = np.asarray(consumer["latencies_ns"], dtype=np.float64) * 1e-9
+        codes = {}
+        for name, proc in procs.items():
+            codes[name] = stop_process(proc, timeout=10)
+    node_err = read_log(procs["node"])[1] if "node" in procs else ""
+    # the consumer's cloud -> corrected pose latencies (every cloud of the run, the set-up's too)
+    lat = np.asarray(json.loads(consumer_out.read_text())["latencies_ns"] if consumer_out.is_file() else [],
+                     dtype=np.float64) * 1e-9
+    delta = lambda key: int(float(after.get(key, 0))) - int(float(before.get(key, 0)))  # noqa: E731
     span = t1 - t0
     s_odom, s_lm = sent["odometry"] - sent0["odometry"], sent["landmarks"] - sent0["landmarks"]
     res = {

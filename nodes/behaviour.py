@@ -307,7 +307,8 @@ class Localisation(InputHandling, Publishing, MapPublishing, LiveMapping, Diagno
             f"{cfg.odom_topic} ({cfg.odom_type}), landmarks {cfg.landmarks_topic}, lag {cfg.replay_params.lag:g} s"
             + (f", waiting for the initial pose on {cfg.initial_pose_from_topic}" if self._waiting else "")
             + (", global localisation (initialising)" if self._auto else "")
-            + (f", live mapping (max_landmarks {cfg.replay_params.max_landmarks})" if cfg.replay_params.mapping else ""))
+            + (f", live mapping (max_landmarks {cfg.replay_params.max_landmarks})"
+               if cfg.replay_params.mapping else ""))
         if cfg.start_note:
             node.get_logger().warning(cfg.start_note)
 

@@ -450,7 +450,8 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
             initial_pose="auto" if auto else list(initial_pose) if initial_pose is not None else "identity",
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
-            stereo_camera=camera, **{k: values[k] for k in ADAPTATION_KEYS + MAPPING_KEYS},  # checked by ReplayParams' rules
+            stereo_camera=camera,
+            **{k: values[k] for k in ADAPTATION_KEYS + MAPPING_KEYS},  # checked by ReplayParams' rules
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)

@@ -3,14 +3,13 @@ replay`` with ``mapping: true`` does, ``~/save_map`` writes that map (empty, par
 ``map_output_file`` says and refuses clearly when it cannot, the map messages follow the map, the mapped landmarks
 survive ``~/enable`` and ``~/set_pose`` and not ``~/reset``, and the parameters are checked.
 
-The node runs in this process (``test_node.Harness``: a real rclpy node and a peer on this module's own domain,
-one executor driven step by step); the bag's raw CDR messages are sent one at a time, each waited for, so delivery
-is lossless and in the bag's order whatever the machine's load (no timing assertion).
+The node runs in this process (``test_node``'s Harness and fixtures: a real rclpy node and a peer on a domain of
+this process's own, one executor driven step by step); the bag's raw CDR messages are sent one at a time, each
+waited for, so delivery is lossless and in the bag's order whatever the machine's load (no timing assertion).
 """
 
 from __future__ import annotations
 
-import os
 
 import numpy as np
 import pytest
@@ -35,33 +34,9 @@ from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
 from localisation import params as node_params  # noqa: E402
 
-from test_node import Harness, assert_pose_message  # noqa: E402
+from test_node import assert_pose_message, context, harness  # noqa: E402,F401 - the fixtures of test_node
 
-DOMAIN = 1 + (os.getpid() * 41 + 23) % 100
 SIGMA = [0.01, 0.01, 0.005]  # a small prior: the first pose defines the map frame (docs/mapping.md)
-
-
-@pytest.fixture(scope="module")
-def context():
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN)
-    yield ctx
-    rclpy.shutdown(context=ctx)
-
-
-@pytest.fixture
-def harness(context):
-    made = []
-
-    def make(**kw):
-        h = Harness(context, **kw)
-        made.append(h)
-        return h
-
-    yield make
-    for h in made:
-        h.close()
 
 
 @pytest.fixture(scope="module")
