@@ -15,7 +15,8 @@ with 2-D positions for SE(2) and 3-D ones for SE(3), all of one dimension. Large
     positions: [2.0, 0.0, 2.0, 1.0]
 
 an empty map says its dimension (``dim: 2`` or ``dim: 3``, with ``landmarks: []``; what live mapping writes before
-it has mapped anything), and an ``.npz`` file (arrays ``ids`` (n,), ``positions`` (n, dim), optional ``frame_id``), chosen by its suffix.
+it has mapped anything), and an ``.npz`` file (arrays ``ids`` (n,), ``positions`` (n, dim), optional
+``frame_id``), chosen by its suffix.
 :meth:`LandmarkMap.from_file` reads any of them (:meth:`from_yaml` too). A file in the canonical form that
 :meth:`to_yaml` writes (one ``- {id: N, position: [x, y]}`` per line, plain decimal numbers), or a columnar one, is
 read without building YAML nodes (the readers are in :mod:`lie_estimation.io.map_files`); anything else goes through
