@@ -220,3 +220,21 @@ def test_id_less_readings_with_clutter_build_the_map_without_spurious_landmarks(
     off = map_bag(tmp_path / "noid.mcap", ReplayParams(mode="se2"), reference=truth)
     assert len(off.ids) == len(off_ids.ids) and off.error.common == off_ids.error.common
     assert off.error.rmse <= 1.5 * off_ids.error.rmse, (off.error.rmse, off_ids.error.rmse)
+
+
+def test_an_empty_map_file_says_its_dimension_and_seeds_a_mapping_replay(run, tmp_path):
+    from lie_estimation.io.map_estimates import estimated_map_text
+
+    text = estimated_map_text("map", [], np.zeros((0, 2)))
+    assert "dim: 2" in text and "landmarks: []" in text
+    empty = tmp_path / "empty.yaml"
+    empty.write_text(text)
+    m = LandmarkMap.from_yaml(empty)
+    assert len(m) == 0 and m.dim == 2 and m.frame_id == "map"
+    with pytest.raises(ValueError, match="no landmarks .*'dim: 2' or 'dim: 3'"):
+        LandmarkMap.from_dict({"frame_id": "map", "landmarks": []})
+    with pytest.raises(ValueError, match="an empty map's positions"):
+        estimated_map_text("map", [], [])
+    bag, _ = run
+    r = replay(bag, empty, ReplayParams(mapping=True, mode="se2"))
+    assert len(r.filter.landmark_ids) > 5 and r.landmark_map.dim == 2

@@ -24,13 +24,13 @@ from sensor_msgs.msg import PointCloud2  # noqa: E402
 from std_srvs.srv import SetBool, Trigger  # noqa: E402
 
 from lie_estimation.eval.maps import map_error  # noqa: E402
-from lie_estimation.filter.mapping import map_text  # noqa: E402
+from lie_estimation.filter.mapping import AUTO_ID_START, map_text  # noqa: E402
 from lie_estimation.io import bagio  # noqa: E402
 from lie_estimation.io import messages as M  # noqa: E402
 from lie_estimation.io.map_estimates import read_map_estimates  # noqa: E402
 from lie_estimation.lie.se2 import SE2  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, read_bag, replay  # noqa: E402
-from lie_estimation.pipelines.simulate import SimulationConfig, simulate  # noqa: E402
+from lie_estimation.pipelines.simulate import IdlessSimulationConfig, SimulationConfig, simulate  # noqa: E402
 from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
 from localisation import params as node_params  # noqa: E402
 
@@ -226,3 +226,26 @@ def test_mapping_parameters_are_checked(tmp_path):
     with pytest.raises(node_params.ParameterError) as node_err:
         node_params.validate({**base, "max_landmarks": -1})
     assert node_err.value.problem == replay_err.value.problem
+
+
+def test_id_less_readings_with_clutter_are_associated_live_as_replay_does(harness, tmp_path):
+    world = dict(scenario="circle", group="se2", duration=8.0, odom_rate=20.0, seed=4, layout="grid",
+                 box=(-8, -8, 8, 8), grid_spacing=4.0)
+    sim = simulate(IdlessSimulationConfig(**world, clutter=0.05, no_ids=True))
+    sim.write_bag(tmp_path / "noid.mcap")
+    with bagio.open_bag(tmp_path / "noid.mcap") as b:
+        raw = [(r.topic, r.log_time_ns, bytes(r.data)) for r in b.raw([bagio.ODOM_TOPIC, bagio.LANDMARKS_TOPIC])]
+    off = replay(tmp_path / "noid.mcap", None, ReplayParams(mode="se2", mapping=True, initial_pose="identity",
+                                                           initial_sigma=tuple(SIGMA)))
+    assert sum(x.clutter for x in sim.readings) > 0
+    h = harness(mapping=True, landmark_map_file="", initial_sigma=SIGMA, global_localisation=False,
+                map_output_file=str(tmp_path / "noid_map.yaml"))
+    h.feed(raw)
+    f, g = h.loc.mapping_filter, off.filter
+    assert f.landmark_ids == g.landmark_ids and all(j >= AUTO_ID_START for j in f.landmark_ids)
+    np.testing.assert_allclose(f.landmarks, g.landmarks, atol=1e-9, rtol=0)
+    values, _ = h.latest_diagnostics()
+    for key in ("associated", "tentative", "promoted"):
+        assert int(values[f"mapping.{key}"]) == off.report.counters[key] > 0, key
+    assert save(h).success
+    assert sorted(LandmarkMap.from_yaml(tmp_path / "noid_map.yaml").ids.tolist()) == sorted(g.landmark_ids)
