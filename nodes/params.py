@@ -35,8 +35,8 @@ from lie_estimation.pipelines.params import ReplayParams
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
-from .param_specs import ADAPTATION_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
 from .map_params import MAPPING_KEYS, landmark_map as map_of, map_output_path, mapping_start
+from .param_specs import ADAPTATION_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .start import node_start
 
