@@ -253,3 +253,21 @@ def test_a_promoted_landmark_never_seen_again_is_removed_exactly_and_its_id_not_
     for _ in range(2):
         message(np.array([[-6.0, 5.0]]))
     assert len(f.landmark_ids) == 4 and f.landmark_ids[-1] > gone  # a new landmark, a new id
+
+
+def test_an_empty_map_file_says_its_dimension_and_seeds_a_mapping_replay(run, tmp_path):
+    from lie_estimation.io.map_estimates import estimated_map_text
+
+    text = estimated_map_text("map", [], np.zeros((0, 2)))
+    assert "dim: 2" in text and "landmarks: []" in text
+    empty = tmp_path / "empty.yaml"
+    empty.write_text(text)
+    m = LandmarkMap.from_yaml(empty)
+    assert len(m) == 0 and m.dim == 2 and m.frame_id == "map"
+    with pytest.raises(ValueError, match="no landmarks .*'dim: 2' or 'dim: 3'"):
+        LandmarkMap.from_dict({"frame_id": "map", "landmarks": []})
+    with pytest.raises(ValueError, match="an empty map's positions"):
+        estimated_map_text("map", [], [])
+    bag, _ = run
+    r = replay(bag, empty, ReplayParams(mapping=True, mode="se2"))
+    assert len(r.filter.landmark_ids) > 5 and r.landmark_map.dim == 2
