@@ -213,8 +213,8 @@ def test_id_less_readings_with_clutter_build_the_map_without_spurious_landmarks(
     assert len(set(near)) == len(near)
     est = {int(truth.ids[k]): b for k, b in zip(near, f.landmarks)}
     assert map_error(est, truth, "none").rmse < 0.1
-    # a promoted landmark's earlier sightings are applied as its readings (Timeline relabelling): the run is the
-    # run with ids, down to the one reading both gate
+    # a promoted landmark is created at its first sighting (Timeline relabelling), the next ones associated to it:
+    # the run is the run with ids, down to the one reading both gate
     assert r.report.counters["timeline_rewinds"] > 0
     assert r.report.counters["gated"] == with_ids.report.counters["gated"]
     assert r.report.ate_position <= 1.05 * with_ids.report.ate_position

@@ -342,7 +342,7 @@ class MappingFilter:
         if c.reason == "added":
             self._promoted[lid] = s.messages
             self._probation(lid, s.messages)
-            self.relabels.append((lid, entry[4]))
+            self.relabels.append((lid, entry[4][:1]))  # its first sighting: the later ones go to JCBB again
         return c
 
     def _probation(self, lid: int, promoted: int) -> None:

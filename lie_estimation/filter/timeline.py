@@ -396,8 +396,8 @@ class Timeline:
     def _relabel(self, requests: list) -> None:
         """Give id-less readings the ids the filter found for them afterwards and process again from the first:
         ``requests`` [(id, ((message index, reading index), ...)), ...] from a filter with ``relabels`` (the
-        live-mapping filter, when a tentative landmark is promoted: its earlier sightings then count as readings
-        of it, as with ids). Sightings older than the history are left as they were."""
+        live-mapping filter, when a tentative landmark is promoted: its first sighting then creates it, as with
+        ids). Sightings older than the history are left as they were."""
         where = {e.message: i for i, e in enumerate(self._log[:self._done]) if e.message is not None}
         first = None
         for lid, sightings in requests:
