@@ -146,6 +146,11 @@ class ImuModel:
         self._R_bi = T.rotation.matrix()
         self._p_bi = T.translation
         self._lever = bool(np.any(self._p_bi != 0.0))
+        # the same as Python floats for the lean filter (filter/fast_imu.py): None for the identity extrinsic
+        self._R_bi_t = (None if not self._lever and np.array_equal(self._R_bi, np.eye(3))
+                        else tuple(self._R_bi.ravel().tolist()))
+        self._p_bi_t = tuple(self._p_bi.tolist())
+        self._g = tuple(g.tolist())
         self._density_matrix = np.diag(np.concatenate([self.accel_noise_density, self.gyro_noise_density]) ** 2)
         self._gyro_walk = np.diag(self.gyro_bias_density ** 2)
         self._accel_walk = np.diag(self.accel_bias_density ** 2)

@@ -1,0 +1,131 @@
+"""Speed of the IMU prediction step (issue 17) against rosbags' deserialisation of the same ``sensor_msgs/Imu``.
+
+Target (issue 17, "Speed"), measured in the same run: the IMU prediction step for one IMU message at most 1x one
+rosbags deserialisation of a ``sensor_msgs/msg/Imu``.
+
+What is timed, per call (best of interleaved rounds, so that a slow spell of the shared machine hits both sides of a
+ratio alike; each round is 1000 calls):
+
+* ``deserialise``: ``typestore.deserialize_cdr(bytes, "sensor_msgs/msg/Imu")`` on the CDR bytes of one message
+  (written by :class:`lie_estimation.io.imu_cdr.ImuWriter`: 200 Hz-like rates, unknown covariances);
+* ``predict``: ``eskf.restore_state(s0); eskf.predict_twist(reading, None, 0.005)`` on the filter ``make_eskf``
+  builds for the ``imu`` model (the lean :class:`~lie_estimation.filter.fast_imu.FastImuESKF`), minus
+  ``restore_state`` alone: the same step every time, so the cost does not drift with the estimate;
+* the same on the generic :class:`~lie_estimation.filter.eskf.ESKF` (``fast=False``), and the lean step with the
+  message's covariance (a read-only array reused, as a decoder hands it out while the bytes do not change), as info;
+* our own decoder of the same bytes (``decode_imu_cdr``), as info.
+
+Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_imu.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import timeit
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+RESULTS_PATH = Path(__file__).resolve().parent / "results" / "imu.json"
+ROUNDS = 21
+NUMBER = 1000
+
+
+def _best(fns: dict[str, Callable[[], Any]], number: int, rounds: int) -> dict[str, float]:
+    """Seconds per call of each function, the best of ``rounds`` interleaved rounds of ``number`` calls."""
+    for fn in fns.values():
+        fn()
+    best = {name: math.inf for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            best[name] = min(best[name], timeit.timeit(fn, number=number) / number)
+    return best
+
+
+def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
+    """µs per call of the functions of the module docstring, measured interleaved in this run."""
+    from rosbags.typesys import Stores, get_typestore  # deferred: rosbags
+
+    from lie_estimation import SE23, SO3
+    from lie_estimation.filter.factory import make_eskf
+    from lie_estimation.filter.imu import ImuModel, imu_state
+    from lie_estimation.io.imu_cdr import IMU, ImuWriter, decode_imu_cdr
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    gyro, accel = (0.01, -0.02, 0.3), (0.1, 0.2, 9.8)
+    data = ImuWriter("imu_link").message(1_000_000_005, gyro, accel)
+    reading = np.array(accel + gyro)
+    cov = np.diag([4e-4, 4e-4, 4e-4, 2e-5, 2e-5, 2e-5])
+    cov.setflags(write=False)
+    E = SE23.from_parts(SO3.from_rpy(0.1, -0.05, 0.7), [1.0, 2.0, 0.5], [0.3, -0.1, 0.0])
+    X, P = imu_state(E, np.eye(9) * 1e-2, 1e-2, 1e-1)
+    model = ImuModel()
+    lean = make_eskf(X, P, process_model=model)
+    generic = make_eskf(X, P, process_model=model, fast=False)
+
+    def step(flt: Any, c: Any) -> Callable[[], None]:
+        s0 = flt.save_state()
+
+        def go() -> None:
+            flt.restore_state(s0)
+            flt.predict_twist(reading, c, 0.005)
+        return go
+
+    s_lean, s_generic = lean.save_state(), generic.save_state()
+    best = _best({
+        "deserialise": lambda: store.deserialize_cdr(data, IMU),
+        "restore": lambda: lean.restore_state(s_lean),
+        "predict": step(lean, None),
+        "restore_generic": lambda: generic.restore_state(s_generic),
+        "predict_generic": step(generic, None),
+        "predict_covariance": step(lean, cov),
+        "decode_ours": lambda: decode_imu_cdr(data),
+    }, number, rounds)
+    return {
+        "deserialise_imu_us": best["deserialise"] * 1e6,
+        "predict_us": (best["predict"] - best["restore"]) * 1e6,
+        "predict_generic_us": (best["predict_generic"] - best["restore_generic"]) * 1e6,
+        "predict_message_covariance_us": (best["predict_covariance"] - best["restore"]) * 1e6,
+        "decode_imu_ours_us": best["decode_ours"] * 1e6,
+        "lean_filter": type(lean).__name__, "generic_filter": type(generic).__name__,
+    }
+
+
+def _fmt_row(cells: list) -> str:
+    widths = (44, 10, 10, 7, 8, 8)
+    return " | ".join(str(c).ljust(w) for c, w in zip(cells, widths))
+
+
+def run(*, write_json: bool = True, quiet: bool = False) -> dict:
+    c = _costs()
+    peer = c["deserialise_imu_us"]
+    rows = [
+        {"metric": "IMU prediction step, lean (us)", "ours": c["predict_us"], "peer": peer,
+         "ratio": c["predict_us"] / peer, "target": "<= 1.0", "met": c["predict_us"] <= peer},
+        {"metric": "  generic step (fast=False)", "ours": c["predict_generic_us"], "peer": peer,
+         "ratio": c["predict_generic_us"] / peer, "target": "info", "met": None},
+        {"metric": "  lean, with the message's covariance", "ours": c["predict_message_covariance_us"], "peer": peer,
+         "ratio": c["predict_message_covariance_us"] / peer, "target": "info", "met": None},
+        {"metric": "  our decode_imu_cdr of the same bytes", "ours": c["decode_imu_ours_us"], "peer": peer,
+         "ratio": c["decode_imu_ours_us"] / peer, "target": "info", "met": None},
+    ]
+    result: dict = {"load_average": os.getloadavg()[0], "costs": c, "rows": rows}
+    if not quiet:
+        print(f"IMU bench | peer: rosbags deserialise_cdr of one sensor_msgs/Imu | load avg "
+              f"{result['load_average']:.2f}")
+        print(_fmt_row(["metric", "ours", "rosbags", "ratio", "target", "result"]))
+        for row in rows:
+            verdict = "info" if row["met"] is None else ("met" if row["met"] else "NOT MET")
+            print(_fmt_row([row["metric"], f"{row['ours']:,.1f}", f"{row['peer']:,.1f}", f"{row['ratio']:.2f}",
+                            row["target"], verdict]))
+    if write_json:
+        RESULTS_PATH.parent.mkdir(exist_ok=True)
+        RESULTS_PATH.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,294 @@
+"""The lean implementation of the ESKF for the ``imu`` process model: what ``make_eskf`` builds for an
+``imu_state`` X0 (Bundle(SE23, R³, R³)) with an :class:`~lie_estimation.filter.imu.ImuModel`.
+
+Same filter, same interface and the same numbers to rounding (1e-12 relative; ``test/test_fast_imu.py`` compares
+both over a long simulated run with landmarks, state and covariance) as the generic
+:class:`~lie_estimation.filter.eskf.ESKF` driven by ``ImuModel.increment``. The generic step hands the filter
+u = X̂⁺ ⊖ X̂ with the ``du_dx`` and W that make F = Ad⁻¹_{Exp(u)} + Jr(u)·du_dx and G W Gᵀ equal to the exact
+transition Φ and noise Q of :mod:`lie_estimation.filter.imu`; this one applies X̂⁺ = X̂ ∘ D and P⁺ = Φ P Φᵀ + Q
+directly (D = (ΔR, d_p, d_v), the increment of the imu module's docstring), so it skips u, Log, Exp, the Jacobians
+Jr(u) and Jr⁻¹(u), the Bundle objects of ``rplus(jacobians=True)`` and the eigenvalue test of W.
+
+What it does per IMU message, and why it is cheap:
+
+* the mean on Python floats with the library's SO(3) kernels (``exp_quaternion``, ``rotate``, ``quaternion_product``,
+  ``jacobian_terms``: the rotation of X̂⁺ is the generic step's bit for bit);
+* Φ is block-structured: with ΔRᵀ's rows r_i, the pose rows are (ΔRᵀ, dt·ΔRᵀ, −ΔRᵀ[Δp]×, ...) where row i of
+  −ΔRᵀ[x]× is x × r_i, and the bias columns are the input matrix B of the reading's noise (the reading and its bias
+  enter the step the same way). So the noise is folded into one product: A = [Φ | B | I_walk] (15x27) and
+  P⁺ = A·blockdiag(P, S/dt, N_b²·dt)·Aᵀ, two 27-wide numpy products; the 9 varying rows of A are written into the
+  preallocated array in one ``struct.pack_into`` (a numpy call per block would cost more than its arithmetic);
+* the noise block is built once per distinct (covariance, dt, noise model) and the PSD test of a message's
+  covariance is done once per distinct read-only covariance array (Σ PSD ⇒ B Σ Bᵀ PSD), not per step;
+* P is symmetrised when it is read (``P``, snapshots' ``state_estimate``, the updates), not per prediction: the
+  asymmetry one prediction leaves is a rounding error (~1e-16 relative) that the next products carry along, not
+  amplify.
+
+Anything else (another process model, ``predict`` with an explicit increment, landmark updates, every other
+method) goes to the generic implementation, which reads and writes the state through ``X``, ``P`` and ``_put``.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any, Optional
+
+import numpy as np
+
+from ..lie.base import LieGroup
+from ..lie.bundle import Bundle
+from ..lie.kernels import SCALAR as _M
+from ..lie.kernels import c_sin, sinc_half
+from ..lie.rn import Rn
+from ..lie.se23 import SE23
+from ..lie.so3 import half_angle, jacobian_terms, quaternion_product, rotate, rotation_matrix
+from .eskf import ESKF, FilterState
+from .imu import ImuModel
+from .linalg import isfinite, psd, readonly
+
+__all__ = ["FastImuESKF", "IMU_STATE"]
+
+IMU_STATE = Bundle.of(SE23, Rn.of(3), Rn.of(3))
+"""The class of the ``imu`` model's state (:func:`~lie_estimation.filter.imu.imu_state`)."""
+
+_V27 = struct.Struct("<27d")
+_V45 = struct.Struct("<45d")
+_NO_KEY = object()
+
+
+def _mul3(a: tuple, b: tuple) -> tuple:
+    """a·b for row-major 3x3 tuples."""
+    return tuple(a[3 * i] * b[j] + a[3 * i + 1] * b[3 + j] + a[3 * i + 2] * b[6 + j] for i in range(3) for j in range(3))
+
+
+def _row_maps(extrinsic: bool) -> tuple:
+    """(L0, L1, L2), (243, n) each, such that the 9 pose rows of A = [Φ | B | 0] (15x27, row-major) are
+    (L0 + dt L1 + dt² L2)·v, v the step's numbers: ΔR (row-major d, so ΔRᵀ's row i is r_i = (d_i, d_{3+i}, d_{6+i})),
+    c_i = Δv × r_i (row i of −ΔRᵀ[Δv]×), Jr(ω dt) and, with an extrinsic, Jr R_BI, ΔRᵀ R_BI and ΔRᵀ (∂a/∂b_g) in
+    place of Jr (n = 27 or 45). Φ's rows (imu module docstring) are
+
+        ρ: (r_i, dt r_i, ½dt c_i, ½dt² (ΔRᵀ ∂a/∂b_g)_i, −½dt² (ΔRᵀ R_BI)_i)
+        ν: (0, r_i, c_i, dt (ΔRᵀ ∂a/∂b_g)_i, −dt (ΔRᵀ R_BI)_i)
+        θ: (0, 0, r_i, −dt (Jr R_BI)_i, 0)
+
+    and B's columns (noise of ω, of a) are Φ's (b_g, b_a) columns: the reading and its bias enter the step alike.
+    Each entry of A is one coefficient times one number, so the product is exact (no sums of nonzero terms)."""
+    n = 45 if extrinsic else 27
+    L = np.zeros((3, 243, n))
+
+    def put(row: int, col: int, j: int, power: int, coef: float) -> None:
+        for cc in ((col, col + 6) if 9 <= col < 15 else (col,)):  # a bias column and its noise column
+            L[power, 27 * row + cc, j] = coef
+
+    for i in range(3):
+        for k in range(3):
+            r, ci, jr = 3 * k + i, 9 + 3 * i + k, 18 + 3 * i + k
+            dr, dc = (27 + 3 * i + k, 36 + 3 * i + k) if extrinsic else (r, None)
+            put(i, k, r, 0, 1.0)
+            put(i, 3 + k, r, 1, 1.0)
+            put(i, 6 + k, ci, 1, 0.5)
+            put(i, 12 + k, dr, 2, -0.5)
+            put(3 + i, 3 + k, r, 0, 1.0)
+            put(3 + i, 6 + k, ci, 0, 1.0)
+            put(3 + i, 12 + k, dr, 1, -1.0)
+            put(6 + i, 6 + k, r, 0, 1.0)
+            put(6 + i, 9 + k, jr, 1, -1.0)
+            if dc is not None:
+                put(i, 9 + k, dc, 2, 0.5)
+                put(3 + i, 9 + k, dc, 1, 1.0)
+    return L[0], L[1], L[2]
+
+
+_MAPS = {False: _row_maps(False), True: _row_maps(True)}
+
+
+def _extrinsic_blocks(model: ImuModel, d: tuple, J: tuple, w: tuple) -> tuple:
+    """Jr R_BI, ΔRᵀ R_BI and ΔRᵀ ∂a/∂b_g with ∂a/∂b_g = (ω pᵀ + (ω·p) I − 2 p ωᵀ) R_BI, the lever arm's
+    (ImuModel.body_inputs; zero without one), row-major."""
+    Rbi = model._R_bi_t
+    Dt = (d[0], d[3], d[6], d[1], d[4], d[7], d[2], d[5], d[8])
+    if model._lever:
+        w0, w1, w2 = w
+        l0, l1, l2 = model._p_bi_t
+        wp = w0 * l0 + w1 * l1 + w2 * l2
+        C = (w0 * l0 + wp - 2.0 * l0 * w0, w0 * l1 - 2.0 * l0 * w1, w0 * l2 - 2.0 * l0 * w2,
+             w1 * l0 - 2.0 * l1 * w0, w1 * l1 + wp - 2.0 * l1 * w1, w1 * l2 - 2.0 * l1 * w2,
+             w2 * l0 - 2.0 * l2 * w0, w2 * l1 - 2.0 * l2 * w1, w2 * l2 + wp - 2.0 * l2 * w2)
+        DC = _mul3(Dt, _mul3(C, Rbi))
+    else:
+        DC = (0.0,) * 9
+    return _mul3(J, Rbi) + _mul3(Dt, Rbi) + DC
+
+
+class FastImuESKF(ESKF):
+    """:class:`~lie_estimation.filter.eskf.ESKF` for the ``imu`` model's state, lean (see the module docstring)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self._noise_key: tuple = (_NO_KEY,)  # (covariance bytes or None, dt, noise model, process model)
+        self._noise_ok = False
+        A = np.zeros((15, 27))
+        for j in range(6):  # the bias rows: identity on the biases and on their random walks
+            A[9 + j, 9 + j] = A[9 + j, 21 + j] = 1.0
+        self._A = A
+        self._At = A.T
+        self._A_top = A.reshape(-1)[:243]  # a view: the 9 pose rows, written by one product per step
+        self._v = np.zeros(45)
+        self._L: np.ndarray = np.zeros((243, 45))
+        self._map_dt = None
+        self._Paug = np.zeros((27, 27))
+        super().__init__(*args, **kwargs)
+
+    @property
+    def fast(self) -> bool:
+        """Whether a specialised implementation is in use: always, for this class."""
+        return True
+
+    # --- state: the 16 parameters as floats, P as the last product (symmetrised on reading) ---------------------
+    @property
+    def X(self) -> LieGroup:
+        """The current estimate X̂."""
+        X = self._X
+        if X is None:
+            X = self._X = IMU_STATE._wrap(self._x)
+        return X
+
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance (15, 15) of the local error X ⊖ X̂, read-only."""
+        P = self._Ps
+        if P is None:
+            Pr = self._P
+            P = self._Ps = self._P = readonly(0.5 * (Pr + Pr.T))
+        return P
+
+    def _put(self, X: LieGroup, P: np.ndarray) -> None:
+        self._X, self._P, self._Ps = X, P, P
+        self._x = tuple(X.params.tolist())
+
+    def save_state(self) -> FilterState:
+        """A snapshot of estimate, covariance and counters (cheap: the stored values are immutable)."""
+        return FilterState(self._x, (self._P, self._Ps), self.stats.as_tuple())
+
+    def state_estimate(self, state: FilterState) -> tuple[LieGroup, np.ndarray]:
+        """The estimate X̂ and covariance P (read-only) held by a snapshot of this filter."""
+        Pr, Ps = state.p
+        return IMU_STATE._wrap(state.x), readonly(0.5 * (Pr + Pr.T)) if Ps is None else Ps
+
+    def restore_state(self, state: FilterState) -> None:
+        """Return exactly (bit for bit) to a snapshot of this filter."""
+        self._x = state.x
+        self._P, self._Ps = state.p
+        self._X = None
+        self.stats.load(state.stats)
+
+    # --- prediction ----------------------------------------------------------------------------------------------
+    def _noise(self, model: ImuModel, C: Optional[np.ndarray], dt: float, noise: str) -> bool:
+        """Write blockdiag(S_n, N_bg²·dt, N_ba²·dt) into the augmented covariance (rows/columns 15-26), S_n the
+        reading's noise covariance in Φ's bias order (ω, a) as ``ImuModel.increment`` forms it from the message's
+        covariance C (None, or all zero: the model's densities); False if C is not symmetric PSD (the generic
+        step's W would not be: B has full column rank)."""
+        S = None
+        if C is not None:
+            C = C.reshape(6, 6)
+            if C.any():
+                if not psd(C):
+                    return False
+                S = C
+        if S is None:
+            Sn = model._density_matrix / max(dt, 1e-300)
+        else:
+            Sn = S if noise == "sample" else S / max(dt, 1e-300)
+        N = self._Paug
+        N[15:21, 15:21] = Sn[np.ix_((3, 4, 5, 0, 1, 2), (3, 4, 5, 0, 1, 2))]
+        N[21:24, 21:24] = model._gyro_walk * dt
+        N[24:27, 24:27] = model._accel_walk * dt
+        return True
+
+    def _map(self, dt: float, extrinsic: bool) -> None:
+        """L(dt) = L0 + dt L1 + dt² L2 (:func:`_row_maps`), rebuilt when dt changes."""
+        L0, L1, L2 = _MAPS[extrinsic]
+        self._L = L0 + dt * L1 + (dt * dt) * L2
+        self._v = np.zeros(L0.shape[1])
+        self._map_dt = dt
+
+    def predict_twist(
+        self, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
+    ) -> bool:
+        """:meth:`ESKF.predict_twist <lie_estimation.filter.eskf.ESKF.predict_twist>` with the IMU reading
+        (a_x, a_y, a_z, ω_x, ω_y, ω_z) as ``twist`` (:meth:`ImuModel.increment`)."""
+        model = self.process_model
+        if type(model) is not ImuModel:
+            return super().predict_twist(twist, cov, dt, noise=noise, interval=interval)
+        dt = float(dt)
+        if not dt > 0.0 or not isfinite(dt):  # dt = 0 (and the errors of a bad dt): the generic step
+            return super().predict_twist(twist, cov, dt, noise=noise, interval=interval)
+        t = twist if type(twist) is np.ndarray else np.asarray(twist, dtype=np.float64)
+        if t.size != 6:
+            raise ValueError(f"an IMU reading is 6 numbers (ax, ay, az, wx, wy, wz), got {t.shape}")
+        am0, am1, am2, wm0, wm1, wm2 = t.tolist() if t.ndim == 1 else t.ravel().tolist()
+        # the noise block is rebuilt (and a message's covariance checked) only when its inputs change: the key is
+        # the covariance's bytes, so an array reused or refilled with the same numbers costs one comparison
+        C = None
+        if cov is not None:
+            C = cov if type(cov) is np.ndarray and cov.dtype == np.float64 else np.asarray(cov, dtype=np.float64)
+        key = (None if C is None else C.tobytes(), dt, noise, model)
+        if key != self._noise_key:
+            self._noise_ok = self._noise(model, C, dt, noise)
+            self._noise_key = key
+        if not (self._noise_ok and isfinite(am0 + am1 + am2 + wm0 + wm1 + wm2)):
+            self.stats.invalid_predictions += 1
+            return False
+        x = self._x
+        px, py, pz, qx, qy, qz, qw, vx, vy, vz, bg0, bg1, bg2, ba0, ba1, ba2 = x
+        # the body inputs (ImuModel.body_inputs), the biases removed
+        w0, w1, w2 = wm0 - bg0, wm1 - bg1, wm2 - bg2
+        a0, a1, a2 = am0 - ba0, am1 - ba1, am2 - ba2
+        ext = None
+        if model._R_bi_t is not None:
+            ext = model._R_bi_t
+            w0, w1, w2 = (ext[0] * w0 + ext[1] * w1 + ext[2] * w2, ext[3] * w0 + ext[4] * w1 + ext[5] * w2,
+                          ext[6] * w0 + ext[7] * w1 + ext[8] * w2)
+            a0, a1, a2 = (ext[0] * a0 + ext[1] * a1 + ext[2] * a2, ext[3] * a0 + ext[4] * a1 + ext[5] * a2,
+                          ext[6] * a0 + ext[7] * a1 + ext[8] * a2)
+            if model._lever:  # the centripetal term −ω × (ω × p) and its Jacobian in b_g (ImuModel.body_inputs)
+                l0, l1, l2 = model._p_bi_t
+                c0, c1, c2 = w1 * l2 - w2 * l1, w2 * l0 - w0 * l2, w0 * l1 - w1 * l0
+                a0 -= w1 * c2 - w2 * c1
+                a1 -= w2 * c0 - w0 * c2
+                a2 -= w0 * c1 - w1 * c0
+        # ΔR = Exp(ω dt) (eq. 132) and Jr(ω dt) (eq. 143) from one set of trigonometric terms, as SE23's Exp and
+        # SO3's Jr form them; the mean X̂⁺ = X̂ ∘ D, D = (ΔR, Δv + Rᵀg dt, Rᵀv dt + Δp + ½Rᵀg dt²)
+        th0, th1, th2 = w0 * dt, w1 * dt, w2 * dt
+        t_, sh, ch = half_angle(_M, th0, th1, th2)
+        sc = sinc_half(_M, t_, sh)
+        k = 0.5 * sc
+        eq = (k * th0, k * th1, k * th2, ch)
+        d0, d1, d2, d3, d4, d5, d6, d7, d8 = rotation_matrix(_M, *eq)
+        J = jacobian_terms(_M, th0, th1, th2, -k * sc, c_sin(_M, t_, 2.0 * sh * ch))
+        v0, v1, v2 = a0 * dt, a1 * dt, a2 * dt  # Δv
+        h = 0.5 * dt
+        hh = h * dt
+        gx, gy, gz = model._g
+        rx, ry, rz = rotate(_M, qx, qy, qz, qw, v0, v1, v2)
+        x = ((px + vx * dt + h * rx + hh * gx, py + vy * dt + h * ry + hh * gy, pz + vz * dt + h * rz + hh * gz)
+             + quaternion_product(_M, qx, qy, qz, qw, *eq)
+             + (vx + rx + gx * dt, vy + ry + gy * dt, vz + rz + gz * dt) + x[10:])
+        # the 9 pose rows of A from the 27 (45) numbers they are made of: A_top = L(dt)·v (_row_maps)
+        c = (v1 * d6 - v2 * d3, v2 * d0 - v0 * d6, v0 * d3 - v1 * d0, v1 * d7 - v2 * d4, v2 * d1 - v0 * d7,
+             v0 * d4 - v1 * d1, v1 * d8 - v2 * d5, v2 * d2 - v0 * d8, v0 * d5 - v1 * d2)  # Δv × r_i, i = 0, 1, 2
+        if dt != self._map_dt or (ext is None) != (self._L.shape[1] == 27):
+            self._map(dt, ext is not None)
+        if ext is None:
+            _V27.pack_into(self._v, 0, d0, d1, d2, d3, d4, d5, d6, d7, d8, *c, *J)
+        else:
+            _V45.pack_into(self._v, 0, d0, d1, d2, d3, d4, d5, d6, d7, d8, *c,
+                           *_extrinsic_blocks(model, (d0, d1, d2, d3, d4, d5, d6, d7, d8), J, (w0, w1, w2)))
+        np.dot(self._L, self._v, out=self._A_top)
+        Pa = self._Paug
+        Pa[:15, :15] = self._P
+        self._P = self._A.dot(Pa).dot(self._At)
+        self._Ps = None
+        self._x = x
+        self._X = None
+        self.stats.predictions += 1
+        return True
