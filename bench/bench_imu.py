@@ -21,7 +21,6 @@ Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/benc
 from __future__ import annotations
 
 import json
-import math
 import os
 import timeit
 from pathlib import Path
@@ -35,14 +34,16 @@ NUMBER = 1000
 
 
 def _best(fns: dict[str, Callable[[], Any]], number: int, rounds: int) -> dict[str, float]:
-    """Seconds per call of each function, the best of ``rounds`` interleaved rounds of ``number`` calls."""
-    for fn in fns.values():
+    """Seconds per call of each function, the best of ``rounds`` interleaved rounds of ``number`` calls (after one
+    warm-up call each)."""
+    timers = {name: timeit.Timer(fn) for name, fn in fns.items()}
+    samples: dict[str, list] = {name: [] for name in fns}
+    for name, fn in fns.items():
         fn()
-    best = {name: math.inf for name in fns}
     for _ in range(rounds):
-        for name, fn in fns.items():
-            best[name] = min(best[name], timeit.timeit(fn, number=number) / number)
-    return best
+        for name, timer in timers.items():
+            samples[name].append(timer.timeit(number) / number)
+    return {name: min(v) for name, v in samples.items()}
 
 
 def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
@@ -114,16 +115,17 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict:
     ]
     result: dict = {"load_average": os.getloadavg()[0], "costs": c, "rows": rows}
     if not quiet:
-        print(f"IMU bench | peer: rosbags deserialise_cdr of one sensor_msgs/Imu | load avg "
+        lines = [["metric", "ours", "rosbags", "ratio", "target", "result"]]
+        lines += [[r["metric"], f"{r['ours']:,.1f}", f"{r['peer']:,.1f}", f"{r['ratio']:.2f}", r["target"],
+                   "info" if r["met"] is None else "met" if r["met"] else "NOT MET"] for r in rows]
+        print(f"IMU bench | peer: rosbags deserialize_cdr of one sensor_msgs/Imu | load avg "
               f"{result['load_average']:.2f}")
-        print(_fmt_row(["metric", "ours", "rosbags", "ratio", "target", "result"]))
-        for row in rows:
-            verdict = "info" if row["met"] is None else ("met" if row["met"] else "NOT MET")
-            print(_fmt_row([row["metric"], f"{row['ours']:,.1f}", f"{row['peer']:,.1f}", f"{row['ratio']:.2f}",
-                            row["target"], verdict]))
-    if write_json:
+        print("\n".join(_fmt_row(line) for line in lines))
+    if write_json:  # replaced atomically: a reader never sees half a file
+        from lie_estimation.io.atomic import write_text
+
         RESULTS_PATH.parent.mkdir(exist_ok=True)
-        RESULTS_PATH.write_text(json.dumps(result, indent=2))
+        write_text(RESULTS_PATH, json.dumps(result, indent=2) + "\n")
     return result
 
 

@@ -10,8 +10,9 @@
   runs for both: their NEES the same way, ATE (RMS position error) and heading RMSE, gyro-aided against wheel-only;
   and (``2d_no_slip``) the gyro-aided filter's NEES on the course without slip, which its model assumes.
 * ``manif``: the scenario of manif's se_2_3_localization example (its beacons, motion, noise and prior).
-* Cost: one IMU prediction (``ImuModel.increment`` + ``ESKF.predict``) against one rosbags deserialisation of a
-  ``sensor_msgs/msg/Imu``, timed interleaved in this run (best of repeats).
+* Cost: one IMU prediction (the lean ``FastImuESKF`` of ``make_eskf``, and the generic ``ImuModel.increment`` +
+  ``ESKF.predict``) against one rosbags deserialisation of a ``sensor_msgs/msg/Imu``, timed interleaved in this
+  run (best of repeats); ``bench/bench_imu.py`` is the same measurement in ``make bench``.
 
     python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip,manif]
                                 [--output build/imu_study.json] [--force]
@@ -34,6 +35,7 @@ sys.path.insert(0, str(REPO))
 from lie_estimation import SE23  # noqa: E402
 from lie_estimation.eval.consistency import nees_monte_carlo  # noqa: E402
 from lie_estimation.filter.eskf import ESKF  # noqa: E402
+from lie_estimation.filter.factory import make_eskf  # noqa: E402
 from lie_estimation.filter.imu import ImuModel, imu_state  # noqa: E402
 from lie_estimation.io.atomic import write_text  # noqa: E402
 from lie_estimation.pipelines.imu_runs import run_course_2d, run_imu_3d  # noqa: E402
@@ -134,22 +136,29 @@ def cost() -> dict:
               np.zeros(9), Vec(0.1, 0.2, 9.8), np.zeros(9))
     data = store.serialize_cdr(msg, "sensor_msgs/msg/Imu")
     X, P = imu_state(SE23.identity(), np.eye(9) * 1e-2, 1e-2, 1e-1)
-    eskf = ESKF(X, P, process_model=ImuModel())
+    lean = make_eskf(X, P, process_model=ImuModel())  # the lean FastImuESKF (filter/fast_imu.py)
+    generic = ESKF(X, P, process_model=ImuModel())
     reading = np.array([0.1, 0.2, 9.8, 0.01, 0.02, 0.3])
-    saved = eskf.save_state()
 
-    def predict() -> None:
-        eskf.restore_state(saved)
-        eskf.predict_twist(reading, None, 0.005)
+    def predict(eskf: ESKF) -> tuple:
+        saved = eskf.save_state()
 
-    fns = {"deserialise": lambda: store.deserialize_cdr(data, "sensor_msgs/msg/Imu"), "predict": predict,
-           "restore": lambda: eskf.restore_state(saved)}
+        def step() -> None:
+            eskf.restore_state(saved)
+            eskf.predict_twist(reading, None, 0.005)
+        return step, lambda: eskf.restore_state(saved)
+
+    (p_lean, r_lean), (p_gen, r_gen) = predict(lean), predict(generic)
+    fns = {"deserialise": lambda: store.deserialize_cdr(data, "sensor_msgs/msg/Imu"), "predict": p_lean,
+           "restore": r_lean, "predict_generic": p_gen, "restore_generic": r_gen}
     best = {k: float("inf") for k in fns}
     for _ in range(7):  # interleaved repeats, best of each
         for k, f in fns.items():
             best[k] = min(best[k], timeit.timeit(f, number=300) / 300)
     step = best["predict"] - best["restore"]
-    return {"imu_predict_us": step * 1e6, "rosbags_imu_deserialise_us": best["deserialise"] * 1e6,
+    step_generic = best["predict_generic"] - best["restore_generic"]
+    return {"imu_predict_us": step * 1e6, "imu_predict_generic_us": step_generic * 1e6,
+            "rosbags_imu_deserialise_us": best["deserialise"] * 1e6, "filter": type(lean).__name__,
             "ratio": step / best["deserialise"], "target": "<= 1.0", "met": bool(step <= best["deserialise"])}
 
 

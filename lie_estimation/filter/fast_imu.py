@@ -138,19 +138,19 @@ class FastImuESKF(ESKF):
         self._Paug = np.zeros((27, 27))
         super().__init__(*args, **kwargs)
 
-    @property
-    def fast(self) -> bool:
-        """Whether a specialised implementation is in use: always, for this class."""
-        return True
-
     # --- state: the 16 parameters as floats, P as the last product (symmetrised on reading) ---------------------
     @property
     def X(self) -> LieGroup:
-        """The current estimate X̂."""
+        """The current estimate X̂ (built from the 16 parameters when first read after a prediction)."""
         X = self._X
         if X is None:
             X = self._X = IMU_STATE._wrap(self._x)
         return X
+
+    @property
+    def fast(self) -> bool:
+        """True: the lean IMU implementation is in use."""
+        return True
 
     @property
     def P(self) -> np.ndarray:
