@@ -7,8 +7,11 @@ models (``imu_model``, docs/eskf.md "IMU").
   stamp is one event (v_x, v_y, 0, 0, 0, ω_z) with that odometry's covariance; before the first odometry, nothing.
 
 The message's conventions are respected: a covariance with −1 in element 0 ("not provided") or all zero
-("unknown") leaves the noise to the model's densities (``imu_*_noise_density``); the orientation is not used (no
-absolute roll/pitch reference: see docs/eskf.md). Rejected and counted: malformed or non-finite messages
+("unknown") leaves the noise to the model's densities (``imu_*_noise_density``). The orientation is used only with
+``imu_orientation_reference: roll_pitch`` (its roll and pitch, an absolute reference applied at the message's stamp:
+:mod:`lie_estimation.filter.imu_orientation`); never silently otherwise: messages that carry one are counted
+(``imu_orientation_ignored``) and a note says so. With the option, each message's orientation is counted by what
+became of it (:data:`ORIENTATION_COUNTS`). Rejected and counted: malformed or non-finite messages
 (``malformed_imu``), readings out of order (stamp not after the previous one: ``imu_out_of_order``) and saturated
 ones (a component at or beyond ``imu_gyro_limit`` / ``imu_accel_limit``: ``imu_saturated``). A gap longer than
 ``imu_max_gap`` is counted (``imu_gaps``) and predicted over with the reading's covariance inflated by
@@ -24,15 +27,24 @@ from typing import Any, Optional
 import numpy as np
 
 from ..filter.imu import ImuModel, StaticAlignment, static_alignment
+from ..filter.imu_orientation import ImuTwist
 from ..filter.timeline import LandmarkEvent, OdometryEvent
 from ..io import bagio
 from ..io.imu_cdr import IMU, decode_imu_cdr
 from ..io.messages import MessageError
 from ..lie.se3 import SE3
+from ..sensors.imu_orientation import RollPitchModel
 
-__all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of", "imu_notes", "CLOCK_OFFSET_LIMIT"]
+__all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of", "imu_notes", "CLOCK_OFFSET_LIMIT",
+           "ORIENTATION_COUNTS", "orientation_model"]
 
 IMU_COUNTS = ("imu", "malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")
+
+ORIENTATION_COUNTS = ("imu_orientation_used", "imu_orientation_ignored", "imu_orientation_not_provided",
+                      "imu_orientation_no_covariance", "imu_orientation_invalid", "imu_orientation_near_vertical")
+"""What became of the messages' orientations: used as roll/pitch measurements; ignored (present, but
+``imu_orientation_reference`` is none); and with roll_pitch, not used: not provided (covariance[0] = −1), an
+all-zero covariance without ``imu_orientation_sigma``, invalid, pitch too near ±90° (sensors/imu_orientation.py)."""
 
 CLOCK_OFFSET_LIMIT = 1.0
 """Seconds between the first IMU stamp and the first stamp of the other topics beyond which the IMU is reported as
@@ -49,13 +61,33 @@ def imu_notes(counts: dict) -> list:
     bad = {k: counts.get(k, 0) for k in ("malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")}
     if any(bad.values()):
         out.append("IMU: " + ", ".join(f"{v} {k}" for k, v in bad.items() if v))
+    if counts.get("imu_orientation_ignored"):
+        out.append(f"IMU orientation: {counts['imu_orientation_ignored']} messages carry one, not used "
+                   "(imu_orientation_reference none; roll_pitch uses it as a roll/pitch reference)")
+    unused = {k: counts.get(k, 0) for k in ORIENTATION_COUNTS[2:]}
+    if "imu_orientation_used" in counts:  # roll_pitch on: say what became of the orientations
+        out.append(f"IMU orientation (roll_pitch): {counts['imu_orientation_used']} used"
+                   + "".join(f", {v} {k.removeprefix('imu_orientation_')}" for k, v in unused.items() if v))
     return out
+
+
+def orientation_model(params: Any) -> Optional[RollPitchModel]:
+    """The roll/pitch measurement model of ``imu_orientation_reference: roll_pitch`` (None when it is none)."""
+    if getattr(params, "imu_orientation_reference", "none") != "roll_pitch":
+        return None
+    R_bi = None if params.imu_extrinsic is None else SE3(np.asarray(params.imu_extrinsic, np.float64)).rotation.matrix()
+    return RollPitchModel(6, R_bi, params.imu_orientation_sigma)
 
 
 def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
     """The accepted readings of ``params.imu_topic`` as (stamp_ns, reading (6,), covariance 6x6 or None), in log
     order, and the counts of :data:`IMU_COUNTS`."""
     counts = {k: 0 for k in IMU_COUNTS}
+    model = orientation_model(params)
+    if model is None:
+        counts["imu_orientation_ignored"] = 0
+    else:
+        counts.update({k: 0 for k in ORIENTATION_COUNTS if k != "imu_orientation_ignored"})
     out: list = []
     last = None
     with bagio.open_bag(path) as bag:
@@ -84,7 +116,15 @@ def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
                 cov = np.zeros((6, 6))
                 cov[:3, :3], cov[3:, 3:] = a, g
             last = r.stamp_ns
-            out.append((r.stamp_ns, r.reading, cov))
+            reading = r.reading
+            if model is None:
+                counts["imu_orientation_ignored"] += r.orientation is not None
+            else:  # the roll/pitch reference (sensors/imu_orientation.py), carried by the reading to its event
+                m, why = model.measurement(r.orientation, r.orientation_covariance)
+                counts["imu_orientation_" + why] += 1
+                if m is not None:
+                    reading = ImuTwist(reading, r.stamp_ns, m)
+            out.append((r.stamp_ns, reading, cov))
             counts["imu"] += 1
     return out, counts
 
@@ -120,6 +160,7 @@ def imu_events(path: str | Path, params: Any, events: list) -> tuple[list, dict]
     readings = _inflate(readings, params.imu_max_gap * 1e9, counts, dens)
     landmarks = [e for e in events if isinstance(e, LandmarkEvent)]
     zero = np.zeros((6, 6))  # "no covariance": the model's densities
+    zero.setflags(write=False)  # shared by every event: read-only, so that nothing can change it behind them
     if params.imu_model == "imu":
         new = [OdometryEvent(s, r, zero if c is None else c) for s, r, c in readings]
     else:

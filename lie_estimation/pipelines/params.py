@@ -13,6 +13,7 @@ from typing import Any, ClassVar, Optional
 from ..eval.metrics import ALIGNMENTS
 from ..filter.params import FilterParams, ParameterValueError, bad, param_field, scalar
 from ..io import bagio
+from ..sensors.imu_orientation import ORIENTATION_REFERENCES
 
 __all__ = ["ReplayParams", "ParameterValueError", "InputMismatchError"]
 
@@ -37,6 +38,11 @@ class ReplayParams(FilterParams):
 
     odom_topic, landmarks_topic, ground_truth_topic, imu_topic: the schema's topics (``docs/bag_schema.md``; the
     IMU topic is read only with ``imu_model``).
+    imu_orientation_reference: with ``imu_model: imu``, ``none`` (default: a message's orientation is not used;
+        the messages that carry one are counted and a note says so) or ``roll_pitch`` (its roll and pitch are
+        absolute measurements, applied at the message's stamp; yaw is not used; docs/eskf.md "IMU").
+    imu_orientation_sigma: with ``roll_pitch``, σ (rad) of roll and pitch for a message whose orientation
+        covariance is all zero ("unknown"); ``null``: such a message's orientation is not used (counted).
     max_dt, rpe_distance, alignment: evaluation, see ``docs/metrics.md``.
     """
 
@@ -44,6 +50,13 @@ class ReplayParams(FilterParams):
     landmarks_topic: str = param_field(bagio.LANDMARKS_TOPIC, _topic, "landmark readings topic of the bag")
     ground_truth_topic: str = param_field(bagio.GROUND_TRUTH_TOPIC, _topic, "ground-truth poses topic of the bag")
     imu_topic: str = param_field("/imu", _topic, "sensor_msgs/Imu topic of the bag (read with imu_model)")
+    imu_orientation_reference: str = param_field(  # issue 17: pipelines/imu_inputs.py, filter/imu_orientation.py
+        "none", None, "imu: none (a message's orientation is not used, counted) or roll_pitch (its roll and pitch "
+        "are absolute measurements at its stamp)", choices=ORIENTATION_REFERENCES)
+    imu_orientation_sigma: Optional[float] = param_field(
+        None, lambda n, v, m: scalar(n, v, "an angle > 0 [rad]", 0.0, open_low=True, optional=True),
+        "roll_pitch: sigma (rad) of roll and pitch for a message whose orientation covariance is all zero; null: "
+        "such a message's orientation is not used (counted)")
     max_dt: float = param_field(0.2, lambda n, v, m: scalar(n, v, "a number of seconds > 0", 0.0, open_low=True),
                            "evaluation: longest gap (s) between an estimate and its ground-truth pose")
     rpe_distance: float = param_field(1.0, lambda n, v, m: scalar(n, v, "a distance > 0 [m]", 0.0, open_low=True),
@@ -57,12 +70,18 @@ class ReplayParams(FilterParams):
         "max_dt", "rpe_distance", "alignment", "odometry_calibration", "odometry_calibration_density",
         "sensor_offset_sigma", "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
         "sensor_pose_sigma", "sensor_pose_tau", "stereo_camera",
-        "imu_topic", "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
+        "imu_topic", "imu_orientation_reference", "imu_orientation_sigma",
+        "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
         "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma", "imu_gravity",
         "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit", "imu_static_alignment",
         "mapping", "max_landmarks", "mapping_min_separation",
         "noise_adaptation", "noise_adaptation_window", "odometry_noise_scale", "landmark_noise_scale")
     """The order the fields were always checked in (the first bad one is reported)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.imu_orientation_reference != "none" and self.imu_model != "imu":
+            raise ParameterValueError("imu_orientation_reference", "roll_pitch needs imu_model imu")
 
     def filter_params(self) -> FilterParams:
         """The filter's part alone."""
