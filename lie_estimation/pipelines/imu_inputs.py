@@ -84,9 +84,7 @@ def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
     order, and the counts of :data:`IMU_COUNTS`."""
     counts = {k: 0 for k in IMU_COUNTS}
     model = orientation_model(params)
-    if model is None:
-        counts["imu_orientation_ignored"] = 0
-    else:
+    if model is not None:  # roll_pitch: every outcome counted (off: imu_orientation_ignored, once there is one)
         counts.update({k: 0 for k in ORIENTATION_COUNTS if k != "imu_orientation_ignored"})
     out: list = []
     last = None
@@ -118,7 +116,8 @@ def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
             last = r.stamp_ns
             reading = r.reading
             if model is None:
-                counts["imu_orientation_ignored"] += r.orientation is not None
+                if r.orientation is not None:
+                    counts["imu_orientation_ignored"] = counts.get("imu_orientation_ignored", 0) + 1
             else:  # the roll/pitch reference (sensors/imu_orientation.py), carried by the reading to its event
                 m, why = model.measurement(r.orientation, r.orientation_covariance)
                 counts["imu_orientation_" + why] += 1
