@@ -134,7 +134,9 @@ class FastImuESKF(ESKF):
         self._A_top = A.reshape(-1)[:243]  # a view: the 9 pose rows, written by one product per step
         self._v = np.zeros(45)
         self._L: np.ndarray = np.zeros((243, 45))
-        self._map_dt = None
+        self._map_dt: Optional[float] = None
+        self._map_extrinsic = False
+        self._M = np.zeros((15, 27))  # A·blockdiag(P, N), the first product
         self._Paug = np.zeros((27, 27))
         super().__init__(*args, **kwargs)
 
@@ -209,7 +211,7 @@ class FastImuESKF(ESKF):
         L0, L1, L2 = _MAPS[extrinsic]
         self._L = L0 + dt * L1 + (dt * dt) * L2
         self._v = np.zeros(L0.shape[1])
-        self._map_dt = dt
+        self._map_dt, self._map_extrinsic = dt, extrinsic
 
     def predict_twist(
         self, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
@@ -270,13 +272,13 @@ class FastImuESKF(ESKF):
         hh = h * dt
         gx, gy, gz = model._g
         rx, ry, rz = rotate(_M, qx, qy, qz, qw, v0, v1, v2)
-        x = ((px + vx * dt + h * rx + hh * gx, py + vy * dt + h * ry + hh * gy, pz + vz * dt + h * rz + hh * gz)
-             + quaternion_product(_M, qx, qy, qz, qw, *eq)
-             + (vx + rx + gx * dt, vy + ry + gy * dt, vz + rz + gz * dt) + x[10:])
+        q0, q1, q2, q3 = quaternion_product(_M, qx, qy, qz, qw, *eq)
+        x = (px + vx * dt + h * rx + hh * gx, py + vy * dt + h * ry + hh * gy, pz + vz * dt + h * rz + hh * gz,
+             q0, q1, q2, q3, vx + rx + gx * dt, vy + ry + gy * dt, vz + rz + gz * dt, bg0, bg1, bg2, ba0, ba1, ba2)
         # the 9 pose rows of A from the 27 (45) numbers they are made of: A_top = L(dt)·v (_row_maps)
         c = (v1 * d6 - v2 * d3, v2 * d0 - v0 * d6, v0 * d3 - v1 * d0, v1 * d7 - v2 * d4, v2 * d1 - v0 * d7,
              v0 * d4 - v1 * d1, v1 * d8 - v2 * d5, v2 * d2 - v0 * d8, v0 * d5 - v1 * d2)  # Δv × r_i, i = 0, 1, 2
-        if dt != self._map_dt or (ext is None) != (self._L.shape[1] == 27):
+        if dt != self._map_dt or self._map_extrinsic is (ext is None):
             self._map(dt, ext is not None)
         if ext is None:
             _V27.pack_into(self._v, 0, d0, d1, d2, d3, d4, d5, d6, d7, d8, *c, *J)
@@ -286,7 +288,7 @@ class FastImuESKF(ESKF):
         np.dot(self._L, self._v, out=self._A_top)
         Pa = self._Paug
         Pa[:15, :15] = self._P
-        self._P = self._A.dot(Pa).dot(self._At)
+        self._P = np.dot(self._A, Pa, out=self._M).dot(self._At)
         self._Ps = None
         self._x = x
         self._X = None
