@@ -13,7 +13,9 @@ ratio alike; each round is 1000 calls):
   ``restore_state`` alone: the same step every time, so the cost does not drift with the estimate;
 * the same on the generic :class:`~lie_estimation.filter.eskf.ESKF` (``fast=False``), and the lean step with the
   message's covariance (a read-only array reused, as a decoder hands it out while the bytes do not change), as info;
-* our own decoder of the same bytes (``decode_imu_cdr``), as info.
+* our own decoder of the same bytes (``decode_imu_cdr``), as info;
+* the planar ``gyro_odometry`` step (one reading with the latest wheel speed and its covariance), lean
+  (:class:`~lie_estimation.filter.fast_imu.FastGyroOdometryESKF`) and generic, as info (restore subtracted alike).
 
 Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_imu.py``.
 """
@@ -50,9 +52,9 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
     """µs per call of the functions of the module docstring, measured interleaved in this run."""
     from rosbags.typesys import Stores, get_typestore  # deferred: rosbags
 
-    from lie_estimation import SE23, SO3
+    from lie_estimation import SE2, SE23, SO3
     from lie_estimation.filter.factory import make_eskf
-    from lie_estimation.filter.imu import ImuModel, imu_state
+    from lie_estimation.filter.imu import GyroOdometryModel, ImuModel, gyro_odometry_state, imu_state
     from lie_estimation.io.imu_cdr import IMU, ImuWriter, decode_imu_cdr
 
     store = get_typestore(Stores.ROS2_JAZZY)
@@ -76,6 +78,22 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         return go
 
     s_lean, s_generic = lean.save_state(), generic.save_state()
+    # the planar gyro-aided odometry (gyro_odometry): one IMU reading with the latest wheel speed
+    Xg, Pg = gyro_odometry_state(SE2.from_xytheta(1.0, 2.0, 0.3), np.eye(3) * 1e-2, 1e-2)
+    gyro = {fast: make_eskf(Xg, Pg, process_model=GyroOdometryModel(), fast=fast) for fast in (True, False)}
+    wheel = np.array([1.0, 0.05, 0.0, 0.0, 0.0, 0.3])
+    wheel_cov = np.diag([1e-2, 1e-2, 0.0, 0.0, 0.0, 4e-2])
+    wheel_cov.setflags(write=False)
+
+    def gyro_step(fast: bool, predict: bool = True) -> Callable[[], None]:
+        flt = gyro[fast]
+        s0 = flt.save_state()
+
+        def go() -> None:
+            flt.restore_state(s0)
+            if predict:
+                flt.predict_twist(wheel, wheel_cov, 0.005)
+        return go
     best = _best({
         "deserialise": lambda: store.deserialize_cdr(data, IMU),
         "restore": lambda: lean.restore_state(s_lean),
@@ -84,6 +102,10 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         "predict_generic": step(generic, None),
         "predict_covariance": step(lean, cov),
         "decode_ours": lambda: decode_imu_cdr(data),
+        "gyro": gyro_step(True),
+        "gyro_restore": gyro_step(True, False),
+        "gyro_generic": gyro_step(False),
+        "gyro_generic_restore": gyro_step(False, False),
     }, number, rounds)
     return {
         "deserialise_imu_us": best["deserialise"] * 1e6,
@@ -91,6 +113,8 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         "predict_generic_us": (best["predict_generic"] - best["restore_generic"]) * 1e6,
         "predict_message_covariance_us": (best["predict_covariance"] - best["restore"]) * 1e6,
         "decode_imu_ours_us": best["decode_ours"] * 1e6,
+        "gyro_odometry_us": (best["gyro"] - best["gyro_restore"]) * 1e6,
+        "gyro_odometry_generic_us": (best["gyro_generic"] - best["gyro_generic_restore"]) * 1e6,
         "lean_filter": type(lean).__name__, "generic_filter": type(generic).__name__,
     }
 
@@ -112,6 +136,10 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict:
          "ratio": c["predict_message_covariance_us"] / peer, "target": "info", "met": None},
         {"metric": "  our decode_imu_cdr of the same bytes", "ours": c["decode_imu_ours_us"], "peer": peer,
          "ratio": c["decode_imu_ours_us"] / peer, "target": "info", "met": None},
+        {"metric": "gyro_odometry step, lean (us)", "ours": c["gyro_odometry_us"], "peer": peer,
+         "ratio": c["gyro_odometry_us"] / peer, "target": "info", "met": None},
+        {"metric": "  generic step (fast=False)", "ours": c["gyro_odometry_generic_us"], "peer": peer,
+         "ratio": c["gyro_odometry_generic_us"] / peer, "target": "info", "met": None},
     ]
     result: dict = {"load_average": os.getloadavg()[0], "costs": c, "rows": rows}
     if not quiet:

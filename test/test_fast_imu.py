@@ -7,11 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lie_estimation import SE3, SE23, SO3
+from lie_estimation import SE2, SE3, SE23, SO3
 from lie_estimation.filter.eskf import ESKF
 from lie_estimation.filter.factory import make_eskf
-from lie_estimation.filter.fast_imu import FastImuESKF
-from lie_estimation.filter.imu import ImuModel, imu_state
+from lie_estimation.filter.fast_imu import FastGyroOdometryESKF, FastImuESKF
+from lie_estimation.filter.imu import GyroOdometryModel, ImuModel, gyro_odometry_state, imu_state
 from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_imu_3d
 from lie_estimation.sensors.landmarks import LandmarkMap
 
@@ -117,3 +117,35 @@ def test_rejections_snapshots_and_choice() -> None:
     adaptive = make_eskf(X, P, process_model=ImuModel(), adaptation={"method": "none", "q0": 2.0, "s0": 1.0,
                                                                      "window": 100})
     assert isinstance(adaptive, FastImuESKF)
+
+
+def test_lean_gyro_odometry_step_is_the_generic_one_bit_for_bit() -> None:
+    """The gyro-aided odometry's lean step: the same numbers as the generic one, bit for bit, over ROS and
+    tangent-form twists, both noise models, and landmark updates in between; the same rejections."""
+    X, P = gyro_odometry_state(SE2.from_xytheta(1.0, 2.0, 0.3), np.eye(3) * 0.01, 0.01)
+    model = GyroOdometryModel(3e-3, 1e-4)
+    lean = make_eskf(X, P, process_model=model, gate_probability=None)
+    generic = make_eskf(X, P, process_model=model, gate_probability=None, fast=False)
+    assert type(lean) is FastGyroOdometryESKF and type(generic) is ESKF
+    lmap = LandmarkMap.from_arrays(np.arange(3), np.array([[3.0, 1.0], [-2.0, 4.0], [5.0, -3.0]]))
+    rng = np.random.default_rng(0)
+    cov = np.diag([0.01, 0.02, 0.0, 0.0, 0.0, 0.04])
+    cov[0, 1] = cov[1, 0] = 0.003
+    cov.setflags(write=False)
+    for k in range(600):
+        tw = np.array([1.0 + rng.normal(), 0.1 * rng.normal(), 0.0, 0.0, 0.0, rng.normal()])
+        args = (tw, cov) if k % 2 else (tw[[0, 1, 5]], np.diag([0.01, 0.01, 0.0]))
+        noise = "sample" if k % 3 else "density"
+        assert (lean.predict_twist(*args, 0.02, noise=noise, interval=0.04)
+                == generic.predict_twist(*args, 0.02, noise=noise, interval=0.04))
+        if k % 25 == 24:
+            pts = (lmap.positions[:2] - lean.X.elements[0].translation) @ lean.X.elements[0].rotation.matrix()
+            pts = pts + 0.01 * rng.normal(size=(2, 2))
+            for f in (lean, generic):
+                f.correct_landmarks([0, 1], pts, 0.05, lmap)
+    np.testing.assert_array_equal(lean.X.params, generic.X.params)
+    np.testing.assert_array_equal(lean.P, generic.P)
+    bad = np.diag([1.0, -1.0, 0.0])
+    assert not lean.predict_twist(np.array([1.0, 0.0, 0.2]), bad, 0.02)
+    assert not generic.predict_twist(np.array([1.0, 0.0, 0.2]), bad, 0.02)
+    assert lean.stats == generic.stats and lean.stats.accepted > 20

@@ -17,9 +17,9 @@ from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from .adaptation import adaptive_class
 from .eskf import ESKF
-from .fast_imu import IMU_STATE, FastImuESKF
+from .fast_imu import GYRO_STATE, IMU_STATE, FastGyroOdometryESKF, FastImuESKF
 from .fast_se3 import FastSE3ESKF
-from .imu import ImuModel
+from .imu import GyroOdometryModel, ImuModel
 from .scalar_se2 import ScalarSE2ESKF
 
 __all__ = ["make_eskf"]
@@ -34,8 +34,11 @@ def make_eskf(X0: LieGroup, P0: Any, *, fast: bool = True, adaptation: Optional[
     (:func:`lie_estimation.filter.adaptation.adaptation_options`) or ``whiteness`` (the innovation whiteness
     monitor alone) put :class:`~lie_estimation.filter.adaptation.NoiseAdaptationMixin` in front."""
     cls = (ScalarSE2ESKF if type(X0) is SE2 else FastSE3ESKF if type(X0) is SE3 else ESKF) if fast else ESKF
-    if fast and type(X0) is IMU_STATE and type(options.get("process_model")) is ImuModel:
-        cls = FastImuESKF  # the lean IMU prediction (filter/fast_imu.py)
+    process = type(options.get("process_model"))
+    if fast and type(X0) is IMU_STATE and process is ImuModel:
+        cls = FastImuESKF  # the lean IMU predictions (filter/fast_imu.py)
+    elif fast and type(X0) is GYRO_STATE and process is GyroOdometryModel:
+        cls = FastGyroOdometryESKF
     if adaptation is not None or whiteness:
         return adaptive_class(cls)(X0, P0, fast=fast, adaptation=adaptation, **options)
     return cls(X0, P0, fast=fast, **options)

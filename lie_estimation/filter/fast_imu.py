@@ -37,19 +37,25 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from ..lie.bundle import Bundle
+from ..lie import se2 as _se2
 from ..lie.kernels import SCALAR as _M
 from ..lie.kernels import c_sin, sinc_half
 from ..lie.rn import Rn
+from ..lie.se2 import SE2
 from ..lie.se23 import SE23
 from ..lie.so3 import half_angle, jacobian_terms, quaternion_product, rotate, rotation_matrix
 from .eskf import ESKF, FilterState
-from .imu import ImuModel
-from .linalg import isfinite, psd, readonly
+from .imu import GyroOdometryModel, ImuModel
+from .linalg import isfinite, psd, psd3, readonly, sym3
+from .process import noise_scale
 
-__all__ = ["FastImuESKF", "IMU_STATE"]
+__all__ = ["FastImuESKF", "FastGyroOdometryESKF", "IMU_STATE", "GYRO_STATE"]
 
 IMU_STATE = Bundle.of(SE23, Rn.of(3), Rn.of(3))
 """The class of the ``imu`` model's state (:func:`~lie_estimation.filter.imu.imu_state`)."""
+GYRO_STATE = Bundle.of(SE2, Rn.of(1))
+"""The class of the ``gyro_odometry`` model's state (:func:`~lie_estimation.filter.imu.gyro_odometry_state`)."""
+_se2_rplus_jacobians = _se2._rplus_jacobians
 
 _V27 = struct.Struct("<27d")
 _V45 = struct.Struct("<45d")
@@ -292,5 +298,54 @@ class FastImuESKF(ESKF):
         self._Ps = None
         self._x = x
         self._X = None
+        self.stats.predictions += 1
+        return True
+
+
+class FastGyroOdometryESKF(ESKF):
+    """:class:`~lie_estimation.filter.eskf.ESKF` for the ``gyro_odometry`` model's state Bundle(SE2, R¹), lean:
+    the generic step's arithmetic (the SE2 kernel of ``rplus(jacobians=True)``, then the same numpy products on
+    the same 4x4 matrices, so the same numbers bit for bit) without the Bundle dispatch, the process model's
+    tangent conversion and the eigenvalue test of W, which is blockdiag(Σ_v·s, N_g² dt, N_b² dt): PSD when the
+    2x2 linear block Σ_v·s is (closed-form test, :func:`~lie_estimation.filter.linalg.psd3`)."""
+
+    @property
+    def fast(self) -> bool:
+        """True: the lean gyro-aided odometry implementation is in use."""
+        return True
+
+    def predict_twist(
+        self, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
+    ) -> bool:
+        """:meth:`ESKF.predict_twist <lie_estimation.filter.eskf.ESKF.predict_twist>` with (v_x, v_y, ω_gyro)
+        or the ROS 6-vector as ``twist`` (:meth:`GyroOdometryModel.increment`)."""
+        model = self.process_model
+        t, c = twist, cov
+        if (type(model) is not GyroOdometryModel or type(t) is not np.ndarray or t.shape not in ((6,), (3,))
+                or type(c) is not np.ndarray or c.shape not in ((6, 6), (3, 3), (36,))):
+            return super().predict_twist(twist, cov, dt, noise=noise, interval=interval)
+        dt = float(dt)
+        if not dt >= 0.0 or not isfinite(dt):
+            raise ValueError(f"dt must be finite and >= 0, got {dt!r}")
+        r = t.tolist()
+        vx, vy, w = (r[0], r[1], r[5]) if len(r) == 6 else r
+        C = c.reshape(6, 6) if c.shape == (36,) else c
+        sc = noise_scale(noise, dt, interval)
+        (s00, s01), (s10, s11) = (C[:2, :2] * sc).tolist()
+        x, y, c0, s0, b = self._X.params.tolist()
+        u0, u1, u2 = vx * dt, vy * dt, (w - b) * dt
+        w3 = sym3((s00, s01, 0.0, s10, s11, 0.0, 0.0, 0.0, 0.0))  # the 2x2 test of linalg.psd
+        if not (isfinite(u0 + u1 + u2) and w3 is not None and psd3(w3)):
+            self.stats.invalid_predictions += 1
+            return False
+        k = _se2_rplus_jacobians(_M, x, y, c0, s0, u0, u1, u2)
+        j2, j5 = k[15], k[18]
+        F = np.array((k[4], k[5], k[6], j2 * -dt, k[7], k[8], k[9], j5 * -dt, k[10], k[11], k[12], 1.0 * -dt,
+                      0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+        G = np.array(k[13:16] + (0.0,) + k[16:19] + (0.0,) + k[19:22] + (0.0, 0.0, 0.0, 0.0, 1.0)).reshape(4, 4)
+        W = np.array((s00, s01, 0.0, 0.0, s10, s11, 0.0, 0.0, 0.0, 0.0, model.gyro_noise_density ** 2 * dt, 0.0,
+                      0.0, 0.0, 0.0, model.gyro_bias_density ** 2 * dt)).reshape(4, 4)
+        Pn = F @ self._P @ F.T + G @ W @ G.T
+        self._put(GYRO_STATE._wrap(k[:4] + (b,)), readonly(0.5 * (Pn + Pn.T)))
         self.stats.predictions += 1
         return True
