@@ -111,6 +111,13 @@ def test_rejections_snapshots_and_choice() -> None:
     np.testing.assert_array_equal(lean.P, P_then)
     lean.restore_state(s2)
     np.testing.assert_array_equal(lean.P, P2)
+    # reading P (a node publishing) changes nothing later: the predictions go on from the product, not from P
+    a, b = _pair(X, P, ImuModel())[0], _pair(X, P, ImuModel())[0]
+    for k in range(20):
+        for f in (a, b):
+            f.predict_twist(reading + 0.01 * k, None, 0.01)
+        assert a.P.flags.writeable is False
+    np.testing.assert_array_equal(a.state_estimate(a.save_state())[1], b.P)
     # the factory: the lean filter only for the imu model on its state
     assert type(make_eskf(X, P, process_model=ImuModel(), fast=False)) is ESKF
     assert type(make_eskf(X, P)) is ESKF

@@ -164,9 +164,9 @@ class FastImuESKF(ESKF):
     def P(self) -> np.ndarray:
         """The covariance (15, 15) of the local error X ⊖ X̂, read-only."""
         P = self._Ps
-        if P is None:
+        if P is None:  # cached; the predictions go on from the product itself, so reading P changes nothing
             Pr = self._P
-            P = self._Ps = self._P = readonly(0.5 * (Pr + Pr.T))
+            P = self._Ps = readonly(0.5 * (Pr + Pr.T))
         return P
 
     def _put(self, X: LieGroup, P: np.ndarray) -> None:
