@@ -10,11 +10,13 @@
   runs for both: their NEES the same way, ATE (RMS position error) and heading RMSE, gyro-aided against wheel-only;
   and (``2d_no_slip``) the gyro-aided filter's NEES on the course without slip, which its model assumes.
 * ``manif``: the scenario of manif's se_2_3_localization example (its beacons, motion, noise and prior).
+* ``roll_pitch``: the message's orientation as a roll/pitch reference with sparse landmarks, with and without it
+  (``pipelines/imu_roll_pitch.py``; not in the default sections).
 * Cost: one IMU prediction (the lean ``FastImuESKF`` of ``make_eskf``, and the generic ``ImuModel.increment`` +
   ``ESKF.predict``) against one rosbags deserialisation of a ``sensor_msgs/msg/Imu``, timed interleaved in this
   run (best of repeats); ``bench/bench_imu.py`` is the same measurement in ``make bench``.
 
-    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip,manif]
+    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip,manif,roll_pitch]
                                 [--output build/imu_study.json] [--force]
 """
 
@@ -38,6 +40,7 @@ from lie_estimation.filter.eskf import ESKF  # noqa: E402
 from lie_estimation.filter.factory import make_eskf  # noqa: E402
 from lie_estimation.filter.imu import ImuModel, imu_state  # noqa: E402
 from lie_estimation.io.atomic import write_text  # noqa: E402
+from lie_estimation.pipelines.imu_roll_pitch import run_roll_pitch  # noqa: E402
 from lie_estimation.pipelines.imu_runs import run_course_2d, run_imu_3d  # noqa: E402
 from lie_estimation.pipelines.simulate_imu import (ImuSimConfig, simulate_course_2d, simulate_imu_3d,  # noqa: E402
                                                    simulate_manif_scenario)
@@ -125,6 +128,24 @@ def study_manif(runs: int) -> dict:
             "rotation_z_rmse_rad_mean": float(np.mean(rot)), "final_position_error_m_mean": float(np.mean(final))}
 
 
+def study_roll_pitch(runs: int, duration: float) -> dict:
+    """The roll/pitch reference (``imu_orientation_reference: roll_pitch``) with sparse landmarks (one reading every
+    10 s, at most 2 landmarks), a gyro bias spread of 0.02 rad/s and an AHRS of σ 0.01 rad at 10 Hz
+    (``pipelines/imu_roll_pitch.py``): RMS roll/pitch error and share within 3σ, with and without the reference."""
+    out: dict = {"with": {"rms": [], "within": []}, "without": {"rms": [], "within": []}}
+    for seed in range(runs):
+        run = simulate_imu_3d(ImuSimConfig(duration=duration, imu_rate=100.0, landmark_rate=0.1, max_landmarks=2,
+                                           gyro_bias_sigma=2e-2, seed=seed))
+        for key, reference in (("with", True), ("without", False)):
+            r = run_roll_pitch(run, reference, seed)
+            out[key]["rms"].append(r.rms)
+            out[key]["within"].append(r.within_3sigma)
+    summary = {k: {"rms_rad_mean": float(np.mean(v["rms"])), "rms_rad_max": float(np.max(v["rms"])),
+                   "within_3sigma_mean": float(np.mean(v["within"]))} for k, v in out.items()}
+    return {"runs": runs, "duration_s": duration, "ahrs_sigma_rad": 0.01, **summary,
+            "with_better_share": float(np.mean(np.array(out["with"]["rms"]) < np.array(out["without"]["rms"])))}
+
+
 def cost() -> dict:
     from rosbags.typesys import Stores, get_typestore  # deferred: rosbags
 
@@ -171,7 +192,7 @@ def main(argv: list | None = None) -> int:
     ap.add_argument("--output", type=Path, default=None)
     ap.add_argument("--force", action="store_true", help="replace an existing --output")
     ap.add_argument("--sections", default="cost,3d,2d,2d_no_slip,manif",
-                    help="comma-separated: cost, 3d, 2d, 2d_no_slip, manif")
+                    help="comma-separated: cost, 3d, 2d, 2d_no_slip, manif, roll_pitch")
     a = ap.parse_args(argv)
     if a.runs < 1:
         ap.error("--runs must be >= 1")
@@ -181,7 +202,8 @@ def main(argv: list | None = None) -> int:
     runs_2d = a.runs if a.runs_2d is None else a.runs_2d
     sections = {"cost": cost, "3d": lambda: study_3d(a.runs, a.duration),
                 "2d": lambda: study_2d(runs_2d, a.duration_2d),
-                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d), "manif": lambda: study_manif(a.runs)}
+                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d), "manif": lambda: study_manif(a.runs),
+                "roll_pitch": lambda: study_roll_pitch(a.runs, a.duration)}
     result: dict = {}
     for name in a.sections.split(","):
         if name not in sections:

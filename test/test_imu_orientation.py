@@ -11,12 +11,12 @@ import pytest
 from lie_estimation import SE3, SE23, SO3, Bundle, Rn
 from lie_estimation.filter.factory import make_eskf
 from lie_estimation.filter.imu import ImuModel, imu_state
-from lie_estimation.filter.imu_orientation import (ImuTwist, OrientationTimeline, correct_roll_pitch,
-                                                   orientation_timeline)
+from lie_estimation.filter.imu_orientation import ImuTwist, OrientationTimeline, orientation_timeline
 from lie_estimation.filter.timeline import OdometryEvent, Timeline
 from lie_estimation.io import bagio, clouds, messages
 from lie_estimation.io.imu_cdr import IMU, ImuWriter
 from lie_estimation.pipelines.params import ReplayParams
+from lie_estimation.pipelines.imu_roll_pitch import run_roll_pitch
 from lie_estimation.pipelines.replay import replay
 from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_imu_3d
 from lie_estimation.sensors.imu_orientation import RollPitchModel, roll_pitch_jacobian, roll_pitch_of
@@ -84,50 +84,19 @@ def _noisy_orientation(rng, R: SO3) -> SO3:
     return R.rplus(rng.normal(size=3) * SIGMA)
 
 
-def _run(run, reference: bool, seed: int) -> tuple:
-    """The IMU filter over ``run`` (sparse landmarks), with or without the roll/pitch of a simulated AHRS at 10 Hz;
-    (RMS roll/pitch error, the largest roll/pitch error over 3σ)."""
-    cfg = run.config
-    rng = np.random.default_rng(seed)
-    model = ImuModel(cfg.gyro_noise_density, cfg.accel_noise_density, cfg.gyro_bias_density, cfg.accel_bias_density)
-    P0 = np.diag(np.r_[np.full(6, 0.01), np.full(3, 4e-4), np.full(3, cfg.gyro_bias_sigma ** 2),
-                       np.full(3, cfg.accel_bias_sigma ** 2)])
-    truth0 = Bundle(run.truth[0], R3(run.bias[0, :3]), R3(run.bias[0, 3:]))
-    X0 = truth0.rplus(-np.linalg.cholesky(P0) @ rng.normal(size=15))
-    eskf = make_eskf(X0, P0, process_model=model, gate_probability=None)
-    lmap = LandmarkMap.from_arrays(np.arange(len(run.landmarks)), run.landmarks)
-    rp_model = RollPitchModel()
-    dt = float(run.t[1] - run.t[0])
-    errs, worst = [], 0.0
-    for k, reading in enumerate(run.readings):
-        eskf.predict_twist(reading, None, dt)
-        R_true = run.truth[k + 1].rotation
-        if reference and k % 10 == 9:
-            m, _ = rp_model.measurement(_noisy_orientation(rng, R_true).quaternion(), np.eye(3) * SIGMA ** 2)
-            assert correct_roll_pitch(eskf, m, rp_model).accepted
-        obs = run.observations.get(k + 1)
-        if obs is not None and len(obs[0]):
-            eskf.correct_landmarks(obs[0], obs[1], cfg.landmark_sigma, lmap)
-        R_est = eskf.X.elements[0].rotation.matrix()
-        e = rp_model.innovation(roll_pitch_of(R_true.matrix()), roll_pitch_of(R_est))
-        H = roll_pitch_jacobian(R_est)
-        S = H @ eskf.P[6:9, 6:9] @ H.T
-        errs.append(e)
-        worst = max(worst, float(np.max(np.abs(e) / (3.0 * np.sqrt(np.diag(S))))))
-    return float(np.sqrt(np.mean(np.square(errs)))), worst, eskf.stats.accepted
-
-
 def test_roll_pitch_reference_bounds_the_tilt_with_sparse_landmarks() -> None:
     """One landmark reading every 10 s: without the reference roll and pitch drift with the gyro's bias and noise;
-    with it they stay at the AHRS's level, and inside the filter's 3σ."""
+    with it they stay at the AHRS's level, and inside the filter's 3σ (``scripts/imu_study.py --sections
+    roll_pitch``: the same over many seeds)."""
     cfg = ImuSimConfig(duration=20.0, imu_rate=100.0, landmark_rate=0.1, max_landmarks=2, gyro_bias_sigma=2e-2,
                        seed=4)
     run = simulate_imu_3d(cfg)
-    free, _, lm_free = _run(run, False, 1)
-    ref, worst, lm_ref = _run(run, True, 1)
-    assert lm_free == lm_ref and 0 < lm_ref <= 6  # the same sparse landmark updates (the counters are not mixed)
-    assert ref < 0.5 * free, (ref, free)
-    assert ref < 2.0 * SIGMA and worst < 1.5, (ref, worst)
+    free, ref = run_roll_pitch(run, False, 1, SIGMA), run_roll_pitch(run, True, 1, SIGMA)
+    # the same sparse landmark updates (the roll/pitch ones are not counted with them), all the AHRS's used
+    assert free.landmark_updates == ref.landmark_updates and 0 < ref.landmark_updates <= 6
+    assert ref.reference_updates == len(run.readings) // 10
+    assert ref.rms < 0.25 * free.rms and ref.rms < 0.5 * SIGMA, (ref.rms, free.rms)
+    assert ref.within_3sigma > 0.97 and free.within_3sigma > 0.9
 
 
 def _orientation_bag(tmp_path, run, cov_of) -> str:
