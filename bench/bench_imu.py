@@ -12,7 +12,8 @@ ratio alike; each round is 1000 calls):
   builds for the ``imu`` model (the lean :class:`~lie_estimation.filter.fast_imu.FastImuESKF`), minus
   ``restore_state`` alone: the same step every time, so the cost does not drift with the estimate;
 * the same on the generic :class:`~lie_estimation.filter.eskf.ESKF` (``fast=False``), and the lean step with the
-  message's covariance (a read-only array reused, as a decoder hands it out while the bytes do not change), as info;
+  message's covariance (a read-only array reused, as a decoder hands it out while the bytes do not change), and
+  the lean step with dt different on every message (real stamps jitter), as info;
 * our own decoder of the same bytes (``decode_imu_cdr``), as info;
 * the planar ``gyro_odometry`` step (one reading with the latest wheel speed and its covariance), lean
   (:class:`~lie_estimation.filter.fast_imu.FastGyroOdometryESKF`) and generic, as info (restore subtracted alike).
@@ -69,12 +70,14 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
     lean = make_eskf(X, P, process_model=model)
     generic = make_eskf(X, P, process_model=model, fast=False)
 
-    def step(flt: Any, c: Any) -> Callable[[], None]:
+    def step(flt: Any, c: Any, jitter: bool = False) -> Callable[[], None]:
         s0 = flt.save_state()
+        dts = [0.005 * (1.0 + 1e-4 * k) for k in range(7)] if jitter else [0.005]
+        pick = iter(range(1 << 62))
 
         def go() -> None:
             flt.restore_state(s0)
-            flt.predict_twist(reading, c, 0.005)
+            flt.predict_twist(reading, c, dts[next(pick) % len(dts)])
         return go
 
     s_lean, s_generic = lean.save_state(), generic.save_state()
@@ -101,6 +104,7 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         "restore_generic": lambda: generic.restore_state(s_generic),
         "predict_generic": step(generic, None),
         "predict_covariance": step(lean, cov),
+        "predict_jitter": step(lean, None, True),
         "decode_ours": lambda: decode_imu_cdr(data),
         "gyro": gyro_step(True),
         "gyro_restore": gyro_step(True, False),
@@ -112,6 +116,7 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         "predict_us": (best["predict"] - best["restore"]) * 1e6,
         "predict_generic_us": (best["predict_generic"] - best["restore_generic"]) * 1e6,
         "predict_message_covariance_us": (best["predict_covariance"] - best["restore"]) * 1e6,
+        "predict_dt_changing_us": (best["predict_jitter"] - best["restore"]) * 1e6,
         "decode_imu_ours_us": best["decode_ours"] * 1e6,
         "gyro_odometry_us": (best["gyro"] - best["gyro_restore"]) * 1e6,
         "gyro_odometry_generic_us": (best["gyro_generic"] - best["gyro_generic_restore"]) * 1e6,
@@ -127,20 +132,18 @@ def _fmt_row(cells: list) -> str:
 def run(*, write_json: bool = True, quiet: bool = False) -> dict:
     c = _costs()
     peer = c["deserialise_imu_us"]
-    rows = [
-        {"metric": "IMU prediction step, lean (us)", "ours": c["predict_us"], "peer": peer,
-         "ratio": c["predict_us"] / peer, "target": "<= 1.0", "met": c["predict_us"] <= peer},
-        {"metric": "  generic step (fast=False)", "ours": c["predict_generic_us"], "peer": peer,
-         "ratio": c["predict_generic_us"] / peer, "target": "info", "met": None},
-        {"metric": "  lean, with the message's covariance", "ours": c["predict_message_covariance_us"], "peer": peer,
-         "ratio": c["predict_message_covariance_us"] / peer, "target": "info", "met": None},
-        {"metric": "  our decode_imu_cdr of the same bytes", "ours": c["decode_imu_ours_us"], "peer": peer,
-         "ratio": c["decode_imu_ours_us"] / peer, "target": "info", "met": None},
-        {"metric": "gyro_odometry step, lean (us)", "ours": c["gyro_odometry_us"], "peer": peer,
-         "ratio": c["gyro_odometry_us"] / peer, "target": "info", "met": None},
-        {"metric": "  generic step (fast=False)", "ours": c["gyro_odometry_generic_us"], "peer": peer,
-         "ratio": c["gyro_odometry_generic_us"] / peer, "target": "info", "met": None},
-    ]
+    rows = []
+    for metric, key, target in (("IMU prediction step, lean (us)", "predict_us", 1.0),
+                                ("  generic step (fast=False)", "predict_generic_us", None),
+                                ("  lean, with the message's covariance", "predict_message_covariance_us", None),
+                                ("  lean, dt different every message", "predict_dt_changing_us", None),
+                                ("  our decode_imu_cdr of the same bytes", "decode_imu_ours_us", None),
+                                ("gyro_odometry step, lean (us)", "gyro_odometry_us", None),
+                                ("  generic step (fast=False)", "gyro_odometry_generic_us", None)):
+        ratio = c[key] / peer
+        rows.append({"metric": metric, "ours": c[key], "peer": peer, "ratio": ratio,
+                     "target": "info" if target is None else f"<= {target}",
+                     "met": None if target is None else ratio <= target})
     result: dict = {"load_average": os.getloadavg()[0], "costs": c, "rows": rows}
     if not quiet:
         lines = [["metric", "ours", "rosbags", "ratio", "target", "result"]]

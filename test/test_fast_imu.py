@@ -58,7 +58,8 @@ def test_lean_step_is_the_generic_step_over_a_long_run(extrinsic) -> None:
     for k, reading in enumerate(run.readings):
         c = cov if k % 7 == 3 else None  # now and then the message's covariance instead of the densities
         noise = "sample" if k % 11 == 5 else "density"
-        assert lean.predict_twist(reading, c, dt, noise=noise) == generic.predict_twist(reading, c, dt, noise=noise)
+        dtk = dt * (1.0 + 0.05 * np.sin(k)) if k % 3 else dt  # stamps jitter: dt changes from one reading to the next
+        assert lean.predict_twist(reading, c, dtk, noise=noise) == generic.predict_twist(reading, c, dtk, noise=noise)
         obs = run.observations.get(k + 1)
         if obs is not None and len(obs[0]):
             a = lean.correct_landmarks(obs[0], obs[1], cfg.landmark_sigma, lmap)

@@ -30,6 +30,7 @@ method) goes to the generic implementation, which reads and writes the state thr
 
 from __future__ import annotations
 
+import math
 import struct
 from typing import Any, Optional
 
@@ -68,8 +69,8 @@ def _mul3(a: tuple, b: tuple) -> tuple:
 
 
 def _row_maps(extrinsic: bool) -> tuple:
-    """(L0, L1, L2), (243, n) each, such that the 9 pose rows of A = [Φ | B | 0] (15x27, row-major) are
-    (L0 + dt L1 + dt² L2)·v, v the step's numbers: ΔR (row-major d, so ΔRᵀ's row i is r_i = (d_i, d_{3+i}, d_{6+i})),
+    """(L, powers): L (243, n) and powers (243,) such that the 9 pose rows of A = [Φ | B | 0] (15x27, row-major)
+    are (L·v)·dt^powers, v the step's numbers: ΔR (row-major d, so ΔRᵀ's row i is r_i = (d_i, d_{3+i}, d_{6+i})),
     c_i = Δv × r_i (row i of −ΔRᵀ[Δv]×), Jr(ω dt) and, with an extrinsic, Jr R_BI, ΔRᵀ R_BI and ΔRᵀ (∂a/∂b_g) in
     place of Jr (n = 27 or 45). Φ's rows (imu module docstring) are
 
@@ -78,13 +79,21 @@ def _row_maps(extrinsic: bool) -> tuple:
         θ: (0, 0, r_i, −dt (Jr R_BI)_i, 0)
 
     and B's columns (noise of ω, of a) are Φ's (b_g, b_a) columns: the reading and its bias enter the step alike.
-    Each entry of A is one coefficient times one number, so the product is exact (no sums of nonzero terms)."""
+    Each entry of A is one coefficient (±1, ±½) times one number times a power of dt, so neither L nor the powers
+    depend on dt: a new dt costs one gather of (1, dt, dt², √dt, dt√dt), not a new map (real stamps jitter). The
+    second row of powers is for a density S of the reading's noise (S/dt per reading): its 1/dt goes into B's
+    columns as 1/√dt, so that the noise block of the augmented covariance is S itself, whatever dt."""
     n = 45 if extrinsic else 27
-    L = np.zeros((3, 243, n))
+    L = np.zeros((243, n))
+    powers = np.zeros((2, 243), dtype=np.intp)  # indices into (1, dt, dt², √dt, dt√dt): as given, and as density
 
     def put(row: int, col: int, j: int, power: int, coef: float) -> None:
-        for cc in ((col, col + 6) if 9 <= col < 15 else (col,)):  # a bias column and its noise column
-            L[power, 27 * row + cc, j] = coef
+        at = 27 * row + col
+        L[at, j] = coef
+        powers[:, at] = power
+        if 9 <= col < 15:  # a bias column and its noise column; for a density S, B (S/dt) Bᵀ = (B/√dt) S (B/√dt)ᵀ:
+            L[at + 6, j] = coef  # dt^(p − ½) there (p = 1, 2: √dt, dt√dt)
+            powers[0, at + 6], powers[1, at + 6] = power, 2 + power
 
     for i in range(3):
         for k in range(3):
@@ -102,10 +111,11 @@ def _row_maps(extrinsic: bool) -> tuple:
             if dc is not None:
                 put(i, 9 + k, dc, 2, 0.5)
                 put(3 + i, 9 + k, dc, 1, 1.0)
-    return L[0], L[1], L[2]
+    return L, powers
 
 
 _MAPS = {False: _row_maps(False), True: _row_maps(True)}
+_ORDER = np.ix_((3, 4, 5, 0, 1, 2), (3, 4, 5, 0, 1, 2))  # a reading's (a, ω) covariance in Φ's bias order (ω, a)
 
 
 def _extrinsic_blocks(model: ImuModel, d: tuple, J: tuple, w: tuple) -> tuple:
@@ -131,7 +141,10 @@ class FastImuESKF(ESKF):
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._noise_key: tuple = (_NO_KEY,)  # (covariance bytes or None, dt, noise model, process model)
+        self._cov_key: tuple = (_NO_KEY,)  # (covariance bytes or None, process model)
         self._noise_ok = False
+        self._S: Optional[np.ndarray] = None  # the reading's noise (6x6 in Φ's bias order) and whether it is a density
+        self._S_density = True
         A = np.zeros((15, 27))
         for j in range(6):  # the bias rows: identity on the biases and on their random walks
             A[9 + j, 9 + j] = A[9 + j, 21 + j] = 1.0
@@ -139,11 +152,16 @@ class FastImuESKF(ESKF):
         self._At = A.T
         self._A_top = A.reshape(-1)[:243]  # a view: the 9 pose rows, written by one product per step
         self._v = np.zeros(45)
-        self._L: np.ndarray = np.zeros((243, 45))
-        self._map_dt: Optional[float] = None
-        self._map_extrinsic = False
+        self._L, self._powers = _MAPS[True]
+        self._dt_powers = np.ones(243)  # dt to the powers, for the last (dt, extrinsic, density)
+        self._map_key: tuple = (None,)
+        self._L_dt: Optional[np.ndarray] = None  # L with the powers in, once a dt repeats
+        self._map_extrinsic = True
         self._M = np.zeros((15, 27))  # A·blockdiag(P, N), the first product
-        self._Paug = np.zeros((27, 27))
+        self._Paug = Pa = np.zeros((27, 27))
+        self._N_reading, self._N_walk = Pa[15:21, 15:21], Pa[21:27, 21:27]  # views: the noise block's two parts
+        self._walk = np.zeros((6, 6))  # diag(N_bg², N_ba²) of the model the block was made for
+        self._pw = np.ones(5)  # (1, dt, dt², √dt, dt√dt): the powers of dt in A
         super().__init__(*args, **kwargs)
 
     # --- state: the 16 parameters as floats, P as the last product (symmetrised on reading) ---------------------
@@ -190,34 +208,43 @@ class FastImuESKF(ESKF):
         self.stats.load(state.stats)
 
     # --- prediction ----------------------------------------------------------------------------------------------
-    def _noise(self, model: ImuModel, C: Optional[np.ndarray], dt: float, noise: str) -> bool:
+    def _noise(self, model: ImuModel, C: Optional[np.ndarray], ck: Optional[bytes], dt: float, noise: str) -> bool:
         """Write blockdiag(S_n, N_bg²·dt, N_ba²·dt) into the augmented covariance (rows/columns 15-26), S_n the
         reading's noise covariance in Φ's bias order (ω, a) as ``ImuModel.increment`` forms it from the message's
-        covariance C (None, or all zero: the model's densities); False if C is not symmetric PSD (the generic
-        step's W would not be: B has full column rank)."""
-        S = None
-        if C is not None:
-            C = C.reshape(6, 6)
-            if C.any():
-                if not psd(C):
-                    return False
-                S = C
-        if S is None:
-            Sn = model._density_matrix / max(dt, 1e-300)
-        else:
-            Sn = S if noise == "sample" else S / max(dt, 1e-300)
-        N = self._Paug
-        N[15:21, 15:21] = Sn[np.ix_((3, 4, 5, 0, 1, 2), (3, 4, 5, 0, 1, 2))]
-        N[21:24, 21:24] = model._gyro_walk * dt
-        N[24:27, 24:27] = model._accel_walk * dt
+        covariance C (None, or all zero: the model's densities, S_n = S/dt); False if C is not symmetric PSD (the
+        generic step's W would not be: B has full column rank). C is reordered and checked only when its bytes
+        (``ck``) change; a new dt costs two products into the block."""
+        if self._cov_key[0] != ck or self._cov_key[1] is not model:
+            S, density = None, True
+            if C is not None:
+                C = C.reshape(6, 6)
+                if C.any():
+                    if not psd(C):
+                        self._cov_key, self._S = (ck, model), None
+                        return False
+                    S, density = C, False
+            self._S = (model._density_matrix if S is None else S)[_ORDER]
+            self._S_density = density
+            self._walk[:3, :3], self._walk[3:, 3:] = model._gyro_walk, model._accel_walk
+            self._cov_key = (ck, model)
+            self._N_reading[...] = self._S  # S/dt for a density: its 1/√dt is in A's noise columns (_row_maps)
+        if self._S is None:
+            return False
+        np.multiply(self._walk, dt, out=self._N_walk)
         return True
 
-    def _map(self, dt: float, extrinsic: bool) -> None:
-        """L(dt) = L0 + dt L1 + dt² L2 (:func:`_row_maps`), rebuilt when dt changes."""
-        L0, L1, L2 = _MAPS[extrinsic]
-        self._L = L0 + dt * L1 + (dt * dt) * L2
-        self._v = np.zeros(L0.shape[1])
-        self._map_dt, self._map_extrinsic = dt, extrinsic
+    def _map(self, key: tuple) -> None:
+        """For key = (dt, extrinsic, density): the row map of the extrinsic case or not (:func:`_row_maps`) and dt
+        to its powers."""
+        dt, extrinsic, density = key
+        if extrinsic is not self._map_extrinsic:
+            self._L, self._powers = _MAPS[extrinsic]
+            self._v = np.zeros(self._L.shape[1])
+            self._map_extrinsic = extrinsic
+        r = math.sqrt(dt)
+        self._pw[1:] = (dt, dt * dt, r, dt * r)
+        self._dt_powers = self._pw[self._powers[int(density)]]
+        self._map_key, self._L_dt = key, None
 
     def predict_twist(
         self, twist: Any, cov: Any, dt: float, *, noise: str = "density", interval: Optional[float] = None
@@ -241,7 +268,7 @@ class FastImuESKF(ESKF):
             C = cov if type(cov) is np.ndarray and cov.dtype == np.float64 else np.asarray(cov, dtype=np.float64)
         key = (None if C is None else C.tobytes(), dt, noise, model)
         if key != self._noise_key:
-            self._noise_ok = self._noise(model, C, dt, noise)
+            self._noise_ok = self._noise(model, C, key[0], dt, noise)
             self._noise_key = key
         if not (self._noise_ok and isfinite(am0 + am1 + am2 + wm0 + wm1 + wm2)):
             self.stats.invalid_predictions += 1
@@ -281,17 +308,23 @@ class FastImuESKF(ESKF):
         q0, q1, q2, q3 = quaternion_product(_M, qx, qy, qz, qw, *eq)
         x = (px + vx * dt + h * rx + hh * gx, py + vy * dt + h * ry + hh * gy, pz + vz * dt + h * rz + hh * gz,
              q0, q1, q2, q3, vx + rx + gx * dt, vy + ry + gy * dt, vz + rz + gz * dt, bg0, bg1, bg2, ba0, ba1, ba2)
-        # the 9 pose rows of A from the 27 (45) numbers they are made of: A_top = L(dt)·v (_row_maps)
+        # the 9 pose rows of A from the 27 (45) numbers they are made of: (L·v)·dt^powers (_row_maps)
         c = (v1 * d6 - v2 * d3, v2 * d0 - v0 * d6, v0 * d3 - v1 * d0, v1 * d7 - v2 * d4, v2 * d1 - v0 * d7,
              v0 * d4 - v1 * d1, v1 * d8 - v2 * d5, v2 * d2 - v0 * d8, v0 * d5 - v1 * d2)  # Δv × r_i, i = 0, 1, 2
-        if dt != self._map_dt or self._map_extrinsic is (ext is None):
-            self._map(dt, ext is not None)
+        mk = (dt, ext is not None, noise != "sample" or self._S_density)
+        if mk != self._map_key:
+            self._map(mk)
+        elif self._L_dt is None:  # the same dt twice: the powers go into the map, one product per step from now on
+            self._L_dt = self._L * self._dt_powers[:, None]
         if ext is None:
             _V27.pack_into(self._v, 0, d0, d1, d2, d3, d4, d5, d6, d7, d8, *c, *J)
         else:
             _V45.pack_into(self._v, 0, d0, d1, d2, d3, d4, d5, d6, d7, d8, *c,
                            *_extrinsic_blocks(model, (d0, d1, d2, d3, d4, d5, d6, d7, d8), J, (w0, w1, w2)))
-        np.dot(self._L, self._v, out=self._A_top)
+        if self._L_dt is not None:
+            np.dot(self._L_dt, self._v, out=self._A_top)
+        else:  # dt changed (real stamps jitter): the constant map, then the powers
+            np.multiply(np.dot(self._L, self._v, out=self._A_top), self._dt_powers, out=self._A_top)
         Pa = self._Paug
         Pa[:15, :15] = self._P
         self._P = np.dot(self._A, Pa, out=self._M).dot(self._At)
