@@ -11,21 +11,26 @@ Jr(u) and Jr⁻¹(u), the Bundle objects of ``rplus(jacobians=True)`` and the ei
 
 What it does per IMU message, and why it is cheap:
 
-* the mean on Python floats with the library's SO(3) kernels (``exp_quaternion``, ``rotate``, ``quaternion_product``,
-  ``jacobian_terms``: the rotation of X̂⁺ is the generic step's bit for bit);
+* the mean on Python floats with the library's SO(3) kernels (``half_angle``, ``rotation_matrix``, ``rotate``,
+  ``quaternion_product``, ``jacobian_terms``: the rotation of X̂⁺ is the generic step's bit for bit);
 * Φ is block-structured: with ΔRᵀ's rows r_i, the pose rows are (ΔRᵀ, dt·ΔRᵀ, −ΔRᵀ[Δp]×, ...) where row i of
   −ΔRᵀ[x]× is x × r_i, and the bias columns are the input matrix B of the reading's noise (the reading and its bias
-  enter the step the same way). So the noise is folded into one product: A = [Φ | B | I_walk] (15x27) and
-  P⁺ = A·blockdiag(P, S/dt, N_b²·dt)·Aᵀ, two 27-wide numpy products; the 9 varying rows of A are written into the
-  preallocated array in one ``struct.pack_into`` (a numpy call per block would cost more than its arithmetic);
-* the noise block is built once per distinct (covariance, dt, noise model) and the PSD test of a message's
-  covariance is done once per distinct read-only covariance array (Σ PSD ⇒ B Σ Bᵀ PSD), not per step;
-* P is symmetrised when it is read (``P``, snapshots' ``state_estimate``, the updates), not per prediction: the
-  asymmetry one prediction leaves is a rounding error (~1e-16 relative) that the next products carry along, not
-  amplify.
+  enter the step the same way). So the noise is folded into the same products: A = [Φ | B | I_walk] (15x27) and
+  P⁺ = A·blockdiag(P, S/dt, N_b²·dt)·Aᵀ, two 27-wide numpy products. A's 9 varying rows are one product of a
+  constant map with the 27 numbers they are made of, packed in one ``struct.pack_into``, times dt to each entry's
+  power (:func:`_row_maps`; folded into the map while dt repeats). A density's 1/dt is in B's columns as 1/√dt, so
+  the noise block is S itself and a new dt (real stamps jitter) costs a gather and the walk's product;
+* a message's covariance is reordered and checked for PSD only when its bytes change (Σ PSD ⇒ B Σ Bᵀ PSD);
+* P is symmetrised when it is read (``P``, snapshots' ``state_estimate``, the updates), not per prediction, and the
+  predictions go on from the product itself: the asymmetry one prediction leaves is a rounding error (~1e-16
+  relative) that the next products carry along, not amplify, and reading P changes nothing later.
 
 Anything else (another process model, ``predict`` with an explicit increment, landmark updates, every other
 method) goes to the generic implementation, which reads and writes the state through ``X``, ``P`` and ``_put``.
+A non-finite reading is counted as an invalid prediction (the generic path raises in Exp).
+
+:class:`FastGyroOdometryESKF` is the same idea for ``gyro_odometry`` (Bundle(SE2, R¹)): the generic step's own
+arithmetic without its dispatch, bit for bit.
 """
 
 from __future__ import annotations
