@@ -35,6 +35,7 @@ from .adaptation import adaptation_options
 from .calibration import CALIBRATION_NAMES, OdometryCalibrationModel
 from .factory import make_eskf
 from .imu import imu_filter_parts
+from .imu_orientation import orientation_model, orientation_timeline
 from .mapping import mapping_filter
 from .params import IMU_MODELS, pose_element
 from .process import BiasedTwistModel, BodyTwistModel, process_model_class
@@ -87,7 +88,9 @@ def make_filter(group: type, params: Any, landmark_map: Any, X0: Any, P0: np.nda
         X0, P0, process, landmark_model = sensor_pose_parts(group, params, X0, P0, process, landmark_model)
     eskf = make_eskf(X0, P0, gate_probability=params.gate_probability, landmark_model=landmark_model,
                      process_model=process, adaptation=adaptation_options(params), whiteness=monitor)
-    return Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
+    timeline = Timeline(eskf, landmark_map, lag=params.lag, noise=params.noise, callback=callback)
+    reference = orientation_model(params)  # imu_orientation_reference: roll_pitch (filter/imu_orientation.py)
+    return timeline if reference is None else orientation_timeline(timeline, reference)
 
 
 def sensor_pose_parts(group: type, params: Any, X0: Any, P0: np.ndarray, process: Any, model: Any) -> tuple:

@@ -10,6 +10,9 @@ message's event, so the time line's ordering, rewinds for late data and snapshot
 applies it again, deterministically). A prediction with the same twist that ends earlier (a landmark reading inside
 the interval) does not apply it.
 
+:func:`~lie_estimation.filter.assembly.make_filter` builds an :class:`OrientationTimeline` when the parameters ask
+for the reference (:func:`orientation_model`), so the replay, the smoother's initial run and the node apply it alike.
+
 The update is the filter's Kalman update (``ESKF.correct``, gated with the filter's χ² gate at 2 dof) with the roll
 difference wrapped. Its outcomes are the time line's counters ``orientation_accepted``, ``orientation_gated``,
 ``orientation_invalid`` (one per message, whatever the rewinds), not the landmark counters of ``eskf.stats``, and its
@@ -22,11 +25,13 @@ from typing import Any, Optional
 
 import numpy as np
 
+from ..lie.se3 import SE3
 from ..sensors.imu_orientation import RollPitchMeasurement, RollPitchModel
 from .eskf import ESKF, Correction
 from .timeline import Timeline, TimelineStats
 
-__all__ = ["ImuTwist", "OrientationTimeline", "orientation_timeline", "correct_roll_pitch", "ORIENTATION_COUNTS"]
+__all__ = ["ImuTwist", "OrientationTimeline", "orientation_timeline", "orientation_model", "correct_roll_pitch",
+           "ORIENTATION_COUNTS"]
 
 ORIENTATION_COUNTS = ("orientation_accepted", "orientation_gated", "orientation_invalid")
 
@@ -106,3 +111,13 @@ def orientation_timeline(timeline: Timeline, model: RollPitchModel) -> Orientati
     return OrientationTimeline(timeline.eskf, timeline.landmark_map, lag=timeline.lag_ns * 1e-9,
                                noise=timeline.noise, callback=timeline.callback, reset_on_jump=timeline.reset_on_jump,
                                landmark_model=timeline.landmark_model, orientation_model=model)
+
+
+def orientation_model(params: Any) -> Optional[RollPitchModel]:
+    """The roll/pitch measurement model of ``imu_orientation_reference: roll_pitch`` (the IMU's mounting rotation
+    from ``imu_extrinsic``, ``imu_orientation_sigma``); None when the parameters do not ask for it."""
+    if getattr(params, "imu_orientation_reference", "none") != "roll_pitch":
+        return None
+    extrinsic = params.imu_extrinsic
+    R_bi = None if extrinsic is None else SE3(np.asarray(extrinsic, dtype=np.float64)).rotation.matrix()
+    return RollPitchModel(6, R_bi, getattr(params, "imu_orientation_sigma", None))

@@ -27,16 +27,15 @@ from typing import Any, Optional
 import numpy as np
 
 from ..filter.imu import ImuModel, StaticAlignment, static_alignment
-from ..filter.imu_orientation import ImuTwist
+from ..filter.imu_orientation import ImuTwist, orientation_model
 from ..filter.timeline import LandmarkEvent, OdometryEvent
 from ..io import bagio
 from ..io.imu_cdr import IMU, decode_imu_cdr
 from ..io.messages import MessageError
 from ..lie.se3 import SE3
-from ..sensors.imu_orientation import RollPitchModel
 
 __all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of", "imu_notes", "CLOCK_OFFSET_LIMIT",
-           "ORIENTATION_COUNTS", "orientation_model"]
+           "ORIENTATION_COUNTS"]
 
 IMU_COUNTS = ("imu", "malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")
 
@@ -69,14 +68,6 @@ def imu_notes(counts: dict) -> list:
         out.append(f"IMU orientation (roll_pitch): {counts['imu_orientation_used']} used"
                    + "".join(f", {v} {k.removeprefix('imu_orientation_')}" for k, v in unused.items() if v))
     return out
-
-
-def orientation_model(params: Any) -> Optional[RollPitchModel]:
-    """The roll/pitch measurement model of ``imu_orientation_reference: roll_pitch`` (None when it is none)."""
-    if getattr(params, "imu_orientation_reference", "none") != "roll_pitch":
-        return None
-    R_bi = None if params.imu_extrinsic is None else SE3(np.asarray(params.imu_extrinsic, np.float64)).rotation.matrix()
-    return RollPitchModel(6, R_bi, params.imu_orientation_sigma)
 
 
 def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:

@@ -26,7 +26,6 @@ from ..eval.trajectory import Trajectory
 from ..filter.adaptation import noise_summary
 from ..filter.assembly import calibration_estimate, make_filter
 from ..filter.auto_start import describe_start, make_auto_filter, resolve_start
-from ..filter.imu_orientation import orientation_timeline
 from ..filter.params import ParameterValueError, initial_state
 from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
 from ..io import bagio
@@ -39,7 +38,7 @@ from ..lie.se23 import SE23
 from ..lie.se3 import SE3
 from ..sensors.base import model_for_field_set
 from ..sensors.landmarks import LandmarkMap
-from .imu_inputs import alignment_of, imu_events, imu_notes, orientation_model
+from .imu_inputs import alignment_of, imu_events, imu_notes
 from .inputs import bag_landmark_dimension, choose_group, cloud_dimension
 from .params import InputMismatchError, ReplayParams
 
@@ -421,8 +420,6 @@ def replay(
     timeline = (make_auto_filter(group, params, landmark_map, model) if auto
                 else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment,
                                  monitor=True))
-    if getattr(params, "imu_orientation_reference", "none") == "roll_pitch":  # filter/imu_orientation.py
-        timeline = orientation_timeline(timeline, orientation_model(params))
     run = run_filter(bag.events, timeline, progress)
     start_line, start_info = describe_start(start, timeline, bag.events[0].stamp_ns if bag.events else None)
     notes += [start_line] + ([start_note] if start_note else [])
