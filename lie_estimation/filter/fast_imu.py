@@ -165,6 +165,7 @@ class FastImuESKF(ESKF):
         self._M = np.zeros((15, 27))  # A·blockdiag(P, N), the first product
         self._Paug = Pa = np.zeros((27, 27))
         self._N_reading, self._N_walk = Pa[15:21, 15:21], Pa[21:27, 21:27]  # views: the noise block's two parts
+        self._P_block = Pa[:15, :15]
         self._walk = np.zeros((6, 6))  # diag(N_bg², N_ba²) of the model the block was made for
         self._pw = np.ones(5)  # (1, dt, dt², √dt, dt√dt): the powers of dt in A
         super().__init__(*args, **kwargs)
@@ -330,9 +331,8 @@ class FastImuESKF(ESKF):
             np.dot(self._L_dt, self._v, out=self._A_top)
         else:  # dt changed (real stamps jitter): the constant map, then the powers
             np.multiply(np.dot(self._L, self._v, out=self._A_top), self._dt_powers, out=self._A_top)
-        Pa = self._Paug
-        Pa[:15, :15] = self._P
-        self._P = np.dot(self._A, Pa, out=self._M).dot(self._At)
+        self._P_block[...] = self._P  # blockdiag(P, N): P into its place
+        self._P = np.dot(self._A, self._Paug, out=self._M).dot(self._At)
         self._Ps = None
         self._x = x
         self._X = None
