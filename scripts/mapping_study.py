@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from lie_estimation.eval.consistency import nees, nees_monte_carlo  # noqa: E402
-from lie_estimation.eval.maps import map_error, match_by_position  # noqa: E402
+from lie_estimation.eval.maps import in_truth_frame, map_error, match_by_position  # noqa: E402
 from lie_estimation.eval.trajectory import associate  # noqa: E402
 from lie_estimation.lie import GROUPS  # noqa: E402
 from lie_estimation.lie.se2 import SE2  # noqa: E402
@@ -277,8 +277,8 @@ def run_real(args: argparse.Namespace) -> dict:
         t = time.perf_counter()
         live = replay(args.bag, LandmarkMap({}, dim=survey.dim), live_params)
         est = dict(zip(live.filter.landmark_ids, live.filter.landmarks))
-        if args.no_ids:  # automatic ids: matched to the survey's by position (the frame is the survey's)
-            match = match_by_position(est, survey)
+        if args.no_ids:  # automatic ids: matched to the survey's by position, in the ground truth's frame
+            match = match_by_position(in_truth_frame(est, live.run.estimates, live.bag.ground_truth), survey)
             est = {match[k]: v for k, v in est.items() if k in match}
             out.update(live_spurious=len(live.filter.landmark_ids) - len(est), live_counts=live.filter.counts)
         e = map_error(est, survey)

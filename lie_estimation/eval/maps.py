@@ -19,8 +19,9 @@ from ..lie.base import LieGroup
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 from .metrics import align
+from .trajectory import associate
 
-__all__ = ["MapError", "map_error", "point_poses", "match_by_position"]
+__all__ = ["MapError", "map_error", "point_poses", "match_by_position", "in_truth_frame"]
 
 
 def point_poses(points: np.ndarray) -> LieGroup:
@@ -91,3 +92,17 @@ def match_by_position(estimate: Mapping[int, Any], reference: Any, radius: float
     D = np.linalg.norm(E[:, None, :] - R[None, :, :], axis=2)
     a, b = D.argmin(axis=1), D.argmin(axis=0)
     return {est_ids[i]: ref_ids[a[i]] for i in range(len(est_ids)) if b[a[i]] == i and D[i, a[i]] <= radius}
+
+
+def in_truth_frame(landmarks: Mapping[int, Any], estimates: Any, ground_truth: Any) -> dict:
+    """``landmarks`` ({id: position} in the frame of the trajectory ``estimates``) moved into the frame of
+    ``ground_truth`` by the rigid fit of the one trajectory to the other (se2 or se3, no scale): where a map built
+    in the first pose's frame can be matched by position (:func:`match_by_position`) against a surveyed one. As
+    they are when there is no ground truth or fewer than two associated poses."""
+    if ground_truth is None or not landmarks:
+        return dict(landmarks)
+    assoc = associate(estimates, ground_truth)
+    if assoc.est is None or len(assoc) < 2:
+        return dict(landmarks)
+    T = align(assoc.est.poses, assoc.gt.poses, "se2" if estimates.group.dim == 2 else "se3")
+    return {j: T.act(np.asarray(b, dtype=np.float64)) for j, b in landmarks.items()}

@@ -73,7 +73,7 @@ def run_imu_3d(run: ImuRun, seed: int = 0, P0: np.ndarray | None = None) -> Filt
     X0 = X_true0.rplus(-initial_error(rng, P0))
     model = ImuModel(cfg.gyro_noise_density, cfg.accel_noise_density, cfg.gyro_bias_density, cfg.accel_bias_density,
                      gravity=cfg.gravity)
-    eskf = ESKF(X0, P0, gate_probability=None, process_model=model)
+    eskf = make_eskf(X0, P0, gate_probability=None, process_model=model)  # the lean IMU filter
     lmap = LandmarkMap.from_arrays(np.arange(len(run.landmarks)), run.landmarks)
     dt = float(run.t[1] - run.t[0])
     R3 = Rn.of(3)

@@ -34,9 +34,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..eval.maps import MapError, map_error, match_by_position
-from ..eval.metrics import align
-from ..eval.trajectory import associate
+from ..eval.maps import MapError, in_truth_frame, map_error, match_by_position
 from ..filter.assembly import make_filter
 from ..filter.association import NO_ID
 from ..filter.timeline import LandmarkEvent
@@ -155,19 +153,6 @@ def associate_events(params: ReplayParams) -> Any:
     return relabel
 
 
-def _in_truth_frame(est: dict, res: Any) -> dict:
-    """The landmarks ``est`` moved into the ground truth's frame by the rigid fit of the smoothed trajectory to it
-    (the map's frame is the first pose's): where position matching against a surveyed map can find them. As they
-    are without ground truth."""
-    if res.ground_truth is None or not est:
-        return est
-    assoc = associate(res.estimates, res.ground_truth)
-    if assoc.est is None or len(assoc) < 2:
-        return est
-    T = align(assoc.est.poses, assoc.gt.poses, "se2" if res.group.dim == 2 else "se3")
-    return {j: T.act(np.asarray(b, dtype=np.float64)) for j, b in est.items()}
-
-
 def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any = None, mode: Optional[str] = None,
             options: Optional[SolverOptions] = None, reference: Any = None) -> MappingResult:
     """Build the landmark map of a bag (module docstring). ``partial`` a map file or LandmarkMap whose landmarks are
@@ -200,7 +185,7 @@ def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any =
             raise ValueError(f"the reference map is {ref.dim}-D, the bag's landmarks are {dim}-D")
         est = {j: res.landmarks[j] for j in estimated}
         if not set(est) & set(ref.ids.tolist()):  # ids of id-less mapping: matched by position
-            match = match_by_position(_in_truth_frame(est, res), ref)
+            match = match_by_position(in_truth_frame(est, res.estimates, res.ground_truth), ref)
             est = {match[j]: b for j, b in est.items() if j in match}
         out.error = map_error(est, ref)
         out.error_in_frame = map_error(est, ref, "none")
