@@ -145,3 +145,24 @@ def test_relocalising_on_a_saved_map_closes_the_loop(world, built):
     on_built = replay(world["b"], built, p).report.ate_position
     on_truth = replay(world["b"], world["b_map"], p).report.ate_position
     assert on_built <= 1.2 * on_truth, (on_built, on_truth)
+
+
+@pytest.mark.parametrize("group", ["se2", "se3"])
+def test_a_map_in_the_first_poses_frame_is_moved_into_the_truths_before_matching(group):
+    from lie_estimation.eval.maps import in_truth_frame, match_by_position
+    from lie_estimation.eval.trajectory import Trajectory
+    from lie_estimation.lie import GROUPS
+
+    G = GROUPS[group]
+    rng = np.random.default_rng(3)
+    truth = G.exp(rng.normal(size=(20, G.DoF)))
+    K = G.exp(np.array([2.0, -1.0, 0.8] if group == "se2" else [2.0, -1.0, 0.5, 0.3, -0.2, 0.8]))
+    stamps = np.arange(20, dtype=np.int64) * 100_000_000
+    gt, est = Trajectory(stamps, truth), Trajectory(stamps, K.inverse() @ truth)  # est in another frame
+    survey = {j: rng.uniform(-5, 5, G.dim) for j in range(8)}
+    mapped = {1_000_000_000 + j: K.inverse().act(b) for j, b in survey.items()}  # the same map, in est's frame
+    moved = in_truth_frame(mapped, est, gt)
+    assert match_by_position(moved, survey) == {1_000_000_000 + j: j for j in survey}
+    assert all(np.allclose(moved[1_000_000_000 + j], b, atol=1e-9) for j, b in survey.items())
+    assert len(match_by_position(mapped, survey)) < len(survey)  # unmoved, the frames disagree
+    assert in_truth_frame(mapped, est, None) == mapped  # without ground truth: as they are
