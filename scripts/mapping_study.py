@@ -267,6 +267,7 @@ def run_real(args: argparse.Namespace) -> dict:
         ev = dataclasses.replace(params, alignment=align)
         # id-less readings are associated against a map only with mapping on (known landmarks stay fixed)
         on = dataclasses.replace(ev, mapping=True) if args.no_ids else ev
+        # the saved map's frame is that of the smoother's first pose, i.e. of ``initial_pose``: the same start
         on_saved = replay(args.bag, saved, on).report.ate_position
         on_survey = replay(original, survey, ev).report.ate_position  # the run with ids on the survey
         out.update(ate_on_saved=on_saved, ate_on_survey=on_survey, ate_ratio=on_saved / on_survey)
