@@ -98,4 +98,28 @@ localisation:
     executor: events                   # events (rclpy's C++ EventsExecutor) or single_threaded
     enabled: true                      # false: start disabled (see ~/enable)
     log_throttle_period: 5.0           # s between repeated warnings of one kind
+
+    # --- IMU (docs/node.md "IMU"): off by default --------------------------------------------------------------
+    imu_topic: /imu                    # sensor_msgs/Imu, subscribed only with imu_model
+    imu_queue_depth: 2000              # keep-last depth of the IMU subscription (2 s at 1 kHz)
+    imu_model: ""                      # "": off; imu (mode se3) or gyro_odometry (mode se2)
+    imu_gyro_noise_density: 0.001      # rad/s/sqrt(Hz), when a message has no covariance
+    imu_accel_noise_density: 0.01      # m/s^2/sqrt(Hz), when a message has no covariance
+    imu_gyro_bias_density: 1.0e-05     # rad/s^2/sqrt(Hz), bias random walk
+    imu_accel_bias_density: 0.0001     # m/s^3/sqrt(Hz), bias random walk
+    imu_gyro_bias_sigma: 0.01          # rad/s, prior
+    imu_accel_bias_sigma: 0.1          # m/s^2, prior
+    imu_velocity_sigma: 0.1            # m/s, prior of the initial velocity (imu)
+    imu_gravity: 9.80665               # m/s^2 along -z of map_frame
+    imu_extrinsic: []                  # base_link->imu_link [x, y, z, qx, qy, qz, qw]; []: the IMU at base_link
+    imu_max_gap: 0.1                   # s: longer gaps are counted and their covariance inflated
+    imu_gyro_limit: 35.0               # rad/s: saturated readings are rejected
+    imu_accel_limit: 160.0             # m/s^2: saturated readings are rejected
+    imu_static_alignment: false        # replay only so far (true is refused)
+    # Example, a 3D robot with an IMU 10 cm above base_link (and initial_pose with its roll and pitch):
+    #   mode: se3
+    #   imu_model: imu
+    #   imu_extrinsic: [0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 1.0]
+    #   imu_gyro_noise_density: 0.0002
+    #   imu_accel_noise_density: 0.002
     use_sim_time: false                # true: take the time from /clock (bag replay)

@@ -22,7 +22,7 @@ from nav_msgs.msg import Odometry
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import PointCloud2
+from sensor_msgs.msg import Imu, PointCloud2
 from std_srvs.srv import SetBool, Trigger
 from diagnostic_msgs.msg import DiagnosticArray
 from visualization_msgs.msg import MarkerArray
@@ -39,6 +39,7 @@ from . import params as params_module
 from .diagnostics import Diagnostics
 from .early import EarlyReadings
 from .global_start import GlobalStart
+from .imu import ImuInput
 from .inputs import HELD_LIMIT, InputHandling
 from .markers import MapPublishing
 from .params import NodeConfig, ParameterError
@@ -99,7 +100,7 @@ class _ForwardToRos(logging.Handler):
             pass
 
 
-class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Control, GlobalStart):
+class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Control, GlobalStart, ImuInput):
     """The node's behaviour on a given rclpy node, plain or lifecycle: configure, activate, deactivate, cleanup.
 
     Estimation is the Timeline's (``self.timeline``); this class turns messages into its events, its estimates
@@ -165,8 +166,11 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             if self._auto and start_auto:
                 self.timeline = make_auto_filter(cfg.group, cfg.replay_params, cfg.landmark_map, cfg.landmark_model)
             else:
+                X0, P0, full = self._imu_split(X0, P0, start_auto)  # an IMU state: the pose, the rest kept
                 self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
                                             model=cfg.landmark_model, monitor=True)
+                if full is not None:
+                    self.timeline = self._imu_restart(self.timeline, full)
         self._auto_status = self.auto_status
         self._latest = None
         self._last_published = None
@@ -207,6 +211,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         self._body_frames = None if cfg.sensor_extrinsic else {"", cfg.base_link_frame}
         self._auto = cfg.replay_params.initial_pose == "auto"
         self.timeline = None
+        self._configure_imu(cfg)  # localisation.imu: before the filter, whose state it shapes
         self._build_filter(cfg.X0, cfg.P0, start_auto=True)
         # The gate's χ² quantile imports scipy on first use (~1 s): pay it now, not on the first landmark reading
         # while the odometry queue overflows behind it.
@@ -269,6 +274,10 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
         landmark_qos = _qos(cfg.input_qos == "reliable", cfg.landmarks_queue_depth)
         self._landmark_sub = subscribe(PointCloud2, cfg.landmarks_topic, "landmarks", None, landmark_qos,
                                        warn_qos=True)
+        if self._imu_model is not None:  # the third sensor input (localisation.imu), drained by _on_input too
+            self._coalesce_after = 0  # IMU readings are never merged: each one is a prediction of its own
+            self._imu_sub = subscribe(Imu, cfg.imu_topic, "imu", None,
+                                      _qos(cfg.input_qos == "reliable", cfg.imu_queue_depth), warn_qos=True)
         # Pose commands are rare but each one matters, and they wait behind the sensor inputs (which _on_input
         # drains first): a shallow history would overwrite commands sent in a burst while the node is busy.
         pose_qos = _qos(True, POSE_COMMAND_DEPTH)
@@ -302,7 +311,8 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             f"configured: mode {cfg.mode}, {len(cfg.landmark_map)} landmarks from {source}, odometry "
             f"{cfg.odom_topic} ({cfg.odom_type}), landmarks {cfg.landmarks_topic}, lag {cfg.replay_params.lag:g} s"
             + (f", waiting for the initial pose on {cfg.initial_pose_from_topic}" if self._waiting else "")
-            + (", global localisation (initialising)" if self._auto else ""))
+            + (", global localisation (initialising)" if self._auto else "")
+            + (f", IMU {cfg.imu_topic} (imu_model {self._imu_model})" if self._imu_model is not None else ""))
         if cfg.start_note:
             node.get_logger().warning(cfg.start_note)
 

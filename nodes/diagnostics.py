@@ -63,14 +63,14 @@ class Diagnostics:
             ("rejected_total", sum(v for k, v in self.rejections.items() if not k.endswith("_total"))),
         ]
         values += [(f"rejected.{k}", v) for k, v in sorted(self.rejections.items())]
+        values += self._imu_diagnostics()  # imu_model's counters and state (localisation.imu)
         problems: list[tuple[int, str]] = []  # (level, text), all of them in the message, worst first
         auto_values, auto_problems = self._auto_diagnostics()  # global_localisation (localisation.global_start)
         values += auto_values
         problems += auto_problems
         cfg = self.config
         if self.timeline is not None:
-            P = self.timeline.eskf.P
-            X = self.timeline.eskf.X
+            X, P = self._imu_pose_part(self.timeline.eskf.X, self.timeline.eskf.P)  # an IMU state: the pose part
             finite = bool(np.isfinite(P).all() and np.isfinite(X.params).all())
             sigma = math.sqrt(max(0.0, float(np.trace(P[:X.dim, :X.dim])))) if finite else float("nan")
             values += [
@@ -111,7 +111,7 @@ class Diagnostics:
                        for r, c in sorted(reasons.items())]
             detail = ", ".join(f"{r} {c / span:.3g}/s" if span else f"{r} {c}" for r, c in reasons.most_common())
             hint = " (no twist covariance: set twist_covariance)" if "no_covariance" in reasons else ""
-            everything = total >= arrived and what in ("odometry", "landmarks")
+            everything = total >= arrived and what in ("odometry", "landmarks", "imu")
             problems.append((DiagnosticStatus.ERROR if everything else DiagnosticStatus.WARN,
                              f"{'all ' if everything else ''}{total} of {arrived} {what} messages rejected "
                              f"in the last {period}: {detail}{hint}"))
@@ -132,8 +132,10 @@ class Diagnostics:
         elif self._waiting:
             problems.append((DiagnosticStatus.WARN, "waiting for the initial pose"))
         else:
-            if span and window["odometry"] == 0:
+            if span and window["odometry"] == 0 and self._imu_model != "imu":  # imu: the IMU predicts
                 problems.append((DiagnosticStatus.WARN, "no odometry received"))
+            if span and self._imu_model is not None and window["imu"] == 0:
+                problems.append((DiagnosticStatus.WARN, f"no IMU received (imu_model {self._imu_model})"))
             if window["odometry_coalesced"]:
                 problems.append((DiagnosticStatus.WARN, f"behind the inputs: {window['odometry_coalesced']} "
                                                         f"odometry messages merged into others in the last {period}"))

@@ -20,6 +20,8 @@ from lie_estimation.io.cdr import odometry_pose_cdr
 from lie_estimation.io.clouds import field_set_decoder, field_set_of
 from lie_estimation.io.messages import MessageError
 
+from .imu import ImuSample
+
 __all__ = ["HELD_LIMIT", "TAKE_LIMIT", "InputHandling", "deserialize"]
 
 HELD_LIMIT = 100_000
@@ -50,7 +52,7 @@ class InputHandling:
             if not self.active:
                 self.ignored["inactive"] += 1
                 return None
-            if not self.enabled and what in ("odometry", "landmarks"):
+            if not self.enabled and what in ("odometry", "landmarks", "imu"):
                 self.ignored["disabled"] += 1
                 return None
             self._window[what] += 1
@@ -116,18 +118,23 @@ class InputHandling:
         try:
             batch.append((what, data))
             self._take_waiting(self._odom_sub, "odometry", batch)
+            imu = self._imu_sub is not None  # an IMU (localisation.imu): taken after the odometry, before landmarks
+            if imu:
+                self._take_waiting(self._imu_sub, "imu", batch)
             self._take_waiting(self._landmark_sub, "landmarks", batch)
-            decode = {"odometry": self._on_odometry, "landmarks": self._on_landmarks}
+            decode = {"odometry": self._on_odometry, "landmarks": self._on_landmarks, "imu": self._on_imu}
             events = [e for e in (self._guard(w, decode[w], d) for w, d in batch) if e is not None]
             batch.clear()
-            if len(events) > 1:
-                events.sort(key=lambda e: (e.stamp_ns, type(e) is LandmarkEvent))  # stable: arrival order after
+            if len(events) > 1:  # at equal stamps odometry, then IMU, then landmarks; stable: arrival order after
+                events.sort(key=lambda e: (e.stamp_ns, type(e) is LandmarkEvent, type(e) is ImuSample))
                 n_odom = sum(1 for e in events if type(e) is OdometryEvent)
                 if self._coalesce_after and n_odom > self._coalesce_after:
                     events, merged = coalesce_odometry(events, self._last_odom_stamp, self._noise)
                     if merged:
                         self.ignored["odometry_coalesced"] += merged
                         self._window["odometry_coalesced"] += merged
+            if imu:  # the IMU's readings drive the prediction, the odometry is not one of its own (localisation.imu)
+                events = [e for event in events for e in self._imu_route(event)]
             for event in events:
                 what = "odometry" if type(event) is OdometryEvent else "landmarks"
                 try:

@@ -15,7 +15,8 @@ from lie_estimation.filter.adaptation import ADAPTATION_KEYS
 from lie_estimation.filter.params import FilterParams, schema
 from lie_estimation.sensors.base import field_set_model_names
 
-__all__ = ["ADAPTATION_KEYS", "Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "filter_spec", "node_form"]
+__all__ = ["ADAPTATION_KEYS", "Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "IMU_FILTER_KEYS",
+           "filter_spec", "node_form"]
 
 ODOM_TYPES = {
     "nav_msgs/msg/Odometry": "nav_msgs/msg/Odometry",
@@ -159,19 +160,29 @@ PARAMETERS: tuple[Spec, ...] = (
          low=0.0, high=1000.0),
     Spec("log_throttle_period", 5.0, "double", "seconds between repeated warnings of one kind",
          low=0.0, high=3600.0),
+    # --- the IMU input (issue 17; localisation/imu.py, docs/node.md "IMU") ---
+    Spec("imu_topic", "/imu", "string", "sensor_msgs/Imu input topic (QoS input_qos); subscribed only with imu_model"),
+    Spec("imu_queue_depth", 2000, "int", "keep-last depth of the IMU subscription (2000 = 2 s at 1 kHz)",
+         low=1, high=100000),
+    filter_spec("imu_model", "string", default=""),  # the library's null (off) is the node's empty string
+    *(filter_spec(name, "double") for name in (
+        "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density", "imu_accel_bias_density",
+        "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma", "imu_gravity")),
+    filter_spec("imu_extrinsic", "double_array"),
+    *(filter_spec(name, "double") for name in ("imu_max_gap", "imu_gyro_limit", "imu_accel_limit")),
+    filter_spec("imu_static_alignment", "bool"),
 )
 
 
 SPECS = {s.name: s for s in PARAMETERS}
 """The specs by name."""
 
+IMU_FILTER_KEYS = tuple(s.name for s in PARAMETERS if s.shared and s.name.startswith("imu_"))
+"""The FilterParams fields of the IMU (``imu_model`` and the ``imu_*`` keys): node parameters since issue 17."""
+
 NOT_NODE_PARAMETERS = ("odometry_calibration", "odometry_calibration_density", "sensor_offset_sigma",
                        "sensor_delay_sigma", "range_bias_sigma", "twist_bias_sigma", "twist_bias_density",
                        "sensor_pose_sigma", "sensor_pose_tau",
-                       "imu_model", "imu_gyro_noise_density", "imu_accel_noise_density", "imu_gyro_bias_density",
-                       "imu_accel_bias_density", "imu_gyro_bias_sigma", "imu_accel_bias_sigma", "imu_velocity_sigma",
-                       "imu_gravity", "imu_extrinsic", "imu_max_gap", "imu_gyro_limit", "imu_accel_limit",
-                       "imu_static_alignment",
                        "mapping", "max_landmarks", "mapping_min_separation")  # live mapping: replay only so far
 """The FilterParams fields the node does not have: it runs the plain model (its outputs, the publish-rate
 prediction and ``~/set_pose`` assume the state is the pose alone; docs/eskf.md, docs/node.md)."""

@@ -35,7 +35,8 @@ from lie_estimation.pipelines.params import ReplayParams
 from lie_estimation.sensors.landmarks import LandmarkMap
 from lie_estimation.sensors.stereo import CAMERA_KEYS, StereoCamera
 
-from .param_specs import ADAPTATION_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
+from .param_specs import ADAPTATION_KEYS, IMU_FILTER_KEYS, ODOM_TYPES, PARAMETERS, SPECS, Spec
+from .rl_advice import RL_KEYS, robot_localization_advice
 from .params_files import ArgumentError, ParamsFile, check_ros_arguments, read_params_file
 from .paths import PackagePathError, resolve_file
 from .start import node_start
@@ -134,86 +135,8 @@ def declare(node: Any, params_files: Sequence["ParamsFile"] = ()) -> None:
 # ----------------------------------------------------------------------------------------------------------------
 # Parameters the node does not have
 # ----------------------------------------------------------------------------------------------------------------
-_RL_SENSOR = re.compile(r"(odom|twist|imu|pose)(\d+)(_.+)?")
-
-_RL_KEYS = {
-    # robot_localization's ekf/ukf node parameters (its doc/state_estimation_nodes.rst and params/ekf.yaml)
-    "frequency": "use publish_rate (Hz; 0, the default, publishes on every update)",
-    "sensor_timeout": "not supported: the filter predicts with every odometry message, and publish_rate > 0 "
-                      "with max_extrapolation predicts between them",
-    "two_d_mode": "use mode (two_d_mode: true -> mode: se2, a true SE(2) filter; false -> mode: se3)",
-    "transform_time_offset": "not supported: TF map->odom is stamped with the estimate's own stamp",
-    "transform_timeout": "not needed: odom->base_link is read from the odometry messages, not looked up in TF",
-    "print_diagnostics": "use diagnostics_period (seconds; 0 switches /diagnostics off)",
-    "debug": "not supported: use --ros-args --log-level debug and /diagnostics",
-    "debug_out_file": "not supported: use --ros-args --log-level debug and /diagnostics",
-    "permit_corrected_publication": "use publish_revisions",
-    "publish_acceleration": "not supported: the state has no acceleration",
-    "smooth_lagged_data": "always on: late data within lag seconds is re-applied in stamp order",
-    "history_length": "use lag (seconds)",
-    "reset_on_time_jump": "always on: a backwards time jump resets the filter (time_jump_resets in /diagnostics)",
-    "predict_to_current_time": "use publish_rate > 0 (each pose is predicted to the current ROS time)",
-    "process_noise_covariance": "not supported: the odometry twist covariance is the process noise "
-                                "(twist_covariance fills in a missing one, twist_variance_floor bounds it)",
-    "dynamic_process_noise_covariance": "not supported: the odometry twist covariance is the process noise",
-    "initial_estimate_covariance": "use initial_sigma (standard deviations in tangent order, not variances)",
-    "initial_state": "use initial_pose ([x, y, theta] in mode se2, [x, y, z, qx, qy, qz, qw] in mode se3)",
-    "disabled_at_startup": "use enabled: false (and the ~/enable service)",
-    "use_control": "not supported: no control input; the odometry twist drives the prediction",
-    "stamped_control": "not supported: no control input",
-    "control_timeout": "not supported: no control input",
-    "control_config": "not supported: no control input",
-    "acceleration_limits": "not supported: no control input",
-    "deceleration_limits": "not supported: no control input",
-    "acceleration_gains": "not supported: no control input",
-    "deceleration_gains": "not supported: no control input",
-    "gravitational_acceleration": "not supported: no IMU input",
-    "tf_prefix": "not supported: give the full frame ids (map_frame, odom_frame, base_link_frame)",
-    "base_link_frame_output": "not supported: ~/odometry's child_frame_id is base_link_frame",
-    "alpha": "not applicable: this node is an error-state Kalman filter, not robot_localization's UKF",
-    "beta": "not applicable: this node is an error-state Kalman filter, not robot_localization's UKF",
-    "kappa": "not applicable: this node is an error-state Kalman filter, not robot_localization's UKF",
-}
-
-_RL_SENSOR_SUFFIXES = {
-    "_config": "not needed: the whole body twist is used (mode se2: vx, vy, wz); the pose is never fused",
-    "_differential": "not supported: only the odometry twist is fused (its pose is used for TF only)",
-    "_relative": "not supported: only the odometry twist is fused (its pose is used for TF only)",
-    "_queue_size": "use input_queue_depth",
-    "_nodelay": "not applicable in ROS 2 (QoS: input_qos)",
-    "_rejection_threshold": "use gate_probability (a chi-square probability for the landmark updates, not a "
-                            "Mahalanobis distance)",
-    "_pose_rejection_threshold": "use gate_probability (a chi-square probability for the landmark updates, not a "
-                                 "Mahalanobis distance)",
-    "_twist_rejection_threshold": "not supported: odometry twists are not gated",
-    "_angular_velocity_rejection_threshold": "not supported: no IMU input",
-    "_linear_acceleration_rejection_threshold": "not supported: no IMU input",
-    "_remove_gravitational_acceleration": "not supported: no IMU input",
-    "_pose_use_child_frame": "not supported: the odometry pose is used for TF only",
-}
-
-
-def robot_localization_advice(name: str) -> Optional[str]:
-    """What to use instead of robot_localization's parameter ``name`` (or that it is not supported); None for a
-    name robot_localization does not have."""
-    if name in _RL_KEYS:
-        return _RL_KEYS[name]
-    m = _RL_SENSOR.fullmatch(name)
-    if m is None:
-        return None
-    kind, index, suffix = m.groups()
-    if suffix is not None:
-        return _RL_SENSOR_SUFFIXES.get(suffix)
-    if kind == "odom":
-        return ("use odom_topic (one odometry input: its twist is fused, its pose used for TF only)" if index == "0"
-                else "not supported: one odometry input (odom_topic)")
-    if kind == "twist":
-        return ("use odom_topic with odom_type: geometry_msgs/msg/TwistWithCovarianceStamped" if index == "0"
-                else "not supported: one odometry input (odom_topic)")
-    if kind == "imu":
-        return "not supported yet: no IMU input (the odometry twist drives the prediction)"
-    return ("not supported yet: no absolute pose input; landmark readings (landmarks_topic) correct the "
-            "estimate, ~/set_pose and initialpose_topic re-initialise it")
+# (robot_localization's keys: rl_advice.py)
+_RL_KEYS = RL_KEYS  # the name the migration-guide test reads
 
 
 def unknown_parameters(node: Any) -> list[str]:
@@ -472,6 +395,21 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
     if not sigma:
         raise ParameterError("initial_sigma", "must list 1, 3 or 6 standard deviations")
     _check("initial_sigma", sigma, mode)
+    # The IMU (localisation/imu.py, docs/node.md "IMU"): "" and [] are the library's null; its rules refuse what
+    # replay refuses (imu with se2, ...); what the node cannot do yet is refused here.
+    imu = {k: None if values[k] in ("", []) else values[k] for k in IMU_FILTER_KEYS}
+    for name in IMU_FILTER_KEYS:
+        _check(name, imu[name], mode)
+    if imu["imu_model"] is not None:
+        _topic(values, "imu_topic", True)
+        if imu["imu_static_alignment"]:
+            raise ParameterError("imu_static_alignment", "not supported by the node yet (localisation replay only): "
+                                 "set it false and give the roll and pitch in initial_pose")
+        if auto:
+            why = f"imu_model {imu['imu_model']}: the state is not a pose alone, global localisation cannot start it"
+            if "global_localisation" in given:
+                raise ParameterError("global_localisation", f"{why}; give initial_pose")
+            auto, start_note = False, f"{why}; starting at the identity (give initial_pose)"
     try:
         rp = ReplayParams(
             mode=values["mode"],
@@ -486,6 +424,7 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
             initial_sigma=tuple(sigma),
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
             stereo_camera=camera, **{k: values[k] for k in ADAPTATION_KEYS},  # checked by ReplayParams' rules
+            imu_topic=values["imu_topic"], **imu,
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)

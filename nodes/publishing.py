@@ -102,6 +102,10 @@ class Publishing:
         # Serialised straight into CDR templates (see RosCdrWriter): building nested rclpy messages costs more than
         # the filter update itself, and the node must keep up with a bare node's message rate (make bench).
         # A topic nobody subscribes to is skipped (a volatile topic loses nothing by it).
+        if self._imu_model is not None:  # an IMU state (localisation.imu): its pose part; imu: the state's twist
+            if self._imu_model == "imu" and self._pub_odom.get_subscription_count() > 0:
+                self._last_twist = self._imu_twist(X, P) or self._last_twist
+            X, P = self._imu_pose_part(X, P)
         pose_wanted = self._pub_pose.get_subscription_count() > 0
         odom_wanted = self._pub_odom.get_subscription_count() > 0
         if pose_wanted or odom_wanted:
@@ -151,11 +155,13 @@ class Publishing:
                 self._warn("stale", f"no estimate for {dt:.2f} s (> max_extrapolation): not publishing")
                 return
             X, P = latest.X, latest.P
-            if dt > 0 and self._last_twist is not None:
+            twist, model = self._last_twist, {}
+            if self._imu_model is not None:  # the IMU model with its newest input (localisation.imu)
+                twist, model = self._imu_input, {"process_model": self.timeline.eskf.process_model}
+            if dt > 0 and twist is not None:
                 # A scratch filter: the prediction to now must not change the real one's state.
-                scratch = make_eskf(X, P, gate_probability=None)
-                scratch.predict_twist(self._last_twist[0], self._last_twist[1], dt,
-                                      noise=self.config.noise, interval=dt)
+                scratch = make_eskf(X, P, gate_probability=None, **model)
+                scratch.predict_twist(twist[0], twist[1], dt, noise=self.config.noise, interval=dt)
                 X, P = scratch.X, scratch.P
             self._publish(max(now, latest.stamp_ns), X, P, tf_stamp=latest.stamp_ns)
         except Exception as err:  # pragma: no cover - defensive

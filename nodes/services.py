@@ -37,7 +37,7 @@ class Control:
         self.node.get_logger().info(f"pose set: {self._describe(r.pose)}")
         if self.enabled:
             stamp = r.stamp_ns if r.stamp_ns > 0 else self.node.get_clock().now().nanoseconds
-            self._publish(stamp, r.pose, self.timeline.eskf.P)
+            self._publish(stamp, self.timeline.eskf.X, self.timeline.eskf.P)  # the pose, or the IMU state
 
     def _on_initial_pose(self, data: bytes) -> None:
         if not self._waiting:

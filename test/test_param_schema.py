@@ -29,7 +29,8 @@ FILTER_FIELDS = [f.name for f in dataclasses.fields(FilterParams)]
 NODE_FIELDS = [n for n in FILTER_FIELDS if n not in param_specs.NOT_NODE_PARAMETERS]
 # where the node's default is not the library's in the node's form, and why (docs/node.md says so too)
 # (initial_pose: the library's null, "auto where possible", is the node's [], no pose given: global_localisation decides)
-NODE_DEFAULTS = {"mode": "se2"}        # the library's None is "from the map"; a node's mode is declared
+NODE_DEFAULTS = {"mode": "se2",        # the library's None is "from the map"; a node's mode is declared
+                 "imu_model": ""}      # a string parameter: the library's None (off) is the empty string
 
 
 def test_every_filter_field_is_a_node_parameter_or_said_not_to_be():

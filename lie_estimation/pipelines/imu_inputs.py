@@ -26,11 +26,12 @@ import numpy as np
 from ..filter.imu import ImuModel, StaticAlignment, static_alignment
 from ..filter.timeline import LandmarkEvent, OdometryEvent
 from ..io import bagio
-from ..io.imu_cdr import IMU, decode_imu_cdr
+from ..io.imu_cdr import IMU, ImuReading, decode_imu_cdr
 from ..io.messages import MessageError
 from ..lie.se3 import SE3
 
-__all__ = ["read_imu", "imu_events", "IMU_COUNTS", "alignment_of", "imu_notes", "CLOCK_OFFSET_LIMIT"]
+__all__ = ["read_imu", "reading_covariance", "imu_events", "IMU_COUNTS", "alignment_of", "imu_notes",
+           "CLOCK_OFFSET_LIMIT"]
 
 IMU_COUNTS = ("imu", "malformed_imu", "imu_out_of_order", "imu_saturated", "imu_gaps")
 
@@ -50,6 +51,17 @@ def imu_notes(counts: dict) -> list:
     if any(bad.values()):
         out.append("IMU: " + ", ".join(f"{v} {k}" for k, v in bad.items() if v))
     return out
+
+
+def reading_covariance(r: ImuReading) -> Optional[np.ndarray]:
+    """The 6x6 covariance of a reading in its order (a, ω), None when the message gives none ("not provided", −1,
+    or "unknown", all zero: the model's densities apply)."""
+    g, a = r.angular_velocity_covariance, r.linear_acceleration_covariance
+    if g is None or a is None or not np.any(g) or not np.any(a):
+        return None
+    cov = np.zeros((6, 6))
+    cov[:3, :3], cov[3:, 3:] = a, g
+    return cov
 
 
 def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
@@ -78,13 +90,8 @@ def read_imu(path: str | Path, params: Any) -> tuple[list, dict]:
                     or np.max(np.abs(r.linear_acceleration)) >= params.imu_accel_limit):
                 counts["imu_saturated"] += 1
                 continue
-            cov = None
-            g, a = r.angular_velocity_covariance, r.linear_acceleration_covariance
-            if g is not None and a is not None and np.any(g) and np.any(a):
-                cov = np.zeros((6, 6))
-                cov[:3, :3], cov[3:, 3:] = a, g
             last = r.stamp_ns
-            out.append((r.stamp_ns, r.reading, cov))
+            out.append((r.stamp_ns, r.reading, reading_covariance(r)))
             counts["imu"] += 1
     return out, counts
 

@@ -1,0 +1,316 @@
+"""The node's IMU input (``imu_model``, issue 17): sensor_msgs/Imu on ``imu_topic`` as prediction events, in stamp
+order with the odometry and the landmark readings, and the pose part of the IMU state for the outputs.
+
+The rules are replay's (:mod:`lie_estimation.pipelines.imu_inputs`, docs/eskf.md "IMU"), applied message by
+message in arrival order (replay's log order): a malformed or non-finite message is rejected (``malformed_imu``),
+so is a reading not stamped after the previous accepted one (``imu_out_of_order``) and a saturated one
+(``imu_saturated``); a gap longer than ``imu_max_gap`` is counted (``imu_gaps``) and predicted over with the
+reading's covariance inflated by (gap / imu_max_gap)² (the densities' per-reading covariance at the median recent
+interval when the message has none). The message's conventions: covariance −1 in element 0 or all zero leaves the
+noise to the model's densities; the orientation is not used.
+
+* ``imu`` (se3): each accepted reading is one prediction (the odometry is not used by the filter; its poses still
+  give TF map->odom). The state is Bundle(SE23, b_g, b_a): the outputs carry its pose and the (ρ, θ) block of its
+  covariance, and ``~/odometry``'s twist is the state's: body velocity Rᵀv and the gyro's rate minus its bias.
+* ``gyro_odometry`` (se2): each reading's ω_z with the newest odometry at or before its stamp is one prediction
+  (replay's pairing). A reading waits for an odometry message stamped at or after it (whatever the arrival order
+  of the two topics), at most ``lag`` seconds (then it takes the newest wheel speed); readings before the first
+  odometry are counted (``imu_before_odometry``) and dropped.
+
+``~/set_pose`` (and ``initial_pose_from_topic``) replace the pose and its covariance and keep the rest of the state:
+the body-frame velocity and the biases with their covariance (the IMU's properties, unchanged by where the robot
+is); ``~/reset`` starts everything again from the configured priors (velocity at rest, biases at zero).
+
+A stamp more than :data:`CLOCK_JUMP` seconds before the previous reading is a clock jump (a restarted simulator, a
+looping bag), not an out-of-order reading: it is accepted, and the filter resets on it as on odometry. The first
+IMU stamp more than ``CLOCK_OFFSET_LIMIT`` from the first stamp of the other inputs is reported once
+(``imu_clock_offset_s``): the IMU is probably stamped in another clock.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Any, NamedTuple, Optional
+
+import numpy as np
+
+from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent, Timeline
+from lie_estimation.io.imu_cdr import decode_imu_cdr
+from lie_estimation.io.messages import MessageError
+from lie_estimation.lie.bundle import Bundle
+from lie_estimation.lie.se2 import SE2
+from lie_estimation.lie.se23 import SE23
+from lie_estimation.lie.se3 import SE3
+from lie_estimation.pipelines.imu_inputs import CLOCK_OFFSET_LIMIT, reading_covariance
+
+__all__ = ["ImuSample", "ImuInput", "CLOCK_JUMP", "IMU_POSE_INDEX"]
+
+CLOCK_JUMP = 1.0
+"""Seconds backwards beyond which an IMU stamp is a clock jump rather than an out-of-order reading."""
+
+IMU_POSE_INDEX = np.array([0, 1, 2, 6, 7, 8])
+"""The (ρ, θ) rows of the SE23 tangent (ρ, ν, θ): the pose block of the ``imu`` state's covariance."""
+
+_ZERO6 = np.zeros((6, 6))
+_ZERO6.setflags(write=False)
+
+
+class ImuSample(NamedTuple):
+    """An accepted IMU reading: (a, ω) in the reading's order and its 6x6 covariance (zeros: the densities)."""
+
+    stamp_ns: int
+    reading: np.ndarray
+    covariance: np.ndarray
+
+
+class ImuInput:
+    """A part of :class:`localisation.behaviour.Localisation`: the IMU subscription's decoding and rules, the events
+    it gives the Timeline, and the pose part of the IMU state (module docstring)."""
+
+    _imu_model: Optional[str] = None  # no IMU model: none of this is used
+    _imu_sub: Any = None
+
+    def _configure_imu(self, cfg: Any) -> None:
+        """The IMU's state of one configuration (``self._imu_model`` None: no IMU, nothing else is used)."""
+        rp = cfg.replay_params
+        self._imu_model = rp.imu_model
+        self._imu_sub = None
+        self._imu_params = rp
+        self._imu_last_stamp: Optional[int] = None
+        self._imu_intervals: collections.deque = collections.deque(maxlen=101)
+        self._imu_wheels: collections.deque = collections.deque()  # gyro_odometry: (stamp, twist, covariance)
+        self._imu_held: collections.deque = collections.deque()  # gyro_odometry: readings awaiting their odometry
+        self._imu_input: Optional[tuple] = None  # (twist, covariance) of the newest IMU prediction event
+        self._imu_first: Optional[int] = None  # first IMU stamp, and first stamp of the other inputs
+        self._other_first: Optional[int] = None
+        self.imu_clock_offset = 0.0
+        self.imu_counts: collections.Counter = collections.Counter()
+        self._imu_max_gap_ns = rp.imu_max_gap * 1e9
+        self._imu_jump_ns = int(CLOCK_JUMP * 1e9)
+
+    # --- decoding (arrival order) --------------------------------------------------------------------------------
+    def _on_imu(self, data: bytes) -> ImuSample:
+        """CDR bytes -> an accepted reading, or MessageError with replay's reason (module docstring)."""
+        p = self._imu_params
+        try:
+            r = decode_imu_cdr(data)
+        except MessageError as err:
+            raise MessageError("malformed_imu", str(err)) from None
+        self._check_stamp(r.stamp_ns)
+        last = self._imu_last_stamp
+        jumped = last is not None and r.stamp_ns < last - self._imu_jump_ns
+        if last is not None and r.stamp_ns <= last and not jumped:
+            raise MessageError("imu_out_of_order", f"stamped {(last - r.stamp_ns) * 1e-9:.6f} s before the previous")
+        if (np.max(np.abs(r.angular_velocity)) >= p.imu_gyro_limit
+                or np.max(np.abs(r.linear_acceleration)) >= p.imu_accel_limit):
+            raise MessageError("imu_saturated", "a component at or beyond imu_gyro_limit / imu_accel_limit")
+        cov = reading_covariance(r)
+        if jumped:
+            self.imu_counts["imu_clock_jumps"] += 1
+            self._imu_intervals.clear()
+        elif last is not None:
+            gap = r.stamp_ns - last
+            if gap > self._imu_max_gap_ns:
+                self.imu_counts["imu_gaps"] += 1
+                base = self._imu_density_covariance() if cov is None else cov
+                cov = base * (gap / self._imu_max_gap_ns) ** 2
+            else:
+                self._imu_intervals.append(gap)
+        self._imu_last_stamp = r.stamp_ns
+        self.imu_counts["imu"] += 1
+        return ImuSample(r.stamp_ns, r.reading, _ZERO6 if cov is None else cov)
+
+    def _imu_density_covariance(self) -> np.ndarray:
+        """The per-reading covariance the model's white-noise densities give at the median recent interval."""
+        p = self._imu_params
+        dt = float(np.median(self._imu_intervals)) * 1e-9 if self._imu_intervals else 0.01
+        dens = np.zeros((6, 6))
+        dens[:3, :3] = np.eye(3) * p.imu_accel_noise_density ** 2 / dt
+        dens[3:, 3:] = np.eye(3) * p.imu_gyro_noise_density ** 2 / dt
+        return dens
+
+    # --- events (stamp order) ------------------------------------------------------------------------------------
+    def _imu_route(self, event: Any) -> list:
+        """The events for the Timeline in place of ``event``: with an IMU model the odometry is no prediction of its
+        own, the IMU readings are (module docstring). Never raises (it runs outside the input guard)."""
+        try:
+            return self._imu_events(event)
+        except Exception as err:  # a bug or an input nothing anticipated: keep running, keep the state
+            self.rejections["exception"] += 1
+            self._warn("imu:exception", f"error routing an IMU input: {type(err).__name__}: {err}")
+            return []
+
+    def _imu_events(self, event: Any) -> list:
+        kind = type(event)
+        if kind is not ImuSample:
+            if self._other_first is None:
+                self._other_first = event.stamp_ns
+                self._imu_clock_check()
+            if kind is LandmarkEvent:
+                return [event]
+            return self._imu_wheel_speed(event) if self._imu_model == "gyro_odometry" else []
+        if self._imu_first is None:
+            self._imu_first = event.stamp_ns
+            self._imu_clock_check()
+        if self._imu_model == "imu":
+            self._imu_input = (event.reading, event.covariance)
+            return [OdometryEvent(event.stamp_ns, event.reading, event.covariance)]
+        held = self._imu_held
+        if held and event.stamp_ns < held[-1].stamp_ns - self._imu_jump_ns:  # a clock jump: start again
+            self.ignored["dropped_at_reset"] += len(held)
+            held.clear()
+            self._imu_wheels.clear()
+        held.append(event)
+        out = self._imu_release(self._imu_wheels[-1][0] if self._imu_wheels else None)
+        # readings that waited longer than the lag for their odometry: with the newest wheel speed
+        while held and held[-1].stamp_ns - held[0].stamp_ns > self.timeline.lag_ns:
+            out += self._imu_pair(held.popleft())
+        return out
+
+    def _imu_wheel_speed(self, event: OdometryEvent) -> list:
+        """gyro_odometry: keep the odometry's wheel speed; release the readings it covers."""
+        wheels = self._imu_wheels
+        if wheels and event.stamp_ns <= wheels[-1][0]:
+            if event.stamp_ns >= wheels[-1][0] - self._imu_jump_ns:
+                return []  # older than the newest: the readings it could serve are paired already
+            wheels.clear()  # a clock jump
+        tw = np.asarray(event.twist, dtype=np.float64).reshape(-1)
+        if tw.size == 3:
+            tw = np.array([tw[0], tw[1], 0.0, 0.0, 0.0, tw[2]])
+        cov = np.asarray(event.covariance, dtype=np.float64).reshape(-1)
+        cov = cov.reshape(6, 6) if cov.size == 36 else np.pad(cov.reshape(3, 3), ((0, 3), (0, 3)))
+        wheels.append((event.stamp_ns, tw, cov))
+        return self._imu_release(event.stamp_ns)
+
+    def _imu_release(self, covered: Optional[int]) -> list:
+        """The held readings stamped at or before ``covered`` (the newest odometry's stamp), paired."""
+        out: list = []
+        held = self._imu_held
+        while held and covered is not None and held[0].stamp_ns <= covered:
+            out += self._imu_pair(held.popleft())
+        return out
+
+    def _imu_pair(self, sample: ImuSample) -> list:
+        """One reading's prediction: its ω_z with the newest odometry at or before its stamp (replay's rule)."""
+        wheels = self._imu_wheels
+        while len(wheels) > 1 and wheels[1][0] <= sample.stamp_ns:
+            wheels.popleft()
+        if not wheels or wheels[0][0] > sample.stamp_ns:
+            self.imu_counts["imu_before_odometry"] += 1
+            return []
+        _, tw, cov = wheels[0]
+        out = OdometryEvent(sample.stamp_ns, np.array([tw[0], tw[1], 0.0, 0.0, 0.0, sample.reading[5]]), cov)
+        self._imu_input = (out.twist, out.covariance)
+        return [out]
+
+    def _imu_clock_check(self) -> None:
+        """Report once an IMU whose first stamp is far from the other inputs' first (another clock)."""
+        if self._imu_first is None or self._other_first is None:
+            return
+        offset = 1e-9 * (self._imu_first - self._other_first)
+        if abs(offset) > CLOCK_OFFSET_LIMIT:
+            self.imu_clock_offset = offset
+            self.node.get_logger().warning(
+                f"the first IMU stamp is {offset:+.3f} s from the other inputs' first: the IMU on "
+                f"{self.config.imu_topic} is probably stamped in another clock (a constant offset); its readings "
+                "will not line up with the odometry and landmark readings")
+
+    # --- the state -----------------------------------------------------------------------------------------------
+    def _imu_pose_part(self, X: Any, P: Any) -> tuple:
+        """(pose, its covariance) of an IMU state (SE3 and the (ρ, θ) block; SE2 and its 3x3 block); a pose is
+        returned as it is."""
+        if not isinstance(X, Bundle):
+            return X, P
+        E = X.elements[0]
+        P = np.asarray(P)
+        if type(E) is SE23:
+            return SE3(np.array(E.params[:7])), P[np.ix_(IMU_POSE_INDEX, IMU_POSE_INDEX)]
+        return E, P[:3, :3]
+
+    def _imu_twist(self, X: Any, P: Any) -> Optional[tuple]:
+        """``imu``: ~/odometry's twist from the state, (twist (6,), covariance (36,)): linear the body velocity
+        b = Rᵀv (first order: δb = δν + [b]× δθ for the right error), angular the newest gyro rate in base_link
+        minus the bias estimate, with the bias variance plus the reading's."""
+        if self._imu_model != "imu" or self._imu_input is None or not isinstance(X, Bundle):
+            return None
+        E, bg, ba = X.elements
+        R = E.rotation.matrix()
+        b = R.T @ E.velocity
+        P = np.asarray(P)
+        J = np.zeros((3, 15))
+        J[:, 3:6] = np.eye(3)
+        J[:, 6:9] = np.array([[0.0, -b[2], b[1]], [b[2], 0.0, -b[0]], [-b[1], b[0], 0.0]])
+        reading, cov = self._imu_input
+        model = self.timeline.eskf.process_model
+        w = model.body_inputs(np.asarray(reading, dtype=np.float64), bg.params, ba.params)[0]
+        Rbi = model.extrinsic.rotation.matrix()
+        S = np.asarray(cov, dtype=np.float64)[3:, 3:]
+        if not S.any():
+            dt = float(np.median(self._imu_intervals)) * 1e-9 if self._imu_intervals else 0.01
+            S = np.diag(model.gyro_noise_density ** 2 / dt)
+        C = np.zeros((6, 6))
+        C[:3, :3] = J @ P @ J.T
+        C[3:, 3:] = Rbi @ (P[9:12, 9:12] + S) @ Rbi.T
+        return np.concatenate([b, w]), C.reshape(36)
+
+    def _imu_split(self, X0: Any, P0: Any, start_auto: bool) -> tuple:
+        """(pose, its covariance, full state (X, P) to start from or None) for ``_build_filter``: a full IMU state
+        is kept as it is (re-enabling); a pose set from outside keeps the current velocity and biases (module
+        docstring); a reset (``start_auto``) or the first filter starts from the priors."""
+        if self._imu_model is None:
+            return X0, P0, None
+        if isinstance(X0, Bundle):
+            pose, P = self._imu_pose_part(X0, P0)
+            return pose, P, (X0, np.asarray(P0))
+        if start_auto or self.timeline is None:
+            return X0, P0, None
+        X, P = self.timeline.eskf.X, np.asarray(self.timeline.eskf.P)
+        Pp = np.asarray(P0, dtype=np.float64)
+        if self._imu_model == "imu":
+            E, bg, ba = X.elements
+            T = X0 if isinstance(X0, SE3) else SE3(np.asarray(X0.params, dtype=np.float64))
+            R_new = T.rotation
+            v = R_new.matrix() @ (E.rotation.matrix().T @ E.velocity)  # the body-frame velocity kept
+            full = Bundle(SE23.from_parts(R_new, T.translation, v), bg, ba)
+            Pn = np.zeros((15, 15))
+            keep = np.r_[3:6, 9:15]
+            Pn[np.ix_(keep, keep)] = P[np.ix_(keep, keep)]
+            Pn[np.ix_(IMU_POSE_INDEX, IMU_POSE_INDEX)] = Pp
+            return X0, Pp, (full, Pn)
+        b = X.elements[1]
+        Pn = np.zeros((4, 4))
+        Pn[:3, :3], Pn[3, 3] = Pp, P[3, 3]
+        return X0, Pp, (Bundle(X0 if isinstance(X0, SE2) else SE2(X0.params), b), Pn)
+
+    def _imu_restart(self, timeline: Timeline, full: tuple) -> Timeline:
+        """``timeline`` (just built by make_filter from the pose) restarted from the full state ``full``."""
+        eskf = timeline.eskf
+        eskf.reset(*full)
+        rp = self.config.replay_params
+        return Timeline(eskf, timeline.landmark_map, lag=rp.lag, noise=rp.noise, callback=timeline.callback)
+
+    def _imu_diagnostics(self) -> list:
+        """The IMU's /diagnostics values (none without an IMU model)."""
+        if self._imu_model is None:
+            return []
+        c = self.imu_counts
+        values: list = [("imu_model", self._imu_model), ("imu_received", self.received["imu"]),
+                        ("imu_accepted", c["imu"]), ("imu_gaps", c["imu_gaps"]),
+                        ("imu_clock_jumps", c["imu_clock_jumps"]), ("imu_before_odometry", c["imu_before_odometry"]),
+                        ("imu_lost", self.ignored["imu_lost"]), ("imu_clock_offset_s", self.imu_clock_offset)]
+        values += [(k, self.rejections[k]) for k in ("malformed_imu", "imu_out_of_order", "imu_saturated")]
+        eskf = self.timeline.eskf if self.timeline is not None else None
+        if eskf is not None and isinstance(eskf.X, Bundle):
+            sd = np.sqrt(np.maximum(np.diag(eskf.P), 0.0))
+            if self._imu_model == "imu":
+                E, bg, ba = eskf.X.elements
+                values += [("velocity_mps", float(np.linalg.norm(E.velocity))),
+                           ("velocity_sigma_mps", float(np.linalg.norm(sd[3:6]))),
+                           ("gyro_bias", " ".join(f"{v:.6g}" for v in bg.params)),
+                           ("gyro_bias_sigma", float(np.linalg.norm(sd[9:12]))),
+                           ("accel_bias", " ".join(f"{v:.6g}" for v in ba.params)),
+                           ("accel_bias_sigma", float(np.linalg.norm(sd[12:15])))]
+            else:
+                values += [("gyro_bias", f"{float(eskf.X.elements[1].params[0]):.6g}"),
+                           ("gyro_bias_sigma", float(sd[3]))]
+        return values
