@@ -63,7 +63,7 @@ class Diagnostics:
             ("rejected_total", sum(v for k, v in self.rejections.items() if not k.endswith("_total"))),
         ]
         values += [(f"rejected.{k}", v) for k, v in sorted(self.rejections.items())]
-        values += self._imu_diagnostics()  # imu_model's counters and state (localisation.imu)
+        values += self._imu_diagnostics(rate("imu"))  # imu_model's counters and state (localisation.imu)
         problems: list[tuple[int, str]] = []  # (level, text), all of them in the message, worst first
         auto_values, auto_problems = self._auto_diagnostics()  # global_localisation (localisation.global_start)
         values += auto_values

@@ -289,12 +289,13 @@ class ImuInput:
         rp = self.config.replay_params
         return Timeline(eskf, timeline.landmark_map, lag=rp.lag, noise=rp.noise, callback=timeline.callback)
 
-    def _imu_diagnostics(self) -> list:
-        """The IMU's /diagnostics values (none without an IMU model)."""
+    def _imu_diagnostics(self, rate_hz: float) -> list:
+        """The IMU's /diagnostics values (none without an IMU model); ``rate_hz``: IMU messages in the window."""
         if self._imu_model is None:
             return []
         c = self.imu_counts
-        values: list = [("imu_model", self._imu_model), ("imu_received", self.received["imu"]),
+        values: list = [("imu_model", self._imu_model), ("imu_rate_hz", rate_hz),
+                        ("imu_received", self.received["imu"]),
                         ("imu_accepted", c["imu"]), ("imu_gaps", c["imu_gaps"]),
                         ("imu_clock_jumps", c["imu_clock_jumps"]), ("imu_before_odometry", c["imu_before_odometry"]),
                         ("imu_lost", self.ignored["imu_lost"]), ("imu_clock_offset_s", self.imu_clock_offset)]

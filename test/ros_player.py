@@ -23,6 +23,7 @@ Only rclpy and the ROS message packages are needed (plus ``lie_estimation.io.bag
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -34,7 +35,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Optional, Sequence
+from typing import Any, Callable, Iterable, Iterator, Mapping, Optional, Sequence
 
 import numpy as np
 
@@ -65,6 +66,9 @@ __all__ = [
     "poses_to_trajectory",
     "publish_clock",
     "fresh_diagnostics",
+    "wait_for_poses",
+    "node_under_test",
+    "run_player",
     "as_int",
 ]
 
@@ -659,6 +663,59 @@ def fresh_diagnostics(
         return wait_until(check, timeout, interval=0.1, what="matching /diagnostics", alive=alive)
     except TimeoutError as err:
         raise TimeoutError(f"{err}; last values: {state['last']}") from None
+
+
+@contextlib.contextmanager
+def node_under_test(session: "RosSession", params_file: str | os.PathLike, domain_id: int, log_dir: Path,
+                    start_timeout: float = 30.0) -> Iterator[tuple]:
+    """Start the node (:func:`node_command`) and yield (process, pose collector, diagnostics collector) once its
+    pose output has matched the session's subscriber; on the way out, whatever happened, the process is stopped,
+    the collectors destroyed and the node's last stderr lines written to ours. A node that died while the block
+    ran is an AssertionError."""
+    poses = PoseCollector(session.node, POSE_TOPIC)
+    diags = DiagnosticsCollector(session.node)
+    proc = None
+    try:
+        proc = start_process(node_command(params_file), domain_id, log_dir, "node")
+        wait_until(lambda: poses.publisher_count() > 0, start_timeout, what=f"the node's {POSE_TOPIC}", alive=proc)
+        yield proc, poses, diags
+        assert proc.poll() is None, f"node exited with {proc.returncode}:\n{read_log(proc)[1][-3000:]}"
+    finally:
+        code = stop_process(proc)
+        session.node.destroy_subscription(poses.subscription)
+        session.node.destroy_subscription(diags.subscription)
+        if proc is not None:
+            sys.stderr.write(f"--- node stderr (exit {code}), last lines ---\n{read_log(proc)[1][-2000:]}\n")
+
+
+def run_player(args: Sequence[str], domain_id: int, log_dir: Path, timeout: float) -> dict:
+    """Run this file as the player process with ``args`` (``main``'s) and return its JSON summary; its failure
+    (exit status, or still running after ``timeout`` s) is an AssertionError with its stderr."""
+    proc = start_process([sys.executable, str(Path(__file__).resolve()), *map(str, args)], domain_id, log_dir,
+                         "player")
+    try:
+        proc.wait(timeout)
+    finally:
+        code = stop_process(proc)
+    out, err = read_log(proc)
+    assert code == 0, f"player failed ({code}):\n{err[-3000:]}"
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def wait_for_poses(poses: "PoseCollector", n: int, proc: Optional[subprocess.Popen], quiet: float = 20.0) -> None:
+    """Wait for ``n`` poses for as long as they keep coming: a loaded machine delivers them later, never fewer,
+    so only ``quiet`` seconds without a new pose is a failure."""
+    seen = [len(poses), time.monotonic()]
+
+    def arrived() -> bool:
+        count = len(poses)
+        if count > seen[0]:
+            seen[:] = [count, time.monotonic()]
+        elif time.monotonic() - seen[1] > quiet:
+            raise AssertionError(f"the node published {count} poses, expected {n} (none for {quiet:.0f} s)")
+        return count >= n
+
+    wait_until(arrived, 3600, what=f"{n} poses", alive=proc)
 
 
 def as_int(values: Mapping[str, str], key: str) -> int:

@@ -9,9 +9,6 @@ One node process per live test, killed in a ``finally``; the module runs on its 
 from __future__ import annotations
 
 import contextlib
-import json
-import sys
-import time
 from pathlib import Path
 from typing import Iterator
 
@@ -30,27 +27,13 @@ from lie_estimation.pipelines.imu_bag import map_dict, write_imu_bag  # noqa: E4
 from lie_estimation.pipelines.params import ReplayParams  # noqa: E402
 from lie_estimation.pipelines.replay import replay  # noqa: E402
 from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_course_2d, simulate_imu_3d  # noqa: E402
+from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent  # noqa: E402
 from localisation import params as node_params  # noqa: E402
+from localisation.imu import ImuInput  # noqa: E402
 
-from ros_player import (  # noqa: E402
-    POSE_TOPIC,
-    REPO,
-    DiagnosticsCollector,
-    PoseCollector,
-    RosSession,
-    as_int,
-    bag_initial_pose,
-    domain_id_for,
-    fresh_diagnostics,
-    node_command,
-    poses_to_trajectory,
-    read_log,
-    reliable_qos,
-    start_process,
-    stop_process,
-    wait_until,
-    write_params,
-)
+from ros_player import (POSE_TOPIC, REPO, PoseCollector, RosSession, as_int, bag_initial_pose,  # noqa: E402
+                        domain_id_for, fresh_diagnostics, node_under_test, poses_to_trajectory, reliable_qos,
+                        run_player, wait_for_poses, wait_until, write_params)
 
 DOMAIN = domain_id_for(__name__)
 START_TIMEOUT = 30.0
@@ -69,16 +52,13 @@ def _imu_keys(cfg: ImuSimConfig, **kw) -> dict:
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[RosSession]:
-    with RosSession(DOMAIN, "imu_test") as s:
-        yield s
-
-
-@pytest.fixture(scope="module")
-def clock(session: RosSession):
+def ros() -> Iterator[tuple]:
+    """(session, a /clock publisher of the test process to move the node's time on after a bag) on this module's
+    domain."""
     from rosgraph_msgs.msg import Clock
 
-    return session.node.create_publisher(Clock, "/clock", reliable_qos(10))
+    with RosSession(DOMAIN, "imu_test") as s:
+        yield s, s.node.create_publisher(Clock, "/clock", reliable_qos(10))
 
 
 @pytest.fixture(scope="module")
@@ -107,51 +87,15 @@ def live_node(session: RosSession, tmp_path: Path, params: dict, map_file: Path)
                 output_queue_depth=1000, publish_tf=False, diagnostics_period=0.5)
     full.update(params)
     pfile = write_params(tmp_path / "params.yaml", **full)
-    poses = PoseCollector(session.node, POSE_TOPIC)
-    diags = DiagnosticsCollector(session.node)
-    proc = None
-    try:
-        proc = start_process(node_command(pfile), DOMAIN, tmp_path, "node")
-        wait_until(lambda: poses.publisher_count() > 0, START_TIMEOUT, what=f"the node's {POSE_TOPIC}", alive=proc)
-        yield proc, poses, diags
-        assert proc.poll() is None, f"node exited with {proc.returncode}:\n{read_log(proc)[1][-3000:]}"
-    finally:
-        code = stop_process(proc)
-        session.node.destroy_subscription(poses.subscription)
-        session.node.destroy_subscription(diags.subscription)
-        if proc is not None:
-            sys.stderr.write(f"--- node stderr (exit {code}), last lines ---\n{read_log(proc)[1][-2000:]}\n")
+    with node_under_test(session, pfile, DOMAIN, tmp_path, START_TIMEOUT) as running:
+        yield running
 
 
 def play(tmp_path: Path, bag: Path, topics: list) -> dict:
     """The player on ``bag``, one IMU or landmark message in flight (each is answered by a pose; the odometry of
     gyro_odometry is not), paced by the node's poses; returns its summary."""
-    cmd = [sys.executable, str(REPO / "test" / "ros_player.py"), str(bag), "--topics", *topics,
-           "--rate", "0", "--follow", POSE_TOPIC, "--follow-topics", "/imu", "/landmarks", "--window", "1",
-           "--wait-subscribers", *topics]
-    proc = start_process(cmd, DOMAIN, tmp_path, "player")
-    try:
-        proc.wait(PLAY_TIMEOUT)
-    finally:
-        code = stop_process(proc)
-    out, err = read_log(proc)
-    assert code == 0, f"player failed ({code}):\n{err[-3000:]}"
-    return json.loads(out.strip().splitlines()[-1])
-
-
-def wait_for_poses(poses: PoseCollector, n: int, proc, quiet: float = 20.0) -> None:
-    """Wait for ``n`` poses as long as they keep coming (a loaded machine is slower, never gives fewer)."""
-    seen = [len(poses), time.monotonic()]
-
-    def arrived() -> bool:
-        count = len(poses)
-        if count > seen[0]:
-            seen[:] = [count, time.monotonic()]
-        elif time.monotonic() - seen[1] > quiet:
-            raise AssertionError(f"the node published {count} poses, expected {n} (none for {quiet:.0f} s)")
-        return count >= n
-
-    wait_until(arrived, 3600, what=f"{n} poses", alive=proc)
+    return run_player([bag, "--topics", *topics, "--rate", "0", "--follow", POSE_TOPIC, "--follow-topics", "/imu",
+                       "/landmarks", "--window", "1", "--wait-subscribers", *topics], DOMAIN, tmp_path, PLAY_TIMEOUT)
 
 
 def _raw_publisher(session: RosSession, msgtype: type, topic: str):
@@ -161,8 +105,10 @@ def _raw_publisher(session: RosSession, msgtype: type, topic: str):
 
 
 @pytest.mark.parametrize("mode", ["se3", "se2"])
-def test_live_imu_estimates_follow_the_offline_replay(session, clock, bags, tmp_path, mode):
+def test_live_imu_estimates_follow_the_offline_replay(ros, bags, tmp_path, mode):
     from sensor_msgs.msg import Imu
+
+    session, clock = ros
 
     bag, mp, params, off = bags[mode]
     ref = off.run.estimates
@@ -211,8 +157,10 @@ def test_live_imu_estimates_follow_the_offline_replay(session, clock, bags, tmp_
     assert as_int(after, "imu_accepted") == sent["/imu"]
 
 
-def test_set_pose_keeps_the_velocity_and_the_biases(session, clock, bags, tmp_path):
+def test_set_pose_keeps_the_velocity_and_the_biases(ros, bags, tmp_path):
     from geometry_msgs.msg import PoseWithCovarianceStamped
+
+    session, clock = ros
 
     bag, mp, params, off = bags["se3"]
     odometry = PoseCollector(session.node, "/localisation/odometry", "nav_msgs/msg/Odometry")
@@ -260,7 +208,7 @@ def test_set_pose_keeps_the_velocity_and_the_biases(session, clock, bags, tmp_pa
     (dict(mode="se2", imu_model="imu"), "imu_model", "se3"),
     (dict(mode="se3", imu_model="gyro_odometry"), "imu_model", "se2"),
     (dict(mode="se3", imu_model="imu", imu_gyro_noise_density=-1.0), "imu_gyro_noise_density", ">= 0"),
-    (dict(mode="se3", imu_model="imu", imu_extrinsic=[0.0, 0.0]), "imu_extrinsic", ""),
+    (dict(mode="se3", imu_model="imu", imu_extrinsic=[0.0, 0.0]), "imu_extrinsic", "qx, qy, qz, qw"),
     (dict(mode="se3", imu_model="imu", imu_static_alignment=True), "imu_static_alignment", "not supported"),
     (dict(mode="se3", imu_model="imu", imu_topic=""), "imu_topic", "topic"),
     (dict(mode="se3", imu_model="bicycle"), "imu_model", "one of"),
@@ -287,3 +235,82 @@ def test_global_localisation_is_refused_or_falls_back_with_an_imu():
     with pytest.raises(node_params.ParameterError, match="not a pose alone") as err:
         node_params.validate(values, given={"global_localisation"})
     assert err.value.name == "global_localisation"
+
+
+class _Inputs(ImuInput):
+    """ImuInput on its own, with what Localisation gives it (a logger, the checks of InputHandling, counters)."""
+
+    def __init__(self, **changes) -> None:
+        import collections
+        import logging
+
+        values = node_params.defaults()
+        values.update(landmark_map_file=str(REPO / "bags" / "se3_figure8_map.yaml"), mode="se3", imu_model="imu")
+        values.update(changes)
+        self.config = node_params.validate(values)
+        self.node = type("N", (), {"get_logger": staticmethod(lambda: logging.getLogger("test_node_imu"))})()
+        self.rejections, self.ignored, self.received = (collections.Counter() for _ in range(3))
+        self.warnings: list = []
+        self.timeline = type("T", (), {"lag_ns": int(self.config.replay_params.lag * 1e9)})()
+        self._configure_imu(self.config)
+
+    def _check_stamp(self, stamp_ns: int) -> None:
+        pass
+
+    def _warn(self, key: str, text: str) -> None:
+        self.warnings.append(text)
+
+    def feed(self, events: list) -> list:
+        return [e for event in events for e in self._imu_route(event)]
+
+
+def test_imu_gaps_and_clock_jumps_follow_replays_rules():
+    from lie_estimation.io.messages import MessageError
+
+    w, ms = ImuWriter(), 1_000_000
+    node = _Inputs()
+    cov = np.eye(3) * 1e-4
+    samples = [node._on_imu(w.message(t * ms, [0, 0, 0.1], [0, 0, 9.8], cov, cov)) for t in (1010, 1020, 1030, 1530)]
+    assert node.imu_counts["imu_gaps"] == 1 and node.imu_counts["imu"] == 4
+    np.testing.assert_allclose(samples[3].covariance[3:, 3:], cov * (0.5 / 0.1) ** 2)  # (gap / imu_max_gap)²
+    np.testing.assert_array_equal(samples[2].covariance[3:, 3:], cov)
+    with pytest.raises(MessageError, match="imu_out_of_order"):
+        node._on_imu(w.message(1529 * ms, [0, 0, 0.1], [0, 0, 9.8]))
+    with pytest.raises(MessageError) as err:
+        node._on_imu(w.message(1600 * ms, [0, 0, 0.1], [0, 0, 9.8])[:40])
+    assert err.value.reason == "malformed_imu"
+    node._on_imu(w.message(1 * ms, [0, 0, 0.1], [0, 0, 9.8]))  # more than 1 s back: a clock jump, accepted
+    assert node.imu_counts["imu_clock_jumps"] == 1
+    # no covariance in the message: the densities' per-reading variance at the median interval, inflated
+    node = _Inputs()
+    for t in (10, 20, 30, 40, 540):
+        s = node._on_imu(w.message(t * ms, [0, 0, 0.1], [0, 0, 9.8]))
+    np.testing.assert_allclose(np.diag(s.covariance)[3:], 1e-3 ** 2 / 0.01 * (0.5 / 0.1) ** 2)
+    # an IMU in another clock is reported once, with its offset
+    node = _Inputs()
+    node.feed([LandmarkEvent(5_000 * ms, [], np.zeros((0, 3)), np.zeros((0, 3, 3))),
+               node._on_imu(w.message(2_000 * ms, [0, 0, 0], [0, 0, 9.8]))])
+    assert node.imu_clock_offset == pytest.approx(-3.0)
+
+
+def test_gyro_odometry_pairs_each_reading_with_its_odometry_whatever_the_arrival_order():
+    w, ms = ImuWriter(), 1_000_000
+
+    def odom(t: int, vx: float) -> OdometryEvent:
+        return OdometryEvent(t * ms, np.array([vx, 0.0, 0.0, 0.0, 0.0, 0.3]), np.eye(6) * 1e-3)
+
+    def run(order: str) -> list:
+        node = _Inputs(mode="se2", landmark_map_file=str(REPO / "bags" / "se2_circle_map.yaml"),
+                       imu_model="gyro_odometry")
+        imu = [node._on_imu(w.message(t * ms, [0, 0, 0.1 * t], [0, 0, 9.8])) for t in (5, 10, 20, 30)]
+        od = [odom(10, 1.0), odom(20, 2.0), odom(30, 3.0)]
+        if order == "odometry first":
+            out = node.feed([imu[0], od[0], imu[1], od[1], imu[2], od[2], imu[3]])
+        else:  # each reading before the odometry of its stamp, as two topics may deliver them
+            out = node.feed([imu[0], imu[1], od[0], imu[2], od[1], imu[3], od[2]])
+        assert node.imu_counts["imu_before_odometry"] == 1  # the reading at 5 ms, before any odometry
+        return [(e.stamp_ns, *np.asarray(e.twist).tolist()) for e in out]
+
+    first, late = run("odometry first"), run("odometry late")
+    assert first == late == [(10 * ms, 1.0, 0, 0, 0, 0, 1.0), (20 * ms, 2.0, 0, 0, 0, 0, 2.0),
+                             (30 * ms, 3.0, 0, 0, 0, 0, 3.0)]

@@ -12,9 +12,6 @@ Every test has its own node process, killed in a ``finally``; the module runs on
 from __future__ import annotations
 
 import contextlib
-import json
-import sys
-import time
 from pathlib import Path
 from typing import Iterator
 
@@ -31,20 +28,16 @@ from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
 from ros_player import (  # noqa: E402
     POSE_TOPIC,
     REPO,
-    DiagnosticsCollector,
-    PoseCollector,
     RosSession,
     as_int,
     bag_initial_pose,
     domain_id_for,
     fresh_diagnostics,
-    node_command,
+    node_under_test,
     poses_to_trajectory,
-    read_log,
     reliable_qos,
-    start_process,
-    stop_process,
-    wait_until,
+    run_player,
+    wait_for_poses,
     write_params,
 )
 
@@ -97,53 +90,16 @@ def live_node(session: RosSession, tmp_path: Path, mode: str, **overrides) -> It
     )
     params.update(overrides)
     pfile = write_params(tmp_path / "params.yaml", **params)
-    poses = PoseCollector(session.node, POSE_TOPIC)
-    diags = DiagnosticsCollector(session.node)
-    proc = None
-    try:
-        proc = start_process(node_command(pfile), DOMAIN, tmp_path, "node")
-        wait_until(lambda: poses.publisher_count() > 0, START_TIMEOUT, what=f"the node's {POSE_TOPIC}", alive=proc)
-        yield proc, poses, diags
-        assert proc.poll() is None, f"node exited with {proc.returncode}:\n{read_log(proc)[1][-3000:]}"
-    finally:
-        code = stop_process(proc)
-        session.node.destroy_subscription(poses.subscription)
-        session.node.destroy_subscription(diags.subscription)
-        if proc is not None:
-            err = read_log(proc)[1]
-            sys.stderr.write(f"--- node stderr (exit {code}), last lines ---\n{err[-2000:]}\n")
+    with node_under_test(session, pfile, DOMAIN, tmp_path, START_TIMEOUT) as running:
+        yield running
 
 
 def play(tmp_path: Path, mode: str, loops: int = 1) -> dict:
     """Run the player process on the mode's bag, paced by the node's poses; returns its summary."""
     bag, _ = BAGS[mode]
-    cmd = [sys.executable, str(REPO / "test" / "ros_player.py"), str(bag), "--topics", "/odom", "/landmarks",
-           "--rate", "0", "--follow", POSE_TOPIC, "--window", "1", "--loops", str(loops),
-           "--wait-subscribers", "/odom", "/landmarks"]
-    proc = start_process(cmd, DOMAIN, tmp_path, "player")
-    try:
-        proc.wait(PLAY_TIMEOUT * loops)
-    finally:
-        code = stop_process(proc)
-    out, err = read_log(proc)
-    assert code == 0, f"player failed ({code}):\n{err[-3000:]}"
-    return json.loads(out.strip().splitlines()[-1])
-
-
-def wait_for_poses(poses: PoseCollector, n: int, proc, quiet: float = 20.0) -> None:
-    """Wait for ``n`` poses for as long as they keep coming: a loaded machine delivers them later, never fewer,
-    so only ``quiet`` seconds without a new pose is a failure."""
-    seen = [len(poses), time.monotonic()]
-
-    def arrived() -> bool:
-        count = len(poses)
-        if count > seen[0]:
-            seen[:] = [count, time.monotonic()]
-        elif time.monotonic() - seen[1] > quiet:
-            raise AssertionError(f"the node published {count} poses, expected {n} (none for {quiet:.0f} s)")
-        return count >= n
-
-    wait_until(arrived, 3600, what=f"{n} poses", alive=proc)
+    return run_player([bag, "--topics", "/odom", "/landmarks", "--rate", "0", "--follow", POSE_TOPIC, "--window", "1",
+                       "--loops", loops, "--wait-subscribers", "/odom", "/landmarks"], DOMAIN, tmp_path,
+                      PLAY_TIMEOUT * loops)
 
 
 def assert_same_estimates(live, ref, what: str) -> None:
