@@ -51,6 +51,7 @@ CLOCK_JUMP = 1.0
 IMU_POSE_INDEX = np.array([0, 1, 2, 6, 7, 8])
 """The (ρ, θ) rows of the SE23 tangent (ρ, ν, θ): the pose block of the ``imu`` state's covariance."""
 
+_POSE_ROWS = IMU_POSE_INDEX[:, None]
 _ZERO6 = np.zeros((6, 6))
 _ZERO6.setflags(write=False)
 
@@ -86,6 +87,7 @@ class ImuInput:
         self.imu_clock_offset = 0.0
         self.imu_counts: collections.Counter = collections.Counter()
         self._imu_max_gap_ns = rp.imu_max_gap * 1e9
+        self._imu_cov_cache: tuple = (None, None)
         self._imu_jump_ns = int(CLOCK_JUMP * 1e9)
 
     # --- decoding (arrival order) --------------------------------------------------------------------------------
@@ -101,10 +103,12 @@ class ImuInput:
         jumped = last is not None and r.stamp_ns < last - self._imu_jump_ns
         if last is not None and r.stamp_ns <= last and not jumped:
             raise MessageError("imu_out_of_order", f"stamped {(last - r.stamp_ns) * 1e-9:.6f} s before the previous")
-        if (np.max(np.abs(r.angular_velocity)) >= p.imu_gyro_limit
-                or np.max(np.abs(r.linear_acceleration)) >= p.imu_accel_limit):
+        reading = r.reading
+        a_x, a_y, a_z, w_x, w_y, w_z = reading.tolist()  # on floats: numpy's reductions cost more at 6 numbers
+        if (max(abs(w_x), abs(w_y), abs(w_z)) >= p.imu_gyro_limit
+                or max(abs(a_x), abs(a_y), abs(a_z)) >= p.imu_accel_limit):
             raise MessageError("imu_saturated", "a component at or beyond imu_gyro_limit / imu_accel_limit")
-        cov = reading_covariance(r)
+        cov = self._imu_covariance(r)
         if jumped:
             self.imu_counts["imu_clock_jumps"] += 1
             self._imu_intervals.clear()
@@ -118,12 +122,28 @@ class ImuInput:
                 self._imu_intervals.append(gap)
         self._imu_last_stamp = r.stamp_ns
         self.imu_counts["imu"] += 1
-        return ImuSample(r.stamp_ns, r.reading, _ZERO6 if cov is None else cov)
+        return ImuSample(r.stamp_ns, reading, _ZERO6 if cov is None else cov)
+
+    def _imu_covariance(self, r: Any) -> Optional[np.ndarray]:
+        """:func:`reading_covariance` of the reading, read-only, the previous message's while the bytes repeat (a
+        driver sends the same covariance in every message)."""
+        g, a = r.angular_velocity_covariance, r.linear_acceleration_covariance
+        key = (None if g is None else g.tobytes(), None if a is None else a.tobytes())
+        if key != self._imu_cov_cache[0]:
+            cov = reading_covariance(r)
+            if cov is not None:
+                cov.setflags(write=False)
+            self._imu_cov_cache = (key, cov)
+        return self._imu_cov_cache[1]
+
+    def _imu_dt(self) -> float:
+        """The median recent interval between IMU readings (s; 0.01 before two)."""
+        return float(np.median(self._imu_intervals)) * 1e-9 if self._imu_intervals else 0.01
 
     def _imu_density_covariance(self) -> np.ndarray:
         """The per-reading covariance the model's white-noise densities give at the median recent interval."""
         p = self._imu_params
-        dt = float(np.median(self._imu_intervals)) * 1e-9 if self._imu_intervals else 0.01
+        dt = self._imu_dt()
         dens = np.zeros((6, 6))
         dens[:3, :3] = np.eye(3) * p.imu_accel_noise_density ** 2 / dt
         dens[3:, 3:] = np.eye(3) * p.imu_gyro_noise_density ** 2 / dt
@@ -221,18 +241,28 @@ class ImuInput:
         returned as it is."""
         if not isinstance(X, Bundle):
             return X, P
-        E = X.elements[0]
+        # on the parameters (block 0 first): building the blocks as group values costs more than the publication
         P = np.asarray(P)
-        if type(E) is SE23:
-            return SE3(np.array(E.params[:7])), P[np.ix_(IMU_POSE_INDEX, IMU_POSE_INDEX)]
-        return E, P[:3, :3]
+        if X.types[0] is SE23:  # SE23 parameters (x, y, z, qx, qy, qz, qw, v): the pose is the first 7
+            return SE3._wrap(np.array(X.params[:7])), P[_POSE_ROWS, IMU_POSE_INDEX]
+        return SE2._wrap(np.array(X.params[:4])), P[:3, :3]
 
     def _imu_twist(self, X: Any, P: Any) -> Optional[tuple]:
-        """``imu``: ~/odometry's twist from the state, (twist (6,), covariance (36,)): linear the body velocity
+        """~/odometry's twist from the state, (twist (6,), covariance (36,)). ``imu``: linear the body velocity
         b = Rᵀv (first order: δb = δν + [b]× δθ for the right error), angular the newest gyro rate in base_link
-        minus the bias estimate, with the bias variance plus the reading's."""
-        if self._imu_model != "imu" or self._imu_input is None or not isinstance(X, Bundle):
+        minus the bias estimate, with the bias variance plus the reading's. ``gyro_odometry``: the newest wheel
+        speed and the gyro's yaw rate minus the bias (variance: the bias's plus the density's per reading)."""
+        if self._imu_input is None or not isinstance(X, Bundle):
             return None
+        if self._imu_model == "gyro_odometry":  # the wheel speed, the gyro's rate minus the bias estimate
+            tw, cov = self._imu_input
+            P = np.asarray(P)
+            out = np.array(tw, dtype=np.float64)
+            out[5] -= float(X.params[4])
+            C = np.array(cov, dtype=np.float64).reshape(6, 6)
+            C[5, :], C[:, 5] = 0.0, 0.0
+            C[5, 5] = P[3, 3] + float(self.timeline.eskf.process_model.gyro_noise_density) ** 2 / self._imu_dt()
+            return out, C.reshape(36)
         E, bg, ba = X.elements
         R = E.rotation.matrix()
         b = R.T @ E.velocity
@@ -246,8 +276,7 @@ class ImuInput:
         Rbi = model.extrinsic.rotation.matrix()
         S = np.asarray(cov, dtype=np.float64)[3:, 3:]
         if not S.any():
-            dt = float(np.median(self._imu_intervals)) * 1e-9 if self._imu_intervals else 0.01
-            S = np.diag(model.gyro_noise_density ** 2 / dt)
+            S = np.diag(model.gyro_noise_density ** 2 / self._imu_dt())
         C = np.zeros((6, 6))
         C[:3, :3] = J @ P @ J.T
         C[3:, 3:] = Rbi @ (P[9:12, 9:12] + S) @ Rbi.T

@@ -102,8 +102,8 @@ class Publishing:
         # Serialised straight into CDR templates (see RosCdrWriter): building nested rclpy messages costs more than
         # the filter update itself, and the node must keep up with a bare node's message rate (make bench).
         # A topic nobody subscribes to is skipped (a volatile topic loses nothing by it).
-        if self._imu_model is not None:  # an IMU state (localisation.imu): its pose part; imu: the state's twist
-            if self._imu_model == "imu" and self._pub_odom.get_subscription_count() > 0:
+        if self._imu_model is not None:  # an IMU state (localisation.imu): its pose part, and its own twist
+            if self._pub_odom.get_subscription_count() > 0:
                 self._last_twist = self._imu_twist(X, P) or self._last_twist
             X, P = self._imu_pose_part(X, P)
         pose_wanted = self._pub_pose.get_subscription_count() > 0

@@ -7,9 +7,10 @@ processes on loopback discovery; run once, alone (2 cores):
         [--landmark-rate 20] [--rate 1.0] [--domain 93]
 
 Prints one JSON line: messages sent, received, accepted and lost per input (sent − received: shed in the
-keep-last queue or in transport); poses published against the inputs; the backlog (seconds from the end of the
-play to the node's last pose); the node's CPU seconds per second of data (> 1: it cannot keep up on one core)
-and per IMU message; the same bag's offline replay time per event (the filter alone); and the accuracy of
+keep-last queue or in transport); the IMU rate the player achieved (``offered_imu_hz``: a Python publisher on a
+loaded machine may not reach 1 kHz) and the rate the node published its poses at (``node_processed_hz``); poses
+published against the inputs; the backlog (seconds from the end of the play to the node's last pose); the node's CPU seconds per second of data (> 1: it cannot keep up on one core)
+and per message, against the CPU time per message of the filter alone (the replay's Timeline on the same events); and the accuracy of
 the live trajectory against the replay's.
 """
 
@@ -32,6 +33,10 @@ from ros_player import (RosSession, as_int, bag_initial_pose, fresh_diagnostics,
                         poses_to_trajectory, reliable_qos, run_player, write_params)
 
 from lie_estimation.eval.metrics import evaluate  # noqa: E402
+from lie_estimation.filter.assembly import make_filter  # noqa: E402
+from lie_estimation.filter.params import initial_state  # noqa: E402
+from lie_estimation.lie.se3 import SE3  # noqa: E402
+from lie_estimation.sensors.landmarks import LandmarkMap  # noqa: E402
 from lie_estimation.pipelines.imu_bag import map_dict, write_imu_bag  # noqa: E402
 from lie_estimation.pipelines.params import ReplayParams  # noqa: E402
 from lie_estimation.pipelines.replay import replay  # noqa: E402
@@ -52,6 +57,18 @@ def group_cpu_seconds(pgid: int) -> float:
         if int(fields[2]) == pgid:  # fields after the name: state ppid pgrp ...; utime, stime are 14th, 15th
             total += (int(fields[11]) + int(fields[12])) / tick
     return total
+
+
+def filter_cpu_seconds(off, map_path: Path) -> float:
+    """CPU seconds of the replay's filter alone (a fresh Timeline as the node builds it) over the bag's events."""
+    params = off.params
+    X0, P0 = initial_state(SE3, params, None)
+    timeline = make_filter(SE3, params, LandmarkMap.from_yaml(map_path), X0, P0, monitor=True)
+    t0 = time.process_time()
+    for e in off.bag.events:
+        timeline.add(e)
+    timeline.flush()
+    return time.process_time() - t0
 
 
 def main(argv=None) -> int:
@@ -77,6 +94,7 @@ def main(argv=None) -> int:
         init = bag_initial_pose(bag, "se3")
         off = replay(bag, mp, ReplayParams(mode="se3", initial_pose=init, **keys))
         n_imu, n_lm = off.bag.counts["imu"], off.bag.counts["landmark_messages"]
+        filter_cpu = filter_cpu_seconds(off, mp)
         pfile = write_params(tmp / "params.yaml", mode="se3", landmark_map_file=str(mp), initial_pose=init,
                              use_sim_time=True, publish_tf=False, diagnostics_period=1.0, **keys)
         from rosgraph_msgs.msg import Clock
@@ -112,11 +130,17 @@ def main(argv=None) -> int:
                       "accepted_updates": as_int(counts, "landmarks_accepted"),
                       "dropped_too_late": as_int(counts, "dropped_too_late"),
                       "lost": sent["/landmarks"] - as_int(counts, "landmark_messages_received")},
+        "offered_imu_hz": round(sent["/imu"] / (t_played - t0), 1),
+        "node_processed_hz": round((len(raw) - 1) / float(raw.received[-1] - raw.received[0]), 1) if len(raw) > 1
+        else None,
         "poses_published": len(raw), "poses_expected": n_imu + n_lm,
         "backlog_s": round(backlog, 3),
-        "node_cpu_s_per_data_s": round((cpu1 - cpu0) / (a.duration / a.rate), 3),
+        # CPU per second of data at the IMU rate (> 1: one core cannot keep up), from the CPU per message
+        "node_cpu_s_per_data_s": round((cpu1 - cpu0) / max(as_int(counts, "imu_received"), 1) * a.imu_rate, 3),
         "node_cpu_ms_per_imu": round(1e3 * (cpu1 - cpu0) / max(as_int(counts, "imu_received"), 1), 4),
-        "offline_filter_ms_per_event": round(1e3 * off.run.run_time / max(n_imu + n_lm, 1), 4),
+        # CPU per input message: the node's (receiving, decoding, ordering, filtering, publishing) and the filter's
+        "node_cpu_ms_per_message": round(1e3 * (cpu1 - cpu0) / max(len(raw), 1), 4),
+        "filter_cpu_ms_per_message": round(1e3 * filter_cpu / max(n_imu + n_lm, 1), 4),
         "ate_live_m": round(rep.ate_position, 5), "ate_replay_m": round(off.report.ate_position, 5),
         "rejected_total": as_int(counts, "rejected_total"),
     }

@@ -740,6 +740,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--follow-topics", nargs="*", default=None, metavar="TOPIC",
                         help="recorded topics whose messages are each answered on --follow (default all)")
     parser.add_argument("--window", type=int, default=20, help="messages in flight with --follow")
+    parser.add_argument("--follow-timeout", type=float, default=2.0,
+                        help="seconds without an answer after which --follow carries on (counted as a stall)")
     parser.add_argument("--no-clock", action="store_true")
     parser.add_argument("--wait-subscribers", nargs="*", default=None, metavar="TOPIC",
                         help="recorded topics that must have a subscriber before playing (default: none)")
@@ -762,7 +764,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if args.wait_subscribers is not None:
             player.wait_for_subscribers(args.wait_subscribers or None, timeout=args.wait_timeout)
         stats = player.play(rate=args.rate, loops=args.loops, ack_every=args.ack_every, follow=follow,
-                            follow_topics=args.follow_topics, window=args.window)
+                            follow_topics=args.follow_topics, window=args.window, follow_timeout=args.follow_timeout)
         for p in player.publishers.values():
             p.wait_for_all_acked(Duration(seconds=args.linger))
         print(json.dumps(stats.to_dict()), flush=True)

@@ -93,9 +93,11 @@ def live_node(session: RosSession, tmp_path: Path, params: dict, map_file: Path)
 
 def play(tmp_path: Path, bag: Path, topics: list) -> dict:
     """The player on ``bag``, one IMU or landmark message in flight (each is answered by a pose; the odometry of
-    gyro_odometry is not), paced by the node's poses; returns its summary."""
+    gyro_odometry is not), paced by the node's poses (waiting up to 30 s for each: a loaded machine is slower, the
+    order must not change); returns its summary."""
     return run_player([bag, "--topics", *topics, "--rate", "0", "--follow", POSE_TOPIC, "--follow-topics", "/imu",
-                       "/landmarks", "--window", "1", "--wait-subscribers", *topics], DOMAIN, tmp_path, PLAY_TIMEOUT)
+                       "/landmarks", "--window", "1", "--follow-timeout", "30", "--wait-subscribers", *topics], DOMAIN,
+                      tmp_path, PLAY_TIMEOUT)
 
 
 def _raw_publisher(session: RosSession, msgtype: type, topic: str):
@@ -113,7 +115,9 @@ def test_live_imu_estimates_follow_the_offline_replay(ros, bags, tmp_path, mode)
     bag, mp, params, off = bags[mode]
     ref = off.run.estimates
     topics = ["/imu", "/landmarks"] + (["/odom"] if mode == "se2" else [])
+    odometry = PoseCollector(session.node, "/localisation/odometry", "nav_msgs/msg/Odometry")
     with live_node(session, tmp_path, params, mp) as (proc, poses, diags):
+        wait_until(lambda: odometry.publisher_count() > 0, START_TIMEOUT, what="~/odometry", alive=proc)
         stats = play(tmp_path, bag, topics)
         assert stats["stalls"] == 0, stats
         wait_for_poses(poses, len(ref), proc)
@@ -134,6 +138,10 @@ def test_live_imu_estimates_follow_the_offline_replay(ros, bags, tmp_path, mode)
         after = fresh_diagnostics(diags, lambda v: as_int(v, "imu_received") == sent["/imu"] + 5, 30, clock=clock,
                                   clock_from_ns=int(ref.stamps[-1]) + 10**9, alive=proc)
         session.node.destroy_publisher(pub)
+        last_odom = odometry.messages()[-1]
+        session.node.destroy_subscription(odometry.subscription)
+        if mode == "se3":
+            set_pose_and_check(session, clock, proc, poses, diags, after, int(ref.stamps[-1]))
 
     # lossless and every IMU reading used, as replay used them
     assert sent["/imu"] == off.bag.counts["imu"] == as_int(counts, "imu_accepted")
@@ -155,53 +163,48 @@ def test_live_imu_estimates_follow_the_offline_replay(ros, bags, tmp_path, mode)
     assert as_int(after, "rejected.imu_saturated") == 1, after
     assert as_int(after, "rejected.imu_out_of_order") == 1, after
     assert as_int(after, "imu_accepted") == sent["/imu"]
+    # ~/odometry's twist is the state's: imu, the velocity in the body frame, close to the true speed;
+    # gyro_odometry, the wheel speed and the gyro's yaw rate minus the bias estimate
+    tw = last_odom.twist
+    speed = np.linalg.norm([tw.twist.linear.x, tw.twist.linear.y, tw.twist.linear.z])
+    C = np.diag(np.reshape(tw.covariance, (6, 6)))
+    if mode == "se3":
+        assert speed == pytest.approx(float(after["velocity_mps"]), rel=1e-3)
+        gt = off.bag.ground_truth  # the true speed, from the last two ground-truth poses
+        true_speed = np.linalg.norm(gt.poses[-1].translation - gt.poses[-2].translation) / (
+            1e-9 * (gt.stamps[-1] - gt.stamps[-2]))
+        assert speed == pytest.approx(true_speed, rel=0.1)
+        assert np.all(C > 0)
+    else:
+        assert C[0] > 0 and C[5] > float(after["gyro_bias_sigma"]) ** 2
+        assert speed > 0.3 and abs(tw.twist.angular.z) < 1.0
 
 
-def test_set_pose_keeps_the_velocity_and_the_biases(ros, bags, tmp_path):
+def set_pose_and_check(session: RosSession, clock, proc, poses, diags, before: dict, t_end: int) -> None:
+    """~/set_pose on the node after the bag: the pose and covariance given are published, the velocity and the
+    biases are kept (docs/node.md "IMU")."""
     from geometry_msgs.msg import PoseWithCovarianceStamped
 
-    session, clock = ros
-
-    bag, mp, params, off = bags["se3"]
-    odometry = PoseCollector(session.node, "/localisation/odometry", "nav_msgs/msg/Odometry")
-    try:
-        with live_node(session, tmp_path, params, mp) as (proc, poses, diags):
-            wait_until(lambda: odometry.publisher_count() > 0, START_TIMEOUT, what="~/odometry", alive=proc)
-            stats = play(tmp_path, bag, ["/imu", "/landmarks"])
-            wait_for_poses(poses, len(off.run.estimates), proc)
-            t_end = int(off.run.estimates.stamps[-1])
-            before = fresh_diagnostics(
-                diags, lambda v: as_int(v, "imu_received") == stats["sent"]["/imu"]
-                and as_int(v, "landmark_messages_received") == stats["sent"]["/landmarks"], 30, clock=clock,
-                clock_from_ns=t_end, alive=proc)
-            last_odom = odometry.messages()[-1]
-            pub = _raw_publisher(session, PoseWithCovarianceStamped, "/localisation/set_pose")
-            msg = PoseWithCovarianceStamped()
-            msg.header.frame_id = "map"
-            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_end + 5 * 10**8, 10**9)
-            msg.pose.pose.position.x, msg.pose.pose.orientation.w = 1.0, 1.0
-            msg.pose.covariance = (np.eye(6) * 0.01).reshape(36).tolist()
-            n = len(poses)
-            pub.publish(msg)
-            wait_until(lambda: len(poses) > n, 30, what="the pose set", alive=proc)
-            # the new pose's position sigma, sqrt(3 x 0.01): the diagnostics after the pose was set
-            after = fresh_diagnostics(diags, lambda v: abs(float(v["position_sigma_m"]) - 0.03 ** 0.5) < 1e-6, 30,
-                                      clock=clock, clock_from_ns=t_end + 10**9, alive=proc)
-            set_pose = poses.poses(n)
-            session.node.destroy_publisher(pub)
-    finally:
-        session.node.destroy_subscription(odometry.subscription)
+    pub = _raw_publisher(session, PoseWithCovarianceStamped, "/localisation/set_pose")
+    msg = PoseWithCovarianceStamped()
+    msg.header.frame_id = "map"
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(t_end + 5 * 10**8, 10**9)
+    msg.pose.pose.position.x, msg.pose.pose.orientation.w = 1.0, 1.0
+    msg.pose.covariance = (np.eye(6) * 0.01).reshape(36).tolist()
+    n = len(poses)
+    pub.publish(msg)
+    wait_until(lambda: len(poses) > n, 30, what="the pose set", alive=proc)
+    # the new pose's position sigma, sqrt(3 x 0.01): the diagnostics after the pose was set
+    after = fresh_diagnostics(diags, lambda v: abs(float(v["position_sigma_m"]) - 0.03 ** 0.5) < 1e-6, 30,
+                              clock=clock, clock_from_ns=t_end + 2 * 10**9, alive=proc)
+    set_pose = poses.poses(n)
+    session.node.destroy_publisher(pub)
     assert np.allclose(set_pose.params[0], [1, 0, 0, 0, 0, 0, 1])
     np.testing.assert_allclose(set_pose.covariances[0].reshape(6, 6), np.eye(6) * 0.01, atol=1e-12)
     # the biases and the speed are the IMU's: kept through the new pose
     assert after["gyro_bias"] == before["gyro_bias"] and after["accel_bias"] == before["accel_bias"]
     assert float(after["velocity_mps"]) == pytest.approx(float(before["velocity_mps"]), rel=1e-9)
     assert float(before["velocity_mps"]) > 0.5  # the figure-eight moves: the kept speed is not the prior's zero
-    # ~/odometry carries the state's velocity (body frame) while the bag played: close to the true speed
-    od = last_odom
-    speed = np.linalg.norm([od.twist.twist.linear.x, od.twist.twist.linear.y, od.twist.twist.linear.z])
-    assert speed == pytest.approx(float(before["velocity_mps"]), rel=0.05)
-    assert np.all(np.diag(np.reshape(od.twist.covariance, (6, 6))) > 0)
 
 
 @pytest.mark.parametrize("changes, name, words", [
