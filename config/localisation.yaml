@@ -115,7 +115,7 @@ localisation:
     imu_max_gap: 0.1                   # s: longer gaps are counted and their covariance inflated
     imu_gyro_limit: 35.0               # rad/s: saturated readings are rejected
     imu_accel_limit: 160.0             # m/s^2: saturated readings are rejected
-    imu_static_alignment: false        # replay only so far (true is refused)
+    imu_static_alignment: false        # imu: roll, pitch, gyro bias from the first second when at rest (held)
     # Example, a 3D robot with an IMU 10 cm above base_link (and initial_pose with its roll and pitch):
     #   mode: se3
     #   imu_model: imu

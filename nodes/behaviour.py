@@ -168,7 +168,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, Diagnostics, Contro
             else:
                 X0, P0, full = self._imu_split(X0, P0, start_auto)  # an IMU state: the pose, the rest kept
                 self.timeline = make_filter(cfg.group, cfg.replay_params, cfg.landmark_map, X0, P0,
-                                            model=cfg.landmark_model, monitor=True)
+                                            model=cfg.landmark_model, imu_alignment=self._imu_alignment, monitor=True)
                 if full is not None:
                     self.timeline = self._imu_restart(self.timeline, full)
         self._auto_status = self.auto_status

@@ -402,9 +402,6 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
         _check(name, imu[name], mode)
     if imu["imu_model"] is not None:
         _topic(values, "imu_topic", True)
-        if imu["imu_static_alignment"]:
-            raise ParameterError("imu_static_alignment", "not supported by the node yet (localisation replay only): "
-                                 "set it false and give the roll and pitch in initial_pose")
         if auto:
             why = f"imu_model {imu['imu_model']}: the state is not a pose alone, global localisation cannot start it"
             if "global_localisation" in given:

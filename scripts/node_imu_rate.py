@@ -9,9 +9,10 @@ processes on loopback discovery; run once, alone (2 cores):
 Prints one JSON line: messages sent, received, accepted and lost per input (sent − received: shed in the
 keep-last queue or in transport); the IMU rate the player achieved (``offered_imu_hz``: a Python publisher on a
 loaded machine may not reach 1 kHz) and the rate the node published its poses at (``node_processed_hz``); poses
-published against the inputs; the backlog (seconds from the end of the play to the node's last pose); the node's CPU seconds per second of data (> 1: it cannot keep up on one core)
-and per message, against the CPU time per message of the filter alone (the replay's Timeline on the same events); and the accuracy of
-the live trajectory against the replay's.
+published against the inputs; the backlog (seconds from the end of the play to the node's last pose); the node's
+CPU seconds per second of data at the IMU rate (> 1: one core cannot keep up) and per message, against the CPU
+time per message of the filter alone (the replay's Timeline on the same events); and the accuracy of the live
+trajectory against the replay's.
 """
 
 from __future__ import annotations

@@ -212,7 +212,6 @@ def set_pose_and_check(session: RosSession, clock, proc, poses, diags, before: d
     (dict(mode="se3", imu_model="gyro_odometry"), "imu_model", "se2"),
     (dict(mode="se3", imu_model="imu", imu_gyro_noise_density=-1.0), "imu_gyro_noise_density", ">= 0"),
     (dict(mode="se3", imu_model="imu", imu_extrinsic=[0.0, 0.0]), "imu_extrinsic", "qx, qy, qz, qw"),
-    (dict(mode="se3", imu_model="imu", imu_static_alignment=True), "imu_static_alignment", "not supported"),
     (dict(mode="se3", imu_model="imu", imu_topic=""), "imu_topic", "topic"),
     (dict(mode="se3", imu_model="bicycle"), "imu_model", "one of"),
 ])
@@ -225,7 +224,7 @@ def test_configure_refuses_what_replay_refuses(changes, name, words):
         node_params.validate(values)
     assert err.value.name == name
     replay_form = {k: v for k, v in changes.items() if k != "imu_topic"}
-    if name not in ("imu_static_alignment", "imu_topic"):  # replay's own refusal of the same value
+    if name != "imu_topic":  # replay's own refusal of the same value
         with pytest.raises(ValueError):
             ReplayParams(**replay_form)
 
@@ -317,3 +316,53 @@ def test_gyro_odometry_pairs_each_reading_with_its_odometry_whatever_the_arrival
     first, late = run("odometry first"), run("odometry late")
     assert first == late == [(10 * ms, 1.0, 0, 0, 0, 0, 1.0), (20 * ms, 2.0, 0, 0, 0, 0, 2.0),
                              (30 * ms, 3.0, 0, 0, 0, 0, 3.0)]
+
+
+def test_static_alignment_in_the_node_is_replays(tmp_path):
+    """imu_static_alignment: the node holds the first second, aligns on it as replay does and then runs the held
+    readings: its final estimate is replay's (in-process node, the readings handed to its input callback)."""
+    from rclpy.parameter import Parameter
+
+    from lie_estimation.filter.imu import STANDARD_GRAVITY
+    from lie_estimation.io import bagio
+    from lie_estimation.io.imu_cdr import IMU
+    from lie_estimation.lie.so3 import SO3
+    from localisation.node import create_node
+
+    rng = np.random.default_rng(10)
+    dt, n = 0.01, 150
+    R = SO3.from_rpy(0.1, -0.05, 0.0).matrix()
+    acc = R.T @ np.array([0.0, 0.0, STANDARD_GRAVITY]) + 0.02 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    gyr = np.array([0.01, -0.02, 0.005]) + 1e-3 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    w = ImuWriter()
+    data = [w.message(int((k + 1) * dt * 1e9), gyr[k], acc[k]) for k in range(n)]
+    bag = tmp_path / "rest.mcap"
+    with bagio.BagWriter(bag) as out:
+        for k, d in enumerate(data):
+            out.write_raw("/imu", int((k + 1) * dt * 1e9), d, IMU)
+    keys = dict(imu_model="imu", imu_static_alignment=True, imu_accel_noise_density=0.02)
+    off = replay(bag, None, ReplayParams(mode="se3", initial_pose="identity", **keys))
+    with RosSession(DOMAIN, "imu_alignment") as s:
+        params = dict(mode="se3", **{"landmarks.ids": [0], "landmarks.positions": [50.0, 0.0, 0.0]},
+                      global_localisation=False, publish_tf=False, diagnostics_period=0.0, **keys)
+        node = create_node(lifecycle=False, context=s.context,
+                           parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+        try:
+            loc = node.localisation
+            for d in data[:99]:  # within the first second: held, nothing estimated yet
+                loc._on_input("imu", d)
+            assert loc._imu_aligning and loc.timeline.time_ns is None and loc.published == 0
+            for d in data[99:]:
+                loc._on_input("imu", d)
+            assert not loc._imu_aligning and loc._imu_alignment is not None
+            X, P = loc.timeline.eskf.X, loc.timeline.eskf.P
+        finally:
+            node.destroy_node()
+    assert any(note.startswith("static alignment: roll ") for note in off.notes)
+    ref = off.run.estimates
+    assert loc.published == len(ref)
+    pose, Pp = loc._imu_pose_part(X, P)
+    assert np.abs(pose.rminus(ref.poses[-1])).max() < 1e-9
+    assert np.abs(Pp - ref.covariances[-1]).max() < 1e-12
+    rpy = pose.rotation.to_rpy()
+    assert abs(rpy[0] - 0.1) < 0.01 and abs(rpy[1] + 0.05) < 0.01
