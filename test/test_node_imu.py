@@ -9,6 +9,7 @@ One node process per live test, killed in a ``finally``; the module runs on its 
 from __future__ import annotations
 
 import contextlib
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Iterator
 
@@ -356,11 +357,17 @@ def test_static_alignment_in_the_node_is_replays(tmp_path):
                 loc._on_input("imu", d)
             assert not loc._imu_aligning and loc._imu_alignment is not None
             X, P = loc.timeline.eskf.X, loc.timeline.eskf.P
+            published = loc.published
+            # publish_rate > 0: the timer predicts the IMU state to now with the IMU model and the newest reading
+            now = SimpleNamespace(nanoseconds=loc._latest.stamp_ns + 50_000_000)
+            node.get_clock = lambda: SimpleNamespace(now=lambda: now)
+            loc._on_publish_timer()
+            assert loc.published == published + 1 and not loc.rejections and not loc.ignored["stale_estimate"]
         finally:
             node.destroy_node()
     assert any(note.startswith("static alignment: roll ") for note in off.notes)
     ref = off.run.estimates
-    assert loc.published == len(ref)
+    assert published == len(ref)
     pose, Pp = loc._imu_pose_part(X, P)
     assert np.abs(pose.rminus(ref.poses[-1])).max() < 1e-9
     assert np.abs(Pp - ref.covariances[-1]).max() < 1e-12
