@@ -215,6 +215,7 @@ def set_pose_and_check(session: RosSession, clock, proc, poses, diags, before: d
     (dict(mode="se3", imu_model="imu", imu_extrinsic=[0.0, 0.0]), "imu_extrinsic", "qx, qy, qz, qw"),
     (dict(mode="se3", imu_model="imu", imu_topic=""), "imu_topic", "topic"),
     (dict(mode="se3", imu_model="bicycle"), "imu_model", "one of"),
+    (dict(mode="se3", imu_model="imu", mapping=True), "imu_model", "mapping"),
 ])
 def test_configure_refuses_what_replay_refuses(changes, name, words):
     values = node_params.defaults()
@@ -225,7 +226,7 @@ def test_configure_refuses_what_replay_refuses(changes, name, words):
         node_params.validate(values)
     assert err.value.name == name
     replay_form = {k: v for k, v in changes.items() if k != "imu_topic"}
-    if name != "imu_topic":  # replay's own refusal of the same value
+    if name != "imu_topic" and "mapping" not in changes:  # replay's own refusal of the same value
         with pytest.raises(ValueError):
             ReplayParams(**replay_form)
 

@@ -50,7 +50,7 @@ from ..sensors.cartesian import CartesianLandmarkModel
 from ..sensors.polar import polar_to_cartesian
 from ..sensors.stereo import triangulate
 from ..io.map_estimates import estimated_map_text
-from .association import NO_ID, associate, drop_stale, tentative_sighting
+from .association import NO_ID, associate, confirm_provisional, drop_stale, expired_provisional, tentative_sighting
 from .eskf import Correction, FilterStats, gate_threshold, measurement_dim
 from .linalg import inverse_pd, landmark_inputs
 from .process import BodyTwistModel, ProcessModel
@@ -59,11 +59,12 @@ __all__ = ["MappingFilter", "MappingState", "MAPPING_COUNTERS", "AUTO_ID_START",
            "mapping_filter", "map_text"]
 
 MAPPING_COUNTERS = ("added", "map_full", "too_close", "init_failed", "associated", "tentative", "promoted",
-                    "tentative_dropped")
+                    "tentative_dropped", "pruned")
 """Counters of the mapping: landmarks added to the state, new ids refused at ``max_landmarks``, new landmarks
 closer than ``min_separation`` to another, readings from which no landmark could be initialised; for id-less
 readings (:mod:`lie_estimation.filter.association`): associated by JCBB, left to the tentative list, tentative
-landmarks promoted to the map (with a new id from :data:`AUTO_ID_START`), tentative ones dropped unconfirmed."""
+landmarks promoted to the map (with a new id from :data:`AUTO_ID_START`), tentative ones dropped unconfirmed,
+promoted ones removed again because they were never seen after their promotion (clutter)."""
 AUTO_ID_START = 1_000_000_000
 """The first id given to a landmark found among id-less readings (above every map id in use: max + 1)."""
 
@@ -90,6 +91,9 @@ class MappingState(NamedTuple):
     """Unconfirmed landmarks from id-less readings: (position, covariance, sightings, last message)."""
     messages: int = 0
     """Landmark messages processed (the tentative list's clock)."""
+    provisional: tuple = ()
+    """Promoted landmarks on probation: (id, last message seen, sightings since promotion, promotion message)
+    (:func:`~.association.confirm_provisional`)."""
 
 
 def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
@@ -148,6 +152,11 @@ class MappingFilter:
         self._s = MappingState(X0, P0, None, P0.copy(), np.zeros((0, d)), (), self.stats.as_tuple(),
                                tuple(self._counts))
         self._index: dict = {}
+        # Not state (a rewind keeps them): ids are never given twice, not even a removed landmark's; the message
+        # at which each automatic id was promoted; and the relabelling requests of the last message, which a
+        # Timeline takes (Timeline._relabel) to apply a promoted landmark's earlier sightings as its readings.
+        self._promoted: dict = {}
+        self.relabels: list = []
 
     # --- state ---------------------------------------------------------------------------------------------------
     @property
@@ -193,8 +202,7 @@ class MappingFilter:
 
     def full_covariance(self) -> np.ndarray:
         """The covariance (DoF + d·N)² of the composite error (δx, δb_1, ..., δb_N)."""
-        s = self._s
-        return self._full(s)
+        return self._full(self._s)
 
     def _full(self, s: MappingState) -> np.ndarray:
         """A new array: the full covariance with the pose block and the pose-landmark block brought up to date."""
@@ -250,6 +258,10 @@ class MappingFilter:
         model = self.landmark_model if model is None else model
         dim = measurement_dim(model, landmark_map)
         ids_l, pts_l, covs_l = landmark_inputs(ids, points, covs, dim, False)
+        self.relabels.clear()
+        self._s, pruned = _expire(self._s, self.dof, self.dim)
+        if pruned:  # the order of the others is kept, their indices are not
+            self._index, self._counts[8] = {j: i for i, j in enumerate(self._s.ids)}, self._counts[8] + pruned
         out: list = []
         idless = []
         for lid, y, R in zip(ids_l, pts_l, covs_l):
@@ -268,11 +280,19 @@ class MappingFilter:
                 out.append(self._update(model, y, R, lid, self._s.b[self._index[lid]], self._index[lid]))
             else:
                 out.append(self._augment(model, y, R, lid, landmark_map))
+                if lid in self._promoted and out[-1].reason == "added":  # a promoted one's first sighting, again
+                    self._probation(lid, self._promoted[lid])
         if idless:
             for (n, _, _), c in zip(idless, self._idless(model, idless, landmark_map)):
                 out[n] = c
-        self._s = self._s._replace(messages=self._s.messages + 1)
+        seen, m = {c.id for c in out if c.reason in ("accepted", "gated")}, self._s.messages
+        self._s = self._s._replace(messages=m + 1, provisional=confirm_provisional(self._s.provisional, seen, m))
         return out
+
+    @property
+    def message_index(self) -> int:
+        """Landmark messages processed so far: the index the next one gets (its sightings' ``relabels``)."""
+        return self._s.messages
 
     def _idless(self, model: Any, readings: list, landmark_map: Any) -> list[Correction]:
         """JCBB of the id-less readings against every landmark, updates with the pairings, the tentative list for
@@ -289,9 +309,9 @@ class MappingFilter:
         Rs = np.array([R for _, _, R in readings])
         pairing = associate(s.x, self._full(s), model, ys, Rs, pos, cols, self.gate_probability)
         out = []
-        for (_, y, R), a in zip(readings, pairing):
+        for (n, y, R), a in zip(readings, pairing):
             if a < 0:
-                out.append(self._sighting(model, y, R, landmark_map, cand))
+                out.append(self._sighting(model, y, R, landmark_map, cand, n))
                 continue
             lid = cand[a]
             self._counts[4] += 1
@@ -300,23 +320,34 @@ class MappingFilter:
             out.append(self._update(model, y, R, lid, b, k))
         return out
 
-    def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list) -> Correction:
+    def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list,
+                  n: int) -> Correction:
         """An unassociated id-less reading into the tentative list; a confirmed entry becomes a landmark."""
         s = self._s
-        init = self._initial_landmark(model, y, R, s.x)
+        init = _initial_landmark(model, y, R, s.x, self.dim)
         A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
         if A is None:
             self._counts[3] += 1
             return Correction(False, "invalid", math.nan, len(y), NO_ID)
         b, Hx, Hb, Ri = init
         Gx = -A @ Hb.T @ Ri @ Hx
-        tentative, confirmed, _ = tentative_sighting(s.tentative, s.messages, b, Gx @ s.pxx @ Gx.T + A)
+        tentative, confirmed, entry = tentative_sighting(s.tentative, s.messages, b, Gx @ s.pxx @ Gx.T + A,
+                                                         where=(s.messages, n))
         self._s = s._replace(tentative=tentative)
         if not confirmed:
             self._counts[5] += 1
             return Correction(False, "tentative", math.nan, len(y), NO_ID)
+        lid = max([AUTO_ID_START - 1, *self._promoted] + ids + list(self._s.ids)) + 1
+        c = self._augment(model, y, R, lid, landmark_map)
+        if c.reason == "added":
+            self._promoted[lid] = s.messages
+            self._probation(lid, s.messages)
+            self.relabels.append((lid, entry[4]))
+        return c
+
+    def _probation(self, lid: int, promoted: int) -> None:
         self._counts[6] += 1
-        return self._augment(model, y, R, max([AUTO_ID_START - 1] + ids + list(self._s.ids)) + 1, landmark_map)
+        self._s = self._s._replace(provisional=self._s.provisional + ((lid, self._s.messages, 0, promoted),))
 
     def _update(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, b: np.ndarray,
                 k: Optional[int]) -> Correction:
@@ -360,36 +391,13 @@ class MappingFilter:
         self.stats.accepted += 1
         return Correction(True, "accepted", d2, m, lid)
 
-    def _initial_landmark(self, model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup) -> Optional[tuple]:
-        """(b, H_x, H_b) at the refined inverse observation of ``y``, or None when it fails."""
-        S = getattr(model, "extrinsic", None)
-        Y = X if S is None else X @ S
-        q = _sensor_point(model, y)
-        if q.shape != (self.dim,) or not np.isfinite(q).all():
-            return None
-        b = Y.act(q)
-        Ri = inverse_pd(R)
-        if Ri is None:
-            return None
-        for _ in range(_GN_ITERATIONS):  # exact after one step for the Cartesian model; refines the others
-            y_pred, Hx = model.predict(X, b)
-            Hb = landmark_jacobian(X, Hx)
-            A = inverse_pd(Hb.T @ Ri @ Hb)
-            if A is None:
-                return None
-            b = b + A @ Hb.T @ Ri @ model.innovation(y, y_pred)
-        y_pred, Hx = model.predict(X, b)
-        if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
-            return None
-        return b, Hx, landmark_jacobian(X, Hx), Ri
-
     def _augment(self, model: Any, y: np.ndarray, R: np.ndarray, lid: int, landmark_map: Any) -> Correction:
         m = y.shape[0]
         if len(self._s.ids) >= self.max_landmarks:
             self._counts[1] += 1
             return Correction(False, "map_full", math.nan, m, lid)
         s = self._s
-        init = self._initial_landmark(model, y, R, s.x)
+        init = _initial_landmark(model, y, R, s.x, self.dim)
         A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
         if A is None:
             self._counts[3] += 1
@@ -415,6 +423,46 @@ class MappingFilter:
         self._counts[0] += 1
         return Correction(False, "added", math.nan, m, lid)
 
+
+def _initial_landmark(model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup, dim: int) -> Optional[tuple]:
+    """(b, H_x, H_b, R⁻¹) at the refined inverse observation of ``y`` from pose X, or None when it fails."""
+    S = getattr(model, "extrinsic", None)
+    Y = X if S is None else X @ S
+    q = _sensor_point(model, y)
+    if q.shape != (dim,) or not np.isfinite(q).all():
+        return None
+    b = Y.act(q)
+    Ri = inverse_pd(R)
+    if Ri is None:
+        return None
+    for _ in range(_GN_ITERATIONS):  # exact after one step for the Cartesian model; refines the others
+        y_pred, Hx = model.predict(X, b)
+        Hb = landmark_jacobian(X, Hx)
+        A = inverse_pd(Hb.T @ Ri @ Hb)
+        if A is None:
+            return None
+        b = b + A @ Hb.T @ Ri @ model.innovation(y, y_pred)
+    y_pred, Hx = model.predict(X, b)
+    if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
+        return None
+    return b, Hx, landmark_jacobian(X, Hx), Ri
+
+
+def _expire(s: MappingState, D: int, d: int) -> tuple[MappingState, int]:
+    """The state less its provisional landmarks not seen for too long (:func:`~.association.expired_provisional`),
+    and how many they were."""
+    provisional, expired = expired_provisional(s.provisional, s.messages)
+    s = s._replace(provisional=provisional)
+    return (_without(s, expired, D, d) if expired else s), len(expired)
+
+
+def _without(s: MappingState, ids: list, D: int, d: int) -> MappingState:
+    """The state less the estimated landmarks ``ids``: their rows and columns of P deleted (marginalised out)."""
+    gone = {s.ids.index(j) for j in ids}
+    keep = [k for k in range(len(s.ids)) if k not in gone]
+    cols = np.concatenate([np.arange(D)] + [D + d * k + np.arange(d) for k in keep]).astype(np.int64)
+    return s._replace(p=s.p[np.ix_(cols, cols)], b=s.b[keep].reshape(-1, d), ids=tuple(s.ids[k] for k in keep),
+                      readings=tuple(s.readings[k] for k in keep))
 
 
 def _too_close(b: np.ndarray, estimated: np.ndarray, landmark_map: Any, distance: float) -> bool:
