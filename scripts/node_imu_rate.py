@@ -1,6 +1,6 @@
 """Does the live node keep up with a 1 kHz IMU and 20 Hz landmarks (issue 17's target)? A simulated 3D IMU bag
 (pipelines/simulate_imu.py, figure-eight, ``--imu-rate`` and ``--landmark-rate``) played at ``--rate`` × real time
-into the node (``imu_model: imu``, its default input QoS, ``use_sim_time``) by test/ros_player.py, as separate
+into the node (``imu_model: imu``, its default input QoS, the wall clock) by test/ros_player.py, as separate
 processes on loopback discovery; run once, alone (2 cores):
 
     PYTHONPATH=.:/tmp/pp_<name> python scripts/node_imu_rate.py [--duration 10] [--imu-rate 1000]
@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "test"))
 
 from ros_player import (RosSession, as_int, bag_initial_pose, fresh_diagnostics, node_under_test,  # noqa: E402
-                        poses_to_trajectory, reliable_qos, run_player, write_params)
+                        poses_to_trajectory, run_player, write_params)
 
 from lie_estimation.eval.metrics import evaluate  # noqa: E402
 from lie_estimation.filter.assembly import make_filter  # noqa: E402
@@ -97,15 +97,13 @@ def main(argv=None) -> int:
         n_imu, n_lm = off.bag.counts["imu"], off.bag.counts["landmark_messages"]
         filter_cpu = filter_cpu_seconds(off, mp)
         pfile = write_params(tmp / "params.yaml", mode="se3", landmark_map_file=str(mp), initial_pose=init,
-                             use_sim_time=True, publish_tf=False, diagnostics_period=1.0, **keys)
-        from rosgraph_msgs.msg import Clock
-
-        clock = session.node.create_publisher(Clock, "/clock", reliable_qos(10))
+                             publish_tf=False, diagnostics_period=1.0, **keys)
         with node_under_test(session, pfile, a.domain, tmp, 60.0) as (proc, poses, diags):
             cpu0 = group_cpu_seconds(proc.pid)
             t0 = time.monotonic()
-            stats = run_player([bag, "--topics", "/imu", "/landmarks", "--rate", a.rate, "--wait-subscribers",
-                                "/imu", "/landmarks"], a.domain, tmp, 60 + 20 * a.duration / a.rate)
+            # no /clock (the node on the wall clock; the bag's stamps are in its past): half the publications
+            stats = run_player([bag, "--topics", "/imu", "/landmarks", "--rate", a.rate, "--no-clock",
+                                "--wait-subscribers", "/imu", "/landmarks"], a.domain, tmp, 60 + 20 * a.duration / a.rate)
             t_played = time.monotonic()
             last = [len(poses), time.monotonic()]
             while time.monotonic() - last[1] < 3.0:  # until the poses stop coming for 3 s
@@ -115,8 +113,8 @@ def main(argv=None) -> int:
             cpu1 = group_cpu_seconds(proc.pid)
             raw = poses.poses()
             t_end = int(off.run.estimates.stamps[-1])
-            counts = fresh_diagnostics(diags, lambda v: float(v.get("filter_time_s", 0)) > 0, 30, clock=clock,
-                                       clock_from_ns=t_end, alive=proc)
+            counts = fresh_diagnostics(diags, lambda v: float(v.get("filter_time_s", 0)) * 1e9 >= t_end, 30,
+                                       alive=proc)
     backlog = float(raw.received[-1] - t_played) if len(raw) else float("nan")
     live = poses_to_trajectory(raw.last_per_stamp(), "se3")
     rep = evaluate(live, off.bag.ground_truth, max_dt=off.params.max_dt)
@@ -143,7 +141,8 @@ def main(argv=None) -> int:
         "node_cpu_ms_per_message": round(1e3 * (cpu1 - cpu0) / max(len(raw), 1), 4),
         "filter_cpu_ms_per_message": round(1e3 * filter_cpu / max(n_imu + n_lm, 1), 4),
         "ate_live_m": round(rep.ate_position, 5), "ate_replay_m": round(off.report.ate_position, 5),
-        "rejected_total": as_int(counts, "rejected_total"),
+        "rejected_total": as_int(counts, "rejected_total"), "late_reapplied": as_int(counts, "late_reapplied"),
+        "load_average_1min": os.getloadavg()[0],
     }
     out["real_time_factor_possible"] = round(1.0 / out["node_cpu_s_per_data_s"], 3) if out[
         "node_cpu_s_per_data_s"] else None
