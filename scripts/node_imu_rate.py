@@ -103,7 +103,8 @@ def main(argv=None) -> int:
             t0 = time.monotonic()
             # no /clock (the node on the wall clock; the bag's stamps are in its past): half the publications
             stats = run_player([bag, "--topics", "/imu", "/landmarks", "--rate", a.rate, "--no-clock",
-                                "--wait-subscribers", "/imu", "/landmarks"], a.domain, tmp, 60 + 20 * a.duration / a.rate)
+                                "--wait-subscribers", "/imu", "/landmarks"], a.domain, tmp,
+                               60 + 20 * a.duration / a.rate)
             t_played = time.monotonic()
             last = [len(poses), time.monotonic()]
             while time.monotonic() - last[1] < 3.0:  # until the poses stop coming for 3 s
