@@ -9,8 +9,8 @@ reading's covariance inflated by (gap / imu_max_gap)² (the densities' per-readi
 interval when the message has none). The message's conventions: covariance −1 in element 0 or all zero leaves the
 noise to the model's densities; the orientation is not used.
 
-* ``imu`` (se3): each accepted reading is one prediction (the odometry is not used by the filter; its poses still
-  give TF map->odom). The state is Bundle(SE23, b_g, b_a): the outputs carry its pose and the (ρ, θ) block of its
+* ``imu`` (se3): each accepted reading is one prediction (the odometry is not used by the filter, nor its
+  covariance checked; its poses still give TF map->odom). The state is Bundle(SE23, b_g, b_a): the outputs carry its pose and the (ρ, θ) block of its
   covariance, and ``~/odometry``'s twist is the state's: body velocity Rᵀv and the gyro's rate minus its bias.
 * ``gyro_odometry`` (se2): each reading's ω_z with the newest odometry at or before its stamp is one prediction
   (replay's pairing). A reading waits for an odometry message stamped at or after it (whatever the arrival order
@@ -38,8 +38,10 @@ import collections
 from typing import Any, NamedTuple, Optional
 
 import numpy as np
+from nav_msgs.msg import Odometry
 
 from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent, Timeline
+from lie_estimation.io.cdr import odometry_pose_cdr
 from lie_estimation.io.imu_cdr import decode_imu_cdr
 from lie_estimation.io.messages import MessageError
 from lie_estimation.lie.bundle import Bundle
@@ -228,6 +230,14 @@ class ImuInput(ImuState):
         self._imu_last_stamp = r.stamp_ns
         self.imu_counts["imu"] += 1
         return ImuSample(r.stamp_ns, reading, _ZERO6 if cov is None else cov)
+
+    def _imu_odometry_pose(self, data: bytes) -> None:
+        """``imu``: the odometry is no input of the filter (its covariance is not needed, and not checked); its pose
+        still gives TF map->odom."""
+        r = self._decode_twist(data)
+        self._check_stamp(r.stamp_ns)
+        if self.tf_broadcaster is not None and self._odom_cls is Odometry:
+            self._store_odom_pose(r.stamp_ns, odometry_pose_cdr(data))
 
     def _imu_covariance(self, r: Any) -> Optional[np.ndarray]:
         """:func:`reading_covariance` of the reading, read-only, the previous message's while the bytes repeat (a

@@ -122,7 +122,8 @@ class InputHandling:
             if imu:
                 self._take_waiting(self._imu_sub, "imu", batch)
             self._take_waiting(self._landmark_sub, "landmarks", batch)
-            decode = {"odometry": self._on_odometry, "landmarks": self._on_landmarks, "imu": self._on_imu}
+            decode = {"odometry": self._on_odometry if self._imu_model != "imu" else self._imu_odometry_pose,
+                      "landmarks": self._on_landmarks, "imu": self._on_imu}
             events = [e for e in (self._guard(w, decode[w], d) for w, d in batch) if e is not None]
             batch.clear()
             if len(events) > 1:  # at equal stamps odometry, then IMU, then landmarks; stable: arrival order after

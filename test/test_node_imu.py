@@ -359,6 +359,14 @@ def test_static_alignment_in_the_node_is_replays(tmp_path):
             assert not loc._imu_aligning and loc._imu_alignment is not None
             X, P = loc.timeline.eskf.X, loc.timeline.eskf.P
             published = loc.published
+            # imu: the odometry is no input of the filter, so one without covariance is no rejection
+            from nav_msgs.msg import Odometry
+            from rclpy.serialization import serialize_message
+
+            odom = Odometry()
+            odom.header.stamp.sec = 1
+            loc._on_input("odometry", serialize_message(odom))
+            assert loc.received["odometry"] == 1 and not loc.rejections
             # publish_rate > 0: the timer predicts the IMU state to now with the IMU model and the newest reading
             now = SimpleNamespace(nanoseconds=loc._latest.stamp_ns + 50_000_000)
             node.get_clock = lambda: SimpleNamespace(now=lambda: now)
