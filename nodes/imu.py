@@ -10,8 +10,9 @@ interval when the message has none). The message's conventions: covariance −1 
 noise to the model's densities; the orientation is not used.
 
 * ``imu`` (se3): each accepted reading is one prediction (the odometry is not used by the filter, nor its
-  covariance checked; its poses still give TF map->odom). The state is Bundle(SE23, b_g, b_a): the outputs carry its pose and the (ρ, θ) block of its
-  covariance, and ``~/odometry``'s twist is the state's: body velocity Rᵀv and the gyro's rate minus its bias.
+  covariance checked; its poses still give TF map->odom). The state is Bundle(SE23, b_g, b_a): the outputs carry
+  its pose and the (ρ, θ) block of its covariance, and ``~/odometry``'s twist is the state's: body velocity Rᵀv
+  and the gyro's rate minus its bias.
 * ``gyro_odometry`` (se2): each reading's ω_z with the newest odometry at or before its stamp is one prediction
   (replay's pairing). A reading waits for an odometry message stamped at or after it (whatever the arrival order
   of the two topics), at most ``lag`` seconds (then it takes the newest wheel speed); readings before the first
@@ -25,6 +26,10 @@ is); ``~/reset`` starts everything again from the configured priors (velocity at
 from replay's static alignment of those readings (roll, pitch and gyro bias when at rest: ``pipelines.imu_inputs.
 alignment_of``), and the held inputs are then processed from the start, as replay does; ``~/reset`` keeps that
 alignment as the initial state.
+
+Readings missing between those received are estimated from the stamps (``imu_missing``: each interval longer than
+1.5 × the median recent interval counts its rounded ratio − 1): what the driver, the transport or a full keep-last
+queue (which DDS does not report) lost.
 
 A stamp more than :data:`CLOCK_JUMP` seconds before the previous reading is a clock jump (a restarted simulator, a
 looping bag), not an out-of-order reading: it is accepted, and the filter resets on it as on odometry. The first
@@ -191,6 +196,7 @@ class ImuInput(ImuState):
         self.imu_counts: collections.Counter = collections.Counter()
         self._imu_max_gap_ns = rp.imu_max_gap * 1e9
         self._imu_cov_cache: tuple = (None, None)
+        self._imu_nominal = 0.0  # median recent interval (ns), refreshed every 64 readings: for imu_missing
         self._imu_alignment = None
         self._imu_aligning = self._imu_model == "imu" and bool(rp.imu_static_alignment)
         self._imu_align_held: list = []  # the events of the first second, held while aligning
@@ -221,6 +227,9 @@ class ImuInput(ImuState):
             self._imu_intervals.clear()
         elif last is not None:
             gap = r.stamp_ns - last
+            nominal = self._imu_nominal
+            if nominal and gap > 1.5 * nominal:  # readings missing in between: lost upstream or in the queue
+                self.imu_counts["imu_missing"] += int(round(gap / nominal)) - 1
             if gap > self._imu_max_gap_ns:
                 self.imu_counts["imu_gaps"] += 1
                 base = self._imu_density_covariance() if cov is None else cov
@@ -229,6 +238,8 @@ class ImuInput(ImuState):
                 self._imu_intervals.append(gap)
         self._imu_last_stamp = r.stamp_ns
         self.imu_counts["imu"] += 1
+        if not self.imu_counts["imu"] % 64 and len(self._imu_intervals) >= 10:  # the nominal interval, now and then
+            self._imu_nominal = float(np.median(self._imu_intervals))
         return ImuSample(r.stamp_ns, reading, _ZERO6 if cov is None else cov)
 
     def _imu_odometry_pose(self, data: bytes) -> None:
@@ -386,6 +397,7 @@ class ImuInput(ImuState):
                         ("imu_aligning", self._imu_aligning), ("imu_aligned", self._imu_alignment is not None),
                         ("imu_lost", self.ignored["imu_lost"]), ("imu_clock_offset_s", self.imu_clock_offset)]
         values += [(k, self.rejections[k]) for k in ("malformed_imu", "imu_out_of_order", "imu_saturated")]
+        values.append(("imu_missing", c["imu_missing"]))
         eskf = self.timeline.eskf if self.timeline is not None else None
         if eskf is not None and isinstance(eskf.X, Bundle):
             sd = np.sqrt(np.maximum(np.diag(eskf.P), 0.0))

@@ -125,6 +125,7 @@ def main(argv=None) -> int:
         "play_wall_s": round(t_played - t0, 3), "player_lagged_s": round(t_played - t0 - a.duration / a.rate, 3),
         "imu": {"sent": sent["/imu"], "received": as_int(counts, "imu_received"),
                 "accepted": as_int(counts, "imu_accepted"), "lost_event": as_int(counts, "imu_lost"),
+                "missing_from_stamps": as_int(counts, "imu_missing"),
                 "lost": sent["/imu"] - as_int(counts, "imu_received")},
         "landmarks": {"sent": sent["/landmarks"], "received": as_int(counts, "landmark_messages_received"),
                       "accepted_updates": as_int(counts, "landmarks_accepted"),

@@ -290,6 +290,12 @@ def test_imu_gaps_and_clock_jumps_follow_replays_rules():
     for t in (10, 20, 30, 40, 540):
         s = node._on_imu(w.message(t * ms, [0, 0, 0.1], [0, 0, 9.8]))
     np.testing.assert_allclose(np.diag(s.covariance)[3:], 1e-3 ** 2 / 0.01 * (0.5 / 0.1) ** 2)
+    # readings missing between those received are estimated from the stamps (1 kHz, 3 then 10 readings lost)
+    node = _Inputs()
+    stamps = list(range(1000, 1200)) + list(range(1203, 1300)) + list(range(1310, 1400))
+    for t in stamps:
+        node._on_imu(w.message(t * ms, [0, 0, 0.1], [0, 0, 9.8]))
+    assert node.imu_counts["imu_missing"] == 3 + 10
     # an IMU in another clock is reported once, with its offset
     node = _Inputs()
     node.feed([LandmarkEvent(5_000 * ms, [], np.zeros((0, 3)), np.zeros((0, 3, 3))),
