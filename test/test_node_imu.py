@@ -151,13 +151,13 @@ def test_live_imu_estimates_follow_the_offline_replay(ros, bags, tmp_path, mode)
     assert counts["imu_model"] == params["imu_model"]
     assert float(counts["imu_clock_offset_s"]) == 0.0
     assert as_int(counts, "landmarks_accepted") == off.run.counters["accepted"]
-    # the same trajectory: every offline stamp published, the poses equal to the filter's rounding
+    # the same trajectory: every offline stamp published, the same poses and covariances (measured: 1e-16)
     np.testing.assert_array_equal(live.stamps, ref.stamps)
-    assert np.abs(live.poses.rminus(ref.poses)).max() < 1e-6
+    assert np.abs(live.poses.rminus(ref.poses)).max() < 1e-9
     assert np.abs(live.covariances - ref.covariances).max() < 1e-9
     rep = evaluate(live, off.bag.ground_truth, max_dt=off.params.max_dt)
-    assert rep.ate_position == pytest.approx(off.report.ate_position, rel=1e-4)
-    assert rep.ate_rotation == pytest.approx(off.report.ate_rotation, rel=1e-4)
+    assert rep.ate_position == pytest.approx(off.report.ate_position, rel=1e-9)
+    assert rep.ate_rotation == pytest.approx(off.report.ate_rotation, rel=1e-9)
     assert rep.ate_position < (0.1 if mode == "se3" else 0.3)
     # the bad messages after the bag: counted by reason, and the node still runs (live_node checks it)
     assert as_int(after, "rejected.malformed_imu") == 3, after
