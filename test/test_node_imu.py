@@ -378,6 +378,11 @@ def test_static_alignment_in_the_node_is_replays(tmp_path):
             node.get_clock = lambda: SimpleNamespace(now=lambda: now)
             loc._on_publish_timer()
             assert loc.published == published + 1 and not loc.rejections and not loc.ignored["stale_estimate"]
+            # ~/reset: back to the (aligned) prior, at rest
+            loc.reset("test")
+            E, bg, ba = loc.timeline.eskf.X.elements
+            assert not E.velocity.any() and not ba.params.any()
+            np.testing.assert_array_equal(bg.params, loc._imu_alignment.gyro_bias)
         finally:
             node.destroy_node()
     assert any(note.startswith("static alignment: roll ") for note in off.notes)
