@@ -10,10 +10,13 @@
   runs for both: their NEES the same way, ATE (RMS position error) and heading RMSE, gyro-aided against wheel-only;
   and (``2d_no_slip``) the gyro-aided filter's NEES on the course without slip, which its model assumes.
 * ``manif``: the scenario of manif's se_2_3_localization example (its beacons, motion, noise and prior).
-* Cost: one IMU prediction (``ImuModel.increment`` + ``ESKF.predict``) against one rosbags deserialisation of a
-  ``sensor_msgs/msg/Imu``, timed interleaved in this run (best of repeats).
+* ``roll_pitch``: the message's orientation as a roll/pitch reference with sparse landmarks, with and without it
+  (``pipelines/imu_roll_pitch.py``; not in the default sections).
+* Cost: one IMU prediction (the lean ``FastImuESKF`` of ``make_eskf``, and the generic ``ImuModel.increment`` +
+  ``ESKF.predict``) against one rosbags deserialisation of a ``sensor_msgs/msg/Imu``, timed interleaved in this
+  run (best of repeats); ``bench/bench_imu.py`` is the same measurement in ``make bench``.
 
-    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip,manif]
+    python scripts/imu_study.py [--runs 50] [--duration 30] [--sections cost,3d,2d,2d_no_slip,manif,roll_pitch]
                                 [--output build/imu_study.json] [--force]
 """
 
@@ -34,8 +37,10 @@ sys.path.insert(0, str(REPO))
 from lie_estimation import SE23  # noqa: E402
 from lie_estimation.eval.consistency import nees_monte_carlo  # noqa: E402
 from lie_estimation.filter.eskf import ESKF  # noqa: E402
+from lie_estimation.filter.factory import make_eskf  # noqa: E402
 from lie_estimation.filter.imu import ImuModel, imu_state  # noqa: E402
 from lie_estimation.io.atomic import write_text  # noqa: E402
+from lie_estimation.pipelines.imu_roll_pitch import run_roll_pitch  # noqa: E402
 from lie_estimation.pipelines.imu_runs import run_course_2d, run_imu_3d  # noqa: E402
 from lie_estimation.pipelines.simulate_imu import (ImuSimConfig, simulate_course_2d, simulate_imu_3d,  # noqa: E402
                                                    simulate_manif_scenario)
@@ -123,6 +128,24 @@ def study_manif(runs: int) -> dict:
             "rotation_z_rmse_rad_mean": float(np.mean(rot)), "final_position_error_m_mean": float(np.mean(final))}
 
 
+def study_roll_pitch(runs: int, duration: float) -> dict:
+    """The roll/pitch reference (``imu_orientation_reference: roll_pitch``) with sparse landmarks (one reading every
+    10 s, at most 2 landmarks), a gyro bias spread of 0.02 rad/s and an AHRS of σ 0.01 rad at 10 Hz
+    (``pipelines/imu_roll_pitch.py``): RMS roll/pitch error and share within 3σ, with and without the reference."""
+    out: dict = {"with": {"rms": [], "within": []}, "without": {"rms": [], "within": []}}
+    for seed in range(runs):
+        run = simulate_imu_3d(ImuSimConfig(duration=duration, imu_rate=100.0, landmark_rate=0.1, max_landmarks=2,
+                                           gyro_bias_sigma=2e-2, seed=seed))
+        for key, reference in (("with", True), ("without", False)):
+            r = run_roll_pitch(run, reference, seed)
+            out[key]["rms"].append(r.rms)
+            out[key]["within"].append(r.within_3sigma)
+    summary = {k: {"rms_rad_mean": float(np.mean(v["rms"])), "rms_rad_max": float(np.max(v["rms"])),
+                   "within_3sigma_mean": float(np.mean(v["within"]))} for k, v in out.items()}
+    return {"runs": runs, "duration_s": duration, "ahrs_sigma_rad": 0.01, **summary,
+            "with_better_share": float(np.mean(np.array(out["with"]["rms"]) < np.array(out["without"]["rms"])))}
+
+
 def cost() -> dict:
     from rosbags.typesys import Stores, get_typestore  # deferred: rosbags
 
@@ -134,22 +157,29 @@ def cost() -> dict:
               np.zeros(9), Vec(0.1, 0.2, 9.8), np.zeros(9))
     data = store.serialize_cdr(msg, "sensor_msgs/msg/Imu")
     X, P = imu_state(SE23.identity(), np.eye(9) * 1e-2, 1e-2, 1e-1)
-    eskf = ESKF(X, P, process_model=ImuModel())
+    lean = make_eskf(X, P, process_model=ImuModel())  # the lean FastImuESKF (filter/fast_imu.py)
+    generic = ESKF(X, P, process_model=ImuModel())
     reading = np.array([0.1, 0.2, 9.8, 0.01, 0.02, 0.3])
-    saved = eskf.save_state()
 
-    def predict() -> None:
-        eskf.restore_state(saved)
-        eskf.predict_twist(reading, None, 0.005)
+    def predict(eskf: ESKF) -> tuple:
+        saved = eskf.save_state()
 
-    fns = {"deserialise": lambda: store.deserialize_cdr(data, "sensor_msgs/msg/Imu"), "predict": predict,
-           "restore": lambda: eskf.restore_state(saved)}
+        def step() -> None:
+            eskf.restore_state(saved)
+            eskf.predict_twist(reading, None, 0.005)
+        return step, lambda: eskf.restore_state(saved)
+
+    (p_lean, r_lean), (p_gen, r_gen) = predict(lean), predict(generic)
+    fns = {"deserialise": lambda: store.deserialize_cdr(data, "sensor_msgs/msg/Imu"), "predict": p_lean,
+           "restore": r_lean, "predict_generic": p_gen, "restore_generic": r_gen}
     best = {k: float("inf") for k in fns}
     for _ in range(7):  # interleaved repeats, best of each
         for k, f in fns.items():
             best[k] = min(best[k], timeit.timeit(f, number=300) / 300)
     step = best["predict"] - best["restore"]
-    return {"imu_predict_us": step * 1e6, "rosbags_imu_deserialise_us": best["deserialise"] * 1e6,
+    step_generic = best["predict_generic"] - best["restore_generic"]
+    return {"imu_predict_us": step * 1e6, "imu_predict_generic_us": step_generic * 1e6,
+            "rosbags_imu_deserialise_us": best["deserialise"] * 1e6, "filter": type(lean).__name__,
             "ratio": step / best["deserialise"], "target": "<= 1.0", "met": bool(step <= best["deserialise"])}
 
 
@@ -162,7 +192,7 @@ def main(argv: list | None = None) -> int:
     ap.add_argument("--output", type=Path, default=None)
     ap.add_argument("--force", action="store_true", help="replace an existing --output")
     ap.add_argument("--sections", default="cost,3d,2d,2d_no_slip,manif",
-                    help="comma-separated: cost, 3d, 2d, 2d_no_slip, manif")
+                    help="comma-separated: cost, 3d, 2d, 2d_no_slip, manif, roll_pitch")
     a = ap.parse_args(argv)
     if a.runs < 1:
         ap.error("--runs must be >= 1")
@@ -172,7 +202,8 @@ def main(argv: list | None = None) -> int:
     runs_2d = a.runs if a.runs_2d is None else a.runs_2d
     sections = {"cost": cost, "3d": lambda: study_3d(a.runs, a.duration),
                 "2d": lambda: study_2d(runs_2d, a.duration_2d),
-                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d), "manif": lambda: study_manif(a.runs)}
+                "2d_no_slip": lambda: study_2d_no_slip(runs_2d, a.duration_2d), "manif": lambda: study_manif(a.runs),
+                "roll_pitch": lambda: study_roll_pitch(a.runs, a.duration)}
     result: dict = {}
     for name in a.sections.split(","):
         if name not in sections:

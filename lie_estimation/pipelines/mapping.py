@@ -34,7 +34,7 @@ from typing import Any, Optional
 
 import numpy as np
 
-from ..eval.maps import MapError, map_error, match_by_position
+from ..eval.maps import MapError, in_truth_frame, map_error, match_by_position
 from ..filter.assembly import make_filter
 from ..filter.association import NO_ID
 from ..filter.timeline import LandmarkEvent
@@ -185,7 +185,7 @@ def map_bag(bag_path: Any, params: Optional[ReplayParams] = None, partial: Any =
             raise ValueError(f"the reference map is {ref.dim}-D, the bag's landmarks are {dim}-D")
         est = {j: res.landmarks[j] for j in estimated}
         if not set(est) & set(ref.ids.tolist()):  # ids of id-less mapping: matched by position
-            match = match_by_position(est, ref)
+            match = match_by_position(in_truth_frame(est, res.estimates, res.ground_truth), ref)
             est = {match[j]: b for j, b in est.items() if j in match}
         out.error = map_error(est, ref)
         out.error_in_frame = map_error(est, ref, "none")
