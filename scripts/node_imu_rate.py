@@ -6,6 +6,10 @@ processes on loopback discovery; run once, alone (2 cores):
     PYTHONPATH=.:/tmp/pp_<name> python scripts/node_imu_rate.py [--duration 10] [--imu-rate 1000]
         [--landmark-rate 20] [--rate 1.0] [--domain 93]
 
+The player paces each message by sleeping, and on a loaded 2-core machine its sleeps overshoot: ``--rate 1``
+offered about 800 Hz here, ``--rate 1.3`` about 1.1 kHz (``offered_imu_hz`` says what it was); ``--rate 100``
+floods (3.5 kHz), which shows the node's own throughput (``node_processed_hz``).
+
 Prints one JSON line: messages sent, received, accepted and lost per input (sent − received: shed in the
 keep-last queue or in transport); the IMU rate the player achieved (``offered_imu_hz``: a Python publisher on a
 loaded machine may not reach 1 kHz) and the rate the node published its poses at (``node_processed_hz``); poses
@@ -80,6 +84,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=1.0, help="play at RATE x real time")
     ap.add_argument("--domain", type=int, default=93)
     a = ap.parse_args(argv)
+    if not a.rate > 0:
+        ap.error("--rate must be > 0 (a large one plays as fast as the player can)")
     cfg = ImuSimConfig(duration=a.duration, imu_rate=a.imu_rate, landmark_rate=a.landmark_rate, seed=0)
     keys = dict(imu_model="imu", imu_gyro_noise_density=cfg.gyro_noise_density,
                 imu_accel_noise_density=cfg.accel_noise_density, imu_gyro_bias_density=cfg.gyro_bias_density,
