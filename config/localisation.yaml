@@ -124,6 +124,8 @@ localisation:
     imu_gyro_limit: 35.0               # rad/s: saturated readings are rejected
     imu_accel_limit: 160.0             # m/s^2: saturated readings are rejected
     imu_static_alignment: false        # imu: roll, pitch, gyro bias from the first second when at rest (held)
+    imu_orientation_reference: none    # imu: none, or roll_pitch (a message's roll and pitch as measurements)
+    imu_orientation_sigma: 0.0         # rad, roll_pitch: for an all-zero orientation covariance; 0: not used
     # Example, a 3D robot with an IMU 10 cm above base_link (and initial_pose with its roll and pitch):
     #   mode: se3
     #   imu_model: imu

@@ -7,7 +7,10 @@ so is a reading not stamped after the previous accepted one (``imu_out_of_order`
 (``imu_saturated``); a gap longer than ``imu_max_gap`` is counted (``imu_gaps``) and predicted over with the
 reading's covariance inflated by (gap / imu_max_gap)² (the densities' per-reading covariance at the median recent
 interval when the message has none). The message's conventions: covariance −1 in element 0 or all zero leaves the
-noise to the model's densities; the orientation is not used.
+noise to the model's densities. The orientation is used with ``imu_orientation_reference: roll_pitch`` (its roll and
+pitch, an absolute measurement applied at the message's stamp: ``filter/imu_orientation.py``, replay's rule, every
+outcome counted as replay counts it); otherwise the messages that carry one are counted
+(``imu_orientation_ignored``), never used silently.
 
 * ``imu`` (se3): each accepted reading is one prediction (the odometry is not used by the filter, nor its
   covariance checked; its poses still give TF map->odom). The state is Bundle(SE23, b_g, b_a): the outputs carry
@@ -54,7 +57,9 @@ from lie_estimation.lie.se2 import SE2
 from lie_estimation.lie.se23 import SE23
 from lie_estimation.lie.se3 import SE3
 from lie_estimation.filter.imu import StaticAlignment
-from lie_estimation.pipelines.imu_inputs import CLOCK_OFFSET_LIMIT, alignment_of, reading_covariance
+from lie_estimation.filter.imu_orientation import ImuTwist, OrientationTimeline, orientation_model, orientation_timeline
+from lie_estimation.pipelines.imu_inputs import (CLOCK_OFFSET_LIMIT, ORIENTATION_COUNTS, alignment_of,
+                                                 reading_covariance)
 
 __all__ = ["ImuSample", "ImuInput", "ImuState", "CLOCK_JUMP", "IMU_POSE_INDEX", "ALIGNMENT_WINDOW",
            "ALIGNMENT_READINGS"]
@@ -168,7 +173,10 @@ class ImuState:
         eskf = timeline.eskf
         eskf.reset(*full)
         rp = self.config.replay_params
-        return Timeline(eskf, timeline.landmark_map, lag=rp.lag, noise=rp.noise, callback=timeline.callback)
+        out = Timeline(eskf, timeline.landmark_map, lag=rp.lag, noise=rp.noise, callback=timeline.callback)
+        if isinstance(timeline, OrientationTimeline):  # the roll/pitch reference's kind (filter/imu_orientation.py)
+            out = orientation_timeline(out, timeline.orientation_model)
+        return out
 
 
 class ImuInput(ImuState):
@@ -196,6 +204,7 @@ class ImuInput(ImuState):
         self.imu_counts: collections.Counter = collections.Counter()
         self._imu_max_gap_ns = rp.imu_max_gap * 1e9
         self._imu_cov_cache: tuple = (None, None)
+        self._imu_orientation = orientation_model(rp)  # imu_orientation_reference: roll_pitch, else None
         self._imu_nominal = 0.0  # median recent interval (ns), refreshed every 64 readings: for imu_missing
         self._imu_alignment = None
         self._imu_aligning = self._imu_model == "imu" and bool(rp.imu_static_alignment)
@@ -238,6 +247,14 @@ class ImuInput(ImuState):
                 self._imu_intervals.append(gap)
         self._imu_last_stamp = r.stamp_ns
         self.imu_counts["imu"] += 1
+        model = self._imu_orientation
+        if model is not None:  # roll_pitch: the measurement rides on the reading to its event (replay's rule)
+            m, why = model.measurement(r.orientation, r.orientation_covariance)
+            self.imu_counts["imu_orientation_" + why] += 1
+            if m is not None:
+                reading = ImuTwist(reading, r.stamp_ns, m)
+        elif r.orientation is not None:  # never silently: counted
+            self.imu_counts["imu_orientation_ignored"] += 1
         if not self.imu_counts["imu"] % 64 and len(self._imu_intervals) >= 10:  # the nominal interval, now and then
             self._imu_nominal = float(np.median(self._imu_intervals))
         return ImuSample(r.stamp_ns, reading, _ZERO6 if cov is None else cov)
@@ -398,6 +415,11 @@ class ImuInput(ImuState):
                         ("imu_lost", self.ignored["imu_lost"]), ("imu_clock_offset_s", self.imu_clock_offset)]
         values += [(k, self.rejections[k]) for k in ("malformed_imu", "imu_out_of_order", "imu_saturated")]
         values.append(("imu_missing", c["imu_missing"]))
+        values += [(k, c[k]) for k in ORIENTATION_COUNTS]  # the messages' orientations (replay's counts)
+        if self._imu_orientation is not None:  # the roll/pitch updates (the Timeline's counters)
+            counters = self.counters
+            values += [(k, counters.get(f"timeline_{k}", 0)) for k in ("orientation_accepted", "orientation_gated",
+                                                                        "orientation_invalid")]
         eskf = self.timeline.eskf if self.timeline is not None else None
         if eskf is not None and isinstance(eskf.X, Bundle):
             sd = np.sqrt(np.maximum(np.diag(eskf.P), 0.0))

@@ -14,6 +14,7 @@ from typing import Any, Optional
 from lie_estimation.filter.adaptation import ADAPTATION_KEYS
 from lie_estimation.filter.params import FilterParams, schema
 from lie_estimation.sensors.base import field_set_model_names
+from lie_estimation.sensors.imu_orientation import ORIENTATION_REFERENCES
 
 __all__ = ["ADAPTATION_KEYS", "Spec", "PARAMETERS", "SPECS", "ODOM_TYPES", "NOT_NODE_PARAMETERS", "IMU_FILTER_KEYS",
            "filter_spec", "node_form"]
@@ -178,6 +179,12 @@ PARAMETERS: tuple[Spec, ...] = (
     filter_spec("imu_extrinsic", "double_array"),
     *(filter_spec(name, "double") for name in ("imu_max_gap", "imu_gyro_limit", "imu_accel_limit")),
     filter_spec("imu_static_alignment", "bool"),
+    Spec("imu_orientation_reference", "none", "string",
+         "imu: none (a message's orientation is not used, counted) or roll_pitch (its roll and pitch are absolute "
+         "measurements at its stamp)", choices=ORIENTATION_REFERENCES),
+    Spec("imu_orientation_sigma", 0.0, "double",
+         "roll_pitch: sigma (rad) of roll and pitch for a message whose orientation covariance is all zero; 0: such "
+         "a message's orientation is not used (counted)", low=0.0, high=10.0),
 )
 
 

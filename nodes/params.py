@@ -390,7 +390,8 @@ def validate(values: dict, given: Any = ()) -> NodeConfig:
             sensor_extrinsic=None if extrinsic is None else list(extrinsic),
             stereo_camera=camera,
             **{k: values[k] for k in ADAPTATION_KEYS + MAPPING_KEYS},  # checked by ReplayParams' rules
-            imu_topic=values["imu_topic"], **imu,
+            imu_topic=values["imu_topic"], **imu, imu_orientation_reference=values["imu_orientation_reference"],
+            imu_orientation_sigma=values["imu_orientation_sigma"] or None,  # 0: null
         )
     except ValueError as err:  # ReplayParams' own checks (e.g. initial_sigma > 0): the field it names
         name = getattr(err, "name", None)

@@ -393,3 +393,57 @@ def test_static_alignment_in_the_node_is_replays(tmp_path):
     assert np.abs(Pp - ref.covariances[-1]).max() < 1e-12
     rpy = pose.rotation.to_rpy()
     assert abs(rpy[0] - 0.1) < 0.01 and abs(rpy[1] + 0.05) < 0.01
+
+
+def test_roll_pitch_reference_in_the_node_is_replays(tmp_path):
+    """imu_orientation_reference roll_pitch: the messages' roll and pitch correct the node's state as replay's
+    (in-process node, the readings handed to its input callback); with none they are counted, not used."""
+    from rclpy.parameter import Parameter
+
+    from lie_estimation.filter.imu import STANDARD_GRAVITY
+    from lie_estimation.io import bagio
+    from lie_estimation.io.imu_cdr import IMU
+    from lie_estimation.lie.so3 import SO3
+    from localisation.node import create_node
+
+    rng = np.random.default_rng(11)
+    dt, n = 0.01, 120
+    rot = SO3.from_rpy(0.1, -0.05, 0.3)
+    acc = rot.matrix().T @ np.array([0.0, 0.0, STANDARD_GRAVITY]) + 0.02 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    gyr = 1e-3 / np.sqrt(dt) * rng.standard_normal((n, 3))
+    w = ImuWriter()
+    data = [w.message(int((k + 1) * dt * 1e9), gyr[k], acc[k], orientation=rot.params,
+                      orientation_covariance=(np.eye(3) * 1e-4).ravel() if k % 2 else None) for k in range(n)]
+    bag = tmp_path / "ahrs.mcap"
+    with bagio.BagWriter(bag) as out:
+        for k, d in enumerate(data):
+            out.write_raw("/imu", int((k + 1) * dt * 1e9), d, IMU)
+    keys = dict(imu_model="imu", imu_accel_noise_density=0.02, imu_orientation_reference="roll_pitch",
+                initial_sigma=[0.1, 0.1, 0.1, 0.3, 0.3, 0.3])  # a level start 0.1 rad off: not gated away
+    off = replay(bag, None, ReplayParams(mode="se3", initial_pose="identity", **keys))
+    results = {}
+    with RosSession(DOMAIN, "imu_roll_pitch") as s:
+        for reference in ("roll_pitch", "none"):
+            params = dict(mode="se3", **{"landmarks.ids": [0], "landmarks.positions": [50.0, 0.0, 0.0]},
+                          global_localisation=False, publish_tf=False, diagnostics_period=0.0,
+                          **{**keys, "imu_orientation_reference": reference})
+            node = create_node(lifecycle=False, context=s.context,
+                               parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+            try:
+                loc = node.localisation
+                for d in data:
+                    loc._on_input("imu", d)
+                values = dict(loc._imu_diagnostics(0.0))
+                results[reference] = (loc._imu_pose_part(loc.timeline.eskf.X, loc.timeline.eskf.P), values)
+            finally:
+                node.destroy_node()
+    (pose, Pp), values = results["roll_pitch"]
+    assert values["imu_orientation_used"] == n // 2 and values["imu_orientation_no_covariance"] == n // 2
+    assert values["orientation_accepted"] == off.run.counters["timeline_orientation_accepted"] > 0
+    assert np.abs(pose.rminus(off.run.estimates.poses[-1])).max() < 1e-9
+    assert np.abs(Pp - off.run.estimates.covariances[-1]).max() < 1e-12
+    (plain, _), ignored = results["none"]
+    assert ignored["imu_orientation_ignored"] == n and ignored["imu_orientation_used"] == 0
+    # the reference holds roll and pitch; without it, the prior's level start is all there is
+    err = [abs(np.asarray(p.rotation.to_rpy()[:2]) - [0.1, -0.05]).max() for p in (pose, plain)]
+    assert err[0] < 0.02 < err[1]
