@@ -271,3 +271,21 @@ def test_an_empty_map_file_says_its_dimension_and_seeds_a_mapping_replay(run, tm
     bag, _ = run
     r = replay(bag, empty, ReplayParams(mapping=True, mode="se2"))
     assert len(r.filter.landmark_ids) > 5 and r.landmark_map.dim == 2
+
+
+def test_tentative_entries_are_assigned_jointly_not_reading_by_reading():
+    from lie_estimation.filter.association import assign_tentative, fuse_tentative
+
+    C = np.eye(2) * 0.01
+    # entry 0 at x = 0, entry 1 at x = 0.3; reading a at 0.14 (nearest entry 0, by a hair), reading b at -0.1
+    tentative = ((np.array([0.0, 0.0]), C, 1, 0, ((0, 0),)), (np.array([0.3, 0.0]), C, 1, 0, ((0, 1),)))
+    pts = [(np.array([0.14, 0.0]), C), (np.array([-0.1, 0.0]), C)]
+    # reading by reading, a would take entry 0 and push b out to a new entry; jointly, b takes 0 and a takes 1
+    assert assign_tentative(tentative, 1, pts) == [1, 0]
+    new, confirmed = fuse_tentative(tentative, 1, pts, [(1, 0), (1, 1)], [1, 0])
+    assert confirmed == [None, None] and len(new) == 2 and [e[2] for e in new] == [2, 2]
+    assert new[0][4] == ((0, 0), (1, 1)) and new[1][4] == ((0, 1), (1, 0))
+    # an entry already seen in this message takes no second reading (the nearer reading gets the one left);
+    # outside the gate, a new entry
+    assert assign_tentative(tentative[:1] + ((tentative[1][0], C, 1, 1, ((1, 5),)),), 1, pts) == [-1, 0]
+    assert assign_tentative(tentative, 1, [(np.array([5.0, 5.0]), C)]) == [-1]

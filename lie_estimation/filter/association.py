@@ -23,7 +23,7 @@ import numpy as np
 from ..lie.base import LieGroup
 from .eskf import gate_threshold
 
-__all__ = ["NO_ID", "jcbb", "associate", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "PROBATION", "confirm_provisional",
+__all__ = ["NO_ID", "jcbb", "associate", "assign_tentative", "fuse_tentative", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "PROBATION", "confirm_provisional",
            "expired_provisional"]
 
 NO_ID = 2**32 - 1
@@ -142,34 +142,60 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
     return jcbb(ind, joint, lambda n: gate_threshold(gate_probability, m * n))
 
 
-def tentative_sighting(tentative: tuple, message: int, b: np.ndarray, C: np.ndarray,
-                       probability: Optional[float] = 0.99, where: tuple = ()) -> tuple[tuple, bool, Optional[tuple]]:
-    """One unassociated reading's world-frame point ``b`` with covariance ``C`` against the tentative list
-    ``tentative`` (entries (position, covariance, sightings, last message, where)): fused (information-weighted)
-    into the nearest entry within the χ²(d) gate not already seen in this ``message``, or added as a new entry.
-    ``where`` identifies the reading ((message, index in it)); an entry keeps those of its sightings.
-    Returns (new list, whether an entry reached :data:`CONFIRMATIONS` — it is then removed —, that entry)."""
-    gate = gate_threshold(probability, len(b))
-    best, best_d2 = -1, np.inf
+def assign_tentative(tentative: tuple, message: int, points: list, probability: Optional[float] = 0.99) -> list:
+    """Per unassociated reading's world point (b, C) of one ``message``, the index of the tentative entry it
+    joins, or -1 (it starts one): the assignment of least total d² over the pairs within the χ²(d) gate, each entry
+    at most once and none already seen in this message. Jointly, not reading by reading: where landmarks stand
+    closer than the readings' uncertainty, the first reading's nearest entry can be the second one's own."""
+    from scipy.optimize import linear_sum_assignment  # deferred: scipy
+
+    out = [-1] * len(points)
+    if not points or not tentative:
+        return out
+    gate = gate_threshold(probability, len(points[0][0]))
+    D = np.full((len(points), len(tentative)), np.inf)
     for t, (pos, cov, _, last, _) in enumerate(tentative):
         if last == message:
             continue
-        diff = b - pos
-        try:
-            d2 = float(diff @ np.linalg.solve(cov + C, diff))
-        except np.linalg.LinAlgError:
+        for i, (b, C) in enumerate(points):
+            diff = b - pos
+            try:
+                d2 = float(diff @ np.linalg.solve(cov + C, diff))
+            except np.linalg.LinAlgError:
+                continue
+            if d2 <= gate:
+                D[i, t] = d2
+    ok = np.isfinite(D)
+    if ok.any():
+        rows, cols = linear_sum_assignment(np.where(ok, D, 1e6 + 10.0 * D[ok].max()))
+        for r, c in zip(rows.tolist(), cols.tolist()):
+            if ok[r, c]:
+                out[r] = c
+    return out
+
+
+def fuse_tentative(tentative: tuple, message: int, points: list, wheres: list, assigned: list) -> tuple:
+    """The tentative list after one message: each point (b, C) fused (information-weighted) into the entry
+    :func:`assign_tentative` gave it, or a new entry. Entries are (position, covariance, sightings, last message,
+    where) with ``where`` the (message, index) of each sighting. Returns (new list, per point the entry that
+    reached :data:`CONFIRMATIONS` with it — removed from the list — or None)."""
+    by_entry = {t: i for i, t in enumerate(assigned) if t >= 0}
+    confirmed: list = [None] * len(points)
+    kept = []
+    for t, (pos, cov, hits, last, seen) in enumerate(tentative):
+        i = by_entry.get(t)
+        if i is None:
+            kept.append(tentative[t])
             continue
-        if d2 <= gate and d2 < best_d2:
-            best, best_d2 = t, d2
-    if best < 0:
-        return tentative + ((b, C, 1, message, (where,)),), False, None
-    pos, cov, hits, _, seen = tentative[best]
-    K = cov @ np.linalg.inv(cov + C)
-    entry = (pos + K @ (b - pos), cov - K @ cov, hits + 1, message, seen + (where,))
-    rest = tentative[:best] + tentative[best + 1:]
-    if entry[2] >= CONFIRMATIONS:
-        return rest, True, entry
-    return rest[:best] + (entry,) + rest[best:], False, None
+        b, C = points[i]
+        K = cov @ np.linalg.inv(cov + C)
+        entry = (pos + K @ (b - pos), cov - K @ cov, hits + 1, message, seen + (wheres[i],))
+        if entry[2] >= CONFIRMATIONS:
+            confirmed[i] = entry
+        else:
+            kept.append(entry)
+    kept += [(b, C, 1, message, (wheres[i],)) for i, ((b, C), t) in enumerate(zip(points, assigned)) if t < 0]
+    return tuple(kept), confirmed
 
 
 def drop_stale(tentative: tuple, message: int) -> tuple[tuple, int]:

@@ -47,11 +47,11 @@ from ..lie.bundle import Bundle
 from ..lie.rn import Rn
 from ..sensors.base import LandmarkModel
 from ..sensors.cartesian import CartesianLandmarkModel
-from ..sensors.polar import polar_to_cartesian
-from ..sensors.stereo import triangulate
 from ..io.map_estimates import estimated_map_text
-from .association import NO_ID, associate, confirm_provisional, drop_stale, expired_provisional, tentative_sighting
+from .association import (NO_ID, assign_tentative, associate, confirm_provisional, drop_stale, expired_provisional,
+                          fuse_tentative)
 from .eskf import Correction, FilterStats, gate_threshold, measurement_dim
+from .inverse_observation import initial_landmark, landmark_jacobian, tentative_point
 from .linalg import inverse_pd, landmark_inputs
 from .process import BodyTwistModel, ProcessModel
 
@@ -68,7 +68,6 @@ promoted ones removed again because they were never seen after their promotion (
 AUTO_ID_START = 1_000_000_000
 """The first id given to a landmark found among id-less readings (above every map id in use: max + 1)."""
 
-_GN_ITERATIONS = 3
 
 
 class MappingState(NamedTuple):
@@ -96,13 +95,6 @@ class MappingState(NamedTuple):
     (:func:`~.association.confirm_provisional`)."""
 
 
-def landmark_jacobian(X: LieGroup, H_x: np.ndarray) -> np.ndarray:
-    """∂y/∂b (m, d) of a measurement of q = (X·S)⁻¹·b from its pose Jacobian H_x (m, DoF): −H_x[:, :d]·R_Xᵀ
-    (module docstring)."""
-    d = X.dim
-    R = X.rotation.matrix()
-    return -H_x[:, :d] @ R.T
-
 
 def _cholesky(A: np.ndarray) -> Optional[np.ndarray]:
     try:
@@ -110,17 +102,6 @@ def _cholesky(A: np.ndarray) -> Optional[np.ndarray]:
     except np.linalg.LinAlgError:
         return None
 
-
-def _sensor_point(model: Any, y: np.ndarray) -> np.ndarray:
-    """A first guess of the landmark in the sensor frame from one reading of ``model`` (refined afterwards)."""
-    field_set = getattr(model, "field_set", "cartesian")
-    if field_set == "polar":
-        q = polar_to_cartesian(y)[0]
-        centre = getattr(model, "bearing_centre", None)
-        return q if centre is None else q + np.asarray(centre, dtype=np.float64)
-    if field_set == "stereo":
-        return triangulate(y[None], model.camera, np.ones((1, 4)))[0][0]
-    return np.array(y, dtype=np.float64)
 
 
 class MappingFilter:
@@ -308,40 +289,41 @@ class MappingFilter:
         ys = np.array([y for _, y, _ in readings])
         Rs = np.array([R for _, _, R in readings])
         pairing = associate(s.x, self._full(s), model, ys, Rs, pos, cols, self.gate_probability)
-        out = []
-        for (n, y, R), a in zip(readings, pairing):
-            if a < 0:
-                out.append(self._sighting(model, y, R, landmark_map, cand, n))
-                continue
-            lid = cand[a]
-            self._counts[4] += 1
-            k = self._index.get(lid)
-            b = np.array(landmark_map[lid]) if k is None else self._s.b[k]
-            out.append(self._update(model, y, R, lid, b, k))
+        out: list = [None] * len(readings)
+        for i, ((_, y, R), a) in enumerate(zip(readings, pairing)):
+            if a >= 0:
+                lid = cand[a]
+                self._counts[4] += 1
+                k = self._index.get(lid)
+                b = np.array(landmark_map[lid]) if k is None else self._s.b[k]
+                out[i] = self._update(model, y, R, lid, b, k)
+        loose = [i for i, a in enumerate(pairing) if a < 0]  # into the tentative list, jointly (association.py)
+        pts = [tentative_point(model, readings[i][1], readings[i][2], self._s.x, self._s.pxx, self.dim)
+               for i in loose]
+        for i in (i for i, p in zip(loose, pts) if p is None):
+            self._counts[3] += 1
+            out[i] = Correction(False, "invalid", math.nan, len(readings[i][1]), NO_ID)
+        loose, pts = [i for i, p in zip(loose, pts) if p is not None], [p for p in pts if p is not None]
+        m = self._s.messages
+        tentative, confirmed = fuse_tentative(self._s.tentative, m, pts, [(m, readings[i][0]) for i in loose],
+                                              assign_tentative(self._s.tentative, m, pts))
+        self._s = self._s._replace(tentative=tentative)
+        for i, entry in zip(loose, confirmed):
+            out[i] = self._promote(model, readings[i][1], readings[i][2], landmark_map, cand, entry)
         return out
 
-    def _sighting(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list,
-                  n: int) -> Correction:
-        """An unassociated id-less reading into the tentative list; a confirmed entry becomes a landmark."""
-        s = self._s
-        init = _initial_landmark(model, y, R, s.x, self.dim)
-        A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
-        if A is None:
-            self._counts[3] += 1
-            return Correction(False, "invalid", math.nan, len(y), NO_ID)
-        b, Hx, Hb, Ri = init
-        Gx = -A @ Hb.T @ Ri @ Hx
-        tentative, confirmed, entry = tentative_sighting(s.tentative, s.messages, b, Gx @ s.pxx @ Gx.T + A,
-                                                         where=(s.messages, n))
-        self._s = s._replace(tentative=tentative)
-        if not confirmed:
+    def _promote(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list,
+                 entry: Optional[tuple]) -> Correction:
+        """A reading left in the tentative list (``entry`` None), or the one that confirmed ``entry``: the new
+        landmark from it, created again at its first sighting by the Timeline (``relabels``)."""
+        if entry is None:
             self._counts[5] += 1
             return Correction(False, "tentative", math.nan, len(y), NO_ID)
         lid = max([AUTO_ID_START - 1, *self._promoted] + ids + list(self._s.ids)) + 1
         c = self._augment(model, y, R, lid, landmark_map)
         if c.reason == "added":
-            self._promoted[lid] = s.messages
-            self._probation(lid, s.messages)
+            self._promoted[lid] = self._s.messages
+            self._probation(lid, self._s.messages)
             self.relabels.append((lid, entry[4][:1]))  # its first sighting: the later ones go to JCBB again
         return c
 
@@ -397,7 +379,7 @@ class MappingFilter:
             self._counts[1] += 1
             return Correction(False, "map_full", math.nan, m, lid)
         s = self._s
-        init = _initial_landmark(model, y, R, s.x, self.dim)
+        init = initial_landmark(model, y, R, s.x, self.dim)
         A = None if init is None else inverse_pd(init[2].T @ init[3] @ init[2])
         if A is None:
             self._counts[3] += 1
@@ -424,28 +406,6 @@ class MappingFilter:
         return Correction(False, "added", math.nan, m, lid)
 
 
-def _initial_landmark(model: Any, y: np.ndarray, R: np.ndarray, X: LieGroup, dim: int) -> Optional[tuple]:
-    """(b, H_x, H_b, R⁻¹) at the refined inverse observation of ``y`` from pose X, or None when it fails."""
-    S = getattr(model, "extrinsic", None)
-    Y = X if S is None else X @ S
-    q = _sensor_point(model, y)
-    if q.shape != (dim,) or not np.isfinite(q).all():
-        return None
-    b = Y.act(q)
-    Ri = inverse_pd(R)
-    if Ri is None:
-        return None
-    for _ in range(_GN_ITERATIONS):  # exact after one step for the Cartesian model; refines the others
-        y_pred, Hx = model.predict(X, b)
-        Hb = landmark_jacobian(X, Hx)
-        A = inverse_pd(Hb.T @ Ri @ Hb)
-        if A is None:
-            return None
-        b = b + A @ Hb.T @ Ri @ model.innovation(y, y_pred)
-    y_pred, Hx = model.predict(X, b)
-    if not (np.isfinite(b).all() and np.isfinite(Hx).all()):
-        return None
-    return b, Hx, landmark_jacobian(X, Hx), Ri
 
 
 def _expire(s: MappingState, D: int, d: int) -> tuple[MappingState, int]:
