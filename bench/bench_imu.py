@@ -16,7 +16,12 @@ ratio alike; each round is 1000 calls):
   the lean step with dt different on every message (real stamps jitter), as info;
 * our own decoder of the same bytes (``decode_imu_cdr``), as info;
 * the planar ``gyro_odometry`` step (one reading with the latest wheel speed and its covariance), lean
-  (:class:`~lie_estimation.filter.fast_imu.FastGyroOdometryESKF`) and generic, as info (restore subtracted alike).
+  (:class:`~lie_estimation.filter.fast_imu.FastGyroOdometryESKF`) and generic, as info (restore subtracted alike);
+* ``batch_n``: the replay's batched prediction (``FastImuESKF.predict_batch``, filter/imu_batch.py) of a run of n
+  readings, per reading (restore subtracted, divided by n): what one IMU message costs in ``localisation replay``,
+  which predicts the readings between two landmark messages together. n = 20 is a 200 Hz IMU with landmarks at
+  10 Hz, 50 a 1 kHz IMU at 20 Hz, 256 the replay's cap (sparse landmarks). The node predicts each message as it
+  arrives (the lean step above), because it publishes a pose per message.
 
 Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_imu.py``.
 """
@@ -111,7 +116,12 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         "gyro_generic": gyro_step(False),
         "gyro_generic_restore": gyro_step(False, False),
     }, number, rounds)
-    return {
+    # the batches, interleaved with deserialisations of as many messages, each timed call about 1000 readings
+    many = _best({"deserialise": lambda: [store.deserialize_cdr(data, IMU) for _ in range(1000)],
+                  **{f"batch_{n}": _batch(lean, reading, n) for n in BATCHES}}, 1, rounds)
+    batches = {f"predict_batch_{n}_us": (many[f"batch_{n}"] / BATCH_CALLS[n] - best["restore"]) / n * 1e6
+               for n in BATCHES}
+    return {**batches, "deserialise_imu_batch_round_us": many["deserialise"] / 1000 * 1e6,
         "deserialise_imu_us": best["deserialise"] * 1e6,
         "predict_us": (best["predict"] - best["restore"]) * 1e6,
         "predict_generic_us": (best["predict_generic"] - best["restore_generic"]) * 1e6,
@@ -122,6 +132,26 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
         "gyro_odometry_generic_us": (best["gyro_generic"] - best["gyro_generic_restore"]) * 1e6,
         "lean_filter": type(lean).__name__, "generic_filter": type(generic).__name__,
     }
+
+
+BATCHES = (20, 50, 256)
+BATCH_CALLS = {n: max(1, 1000 // n) for n in BATCHES}
+"""Batches per timed call: about as many readings per call as the single-step rows' NUMBER."""
+
+
+def _batch(flt: Any, reading: np.ndarray, n: int) -> Callable[[], None]:
+    """``BATCH_CALLS[n]`` batched predictions of n readings (each from the same state), as one timed call."""
+    s0 = flt.save_state()
+    rng = np.random.default_rng(n)
+    readings = [reading + 1e-3 * rng.standard_normal(6) for _ in range(n)]  # a moving IMU, not one reading again
+    covs, dts = [None] * n, [0.005] * n
+    calls = range(BATCH_CALLS[n])
+
+    def go() -> None:
+        for _ in calls:
+            flt.restore_state(s0)
+            flt.predict_batch(readings, covs, dts)
+    return go
 
 
 def _fmt_row(cells: list) -> str:
@@ -138,10 +168,13 @@ def run(*, write_json: bool = True, quiet: bool = False) -> dict:
                                 ("  lean, with the message's covariance", "predict_message_covariance_us", None),
                                 ("  lean, dt different every message", "predict_dt_changing_us", None),
                                 ("  our decode_imu_cdr of the same bytes", "decode_imu_ours_us", None),
+                                *((f"  batched in replay, runs of {n}, per reading", f"predict_batch_{n}_us", None)
+                                  for n in BATCHES),
                                 ("gyro_odometry step, lean (us)", "gyro_odometry_us", None),
                                 ("  generic step (fast=False)", "gyro_odometry_generic_us", None)):
-        ratio = c[key] / peer
-        rows.append({"metric": metric, "ours": c[key], "peer": peer, "ratio": ratio,
+        p = c["deserialise_imu_batch_round_us"] if key.startswith("predict_batch") else peer  # its own round's
+        ratio = c[key] / p
+        rows.append({"metric": metric, "ours": c[key], "peer": p, "ratio": ratio,
                      "target": "info" if target is None else f"<= {target}",
                      "met": None if target is None else ratio <= target})
     result: dict = {"load_average": os.getloadavg()[0], "costs": c, "rows": rows}

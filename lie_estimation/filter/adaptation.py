@@ -48,6 +48,7 @@ from typing import Any, Optional
 import numpy as np
 
 from ..sensors.cartesian import CartesianLandmarkModel
+from .eskf import ESKF
 from .process import BodyTwistModel
 from .whiteness import WhitenessMonitor
 
@@ -233,6 +234,15 @@ class NoiseAdaptationMixin:
                     self._scaled_cov = (cov, q, scaled)
                 cov = scaled
         return super().predict_twist(twist, cov, dt, noise=noise, interval=interval)  # type: ignore[misc]
+
+    def predict_batch(self, twists: Any, covs: Any, dts: Any, *, noise: str = "density",
+                      intervals: Any = None) -> list:
+        """The plain ``predict_batch`` while q is 1 (the monitor alone, or no process noise adapted yet); else the
+        readings one by one through the scaled :meth:`predict_twist`."""
+        est = self.estimator
+        if (est.q if est is not None else self._fixed[0]) == 1.0:
+            return super().predict_batch(twists, covs, dts, noise=noise, intervals=intervals)  # type: ignore[misc]
+        return ESKF.predict_batch(self, twists, covs, dts, noise=noise, intervals=intervals)  # type: ignore[arg-type]
 
     def correct_landmarks(self, ids: Any, points: Any, covs: Any, landmark_map: Any, *,
                           model: Any = None) -> list:

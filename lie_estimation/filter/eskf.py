@@ -294,6 +294,21 @@ class ESKF:
         inc = self.process_model.increment(self.X, twist, cov, dt, noise=noise, interval=interval)
         return self.predict(inc.u, inc.W, du_dx=inc.du_dx)
 
+    batch_predictions = False
+    """Whether :meth:`predict_batch` is faster than its readings one by one (a Timeline then holds them for it)."""
+
+    def predict_batch(self, twists: Sequence, covs: Sequence, dts: Sequence, *, noise: str = "density",
+                      intervals: Optional[Sequence] = None) -> list[FilterState]:
+        """:meth:`predict_twist` with each (twist, cov, dt[, interval]) in turn; returns the snapshot after each.
+
+        Here one by one; an implementation whose steps share work (:attr:`batch_predictions`) overrides it."""
+        out = []
+        for k in range(len(dts)):
+            self.predict_twist(twists[k], covs[k], dts[k], noise=noise,
+                               interval=None if intervals is None else intervals[k])
+            out.append(self.save_state())
+        return out
+
     # --- correction ----------------------------------------------------------------------------------------------
     def _gate(self, m: int) -> float:
         g = self._gates.get(m)

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -52,6 +52,7 @@ from ..lie.se23 import SE23
 from ..lie.so3 import half_angle, jacobian_terms, quaternion_product, rotate, rotation_matrix
 from .eskf import ESKF, FilterState
 from .imu import GyroOdometryModel, ImuModel
+from .imu_batch import propagate
 from .linalg import isfinite, psd, psd3, readonly, sym3
 from .process import noise_scale
 
@@ -62,6 +63,10 @@ IMU_STATE = Bundle.of(SE23, Rn.of(3), Rn.of(3))
 GYRO_STATE = Bundle.of(SE2, Rn.of(1))
 """The class of the ``gyro_odometry`` model's state (:func:`~lie_estimation.filter.imu.gyro_odometry_state`)."""
 _se2_rplus_jacobians = _se2._rplus_jacobians
+
+MIN_BATCH = 40
+"""The fewest readings :meth:`FastImuESKF.predict_batch` computes together: below, the lean step one by one is
+faster (`bench/bench_imu.py` measures both: the batch has a fixed cost of about 60 numpy calls)."""
 
 _V27 = struct.Struct("<27d")
 _V45 = struct.Struct("<45d")
@@ -328,16 +333,56 @@ class FastImuESKF(ESKF):
             _V45.pack_into(self._v, 0, d0, d1, d2, d3, d4, d5, d6, d7, d8, *c,
                            *_extrinsic_blocks(model, (d0, d1, d2, d3, d4, d5, d6, d7, d8), J, (w0, w1, w2)))
         if self._L_dt is not None:
-            np.dot(self._L_dt, self._v, out=self._A_top)
+            self._L_dt.dot(self._v, out=self._A_top)  # the method: no dispatch wrapper, the same BLAS call
         else:  # dt changed (real stamps jitter): the constant map, then the powers
-            np.multiply(np.dot(self._L, self._v, out=self._A_top), self._dt_powers, out=self._A_top)
+            np.multiply(self._L.dot(self._v, out=self._A_top), self._dt_powers, out=self._A_top)
         self._P_block[...] = self._P  # blockdiag(P, N): P into its place
-        self._P = np.dot(self._A, self._Paug, out=self._M).dot(self._At)
+        self._P = self._A.dot(self._Paug, out=self._M).dot(self._At)
         self._Ps = None
         self._x = x
         self._X = None
         self.stats.predictions += 1
         return True
+
+    batch_predictions = True
+
+    def predict_batch(self, twists: Sequence, covs: Sequence, dts: Sequence, *, noise: str = "density",
+                      intervals: Optional[Sequence] = None) -> list[FilterState]:
+        """:meth:`ESKF.predict_batch <lie_estimation.filter.eskf.ESKF.predict_batch>`: the readings' steps computed
+        together (:mod:`lie_estimation.filter.imu_batch`), the numbers of :meth:`predict_twist` to rounding.
+
+        Together when the run is the common case: at least :data:`MIN_BATCH` finite readings with dt > 0, one
+        covariance for all (the same array, or the same bytes: the model's densities, or a message's that does not
+        change) and no IMU extrinsic. Otherwise, and for what a step would refuse, one by one."""
+        model = self.process_model
+        n = len(dts)
+        if n < MIN_BATCH or type(model) is not ImuModel or model._R_bi_t is not None:
+            return super().predict_batch(twists, covs, dts, noise=noise, intervals=intervals)
+        c0 = covs[0]
+        C = None if c0 is None else np.asarray(c0, dtype=np.float64)
+        ck = None if C is None else C.tobytes()
+        for c in covs:
+            if c is not c0 and (c is None or C is None or np.asarray(c, dtype=np.float64).tobytes() != ck):
+                return super().predict_batch(twists, covs, dts, noise=noise, intervals=intervals)
+        R = np.array(twists, dtype=np.float64).reshape(n, 6)
+        dt = np.array(dts, dtype=np.float64)
+        if not (np.isfinite(R).all() and np.isfinite(dt).all() and (dt > 0.0).all()):
+            return super().predict_batch(twists, covs, dts, noise=noise, intervals=intervals)
+        key = (ck, float(dt[-1]), noise, model)  # the lean step's noise block, left as for the last reading
+        if key != self._noise_key:
+            self._noise_ok = self._noise(model, C, ck, key[1], noise)
+            self._noise_key = key
+        if not self._noise_ok:
+            return super().predict_batch(twists, covs, dts, noise=noise, intervals=intervals)
+        xs, Ps = propagate(self._x, self._P, R, dt, model._g, self._S, self._walk,
+                           noise != "sample" or self._S_density)
+        Ps.setflags(write=False)
+        stats = self.stats
+        first, rest = stats.predictions, stats.as_tuple()[1:]
+        out = [FilterState(x, (Ps[k], None), (first + k + 1,) + rest) for k, x in enumerate(xs)]
+        stats.predictions += n
+        self._x, self._P, self._Ps, self._X = xs[-1], Ps[-1], None, None
+        return out
 
 
 class FastGyroOdometryESKF(ESKF):

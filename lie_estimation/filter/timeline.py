@@ -23,6 +23,11 @@ Rules (``docs/eskf.md`` explains them with examples):
 * Processing is deterministic: the same sequence of events gives the same estimates, bit for bit, whether they
   are passed to :meth:`Timeline.feed` at once or to :meth:`Timeline.add` one at a time; a late event within the
   lag leaves the filter exactly where the same events in stamp order would have.
+* With ``batch`` = n > 0 (offline replay, for a filter whose ``batch_predictions`` say it pays), odometry is held
+  until a landmark reading follows it, n messages are held, or :meth:`Timeline.flush`; the held run is predicted
+  by one ``ESKF.predict_batch`` call and its estimates are emitted then, in order. The estimates are those of the
+  messages one by one to rounding (the filter's batch is not bit for bit its steps); the rules above hold as they
+  are, except that a run's estimates come later. A live node keeps ``batch`` 0: it publishes per message.
 """
 
 from __future__ import annotations
@@ -156,6 +161,8 @@ class Timeline:
         Whether odometry older than the lag resets the filter (a backwards clock jump) or is dropped.
     landmark_model:
         Measurement model for ``correct_landmarks`` (default the filter's).
+    batch:
+        Odometry messages held for one batched prediction (module docstring); 0, the default, predicts each at once.
     """
 
     def __init__(
@@ -168,7 +175,11 @@ class Timeline:
         callback: Optional[Callable[[Estimate], None]] = None,
         reset_on_jump: bool = True,
         landmark_model: Any = None,
+        batch: int = 0,
     ) -> None:
+        if isinstance(batch, bool) or not isinstance(batch, (int, np.integer)) or batch < 0:
+            raise ValueError(f"batch must be an integer >= 0 (odometry messages held), got {batch!r}")
+        self.batch = int(batch)
         lag = float(lag)
         if not lag >= 0.0 or not math.isfinite(lag):
             raise ValueError(f"lag must be finite and >= 0 seconds, got {lag!r}")
@@ -208,7 +219,7 @@ class Timeline:
     @property
     def pending(self) -> int:
         """Landmark readings received but waiting for the odometry that covers them."""
-        return len(self._log) - self._done
+        return sum(e.key[1] == _LANDMARKS for e in self._log[self._done:])
 
     @property
     def history(self) -> int:
@@ -242,7 +253,7 @@ class Timeline:
             stamp = int(stamp)
         if isinstance(event, OdometryEvent):
             self.stats.odometry += 1
-            if not self._odometry_ok(event):
+            if not _odometry_ok(event, self.eskf.dof):
                 self.stats.invalid_odometry += 1
                 return []
             rank = _ODOM
@@ -303,20 +314,6 @@ class Timeline:
         self._start()
 
     # --- processing ----------------------------------------------------------------------------------------------
-    def _odometry_ok(self, event: OdometryEvent) -> bool:
-        """Shapes are checked (ValueError); non-finite values make the message invalid (False)."""
-        t, c = event.twist, event.covariance
-        t = (t if type(t) is np.ndarray else np.asarray(t, dtype=np.float64)).ravel().tolist()
-        c = (c if type(c) is np.ndarray else np.asarray(c, dtype=np.float64)).ravel().tolist()
-        n = self.eskf.dof
-        if len(t) not in (6, n) or len(c) not in (36, n * n):
-            raise ValueError(
-                f"odometry needs a twist of 6 (ROS) or {n} entries and a covariance of 36 or {n * n}, got "
-                f"{len(t)} and {len(c)}"
-            )
-        # NaN or Inf anywhere makes the sum non-finite (so would values near 1e308, equally unusable)
-        return math.isfinite(sum(t)) and math.isfinite(sum(c))
-
     def _check_landmarks(self, event: LandmarkEvent) -> None:
         """Reject malformed readings at the door, so that processing (perhaps much later) cannot fail."""
         if self.landmark_map is None:
@@ -358,6 +355,10 @@ class Timeline:
             ev = entry.event
             stamp = entry.key[0]
             t, t_odom, twist, cov = self._clock
+            if entry.key[1] == _ODOM and self.batch:
+                if not _run_batch(self, out, force):
+                    return  # more odometry may follow: held for one batch
+                continue
             if entry.key[1] == _ODOM:
                 if t_odom is not None:
                     self._predict(ev.twist, ev.covariance, t, stamp, stamp - t_odom)
@@ -381,15 +382,7 @@ class Timeline:
                                            model=self.landmark_model)
                 )
                 kind = "landmarks"
-            state = eskf.save_state()
-            entry.state = (state, self._clock)
-            est = Estimate(stamp, kind, state, eskf, entry.emitted, corrections)
-            est.event_key = entry.key
-            entry.emitted = True
-            self._done += 1
-            out.append(est)
-            if self.callback is not None:
-                self.callback(est)
+            _emit(self, entry, eskf.save_state(), kind, corrections, out)
             if kind == "landmarks" and getattr(eskf, "relabels", None):
                 self._relabel(eskf.relabels)
 
@@ -437,3 +430,68 @@ class Timeline:
         del log_[:c]
         del self._keys[:c]
         self._done -= c
+
+
+def _odometry_ok(event: OdometryEvent, n: int) -> bool:
+    """Shapes are checked (ValueError); non-finite values make the message invalid (False)."""
+    t, c = event.twist, event.covariance
+    t = (t if type(t) is np.ndarray else np.asarray(t, dtype=np.float64)).ravel().tolist()
+    c = (c if type(c) is np.ndarray else np.asarray(c, dtype=np.float64)).ravel().tolist()
+    if len(t) not in (6, n) or len(c) not in (36, n * n):
+        raise ValueError(
+            f"odometry needs a twist of 6 (ROS) or {n} entries and a covariance of 36 or {n * n}, got "
+            f"{len(t)} and {len(c)}"
+        )
+    # NaN or Inf anywhere makes the sum non-finite (so would values near 1e308, equally unusable)
+    return math.isfinite(sum(t)) and math.isfinite(sum(c))
+
+
+def _emit(tl: Timeline, entry: _Entry, state: Any, kind: str, corrections: tuple, out: list) -> None:
+    """The entry at ``_done`` is processed: store its state, emit its estimate."""
+    entry.state = (state, tl._clock)
+    est = Estimate(entry.key[0], kind, state, tl.eskf, entry.emitted, corrections)
+    est.event_key = entry.key
+    entry.emitted = True
+    tl._done += 1
+    out.append(est)
+    if tl.callback is not None:
+        tl.callback(est)
+
+
+def _run_batch(tl: Timeline, out: list, force: bool) -> bool:
+    """``batch``: process the run of odometry entries from ``_done`` (up to the next landmark reading), each stretch
+    of it that predicts with one ``ESKF.predict_batch`` call; the first after a (re)start only sets the clock, and
+    one at the filter's own time predicts nothing (the rules of ``_run``). False: held (the run reaches the end of
+    the log, is shorter than ``batch`` and ``force`` is off)."""
+    log_, i = tl._log, tl._done
+    j = i + 1
+    while j < len(log_) and log_[j].key[1] == _ODOM:
+        j += 1
+    if j == len(log_) and not force and j - i < tl.batch:
+        return False
+    run: list = []
+    t, t_odom = tl._clock.t, tl._clock.t_odom
+    for entry in log_[i:j]:
+        s = entry.key[0]
+        if t_odom is not None and s > t:
+            run.append((entry, s - t, s - t_odom))
+        else:
+            _predict_run(tl, run, out)
+            run = []
+            tl._clock = _Clock(s, s, entry.event.twist, entry.event.covariance)
+            _emit(tl, entry, tl.eskf.save_state(), "odometry", (), out)
+        t = t_odom = s
+    _predict_run(tl, run, out)
+    return True
+
+
+def _predict_run(tl: Timeline, run: list, out: list) -> None:
+    """[(entry, dt_ns, interval_ns), ...]: one ``predict_batch``, then each entry's state and estimate in order."""
+    if not run:
+        return
+    events = [r[0].event for r in run]
+    states = tl.eskf.predict_batch([e.twist for e in events], [e.covariance for e in events],
+                                   [r[1] * 1e-9 for r in run], noise=tl.noise, intervals=[r[2] * 1e-9 for r in run])
+    for (entry, _, _), e, state in zip(run, events, states):
+        tl._clock = _Clock(entry.key[0], entry.key[0], e.twist, e.covariance)
+        _emit(tl, entry, state, "odometry", (), out)

@@ -48,6 +48,10 @@ __all__ = [
     "bag_landmark_dimension", "cloud_dimension",
 ]
 
+REPLAY_BATCH = 256
+"""Odometry (IMU) messages the replay's Timeline holds for one batched prediction, for a filter that batches
+(``ESKF.batch_predictions``: the ``imu`` model's; filter/imu_batch.py). The node predicts each message at once."""
+
 Progress = Optional[Callable[[str, float], None]]
 """Called as progress(stage, fraction done) now and then, for a progress bar."""
 
@@ -420,6 +424,8 @@ def replay(
     timeline = (make_auto_filter(group, params, landmark_map, model) if auto
                 else make_filter(group, params, landmark_map, X0, P0, model=model, imu_alignment=alignment,
                                  monitor=True))
+    if type(timeline) is Timeline and getattr(timeline.eskf, "batch_predictions", False):  # offline: IMU runs together
+        timeline.batch = REPLAY_BATCH
     run = run_filter(bag.events, timeline, progress)
     start_line, start_info = describe_start(start, timeline, bag.events[0].stamp_ns if bag.events else None)
     notes += [start_line] + ([start_note] if start_note else [])
