@@ -83,7 +83,7 @@ localisation:
     input_queue_depth: 100
     landmarks_queue_depth: 1000        # the landmark readings that can wait through a stall (10 s at 100 Hz)
     coalesce_odometry_after: 20        # more odometry waiting than this (behind): merge runs into one prediction; 0 = never
-    max_future_stamp: 1.0              # s: inputs stamped further ahead of the node's clock are rejected; 0 = no check
+    max_future_stamp: 1.0              # s: inputs stamped further ahead of the clock and the newest input are rejected; 0 = no check
 
     # --- outputs --------------------------------------------------------------------------------------------
     publish_rate: 0.0                  # Hz; 0 = publish on every update, > 0 = timer, predicted to the current time

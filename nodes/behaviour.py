@@ -199,6 +199,7 @@ class Localisation(InputHandling, Publishing, MapPublishing, LiveMapping, Diagno
         self.enabled = bool(cfg.enabled)
         self._period = float(cfg.log_throttle_period)
         self._max_future_ns = int(round(cfg.max_future_stamp * 1e9))
+        self._newest_stamp_ns = self._clock_seen_ns = 0  # the future-stamp check's references (inputs.py)
         clock = self.node.get_clock()
         handle = getattr(clock, "handle", None)
         # rclpy's Clock.now() builds a Time object (~6 µs); the handle's reading is the same number, 4x cheaper

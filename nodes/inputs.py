@@ -84,13 +84,28 @@ class InputHandling:
             "(This warning is given once; /diagnostics counts rejected.no_covariance.)")
 
     def _check_stamp(self, stamp_ns: int) -> None:
+        """A stamp must be positive and, with ``max_future_stamp``, not further than that after both the node's
+        clock and the newest stamp that passed this check.
+
+        Why both: with use_sim_time the clock moves only when the /clock callback runs, and a drain of the
+        waiting inputs (``_on_input``) takes messages published after the last /clock it saw. A node behind a
+        bag played fast (1 s of bag time is 50 ms at 20x) would reject sound inputs as from the future, and lose
+        the motion of the odometry it drops. A stamp far ahead of everything seen is still rejected. Clock
+        jumping back (a bag played again) forgets the newest stamp."""
         if stamp_ns <= 0:
             raise MessageError("bad_stamp", f"stamp {stamp_ns} ns is zero or negative")
         if self._max_future_ns:
             now = self._now_ns()
-            if now > 0 and stamp_ns > now + self._max_future_ns:
+            if now < self._clock_seen_ns:
+                self._newest_stamp_ns = 0
+            self._clock_seen_ns = now
+            ref = max(now, self._newest_stamp_ns)
+            if now > 0 and stamp_ns > ref + self._max_future_ns:
                 raise MessageError(
-                    "future_stamp", f"stamped {(stamp_ns - now) * 1e-9:.3f} s after the node's clock")
+                    "future_stamp", f"stamped {(stamp_ns - now) * 1e-9:.3f} s after the node's clock"
+                    + (f" and {(stamp_ns - ref) * 1e-9:.3f} s after the newest input" if ref > now else ""))
+            if stamp_ns > self._newest_stamp_ns:
+                self._newest_stamp_ns = stamp_ns
 
     def _on_input(self, what: str, data: bytes) -> None:
         """The callback of both sensor subscriptions: this message, then every message waiting on the odometry

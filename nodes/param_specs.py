@@ -162,7 +162,8 @@ PARAMETERS: tuple[Spec, ...] = (
          "diagnostics go WARN when the position standard deviation exceeds this (m); 0 disables",
          low=0.0, high=1e9),
     Spec("max_future_stamp", 1.0, "double",
-         "reject inputs stamped more than this many seconds after the node's clock; 0 disables the check",
+         "reject inputs stamped more than this many seconds after both the node's clock and the newest input "
+         "(a sim clock lags the inputs of a fast bag); 0 disables the check",
          low=0.0, high=1e9),
     Spec("marker_scale", 0.3, "double", "diameter (m) of the landmark spheres in ~/landmark_markers",
          low=0.0, high=1000.0),

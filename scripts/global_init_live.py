@@ -66,6 +66,12 @@ def main(argv=None) -> int:
                 return time.monotonic() - last[1] > 3.0
             wait_until(quiet, 120, what="the node to finish")
             raw = poses.poses()
+            latest = diags.latest("localisation")
+            keep = ("odometry", "landmark", "too_late", "coalesced", "dropped", "lost", "queue", "accepted", "gated",
+                    "relocalisations", "status")
+            last_diagnostics = None if latest is None else {
+                "level": latest[1], "message": latest[2],
+                **{k: v for k, v in latest[3].items() if any(w in k for w in keep)}}
         finally:
             stop_process(node)
             err = read_log(node)[1]
@@ -77,7 +83,8 @@ def main(argv=None) -> int:
            "offline_auto_ate_m": off.report.ate_position, "ratio": rep.ate_position / off.report.ate_position,
            "offline_commit_s": off.start.get("commit_time_s"),
            "live_first_pose_s": (int(live.stamps[0]) - int(off.bag.events[0].stamp_ns)) * 1e-9,
-           "node_log_commit": commit_line}
+           "node_log_commit": commit_line, "node_diagnostics": last_diagnostics,
+           "node_warnings": [ln for ln in err.splitlines() if "WARN" in ln or "ERROR" in ln][:20]}
     print(json.dumps(out))
     return 0
 

@@ -660,6 +660,25 @@ def test_publish_rate_predicts_to_now_without_touching_the_filter(harness):
     assert all(M.stamp_to_ns(p.header.stamp) <= t_latest + 500_000_000 for p in h.poses[n:])
 
 
+def test_a_lagging_sim_clock_does_not_reject_inputs_in_sequence(harness):
+    """With use_sim_time the clock lags the inputs of a bag played fast (it moves only when /clock is taken): inputs
+    that follow each other are accepted even when the newest is seconds past the clock; one far ahead of the clock
+    and of every input is still rejected, and the clock jumping back forgets the newest input."""
+    h = harness(initial_pose=[0.0, 0.0, 0.0], max_future_stamp=1.0, use_sim_time=True, log_throttle_period=60.0)
+    t0 = 1_700_000_000 * SEC
+    h.pubs["clock"].publish(Clock(clock=M.time_message(t0, types=TYPES)))
+    h.spin_until(lambda: h.node.get_clock().now().nanoseconds == t0, "the sim clock")
+    for k in range(31):  # 3 s of odometry at 10 Hz, the clock left at t0
+        h.send("odometry", odom_msg(t0 + k * 100_000_000))
+    assert h.loc.rejections["future_stamp"] == 0 and h.loc.timeline.time_ns == t0 + 3 * SEC
+    h.send("odometry", odom_msg(t0 + 100 * SEC))  # far ahead of the clock and of the newest input
+    assert h.loc.rejections["future_stamp"] == 1
+    h.pubs["clock"].publish(Clock(clock=M.time_message(t0 - 10 * SEC, types=TYPES)))  # the bag again
+    h.spin_until(lambda: h.node.get_clock().now().nanoseconds == t0 - 10 * SEC, "the clock to jump back")
+    h.send("odometry", odom_msg(t0 + 2 * SEC))  # past the new clock by 12 s: the old newest input no longer counts
+    assert h.loc.rejections["future_stamp"] == 2
+
+
 # ----------------------------------------------------------------------------------------------------------------
 # Robustness and diagnostics
 # ----------------------------------------------------------------------------------------------------------------
