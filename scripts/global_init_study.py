@@ -126,6 +126,15 @@ def sim_case(tmp: Path, group: str, seed: int, duration: float, **sensor) -> dic
         out["ate_oracle_same_span"] = ate_from(oracle_from(kbag, kmp, ReplayParams(mode=group), t_k), kgt, t_r)
         out["kidnap_ate_ratio"] = out["ate_after_recovery"] / out["ate_oracle_same_span"]
         out["kidnap_ate_ratio_vs_clean_run"] = out["ate_after_recovery"] / out["ate_clean_same_span"]
+        # an un-kidnapped run on the kidnapped run's path: the whole path moved by the kidnap's move (no jump),
+        # started from its ground truth; after the kidnap time it is the kidnapped run's path, landmarks and all
+        msim = simulate(cfg, dataclasses.replace(kid, whole_path=True))
+        mbag, mmp = tmp / f"m{group}{seed}", tmp / f"m{group}{seed}.yaml"
+        msim.write_bag(mbag, overwrite=True)
+        msim.write_map(mmp, overwrite=True)
+        _, mest, mgt = run_bag(mbag, mmp, ReplayParams(mode=group, initial_pose="ground_truth"))
+        out["ate_moved_clean_same_span"] = ate_from(mest, mgt, t_r)
+        out["kidnap_ate_ratio_vs_moved_clean_run"] = out["ate_after_recovery"] / out["ate_moved_clean_same_span"]
     return out
 
 
@@ -165,6 +174,10 @@ def summary(rows: list, group: str) -> dict:
         "max_kidnap_ate_ratio": max((r["kidnap_ate_ratio"] for r in krec), default=None),
         "median_kidnap_ate_ratio": float(np.median([r["kidnap_ate_ratio"] for r in krec])) if krec else None,
         "max_kidnap_ate_ratio_vs_clean_run": max((r["kidnap_ate_ratio_vs_clean_run"] for r in krec), default=None),
+        "max_kidnap_ate_ratio_vs_moved_clean_run": max((r["kidnap_ate_ratio_vs_moved_clean_run"] for r in krec),
+                                                       default=None),
+        "median_kidnap_ate_ratio_vs_moved_clean_run": float(np.median([r["kidnap_ate_ratio_vs_moved_clean_run"]
+                                                                       for r in krec])) if krec else None,
         "max_auto_replay_s": max(r["auto_replay_s"] for r in rs),
     }
 

@@ -185,6 +185,13 @@ def test_kidnap_detected_and_recovered(tmp_path):
     err = sim.truth[j].rminus(est.poses[i])
     assert np.linalg.norm(err[:2]) < 0.5 and abs(err[2]) < 0.2
     assert isinstance(make_auto_filter(SE2, FilterParams(), _map(SE2), "cartesian"), AutoStartTimeline)
+    # the baseline of the study: the whole path moved by the same kidnap, no jump; the kidnapped path after 5 s
+    moved = simulate(cfg, Kidnap(5.0, (2.0, -1.0, 1.5), whole_path=True))
+    np.testing.assert_array_equal(moved.twists, clean.twists)
+    np.testing.assert_allclose(moved.truth[k:].params, sim.truth[k:].params, atol=1e-12)
+    assert np.linalg.norm(moved.truth[0].params[:2] - clean.truth[0].params[:2]) > 1.0
+    steps = lambda s: s.truth[:-1].between(s.truth[1:]).params  # noqa: E731
+    np.testing.assert_allclose(steps(moved), steps(clean), atol=1e-9)  # no jump anywhere
 
 
 def test_smoothing_with_auto_start_needs_no_pose(tmp_path):

@@ -24,10 +24,15 @@ __all__ = ["Kidnap", "kidnap_truth"]
 @dataclasses.dataclass(frozen=True)
 class Kidnap:
     """At ``time`` seconds after the start the true pose jumps by ``jump`` = (dx, dy, dθ): the position moved by
-    (dx, dy) in the map frame [m], the attitude turned by dθ about the map's z axis [rad]."""
+    (dx, dy) in the map frame [m], the attitude turned by dθ about the map's z axis [rad].
+
+    ``whole_path``: the same move applied to the whole path instead, so there is no jump: the un-kidnapped run that
+    drives, after ``time``, exactly the kidnapped run's path (the same landmarks in view), a baseline for the ATE
+    after a recovery."""
 
     time: float
     jump: tuple = (2.0, -1.5, 1.0)
+    whole_path: bool = False
 
     def validated(self, duration: float) -> "Kidnap":
         """Itself, or ValueError naming the bad field."""
@@ -42,7 +47,8 @@ def kidnap_truth(G: type, truth: Any, t: np.ndarray, kidnap: Kidnap) -> Any:
     """The true poses ``truth`` (a batch at times ``t`` [s from the start]) with the kidnap applied: K·X_k from the
     first tick at or after ``kidnap.time`` on, K the ``kidnap.jump`` (dx, dy, dθ) at the pose of that tick: the
     position moved by (dx, dy) and the attitude turned by dθ about the map's z axis. A left product keeps every relative
-    motion, so odometry computed from the un-kidnapped poses does not show the jump."""
+    motion, so odometry computed from the un-kidnapped poses does not show the jump. With ``whole_path``, K·X_k for
+    every k (the same K)."""
     kk = int(np.searchsorted(t, kidnap.time - 1e-12))
     dx, dy, dth = (float(v) for v in kidnap.jump)
     c, s = _P.cos_sin(dth)
@@ -53,5 +59,6 @@ def kidnap_truth(G: type, truth: Any, t: np.ndarray, kidnap: Kidnap) -> Any:
     M[:G.dim, :G.dim], M[:G.dim, G.dim] = Rz, p0 + d - Rz @ p0
     K = G.from_matrix(M)
     params = truth.params.copy()
-    params[kk:] = (K @ truth[kk:]).params
+    first = 0 if kidnap.whole_path else kk
+    params[first:] = (K @ truth[first:]).params
     return G(params)
