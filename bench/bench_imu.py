@@ -19,9 +19,10 @@ ratio alike; each round is 1000 calls):
   (:class:`~lie_estimation.filter.fast_imu.FastGyroOdometryESKF`) and generic, as info (restore subtracted alike);
 * ``batch_n``: the replay's batched prediction (``FastImuESKF.predict_batch``, filter/imu_batch.py) of a run of n
   readings, per reading (restore subtracted, divided by n): what one IMU message costs in ``localisation replay``,
-  which predicts the readings between two landmark messages together. n = 20 is a 200 Hz IMU with landmarks at
-  10 Hz, 50 a 1 kHz IMU at 20 Hz, 256 the replay's cap (sparse landmarks). The node predicts each message as it
-  arrives (the lean step above), because it publishes a pose per message.
+  which predicts the readings between two landmark messages together. n = 50 is a 1 kHz IMU with landmarks at
+  20 Hz (below ``MIN_BATCH`` = 100 the batch hands the readings to the lean step, as here), 128 a 200 Hz IMU with
+  landmarks every 0.64 s, 256 the replay's cap (sparse landmarks). The node predicts each message as it arrives
+  (the lean step above), because it publishes a pose per message.
 
 Called by ``bench/run.py`` through :func:`run`, or directly: ``python bench/bench_imu.py``.
 """
@@ -134,7 +135,7 @@ def _costs(rounds: int = ROUNDS, number: int = NUMBER) -> dict:
     }
 
 
-BATCHES = (20, 50, 256)
+BATCHES = (50, 128, 256)
 BATCH_CALLS = {n: max(1, 1000 // n) for n in BATCHES}
 """Batches per timed call: about as many readings per call as the single-step rows' NUMBER."""
 

@@ -72,7 +72,7 @@ def test_batch_is_the_lean_step_reading_by_reading(noise, with_cov) -> None:
 def test_what_the_batch_hands_back_to_the_step() -> None:
     """Mixed covariances, too few readings, a non-finite reading, an IMU extrinsic: one by one, bit for bit the lean
     step (and its rejections counted alike)."""
-    run, model, X0, P0 = _run(1.0)
+    run, model, X0, P0 = _run(1.5)
     n = MIN_BATCH + 10
     readings = [np.array(r) for r in run.readings[:n]]
     cases = {
@@ -115,11 +115,11 @@ def _events(run, late: bool = False) -> list:
 
 @pytest.mark.parametrize("late", [False, True], ids=["in order", "late events"])
 def test_timeline_batch_gives_the_estimates_of_one_by_one(late) -> None:
-    run, model, X0, P0 = _run(8.0, landmark_rate=2.0)  # runs of 50 readings: batched (MIN_BATCH 40)
+    run, model, X0, P0 = _run(12.0, landmark_rate=0.8)  # runs of 125 readings: batched (MIN_BATCH 100)
     lmap = LandmarkMap.from_arrays(np.arange(len(run.landmarks)), run.landmarks)
     events = _events(run, late)
     out = {}
-    for batch in (0, 45, 256):  # 45: runs cut at 45, the rest of each (5) one by one
+    for batch in (0, 110, 256):  # 110: runs cut at 110, the rest of each (15) one by one
         seen = []
         tl = Timeline(make_eskf(X0, P0, process_model=model, gate_probability=0.999), lmap, lag=0.5,
                       batch=batch, callback=seen.append)
@@ -130,8 +130,8 @@ def test_timeline_batch_gives_the_estimates_of_one_by_one(late) -> None:
         assert [id(e) for e in est] == [id(e) for e in seen]
         out[batch] = (est, tl.stats.as_dict(), tl.eskf.stats.as_dict())
     ref, ref_tl, ref_f = out[0]
-    assert ref_f["accepted"] > 50 and (ref_tl["rewinds"] > 0) == late
-    for batch in (45, 256):
+    assert ref_f["accepted"] > 40 and (ref_tl["rewinds"] > 0) == late
+    for batch in (110, 256):
         est, tl_stats, f_stats = out[batch]
         if not late:
             assert tl_stats == ref_tl and f_stats == ref_f
@@ -162,7 +162,7 @@ def test_replay_batches_the_imu_and_gets_the_same_trajectory(tmp_path, monkeypat
     from lie_estimation.pipelines.imu_bag import write_imu_bag
     from lie_estimation.pipelines.params import ReplayParams
 
-    cfg = ImuSimConfig(duration=3.0, imu_rate=200.0, landmark_rate=2.0, seed=2)  # runs of 100 readings
+    cfg = ImuSimConfig(duration=3.0, imu_rate=200.0, landmark_rate=1.0, seed=2)  # runs of 200 readings
     run = simulate_imu_3d(cfg)
     write_imu_bag(run, tmp_path / "a.mcap")
     lmap = LandmarkMap.from_arrays(np.arange(len(run.landmarks)), run.landmarks)
@@ -178,7 +178,7 @@ def test_replay_batches_the_imu_and_gets_the_same_trajectory(tmp_path, monkeypat
 
     monkeypatch.setattr(FastImuESKF, "predict_batch", spy)
     held = replay_module.replay(tmp_path / "a.mcap", lmap, params)
-    assert sum(calls) == 599 and max(calls) >= 99  # the readings between two landmark messages, together
+    assert sum(calls) == 599 and max(calls) >= 199  # the readings between two landmark messages, together
     monkeypatch.setattr(replay_module, "REPLAY_BATCH", 0)
     calls.clear()
     one = replay_module.replay(tmp_path / "a.mcap", lmap, params)

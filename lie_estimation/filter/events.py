@@ -3,11 +3,12 @@ merging of odometry runs for a consumer that cannot keep up. ``lie_estimation.fi
 
 from __future__ import annotations
 
+import math
 from typing import Any, NamedTuple, Optional, Union
 
 import numpy as np
 
-__all__ = ["OdometryEvent", "LandmarkEvent", "Event", "coalesce_odometry"]
+__all__ = ["OdometryEvent", "LandmarkEvent", "Event", "coalesce_odometry", "odometry_ok"]
 
 
 class OdometryEvent(NamedTuple):
@@ -88,3 +89,18 @@ def coalesce_odometry(events: list, t_prev: Optional[int], noise: str = "density
             out.append(e)
     close()
     return out, merged
+
+
+def odometry_ok(event: OdometryEvent, n: int) -> bool:
+    """Whether an odometry event is usable by a filter of ``n`` DoF: its shapes are checked (ValueError: a twist of 6
+    or n entries, a covariance of 36 or n²); a non-finite value makes it invalid (False)."""
+    t, c = event.twist, event.covariance
+    t = (t if type(t) is np.ndarray else np.asarray(t, dtype=np.float64)).ravel().tolist()
+    c = (c if type(c) is np.ndarray else np.asarray(c, dtype=np.float64)).ravel().tolist()
+    if len(t) not in (6, n) or len(c) not in (36, n * n):
+        raise ValueError(
+            f"odometry needs a twist of 6 (ROS) or {n} entries and a covariance of 36 or {n * n}, got "
+            f"{len(t)} and {len(c)}"
+        )
+    # NaN or Inf anywhere makes the sum non-finite (so would values near 1e308, equally unusable)
+    return math.isfinite(sum(t)) and math.isfinite(sum(c))

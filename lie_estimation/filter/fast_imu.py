@@ -64,7 +64,7 @@ GYRO_STATE = Bundle.of(SE2, Rn.of(1))
 """The class of the ``gyro_odometry`` model's state (:func:`~lie_estimation.filter.imu.gyro_odometry_state`)."""
 _se2_rplus_jacobians = _se2._rplus_jacobians
 
-MIN_BATCH = 40
+MIN_BATCH = 100
 """The fewest readings :meth:`FastImuESKF.predict_batch` computes together: below, the lean step one by one is
 faster (`bench/bench_imu.py` measures both: the batch has a fixed cost of about 60 numpy calls)."""
 

@@ -18,7 +18,7 @@ differently, and A is built block by block (ΔRᵀ by Rodrigues' formula, not fr
 lean step's row map (``test/test_imu_batch.py`` compares both over long runs with landmark updates, state and
 covariance, to 1e-12 relative). The random walk's dt is put into A (√dt on the bias rows' walk columns) so that
 the augmented covariance is the same for every reading of the run. Its cost is a fixed ~60 numpy calls per run
-plus the two products per reading: it pays from about 40 readings on (``MIN_BATCH`` in fast_imu.py).
+plus the two products per reading: it pays from about 100 readings on (``MIN_BATCH`` in fast_imu.py).
 """
 
 from __future__ import annotations

@@ -23,11 +23,9 @@ Rules (``docs/eskf.md`` explains them with examples):
 * Processing is deterministic: the same sequence of events gives the same estimates, bit for bit, whether they
   are passed to :meth:`Timeline.feed` at once or to :meth:`Timeline.add` one at a time; a late event within the
   lag leaves the filter exactly where the same events in stamp order would have.
-* With ``batch`` = n > 0 (offline replay, for a filter whose ``batch_predictions`` say it pays), odometry is held
-  until a landmark reading follows it, n messages are held, or :meth:`Timeline.flush`; the held run is predicted
-  by one ``ESKF.predict_batch`` call and its estimates are emitted then, in order. The estimates are those of the
-  messages one by one to rounding (the filter's batch is not bit for bit its steps); the rules above hold as they
-  are, except that a run's estimates come later. A live node keeps ``batch`` 0: it publishes per message.
+* With ``batch`` = n > 0 (offline replay), odometry is held until a landmark reading follows, n are held, or
+  :meth:`Timeline.flush`, then predicted by one ``ESKF.predict_batch`` and emitted in order: the estimates of one
+  by one to rounding, later (a late message among held ones needs no rewind). A live node keeps ``batch`` 0.
 """
 
 from __future__ import annotations
@@ -41,7 +39,7 @@ import numpy as np
 
 from ..lie.base import LieGroup
 from .eskf import ESKF, measurement_dim
-from .events import Event, LandmarkEvent, OdometryEvent, coalesce_odometry
+from .events import Event, LandmarkEvent, OdometryEvent, coalesce_odometry, odometry_ok
 
 __all__ = ["Timeline", "OdometryEvent", "LandmarkEvent", "Estimate", "TimelineStats", "coalesce_odometry"]
 
@@ -204,6 +202,7 @@ class Timeline:
         self._clock = _START
         self._newest: Optional[int] = None
         self._seq = 0
+        self._held = False  # entries [_done, end) are all odometry, held for a batch (_run_batch)
 
     # --- inspection ----------------------------------------------------------------------------------------------
     @property
@@ -253,7 +252,7 @@ class Timeline:
             stamp = int(stamp)
         if isinstance(event, OdometryEvent):
             self.stats.odometry += 1
-            if not _odometry_ok(event, self.eskf.dof):
+            if not odometry_ok(event, self.eskf.dof):
                 self.stats.invalid_odometry += 1
                 return []
             rank = _ODOM
@@ -281,6 +280,7 @@ class Timeline:
         i = bisect.bisect_right(self._keys, key)
         self._log.insert(i, _Entry(key, event))
         self._keys.insert(i, key)
+        self._held = self._held and rank == _ODOM
         # The first entry whose processing this event changes: itself, or for odometry every event since the
         # previous odometry, which were predicted with another twist (a later one, or the held one).
         j = i
@@ -334,6 +334,7 @@ class Timeline:
         self.eskf.restore_state(state)
         self._clock = clock
         self._done = j
+        self._held = False
 
     def _next_odometry(self, i: int) -> Optional[_Entry]:
         log_ = self._log
@@ -432,20 +433,6 @@ class Timeline:
         self._done -= c
 
 
-def _odometry_ok(event: OdometryEvent, n: int) -> bool:
-    """Shapes are checked (ValueError); non-finite values make the message invalid (False)."""
-    t, c = event.twist, event.covariance
-    t = (t if type(t) is np.ndarray else np.asarray(t, dtype=np.float64)).ravel().tolist()
-    c = (c if type(c) is np.ndarray else np.asarray(c, dtype=np.float64)).ravel().tolist()
-    if len(t) not in (6, n) or len(c) not in (36, n * n):
-        raise ValueError(
-            f"odometry needs a twist of 6 (ROS) or {n} entries and a covariance of 36 or {n * n}, got "
-            f"{len(t)} and {len(c)}"
-        )
-    # NaN or Inf anywhere makes the sum non-finite (so would values near 1e308, equally unusable)
-    return math.isfinite(sum(t)) and math.isfinite(sum(c))
-
-
 def _emit(tl: Timeline, entry: _Entry, state: Any, kind: str, corrections: tuple, out: list) -> None:
     """The entry at ``_done`` is processed: store its state, emit its estimate."""
     entry.state = (state, tl._clock)
@@ -464,10 +451,13 @@ def _run_batch(tl: Timeline, out: list, force: bool) -> bool:
     one at the filter's own time predicts nothing (the rules of ``_run``). False: held (the run reaches the end of
     the log, is shorter than ``batch`` and ``force`` is off)."""
     log_, i = tl._log, tl._done
+    if tl._held and not force and len(log_) - i < tl.batch:  # one more odometry message held: no scan
+        return False
     j = i + 1
     while j < len(log_) and log_[j].key[1] == _ODOM:
         j += 1
-    if j == len(log_) and not force and j - i < tl.batch:
+    tl._held = j == len(log_) and not force and j - i < tl.batch
+    if tl._held:
         return False
     run: list = []
     t, t_odom = tl._clock.t, tl._clock.t_odom
@@ -476,8 +466,7 @@ def _run_batch(tl: Timeline, out: list, force: bool) -> bool:
         if t_odom is not None and s > t:
             run.append((entry, s - t, s - t_odom))
         else:
-            _predict_run(tl, run, out)
-            run = []
+            run = _predict_run(tl, run, out)
             tl._clock = _Clock(s, s, entry.event.twist, entry.event.covariance)
             _emit(tl, entry, tl.eskf.save_state(), "odometry", (), out)
         t = t_odom = s
@@ -485,13 +474,15 @@ def _run_batch(tl: Timeline, out: list, force: bool) -> bool:
     return True
 
 
-def _predict_run(tl: Timeline, run: list, out: list) -> None:
-    """[(entry, dt_ns, interval_ns), ...]: one ``predict_batch``, then each entry's state and estimate in order."""
+def _predict_run(tl: Timeline, run: list, out: list) -> list:
+    """[(entry, dt_ns, interval_ns), ...]: one ``predict_batch``, then each entry's state and estimate in order;
+    returns a new empty run."""
     if not run:
-        return
+        return []
     events = [r[0].event for r in run]
     states = tl.eskf.predict_batch([e.twist for e in events], [e.covariance for e in events],
                                    [r[1] * 1e-9 for r in run], noise=tl.noise, intervals=[r[2] * 1e-9 for r in run])
     for (entry, _, _), e, state in zip(run, events, states):
         tl._clock = _Clock(entry.key[0], entry.key[0], e.twist, e.covariance)
         _emit(tl, entry, state, "odometry", (), out)
+    return []
