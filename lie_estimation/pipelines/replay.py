@@ -256,8 +256,8 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
     if issubclass(group, Bundle) and group.types[0] is SE23:  # the IMU filter: the SE3 pose of the extended pose
         group, idx = SE3, [0, 1, 2, 6, 7, 8]
         if out:
-            poses = SE3(np.stack([e.X.elements[0].params[:7] for e in out]))
-            covs = np.stack([e.P[np.ix_(idx, idx)] for e in out])
+            poses = SE3(np.stack([e.X.params[:7] for e in out]))  # the Bundle's parameters start with SE23's
+            covs = np.stack([e.P for e in out])[:, idx][:, :, idx]  # one gather for all, not one np.ix_ each
     elif issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
         group = group.types[0]
         k = group.DoF
