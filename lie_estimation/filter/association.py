@@ -23,7 +23,7 @@ import numpy as np
 from ..lie.base import LieGroup
 from .eskf import gate_threshold
 
-__all__ = ["NO_ID", "jcbb", "associate", "assign_tentative", "fuse_tentative", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "PROBATION", "confirm_provisional",
+__all__ = ["NO_ID", "jcbb", "individual", "associate", "prefer_tentative", "assign_tentative", "fuse_tentative", "CONFIRMATIONS", "TENTATIVE_TIMEOUT", "PROBATION", "confirm_provisional",
            "expired_provisional"]
 
 NO_ID = 2**32 - 1
@@ -77,14 +77,14 @@ def jcbb(individual: np.ndarray, joint: Callable[[Sequence[tuple[int, int]]], fl
 
 
 
-def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.ndarray, positions: np.ndarray,
-              columns: np.ndarray, gate_probability: Optional[float]) -> list[int]:
-    """JCBB of readings ``ys`` (k, m) with noise ``Rs`` (k, m, m) against landmarks ``positions`` (c, d) of a filter
-    with pose X and covariance P (pose first): ``columns`` (c,) the column of each landmark's block in P, or -1 for
-    a fixed (mapped) landmark. Returns per reading the index of its landmark, or -1."""
+def individual(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.ndarray, positions: np.ndarray,
+               columns: np.ndarray, gate_probability: Optional[float],
+               extra: Optional[np.ndarray] = None) -> tuple:
+    """The individual compatibility of every (reading, landmark) pair: (d² (k, c), ``inf`` outside the χ²(m)
+    gate; ln det S (k, c); innovations ν (k, c, m); H_x (c, m, D); H_b (c, m, d)), with S = H P Hᵀ + R over the
+    pose and the landmark's block (``columns``, -1 for a fixed one), plus H_b·``extra``[j]·H_bᵀ when given: a
+    landmark not in the state whose position has covariance ``extra`` (c, d, d), taken as independent of it."""
     k, c = len(ys), len(positions)
-    if not k or not c:
-        return [-1] * k
     D = X.DoF
     d = positions.shape[1]
     m = ys.shape[1]
@@ -92,7 +92,6 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
     yp, Hx = np.asarray(yp).reshape(c, m), np.asarray(Hx).reshape(c, m, D)
     R_X = X.rotation.matrix()
     Hb = -Hx[:, :, :d] @ R_X.T  # the landmark Jacobian of every built-in model (lie_estimation.filter.mapping)
-    # H over the full state, one row block per candidate, as (columns index, block) pairs
     est = columns >= 0
     Pxx = P[:D, :D]
     S0 = Hx @ Pxx @ np.swapaxes(Hx, 1, 2)  # (c, m, m)
@@ -103,7 +102,10 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
         He, Hbe = Hx[est], Hb[est]
         cross = He @ Pxb @ np.swapaxes(Hbe, 1, 2)
         S0[est] += cross + np.swapaxes(cross, 1, 2) + Hbe @ Pbb @ np.swapaxes(Hbe, 1, 2)
+    if extra is not None:
+        S0 = S0 + Hb @ extra @ np.swapaxes(Hb, 1, 2)
     ind = np.full((k, c), np.inf)
+    logdet = np.full((k, c), np.inf)
     gate1 = gate_threshold(gate_probability, m)
     nus = np.empty((k, c, m))
     for i in range(k):
@@ -114,7 +116,27 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
             d2 = np.einsum("ca,ca->c", nu, np.linalg.solve(S, nu[..., None])[..., 0])
         except np.linalg.LinAlgError:
             continue
-        ind[i] = np.where(d2 <= gate1, d2, np.inf)
+        sign, ld = np.linalg.slogdet(S)
+        ind[i] = np.where((d2 <= gate1) & (sign > 0), d2, np.inf)
+        logdet[i] = np.where(sign > 0, ld, np.inf)
+    return ind, logdet, nus, Hx, Hb
+
+
+def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.ndarray, positions: np.ndarray,
+              columns: np.ndarray, gate_probability: Optional[float], tentative: tuple = (),
+              last_seen: Optional[np.ndarray] = None) -> list[int]:
+    """JCBB of readings ``ys`` (k, m) with noise ``Rs`` (k, m, m) against landmarks ``positions`` (c, d) of a filter
+    with pose X and covariance P (pose first): ``columns`` (c,) the column of each landmark's block in P, or -1 for
+    a fixed (mapped) landmark. Returns per reading the index of its landmark, or -1. With the ``tentative`` list
+    and ``last_seen`` (c,) (the last message in which each landmark was associated, -1 never), a pairing is
+    dropped where a tentative entry explains its reading better (:func:`prefer_tentative`)."""
+    k, c = len(ys), len(positions)
+    if not k or not c:
+        return [-1] * k
+    D = X.DoF
+    d = positions.shape[1]
+    m = ys.shape[1]
+    ind, logdet, nus, Hx, Hb = individual(X, P, model, ys, Rs, positions, columns, gate_probability)
 
     def rows(j: int) -> tuple[np.ndarray, np.ndarray]:
         """The candidate's H restricted to the columns it touches, and those columns."""
@@ -139,7 +161,43 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
         except np.linalg.LinAlgError:
             return np.inf
 
-    return jcbb(ind, joint, lambda n: gate_threshold(gate_probability, m * n))
+    pairing = jcbb(ind, joint, lambda n: gate_threshold(gate_probability, m * n))
+    if tentative and last_seen is not None:
+        pairing = prefer_tentative(X, model, ys, Rs, pairing, ind + logdet, tentative, last_seen, gate_probability)
+    return pairing
+
+
+def prefer_tentative(X: LieGroup, model: Any, ys: np.ndarray, Rs: np.ndarray, pairing: list, scores: np.ndarray,
+                     tentative: tuple, last_seen: np.ndarray, gate_probability: Optional[float]) -> list:
+    """The JCBB ``pairing`` less the readings that a tentative entry explains better than their landmark does.
+
+    ``scores`` (k, c): d² + ln det S of every (reading, landmark) pair, −2 ln of the Gaussian density of the
+    innovation up to a constant (``inf`` outside the gate). An entry is scored alike in the measurement space,
+    as a point at its position whose covariance C_t already holds the pose's uncertainty at its sightings:
+    S_t = H_b C_t H_bᵀ + R (the pose error then and now being mostly one error, it is counted once). A reading
+    leaves its landmark j for the tentative list when an entry scores lower and was first seen *after* j's last
+    association (``last_seen``): a landmark and an entry seen in turn at one place are one object (the entry is
+    a stray reading or clutter next to j, and the reading stays with j); a landmark that went unseen while new
+    readings appeared next to it is only one of the candidates. Where landmarks stand closer than the pose's
+    uncertainty (a grid seen after a turn), the first readings of a neighbour would otherwise be taken for the
+    landmark already mapped, with a large correction of the pose."""
+    paired = [i for i, j in enumerate(pairing) if j >= 0]
+    if not paired:
+        return pairing
+    D = X.DoF
+    pos = np.array([e[0] for e in tentative], dtype=np.float64)
+    cov = np.array([e[1] for e in tentative], dtype=np.float64)
+    first = np.array([e[4][0][0] for e in tentative], dtype=np.int64)
+    d2, logdet, *_ = individual(X, np.zeros((D, D)), model, ys[paired], Rs[paired], pos,
+                                np.full(len(pos), -1, dtype=np.int64), gate_probability, extra=cov)
+    rival = d2 + logdet
+    out = list(pairing)
+    for n, i in enumerate(paired):
+        j = pairing[i]
+        fresh = first > last_seen[j]
+        if fresh.any() and float(rival[n, fresh].min()) < float(scores[i, j]):
+            out[i] = -1
+    return out
 
 
 def assign_tentative(tentative: tuple, message: int, points: list, probability: Optional[float] = 0.99) -> list:

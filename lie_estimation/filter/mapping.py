@@ -90,6 +90,9 @@ class MappingState(NamedTuple):
     """Unconfirmed landmarks from id-less readings: (position, covariance, sightings, last message)."""
     messages: int = 0
     """Landmark messages processed (the tentative list's clock)."""
+    seen: Optional[dict] = None
+    """{id: the last landmark message with a reading of it (accepted, gated or creating it)}; a new dict per
+    message, never changed in place (snapshots share it)."""
     provisional: tuple = ()
     """Promoted landmarks on probation: (id, last message seen, sightings since promotion, promotion message)
     (:func:`~.association.confirm_provisional`)."""
@@ -264,10 +267,14 @@ class MappingFilter:
                 if lid in self._promoted and out[-1].reason == "added":  # a promoted one's first sighting, again
                     self._probation(lid, self._promoted[lid])
         if idless:
-            for (n, _, _), c in zip(idless, self._idless(model, idless, landmark_map)):
+            # a landmark shows once in a message: one with an id'd reading here (a promoted one's relabelled
+            taken = {j for j in ids_l if j != NO_ID}  # first sighting too) is no candidate for the others
+            for (n, _, _), c in zip(idless, self._idless(model, idless, landmark_map, taken)):
                 out[n] = c
         seen, m = {c.id for c in out if c.reason in ("accepted", "gated")}, self._s.messages
-        self._s = self._s._replace(messages=m + 1, provisional=confirm_provisional(self._s.provisional, seen, m))
+        last = {**(self._s.seen or {}), **{j: m for j in seen | {c.id for c in out if c.reason == "added"}}}
+        self._s = self._s._replace(messages=m + 1, provisional=confirm_provisional(self._s.provisional, seen, m),
+                                   seen=last)
         return out
 
     @property
@@ -275,20 +282,16 @@ class MappingFilter:
         """Landmark messages processed so far: the index the next one gets (its sightings' ``relabels``)."""
         return self._s.messages
 
-    def _idless(self, model: Any, readings: list, landmark_map: Any) -> list[Correction]:
+    def _idless(self, model: Any, readings: list, landmark_map: Any, taken: set = frozenset()) -> list[Correction]:
         """JCBB of the id-less readings against every landmark, updates with the pairings, the tentative list for
         the rest (:mod:`lie_estimation.filter.association`)."""
         s = self._s
         tentative, dropped = drop_stale(s.tentative, s.messages)
         self._counts[7] += dropped
         self._s = s = s._replace(tentative=tentative)
-        fixed = [] if landmark_map is None else [j for j in landmark_map.ids.tolist() if j != NO_ID]
-        cand = fixed + list(s.ids)
-        pos = np.array([landmark_map[j] for j in fixed] + list(s.b), dtype=np.float64).reshape(len(cand), self.dim)
-        cols = np.array([-1] * len(fixed) + [self.dof + self.dim * k for k in range(len(s.ids))], dtype=np.int64)
-        ys = np.array([y for _, y, _ in readings])
-        Rs = np.array([R for _, _, R in readings])
-        pairing = associate(s.x, self._full(s), model, ys, Rs, pos, cols, self.gate_probability)
+        cand, pos, cols, last = _candidates(s, landmark_map, taken, self.dof, self.dim)
+        ys, Rs = np.array([y for _, y, _ in readings]), np.array([R for _, _, R in readings])
+        pairing = associate(s.x, self._full(s), model, ys, Rs, pos, cols, self.gate_probability, s.tentative, last)
         out: list = [None] * len(readings)
         for i, ((_, y, R), a) in enumerate(zip(readings, pairing)):
             if a >= 0:
@@ -309,7 +312,7 @@ class MappingFilter:
                                               assign_tentative(self._s.tentative, m, pts))
         self._s = self._s._replace(tentative=tentative)
         for i, entry in zip(loose, confirmed):
-            out[i] = self._promote(model, readings[i][1], readings[i][2], landmark_map, cand, entry)
+            out[i] = self._promote(model, readings[i][1], readings[i][2], landmark_map, cand + sorted(taken), entry)
         return out
 
     def _promote(self, model: Any, y: np.ndarray, R: np.ndarray, landmark_map: Any, ids: list,
@@ -406,6 +409,20 @@ class MappingFilter:
         return Correction(False, "added", math.nan, m, lid)
 
 
+
+
+def _candidates(s: MappingState, landmark_map: Any, taken: set, D: int, d: int) -> tuple:
+    """The landmarks an id-less reading may be paired with (the map's and the estimated ones, less ``taken``):
+    (ids, positions (c, d), columns of their blocks in P (-1 fixed), the last message each was seen in (-1 never)),
+    the last for :func:`~.association.prefer_tentative` (an entry may take a landmark's reading only if it was
+    first seen after that landmark)."""
+    fixed = [] if landmark_map is None else [j for j in landmark_map.ids.tolist() if j != NO_ID and j not in taken]
+    mine = [k for k, j in enumerate(s.ids) if j not in taken]
+    ids = fixed + [s.ids[k] for k in mine]
+    pos = np.array([landmark_map[j] for j in fixed] + [s.b[k] for k in mine], dtype=np.float64).reshape(len(ids), d)
+    cols = np.array([-1] * len(fixed) + [D + d * k for k in mine], dtype=np.int64)
+    last = s.seen or {}
+    return ids, pos, cols, np.array([last.get(j, -1) for j in ids], dtype=np.int64)
 
 
 def _expire(s: MappingState, D: int, d: int) -> tuple[MappingState, int]:
