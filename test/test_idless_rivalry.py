@@ -39,10 +39,11 @@ def test_a_new_landmark_beside_a_mapped_one_is_not_taken_for_it_when_the_heading
     _turn(f, 0.1)  # 0.2 m across at 2 m: B, 0.8 m beside 7, is outside 7's gate (d² ≈ 16)
     (c,) = _idless(f, B)
     assert c.reason == "tentative"
-    _turn(f, 0.17)  # now 0.4 m across: B is inside 7's gate and JCBB pairs it with 7 ...
+    _turn(f, 0.066)  # now 0.24 m across: B is inside 7's gate (d² ≈ 11) and JCBB pairs it with 7 ...
     (c,) = _idless(f, B)
     # ... but the entry B started explains the reading better: it waits in the tentative list, the heading is
-    # not turned by ~0.4 rad to make B fit landmark 7
+    # not turned by ~0.35 rad to make B fit landmark 7 (−2 ln of the likelihood ratio ≈ 11: the test at 1 %
+    # that an entry seen once must pass)
     assert c.reason == "tentative" and c.id == NO_ID
     assert abs(f.X.angle) < 1e-3 and np.allclose(f.landmarks[0], A, atol=1e-3)
     (c,) = _idless(f, B)  # the third sighting: B is a landmark of its own

@@ -31,6 +31,9 @@ NO_ID = 2**32 - 1
 
 CONFIRMATIONS = 3
 """Sightings (in distinct messages) a tentative landmark needs before it enters the map."""
+ONCE_SEEN_TEST = 0.99
+"""The level of the likelihood-ratio test a tentative entry seen once must pass to take a landmark's reading
+(:func:`prefer_tentative`)."""
 TENTATIVE_TIMEOUT = 20
 """Landmark messages after its last sighting at which an unconfirmed tentative landmark is dropped; also the
 messages within which a provisional landmark must be seen again (:func:`expired_provisional`)."""
@@ -190,11 +193,15 @@ def prefer_tentative(X: LieGroup, model: Any, ys: np.ndarray, Rs: np.ndarray, pa
     first = np.array([e[4][0][0] for e in tentative], dtype=np.int64)
     d2, logdet, *_ = individual(X, np.zeros((D, D)), model, ys[paired], Rs[paired], pos,
                                 np.full(len(pos), -1, dtype=np.int64), gate_probability, extra=cov)
-    rival = d2 + logdet
+    # an entry seen once is most often a stray reading or clutter: it must win a likelihood-ratio test at 1 %
+    # (−2 ln LR above the χ²(1) quantile); one seen twice or more competes on the likelihood alone
+    once = np.array([e[2] < 2 for e in tentative])
+    rival = d2 + logdet + np.where(once, gate_threshold(ONCE_SEEN_TEST, 1), 0.0)
     out = list(pairing)
     for n, i in enumerate(paired):
         j = pairing[i]
-        fresh = first > last_seen[j]
+        gap = first - last_seen[j]
+        fresh = (gap > 0) & (gap <= TENTATIVE_TIMEOUT) & (last_seen[j] >= 0)
         if fresh.any() and float(rival[n, fresh].min()) < float(scores[i, j]):
             out[i] = -1
     return out
