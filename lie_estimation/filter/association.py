@@ -178,12 +178,15 @@ def prefer_tentative(X: LieGroup, model: Any, ys: np.ndarray, Rs: np.ndarray, pa
     innovation up to a constant (``inf`` outside the gate). An entry is scored alike in the measurement space,
     as a point at its position whose covariance C_t already holds the pose's uncertainty at its sightings:
     S_t = H_b C_t H_bᵀ + R (the pose error then and now being mostly one error, it is counted once). A reading
-    leaves its landmark j for the tentative list when an entry scores lower and was first seen *after* j's last
-    association (``last_seen``): a landmark and an entry seen in turn at one place are one object (the entry is
-    a stray reading or clutter next to j, and the reading stays with j); a landmark that went unseen while new
-    readings appeared next to it is only one of the candidates. Where landmarks stand closer than the pose's
-    uncertainty (a grid seen after a turn), the first readings of a neighbour would otherwise be taken for the
-    landmark already mapped, with a large correction of the pose."""
+    leaves its landmark j for the tentative list when an entry scores lower (an entry seen once by more than
+    the χ²(1) quantile at :data:`ONCE_SEEN_TEST`: a likelihood-ratio test, for such an entry is most often a
+    stray reading or clutter) and was first seen *after* j's last reading (``last_seen``) but within
+    :data:`TENTATIVE_TIMEOUT` messages of it. A landmark and an entry seen in turn at one place are one object
+    (the reading stays with j); a landmark seen long before is being revisited (a loop closure, JCBB's to
+    judge); a landmark that went out of view just as new readings appeared beside it is only one of the
+    candidates. Where landmarks stand closer than the pose's uncertainty (a grid seen after a turn), the first
+    readings of a neighbour would otherwise be taken for the landmark just left, with a large correction of the
+    pose."""
     paired = [i for i, j in enumerate(pairing) if j >= 0]
     if not paired:
         return pairing
