@@ -172,7 +172,8 @@ def associate(X: LieGroup, P: np.ndarray, model: Any, ys: np.ndarray, Rs: np.nda
 
 def prefer_tentative(X: LieGroup, model: Any, ys: np.ndarray, Rs: np.ndarray, pairing: list, scores: np.ndarray,
                      tentative: tuple, last_seen: np.ndarray, gate_probability: Optional[float]) -> list:
-    """The JCBB ``pairing`` less the readings that a tentative entry explains better than their landmark does.
+    """The JCBB ``pairing`` less its reading when a tentative entry explains it better than its landmark does,
+    where that pairing is the message's only one (alone, it was tested against the pose's prior only).
 
     ``scores`` (k, c): d² + ln det S of every (reading, landmark) pair, −2 ln of the Gaussian density of the
     innovation up to a constant (``inf`` outside the gate). An entry is scored alike in the measurement space,
@@ -186,9 +187,9 @@ def prefer_tentative(X: LieGroup, model: Any, ys: np.ndarray, Rs: np.ndarray, pa
     judge); a landmark that went out of view just as new readings appeared beside it is only one of the
     candidates. Where landmarks stand closer than the pose's uncertainty (a grid seen after a turn), the first
     readings of a neighbour would otherwise be taken for the landmark just left, with a large correction of the
-    pose."""
+    pose. With other pairings in the message the joint test has judged this one against them, and it stands."""
     paired = [i for i, j in enumerate(pairing) if j >= 0]
-    if not paired:
+    if len(paired) != 1:  # with other pairings, JCBB's joint test has checked it against them: it stands
         return pairing
     D = X.DoF
     pos = np.array([e[0] for e in tentative], dtype=np.float64)
