@@ -12,7 +12,9 @@ Per seed and group (se2, se3; scenarios circle, figure8, random_walk in turn; a 
 * kidnapped (``Kidnap(12 s, jump)``, a jump of 1-3 m and 0.5-2.5 rad drawn from the seed): the detection delay
   (lost − kidnap), the recovery delay (re-commit − kidnap), the error at the re-commit, and the ATE after the
   recovery against the same kidnapped bag's filter restarted from the true pose at the kidnap (a perfect
-  relocalisation; the un-kidnapped run is reported too, but after the jump it sees other landmarks).
+  relocalisation), against the un-kidnapped run on the same path (``Kidnap(whole_path=True)``: the whole path moved,
+  no jump, started from its ground truth) and against the original un-kidnapped run (after the jump it sees other
+  landmarks).
 
 ``--real-2d`` / ``--real-3d``: the directories written by ``localisation import utias-2d`` / ``utias-stereo``
 (replayed with their params.yaml, ``initial_pose`` ground_truth and auto).
