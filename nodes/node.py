@@ -246,7 +246,7 @@ def main(args: Optional[Sequence[str]] = None) -> int:
     except KeyboardInterrupt:
         rclpy.try_shutdown()
         return 0
-    node = None
+    node = executor = None
     try:
         try:
             node = create_node(params_files=params_files)
@@ -270,6 +270,14 @@ def main(args: Optional[Sequence[str]] = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # The executor first, then the node, then the context, each while the next is alive: rclpy's C++
+        # EventsExecutor left to the interpreter's exit can abort there (seen once in CI: SIGABRT after SIGINT).
+        if executor is not None:
+            try:
+                executor.shutdown()
+            except Exception:
+                pass
+            executor = None  # the last reference: destroyed here, not at exit
         if node is not None:
             try:
                 node.destroy_node()
