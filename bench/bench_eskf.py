@@ -82,9 +82,14 @@ def _single_step_costs() -> dict:
             flt.correct_landmarks(ids, pts, covs, lm_map)
         return run
 
+    saved = {name: flt.save_state() for name, flt in (("fa", fa), ("fg", fg), ("fga", fga))}
     best = _interleaved_best({
         "deserialise": lambda: store.deserialize_cdr(odom.data, odom.msgtype),
         "restore": lambda: f.restore_state(state),
+        # each filter's own restore, subtracted from its own steps: an adaptive filter restores its scales too
+        "restore_fa": lambda: fa.restore_state(saved["fa"]),
+        "restore_fg": lambda: fg.restore_state(saved["fg"]),
+        "restore_fga": lambda: fga.restore_state(saved["fga"]),
         "reused": step(cov_reused),
         "fresh": step(cov),
         "adaptive": step(cov_reused, fa),
@@ -93,7 +98,9 @@ def _single_step_costs() -> dict:
         "generic_adaptive": step(cov_reused, fga),
     }, number=1000, rounds=3 * REPEATS)
     bag.close()
-    us = {k: (v - best["restore"]) * 1e6 for k, v in best.items()}
+    own = {"adaptive": "restore_fa", "adaptive_fresh": "restore_fa", "generic": "restore_fg",
+           "generic_adaptive": "restore_fga"}
+    us = {k: (v - best[own.get(k, "restore")]) * 1e6 for k, v in best.items()}
     return {"deserialise_odometry_us": best["deserialise"] * 1e6,
             "predict_plus_update_us": us["reused"],
             "predict_plus_update_fresh_covariance_us": us["fresh"],

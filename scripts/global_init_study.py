@@ -12,9 +12,12 @@ Per seed and group (se2, se3; scenarios circle, figure8, random_walk in turn; a 
 * kidnapped (``Kidnap(12 s, jump)``, a jump of 1-3 m and 0.5-2.5 rad drawn from the seed): the detection delay
   (lost − kidnap), the recovery delay (re-commit − kidnap), the error at the re-commit, and the ATE after the
   recovery against the same kidnapped bag's filter restarted from the true pose at the kidnap (a perfect
-  relocalisation), against the un-kidnapped run on the same path (``Kidnap(whole_path=True)``: the whole path moved,
-  no jump, started from its ground truth) and against the original un-kidnapped run (after the jump it sees other
-  landmarks).
+  relocalisation), against the un-kidnapped runs on the same path (``Kidnap(whole_path=True)``: the whole path
+  moved, no jump, started from its ground truth), with the kidnapped run's landmarks (the like-for-like baseline:
+  after the kidnap time the same readings, noise included) and with the landmarks the simulator lays out for the
+  moved path (another layout: the simulator spreads them over the path's bounding box, which the move changes),
+  against the kidnapped bag's filter told of the kidnap (its estimate moved with the truth, its covariance and
+  history kept) and against the original un-kidnapped run (after the jump it sees other landmarks).
 
 ``--real-2d`` / ``--real-3d``: the directories written by ``localisation import utias-2d`` / ``utias-stereo``
 (replayed with their params.yaml, ``initial_pose`` ground_truth and auto).
@@ -34,7 +37,7 @@ import numpy as np
 
 from lie_estimation.eval.trajectory import associate
 from lie_estimation.io.atomic import write_text
-from lie_estimation.pipelines.kidnap import Kidnap
+from lie_estimation.pipelines.kidnap import Kidnap, baseline_config
 from lie_estimation.filter.assembly import make_filter
 from lie_estimation.filter.params import initial_state
 from lie_estimation.lie import GROUPS
@@ -78,6 +81,22 @@ def oracle_from(bag: Path, mp: Path, params: ReplayParams, t_from: int):
     _, P0 = initial_state(group, params, gt)
     events = [e for e in ev.events if e.stamp_ns >= gt.stamps[j]]
     return run_filter(events, make_filter(group, params, lm, gt.poses[j], P0)).estimates
+
+
+def informed_from(bag: Path, mp: Path, params: ReplayParams, t_kidnap: int, K):
+    """The filter started from the ground truth on the kidnapped bag and told of the kidnap: at the last odometry
+    before ``t_kidnap`` (ns) its estimate is moved by the kidnap's move ``K`` (X̂ → K·X̂, a left product, which
+    leaves the local error X̂⁻¹X and so its covariance unchanged) and it goes on with its covariance. The filter
+    that was not kidnapped: same readings, same noise, same landmarks, its history kept."""
+    group = GROUPS[params.mode]
+    lm = LandmarkMap.from_yaml(mp)
+    ev = read_bag(bag, lm, dataclasses.replace(params, initial_pose="ground_truth"), group)
+    X0, P0 = initial_state(group, dataclasses.replace(params, initial_pose="ground_truth"), ev.ground_truth)
+    i = max(k for k, e in enumerate(ev.events) if e.stamp_ns < t_kidnap and hasattr(e, "twist"))
+    first = make_filter(group, params, lm, X0, P0)
+    run_filter(ev.events[:i + 1], first)
+    second = make_filter(group, params, lm, K @ first.eskf.X, first.eskf.P)
+    return run_filter(ev.events[i:], second).estimates
 
 
 def run_bag(bag: Path, mp: Path, params: ReplayParams):
@@ -136,6 +155,22 @@ def sim_case(tmp: Path, group: str, seed: int, duration: float, **sensor) -> dic
         msim.write_map(mmp, overwrite=True)
         _, mest, mgt = run_bag(mbag, mmp, ReplayParams(mode=group, initial_pose="ground_truth"))
         out["ate_moved_clean_same_span"] = ate_from(mest, mgt, t_r)
+        # the same, with the kidnapped run's landmarks (the simulator lays them out over the path's bounding box,
+        # which the move changes): after the kidnap time the same readings, noise included
+        ssim = simulate(baseline_config(cfg, ksim.truth), dataclasses.replace(kid, whole_path=True))
+        assert np.array_equal(ssim.landmark_positions, ksim.landmark_positions)
+        sbag, smp = tmp / f"s{group}{seed}", tmp / f"s{group}{seed}.yaml"
+        ssim.write_bag(sbag, overwrite=True)
+        ssim.write_map(smp, overwrite=True)
+        _, sest, sgt = run_bag(sbag, smp, ReplayParams(mode=group, initial_pose="ground_truth"))
+        out["ate_same_landmarks_clean_same_span"] = ate_from(sest, sgt, t_r)
+        out["kidnap_ate_ratio_vs_same_landmarks_clean_run"] = (out["ate_after_recovery"]
+                                                               / out["ate_same_landmarks_clean_same_span"])
+        # the kidnapped bag with a filter told of the kidnap (its history kept): the like-for-like un-kidnapped run
+        kk = int(np.searchsorted(ksim.stamps_ns, t_k))
+        K = ksim.truth[kk] @ sim.truth[kk].inverse()
+        out["ate_informed_same_span"] = ate_from(informed_from(kbag, kmp, ReplayParams(mode=group), t_k, K), kgt, t_r)
+        out["kidnap_ate_ratio_vs_informed_run"] = out["ate_after_recovery"] / out["ate_informed_same_span"]
         out["kidnap_ate_ratio_vs_moved_clean_run"] = out["ate_after_recovery"] / out["ate_moved_clean_same_span"]
     return out
 
@@ -153,6 +188,10 @@ def real_case(directory: Path) -> dict:
     out["commit_error_m"], out["commit_error_rad"] = pose_error(est, gt, t_c)
     out["ate_ratio"] = out["ate_auto"] / out["ate_gt_same_span"]
     return out
+
+
+def _median(values) -> float:
+    return float(np.median(list(values)))
 
 
 def summary(rows: list, group: str) -> dict:
@@ -180,6 +219,10 @@ def summary(rows: list, group: str) -> dict:
                                                        default=None),
         "median_kidnap_ate_ratio_vs_moved_clean_run": float(np.median([r["kidnap_ate_ratio_vs_moved_clean_run"]
                                                                        for r in krec])) if krec else None,
+        **{f"{f}_kidnap_ate_ratio_vs_{b}": (f_(r[f"kidnap_ate_ratio_vs_{b}"] for r in krec) if krec else None)
+           for b in ("same_landmarks_clean_run", "informed_run") for f, f_ in (("max", max), ("median", _median))},
+        **{f"kidnap_ate_ratio_vs_{b}_above_1.2": sum(1 for r in krec if r[f"kidnap_ate_ratio_vs_{b}"] > 1.2)
+           for b in ("same_landmarks_clean_run", "informed_run", "moved_clean_run")},
         "max_auto_replay_s": max(r["auto_replay_s"] for r in rs),
     }
 

@@ -13,7 +13,7 @@ from lie_estimation.filter.registration import gauss_newton, weighted_kabsch
 from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent
 from lie_estimation.lie.se2 import SE2
 from lie_estimation.lie.se3 import SE3
-from lie_estimation.pipelines.kidnap import Kidnap
+from lie_estimation.pipelines.kidnap import Kidnap, baseline_config
 from lie_estimation.pipelines.replay import ReplayParams, replay
 from lie_estimation.pipelines.simulate import SimulationConfig, simulate
 from lie_estimation.sensors.cartesian import CartesianLandmarkModel
@@ -192,6 +192,24 @@ def test_kidnap_detected_and_recovered(tmp_path):
     assert np.linalg.norm(moved.truth[0].params[:2] - clean.truth[0].params[:2]) > 1.0
     steps = lambda s: s.truth[:-1].between(s.truth[1:]).params  # noqa: E731
     np.testing.assert_allclose(steps(moved), steps(clean), atol=1e-9)  # no jump anywhere
+    # the like-for-like baseline of the target: that run among the kidnapped run's landmarks (the simulator would
+    # otherwise lay them out over the moved path's box) reads after 5 s what the kidnapped run reads, noise included
+    base, base_bag, base_mp = _sim_bag(tmp_path, "base", baseline_config(cfg, sim.truth),
+                                       Kidnap(5.0, (2.0, -1.0, 1.5), whole_path=True))
+    np.testing.assert_array_equal(base.landmark_positions, sim.landmark_positions)
+    assert not np.array_equal(moved.landmark_positions, sim.landmark_positions)
+    after = lambda s: [o for o in s.readings if o.tick >= k]  # noqa: E731
+    assert len(after(base)) == len(after(sim)) > 10
+    for a, b in zip(after(base), after(sim)):
+        assert a.stamp_ns == b.stamp_ns and np.array_equal(a.ids, b.ids)
+        np.testing.assert_allclose(a.points, b.points, atol=1e-9)
+    # ATE after the recovery within 1.2x of the un-kidnapped run's over the same span (issue 15)
+    clean_est = replay(base_bag, base_mp, ReplayParams(initial_pose="ground_truth")).run.estimates
+    span = lambda e: e[np.flatnonzero(e.stamps >= t_r)]  # noqa: E731
+    ate = lambda e: float(np.sqrt(np.mean([np.sum(np.square(  # noqa: E731
+        p.translation - base.truth[int(np.searchsorted(base.stamps_ns, t))].translation)) for p, t in
+        zip(span(e).poses, span(e).stamps)])))
+    assert ate(est) <= 1.2 * ate(clean_est), (ate(est), ate(clean_est))
 
 
 def test_smoothing_with_auto_start_needs_no_pose(tmp_path):

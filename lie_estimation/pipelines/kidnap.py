@@ -18,7 +18,7 @@ from ..lie.kernels import PORTABLE as _P
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
 
-__all__ = ["Kidnap", "kidnap_truth"]
+__all__ = ["Kidnap", "kidnap_truth", "baseline_config"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,3 +62,17 @@ def kidnap_truth(G: type, truth: Any, t: np.ndarray, kidnap: Kidnap) -> Any:
     first = 0 if kidnap.whole_path else kk
     params[first:] = (K @ truth[first:]).params
     return G(params)
+
+
+def baseline_config(config: Any, kidnapped_truth: Any) -> Any:
+    """The simulation config of the like-for-like un-kidnapped baseline of a kidnapped run: simulated with
+    ``Kidnap(whole_path=True)`` (the same kidnap otherwise), it drives after the kidnap the kidnapped run's path among
+    the kidnapped run's landmarks, so it reads the same readings, noise included (the simulator draws every random
+    stream for all landmarks, visible or not). Without it the simulator would lay the landmarks out over the moved
+    path's bounding box, another layout than the kidnapped run's: the landmarks' box is fixed to the kidnapped
+    truth's (a config with its own ``box`` is returned as it is)."""
+    if config.box is not None:
+        return config
+    p = kidnapped_truth.translation
+    box = tuple(float(v) for v in p.min(axis=0) - config.margin) + tuple(float(v) for v in p.max(axis=0) + config.margin)
+    return dataclasses.replace(config, box=box)
