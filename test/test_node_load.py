@@ -1,22 +1,26 @@
 """The live node under an odometry flood: landmark readings are never the input that is shed.
 
 A burst of 2000 odometry messages (stamps 0.5 ms apart: 1 s of a 2 kHz source) with a cloud at every 20th
-stamp (100 clouds), published as fast as this process can, into the node in its own process, with each
-executor. The burst outruns any node, so the odometry queue overflows (that odometry is shed) while the clouds'
-queue (the default keep-last 100) holds all of them. Before the node took every waiting message in stamp order,
-rclpy's EventsExecutor handed each cloud over only after the odometry had moved more than ``lag`` ahead, and most
-clouds were dropped as too late. Nothing here is timed: a slower machine takes longer, the counters are the same.
+stamp (100 clouds), published as fast as a process can, into the node in its own process, with each executor.
+The node's odometry queue is 10 deep (``input_queue_depth``), so each run of 20 odometry overflows it (that
+odometry is shed) while the clouds' queue (1000) holds all of them. Before the node took every waiting message in
+stamp order, rclpy's EventsExecutor handed each cloud over only after the odometry had moved more than ``lag``
+ahead, and most clouds were dropped as too late. Nothing here is timed: a slower machine takes longer, the
+counters are the same.
 
-Inputs are reliable here (the node's ``input_qos: reliable``) so that the transport cannot lose a cloud; the
-publishers' histories hold the whole burst. DDS does not order samples across topics: on a loaded machine a cloud
-whose first delivery failed is repaired (re-sent) only after later odometry, and then it is too late through no
-fault of the node (5 of 100 in a CI run). So the burst waits for each cloud's acknowledgement before it publishes
-on: every cloud is in the node's queue before any later odometry is sent, whatever the load, while the odometry
-still outruns the node.
+Inputs are reliable (the node's ``input_qos: reliable``) so that the transport cannot lose a cloud. DDS does not
+order samples across topics, though: on a loaded machine a cloud whose first delivery failed is repaired (re-sent)
+only after later odometry, and is then too late through no fault of the node (5 of 100 in a CI run, 18 in a full
+local run). So the burst waits for each cloud's acknowledgement before it publishes on: every cloud is in the
+node's queue before any later odometry is sent, whatever the load. Fast DDS acknowledges on the writer's heartbeat,
+every 3 s by default (300 s for 100 clouds), so the burst is published by a child process (:data:`_BURST`) whose
+writers beat every 5 ms (a Fast DDS XML profile given to that process alone; the node keeps the defaults).
 """
+
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Iterator
 
@@ -38,7 +42,7 @@ from ros_player import (  # noqa: E402
     domain_id_for,
     node_command,
     read_log,
-    reliable_qos,
+    ros_env,
     start_process,
     stop_process,
     wait_until,
@@ -50,6 +54,45 @@ MAP = REPO / "bags" / "se2_circle_map.yaml"
 N_ODOM, EVERY = 2000, 20
 STEP_NS = 500_000
 POINTS = 5
+ODOM_QUEUE = 10  # the node's input_queue_depth here: a run of EVERY odometry overflows it
+
+_HEARTBEAT_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <data_writer profile_name="burst_writers" is_default_profile="true">
+    <times><heartbeatPeriod><sec>0</sec><nanosec>5000000</nanosec></heartbeatPeriod></times>
+  </data_writer>
+</profiles>
+"""
+
+_BURST = """
+import pickle, sys, time
+import rclpy
+from nav_msgs.msg import Odometry
+from rclpy.duration import Duration
+from sensor_msgs.msg import PointCloud2
+from ros_player import reliable_qos
+odom, clouds = pickle.loads(open(sys.argv[1], "rb").read())
+rclpy.init()
+node = rclpy.create_node("burst")
+odom_pub = node.create_publisher(Odometry, "/odom", reliable_qos(len(odom)))
+cloud_pub = node.create_publisher(PointCloud2, "/landmarks", reliable_qos(len(clouds)))
+deadline = time.monotonic() + 60
+while odom_pub.get_subscription_count() == 0 or cloud_pub.get_subscription_count() == 0:
+    assert time.monotonic() < deadline, "the node's subscriptions were not matched in 60 s"
+    time.sleep(0.02)
+time.sleep(0.5)  # reliable matching both ways
+k = 0
+for i, data in enumerate(odom):
+    odom_pub.publish(data)
+    if k < len(clouds) and clouds[k][0] == i:
+        cloud_pub.publish(clouds[k][1])
+        assert cloud_pub.wait_for_all_acked(Duration(seconds=60)), f"cloud {k} not acknowledged in 60 s"
+        k += 1
+assert odom_pub.wait_for_all_acked(Duration(seconds=60))
+print("published", len(odom), k, flush=True)
+node.destroy_node()
+rclpy.shutdown()
+"""
 DRAIN_TIMEOUT = 180.0  # generous: the machine may be loaded; the result does not depend on it
 
 
@@ -81,29 +124,28 @@ def _burst_messages() -> tuple[list, list]:
 
 @pytest.mark.parametrize("executor", ["events", "single_threaded"])
 def test_an_odometry_flood_sheds_odometry_never_landmark_readings(session, tmp_path, executor):
-    from nav_msgs.msg import Odometry
-    from rclpy.duration import Duration
-    from sensor_msgs.msg import PointCloud2
+    import pickle
+    import sys
 
     # global_localisation false: the identity start, every reading applied at once (none held to initialise)
     params = write_params(tmp_path / "params.yaml", mode="se2", landmark_map_file=str(MAP), executor=executor,
-                          input_qos="reliable", diagnostics_period=0.2, publish_tf=False, global_localisation=False)
+                          input_qos="reliable", diagnostics_period=0.2, publish_tf=False, global_localisation=False,
+                          input_queue_depth=ODOM_QUEUE)
     node = session.node
-    odom_pub = node.create_publisher(Odometry, "/odom", reliable_qos(N_ODOM))
-    cloud_pub = node.create_publisher(PointCloud2, "/landmarks", reliable_qos(N_ODOM // EVERY))
     diags = DiagnosticsCollector(node)
     odom, clouds = _burst_messages()
+    burst_file, xml = tmp_path / "burst.pkl", tmp_path / "heartbeat.xml"
+    burst_file.write_bytes(pickle.dumps((odom, clouds)))
+    xml.write_text(_HEARTBEAT_XML)
     proc = start_process(node_command(params), DOMAIN, tmp_path, f"node_{executor}")
+    burst = None
     try:
-        wait_until(lambda: odom_pub.get_subscription_count() > 0 and cloud_pub.get_subscription_count() > 0
-                   and diags.count() > 0, 60, what="the node", alive=proc)
-        time.sleep(0.5)  # reliable matching both ways
-        k = 0
-        for i, data in enumerate(odom):
-            odom_pub.publish(data)
-            if k < len(clouds) and clouds[k][0] == i:
-                cloud_pub.publish(clouds[k][1])
-                k += 1
+        wait_until(lambda: diags.count() > 0, 60, what="the node", alive=proc)
+        burst = start_process([sys.executable, "-c", _BURST, str(burst_file)], DOMAIN, tmp_path, "burst",
+                              extra_env={"FASTRTPS_DEFAULT_PROFILES_FILE": str(xml), "PYTHONPATH": os.pathsep.join(
+                                  (str(REPO / "test"), ros_env(DOMAIN)["PYTHONPATH"]))})
+        wait_until(lambda: burst.poll() is not None, DRAIN_TIMEOUT, what="the burst")
+        assert burst.returncode == 0, read_log(burst)[1][-2000:]
 
         def drained():
             latest = diags.latest("localisation")
@@ -119,9 +161,8 @@ def test_an_odometry_flood_sheds_odometry_never_landmark_readings(session, tmp_p
                    alive=proc)
         _, level, message, values = diags.latest("localisation")
     finally:
+        stop_process(burst)
         code = stop_process(proc)
-        node.destroy_publisher(odom_pub)
-        node.destroy_publisher(cloud_pub)
         node.destroy_subscription(diags.subscription)
     err = read_log(proc)[1]
     assert code == 0, err[-2000:]
@@ -133,5 +174,5 @@ def test_an_odometry_flood_sheds_odometry_never_landmark_readings(session, tmp_p
     assert as_int(values, "rejected_total") == 0, values
     assert as_int(values, "landmarks_accepted") == POINTS * len(clouds), values
     received = as_int(values, "odometry_received")
-    assert 0 < received <= N_ODOM
+    assert 0 < received < N_ODOM  # the flood: odometry was shed
     assert as_int(values, "odometry_coalesced") < received
