@@ -6,6 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from lie_estimation.eval.metrics import ate
+from lie_estimation.eval.trajectory import associate
 from lie_estimation.filter.auto_start import AutoStartTimeline, make_auto_filter
 from lie_estimation.filter.global_init import GlobalInitialiser, check_map_for_auto
 from lie_estimation.filter.params import FilterParams
@@ -204,12 +206,15 @@ def test_kidnap_detected_and_recovered(tmp_path):
         assert a.stamp_ns == b.stamp_ns and np.array_equal(a.ids, b.ids)
         np.testing.assert_allclose(a.points, b.points, atol=1e-9)
     # ATE after the recovery within 1.2x of the un-kidnapped run's over the same span (issue 15)
-    clean_est = replay(base_bag, base_mp, ReplayParams(initial_pose="ground_truth")).run.estimates
-    span = lambda e: e[np.flatnonzero(e.stamps >= t_r)]  # noqa: E731
-    ate = lambda e: float(np.sqrt(np.mean([np.sum(np.square(  # noqa: E731
-        p.translation - base.truth[int(np.searchsorted(base.stamps_ns, t))].translation)) for p, t in
-        zip(span(e).poses, span(e).stamps)])))
-    assert ate(est) <= 1.2 * ate(clean_est), (ate(est), ate(clean_est))
+    clean = replay(base_bag, base_mp, ReplayParams(initial_pose="ground_truth"))
+
+    def ate_after_recovery(result):
+        a = associate(result.run.estimates[np.flatnonzero(result.run.estimates.stamps >= t_r)],
+                      result.bag.ground_truth)
+        return ate(a.est.poses, a.gt.poses).position_rmse
+
+    kidnapped, unkidnapped = ate_after_recovery(r), ate_after_recovery(clean)
+    assert kidnapped <= 1.2 * unkidnapped, (kidnapped, unkidnapped)
 
 
 def test_smoothing_with_auto_start_needs_no_pose(tmp_path):

@@ -74,5 +74,5 @@ def baseline_config(config: Any, kidnapped_truth: Any) -> Any:
     if config.box is not None:
         return config
     p = kidnapped_truth.translation
-    box = tuple(float(v) for v in p.min(axis=0) - config.margin) + tuple(float(v) for v in p.max(axis=0) + config.margin)
-    return dataclasses.replace(config, box=box)
+    lo, hi = p.min(axis=0) - config.margin, p.max(axis=0) + config.margin
+    return dataclasses.replace(config, box=tuple(float(v) for v in (*lo, *hi)))
