@@ -17,6 +17,7 @@ import numpy as np
 from ..lie.kernels import PORTABLE as _P
 from ..lie.se2 import SE2
 from ..lie.se3 import SE3
+from .scenarios import layout_box
 
 __all__ = ["Kidnap", "kidnap_truth", "baseline_config"]
 
@@ -73,6 +74,5 @@ def baseline_config(config: Any, kidnapped_truth: Any) -> Any:
     truth's (a config with its own ``box`` is returned as it is)."""
     if config.box is not None:
         return config
-    p = kidnapped_truth.translation
-    lo, hi = p.min(axis=0) - config.margin, p.max(axis=0) + config.margin
+    lo, hi = layout_box(config, kidnapped_truth)
     return dataclasses.replace(config, box=tuple(float(v) for v in (*lo, *hi)))

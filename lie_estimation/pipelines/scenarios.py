@@ -164,3 +164,15 @@ def true_trajectory(scenario: str, G: type, t: np.ndarray, rng: np.random.Genera
     if scenario == "figure8":
         return _figure8(G, t, speed, radius)
     return _random_walk(G, t, rng, speed, radius, odom_rate)
+
+
+def layout_box(config: Any, truth: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(mins, maxes) of the box the simulator lays its landmarks out in: the config's ``box`` (mins then maxes) if
+    it has one, else the true path's bounding box grown by the config's ``margin`` on every side. The one rule, used
+    by the simulator and by :func:`lie_estimation.pipelines.kidnap.baseline_config`, which must lay the landmarks out
+    exactly as the kidnapped run did."""
+    d = truth.translation.shape[-1]
+    if config.box is not None:
+        return np.array(config.box[:d], float), np.array(config.box[d:], float)
+    p = truth.translation
+    return p.min(axis=0) - config.margin, p.max(axis=0) + config.margin

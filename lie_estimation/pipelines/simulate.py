@@ -58,7 +58,7 @@ from ..lie.se3 import SE3
 from ..filter.association import NO_ID
 from .kidnap import Kidnap, kidnap_truth
 from .sim_clutter import with_clutter
-from .scenarios import SCENARIOS, norm, portable_exp, portable_log, true_trajectory
+from .scenarios import SCENARIOS, layout_box, norm, portable_exp, portable_log, true_trajectory
 
 __all__ = ["SCENARIOS", "GROUPS", "SimulationConfig", "IdlessSimulationConfig", "LandmarkObservation", "Simulation",
            "simulate", "map_yaml"]
@@ -363,11 +363,7 @@ def _as_ros_twist(u: np.ndarray, G: type) -> np.ndarray:
 
 def _landmark_field(cfg: SimulationConfig, G: type, truth: Any, rng: np.random.Generator) -> np.ndarray:
     d = G.dim
-    if cfg.box is not None:
-        lo, hi = np.array(cfg.box[:d], float), np.array(cfg.box[d:], float)
-    else:
-        p = truth.translation
-        lo, hi = p.min(axis=0) - cfg.margin, p.max(axis=0) + cfg.margin
+    lo, hi = layout_box(cfg, truth)
     if cfg.layout == "random":
         pts = lo + (hi - lo) * rng.random((cfg.landmarks, d))
     else:
