@@ -25,10 +25,12 @@ if __name__ == "__main__":
     # Python's handler back before rclpy installs its own.
     signal.signal(signal.SIGINT, _exit_quietly)
 
+import ctypes
 import re
 from typing import Any, Optional, Sequence
 
 import rclpy
+from rclpy.executors import Executor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 
@@ -214,6 +216,27 @@ def _make_executor(node: Node) -> Any:
     return SingleThreadedExecutor(context=node.context)
 
 
+def _retire(executor: Any, node: Optional[Node]) -> None:
+    """Shut ``executor`` down; rclpy's C++ EventsExecutor is then kept alive until the process ends.
+
+    Why kept: its destructor runs its shutdown once more, and in Jazzy (rclpy 7.1, experimental there) that
+    aborted the node after a Ctrl-C (SIGABRT, exit -6 instead of 0; twice in CI: once when it was left to the
+    interpreter's exit, once when dropped right after its shutdown). Never deallocating it (one reference that
+    is never released) skips that destructor; the process's end returns its memory. A shutdown error is logged,
+    not swallowed.
+    """
+    try:
+        executor.shutdown()
+    except Exception as err:  # noqa: BLE001 - shutting down: report it, go on with the node and the context
+        text = f"executor shutdown: {type(err).__name__}: {err}"
+        if node is not None:
+            node.get_logger().warning(text)
+        else:
+            print(f"localisation node: {text}", file=sys.stderr)
+    if not isinstance(executor, Executor):  # the C++ EventsExecutor (the Python executors are safe to drop)
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(executor))
+
+
 def _one_line(text: str) -> str:
     """rcl's error text without its source locations (``, at /project/src/parse.c:782``), on one line."""
     return " ".join(re.sub(r",? at /\S+:\d+", "", text).split())
@@ -270,14 +293,9 @@ def main(args: Optional[Sequence[str]] = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # The executor first, then the node, then the context, each while the next is alive: rclpy's C++
-        # EventsExecutor left to the interpreter's exit can abort there (seen once in CI: SIGABRT after SIGINT).
+        # The executor first, then the node, then the context, each while the next is alive.
         if executor is not None:
-            try:
-                executor.shutdown()
-            except Exception:
-                pass
-            executor = None  # the last reference: destroyed here, not at exit
+            _retire(executor, node)
         if node is not None:
             try:
                 node.destroy_node()

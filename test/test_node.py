@@ -302,6 +302,38 @@ def test_the_executor_parameter_picks_the_executor_main_spins(harness, kind, exp
         executor.shutdown()
 
 
+@pytest.mark.parametrize("kind, kept", [("events", True), ("single_threaded", False)])
+def test_main_retires_the_executor_and_never_destroys_the_events_executor(harness, kind, kept):
+    # rclpy's C++ EventsExecutor aborted the node in its destructor after a Ctrl-C: main keeps it for the process
+    from localisation.node import _make_executor, _retire
+
+    node = harness(executor=kind).node
+    executor = _make_executor(node)
+    before = sys.getrefcount(executor)
+    _retire(executor, node)
+    assert sys.getrefcount(executor) == before + kept
+
+
+def test_an_executor_shutdown_error_is_logged_not_swallowed():
+    from localisation.node import _retire
+
+    class Failing:
+        def shutdown(self):
+            raise RuntimeError("rcl handle gone")
+
+    class Log:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, text):
+            self.lines.append(text)
+
+    log = Log()
+    node = type("N", (), {"get_logger": lambda self: log})()
+    _retire(Failing(), node)
+    assert log.lines == ["executor shutdown: RuntimeError: rcl handle gone"]
+
+
 def test_inline_map_and_integer_values_for_doubles_are_accepted(harness):
     h = harness(landmark_map_file="", lag=1, initial_pose=[1, 2, 0],
                 **{"landmarks.ids": [3, 4], "landmarks.positions": [1.0, 2.0, 3.0, 4.0]})

@@ -9,6 +9,7 @@ child process on that domain, with bounded waits.
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -219,7 +220,8 @@ def test_a_robot_localization_file_gets_a_warning_per_key(tmp_path):
                    START_TIMEOUT, what="the warnings", alive=proc)
         err = read_log(proc)[1]
     finally:
-        assert stop_process(proc) == 0
+        code = stop_process(proc)
+    assert code == 0, read_log(proc)[1][-3000:]
     warned = {m.group(1): line for line in err.splitlines() if "[WARN]" in line
               for m in [re.search(r"parameter '([^']+)'", line)] if m}
     assert sorted(warned) == sorted(expected), err
@@ -244,10 +246,12 @@ class _Log:
 
 
 def test_a_second_node_of_the_same_name_is_warned_about(context, monkeypatch):
+    # a name of this test's own: a node of another test (one that died, say) can stay in the graph for a while
     monkeypatch.setattr(node_module, "NAME_CHECK_PERIOD", 0.1)
-    first = _node(context)
-    second = _node(context)
-    other = _node(context, cli_args=["--ros-args", "-r", "__node:=localisation_other"])
+    name = f"localisation_twin_{os.getpid()}"
+    first = _node(context, cli_args=["--ros-args", "-r", f"__node:={name}"])
+    second = _node(context, cli_args=["--ros-args", "-r", f"__node:={name}"])
+    other = _node(context, cli_args=["--ros-args", "-r", f"__node:={name}_other"])
     logs = {}
     executor = SingleThreadedExecutor(context=context)
     try:
@@ -256,7 +260,7 @@ def test_a_second_node_of_the_same_name_is_warned_about(context, monkeypatch):
             n.get_logger = lambda log=logs[n.get_name()][-1]: log  # the check's warnings land here
             executor.add_node(n)
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and not all(log.warnings for log in logs["localisation"]):
+        while time.monotonic() < deadline and not all(log.warnings for log in logs[name]):
             executor.spin_once(timeout_sec=0.1)
         for _ in range(10):  # the other node's checks run too
             executor.spin_once(timeout_sec=0.1)
@@ -264,24 +268,27 @@ def test_a_second_node_of_the_same_name_is_warned_about(context, monkeypatch):
         executor.shutdown()
         for n in (first, second, other):
             n.destroy_node()
-    for log in logs["localisation"]:
+    for log in logs[name]:
         assert len(log.warnings) == 1, log.warnings  # once, not every period
-        assert f"2 nodes named /localisation run on ROS domain {DOMAIN}" in log.warnings[0]
+        assert f"2 nodes named /{name} run on ROS domain {DOMAIN}" in log.warnings[0]
         assert "__node:=" in log.warnings[0]
-    assert logs["localisation_other"][0].warnings == []
+    assert logs[f"{name}_other"][0].warnings == []
 
 
 def test_two_node_processes_of_the_same_name_warn(tmp_path):
-    params = str(REPO / "config" / "localisation.yaml")
-    a = start_process(node_command(params), DOMAIN, tmp_path, "a")
-    b = start_process(node_command(params), DOMAIN, tmp_path, "b")
+    name = f"localisation_twin_process_{os.getpid()}"  # this test's own (see the test above)
+    shipped = (REPO / "config" / "localisation.yaml").read_text()
+    assert "\nlocalisation:\n" in shipped
+    params = _write(tmp_path / "twin.yaml", shipped.replace("\nlocalisation:\n", f"\n{name}:\n", 1))
+    a = start_process(node_command(params, "-r", f"__node:={name}"), DOMAIN, tmp_path, "a")
+    b = start_process(node_command(params, "-r", f"__node:={name}"), DOMAIN, tmp_path, "b")
     try:
         for proc in (a, b):
-            wait_until(lambda: "2 nodes named /localisation" in read_log(proc)[1], START_TIMEOUT,
+            wait_until(lambda: f"2 nodes named /{name}" in read_log(proc)[1], START_TIMEOUT,
                        what="the duplicate-name warning", alive=proc)
     finally:
-        assert stop_process(a) == 0
-        assert stop_process(b) == 0
+        codes = [stop_process(a), stop_process(b)]
+    assert codes == [0, 0], read_log(a)[1][-2000:] + read_log(b)[1][-2000:]
 
 
 # ----------------------------------------------------------------------------------------------------------------
