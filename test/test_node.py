@@ -293,13 +293,14 @@ def test_invalid_parameters_are_refused_with_the_parameter_named(context, overri
 
 @pytest.mark.parametrize("kind, expected", [("events", "EventsExecutor"), ("single_threaded", "SingleThreadedExecutor")])
 def test_the_executor_parameter_picks_the_executor_main_spins(harness, kind, expected):
-    from localisation.node import _make_executor
+    from localisation.node import _make_executor, _retire
 
-    executor = _make_executor(harness(executor=kind).node)
+    node = harness(executor=kind).node
+    executor = _make_executor(node)
     try:
         assert type(executor).__name__ == expected
     finally:
-        executor.shutdown()
+        _retire(executor, node)  # as main does: an EventsExecutor dropped here could abort this process
 
 
 @pytest.mark.parametrize("kind, kept", [("events", True), ("single_threaded", False)])
