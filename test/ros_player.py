@@ -60,6 +60,7 @@ __all__ = [
     "read_log",
     "NODE_NAME",
     "POSE_TOPIC",
+    "LOSSLESS_DEPTH",
     "node_command",
     "write_params",
     "bag_initial_pose",
@@ -488,7 +489,8 @@ class PoseCollector:
         self._raw: list[tuple[float, bytes]] = []
         self.topic = topic
         self.subscription = node.create_subscription(
-            self._cls, topic, self._callback, qos if qos is not None else reliable_qos(depth=5000), raw=True
+            self._cls, topic, self._callback, qos if qos is not None else reliable_qos(depth=LOSSLESS_DEPTH),
+            raw=True,
         )
 
     def _callback(self, data: bytes) -> None:
@@ -576,6 +578,12 @@ class DiagnosticsCollector:
 # ------------------------------------------------------------------------------------------------------------------
 NODE_NAME = "localisation"
 POSE_TOPIC = f"/{NODE_NAME}/pose"
+LOSSLESS_DEPTH = 20000
+"""Keep-last depth, on both ends, of an output a test needs every message of (more than any run here publishes:
+the bag loop's 2 x 6601 poses). The player paces the bag by its *own* subscription to the node's poses; nothing
+waits for the test's collector, which shares the CPU with the node and the player and can fall thousands of
+messages behind on a loaded machine. A reliable reader gets them all only while it is behind by less than the
+writer's depth (the node's ``output_queue_depth``) and its own (:class:`PoseCollector`)."""
 ODOMETRY_TOPIC = f"/{NODE_NAME}/odometry"
 
 

@@ -37,6 +37,7 @@ from lie_estimation.eval.metrics import evaluate  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
 
 from ros_player import (  # noqa: E402
+    LOSSLESS_DEPTH,
     POSE_TOPIC,
     REPO,
     DiagnosticsCollector,
@@ -380,7 +381,7 @@ def test_hostile_messages_leave_the_node_alive_consistent_and_counted(tmp_path):
     init = bag_initial_pose(BAG, "se2")
     pfile = write_params(
         tmp_path / "params.yaml", mode="se2", landmark_map_file=str(MAP), initial_pose=init, input_qos="reliable",
-        input_queue_depth=1000, output_queue_depth=1000, publish_tf=False, diagnostics_period=0.25,
+        input_queue_depth=1000, output_queue_depth=LOSSLESS_DEPTH, publish_tf=False, diagnostics_period=0.25,
         log_throttle_period=LOG_THROTTLE,
         coalesce_odometry_after=0,  # the bag is paced by the node's poses and compared with the offline replay
     )

@@ -32,9 +32,9 @@ from lie_estimation.filter.timeline import LandmarkEvent, OdometryEvent  # noqa:
 from localisation import params as node_params  # noqa: E402
 from localisation.imu import ImuInput  # noqa: E402
 
-from ros_player import (POSE_TOPIC, REPO, PoseCollector, RosSession, as_int, bag_initial_pose,  # noqa: E402
-                        domain_id_for, fresh_diagnostics, node_under_test, poses_to_trajectory, reliable_qos,
-                        run_player, wait_for_poses, wait_until, write_params)
+from ros_player import (LOSSLESS_DEPTH, POSE_TOPIC, REPO, PoseCollector, RosSession, as_int,  # noqa: E402
+                        bag_initial_pose, domain_id_for, fresh_diagnostics, node_under_test, poses_to_trajectory,
+                        reliable_qos, run_player, wait_for_poses, wait_until, write_params)
 
 DOMAIN = domain_id_for(__name__)
 START_TIMEOUT = 30.0
@@ -85,7 +85,7 @@ def live_node(session: RosSession, tmp_path: Path, params: dict, map_file: Path)
     """The node with ``params``; yields (process, pose collector, diagnostics collector) once its pose output has
     matched our subscriber; the process is killed on the way out."""
     full = dict(landmark_map_file=str(map_file), use_sim_time=True, input_qos="reliable", input_queue_depth=1000,
-                output_queue_depth=1000, publish_tf=False, diagnostics_period=0.5)
+                output_queue_depth=LOSSLESS_DEPTH, publish_tf=False, diagnostics_period=0.5)
     full.update(params)
     pfile = write_params(tmp_path / "params.yaml", **full)
     with node_under_test(session, pfile, DOMAIN, tmp_path, START_TIMEOUT) as running:

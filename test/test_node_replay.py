@@ -26,6 +26,7 @@ from lie_estimation.eval.metrics import evaluate  # noqa: E402
 from lie_estimation.pipelines.replay import ReplayParams, replay  # noqa: E402
 
 from ros_player import (  # noqa: E402
+    LOSSLESS_DEPTH,
     POSE_TOPIC,
     REPO,
     RosSession,
@@ -82,7 +83,7 @@ def live_node(session: RosSession, tmp_path: Path, mode: str, **overrides) -> It
     bag, mp = BAGS[mode]
     params = dict(
         mode=mode, landmark_map_file=str(mp), initial_pose=bag_initial_pose(bag, mode), use_sim_time=True,
-        input_qos="reliable", input_queue_depth=1000, output_queue_depth=1000, publish_tf=False,
+        input_qos="reliable", input_queue_depth=1000, output_queue_depth=LOSSLESS_DEPTH, publish_tf=False,
         diagnostics_period=0.5,
         # the player paces the bag by the node's poses: a loaded machine makes the node late, not overloaded, and
         # shedding odometry (coalescing) would publish fewer estimates than the offline replay
