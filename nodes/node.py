@@ -216,7 +216,7 @@ def _make_executor(node: Node) -> Any:
     return SingleThreadedExecutor(context=node.context)
 
 
-def _retire(executor: Any, node: Optional[Node]) -> None:
+def _retire(executor: Any, node: Node) -> None:
     """Shut ``executor`` down; rclpy's C++ EventsExecutor is then kept alive until the process ends.
 
     Why kept: its destructor runs its shutdown once more, and in Jazzy (rclpy 7.1, experimental there) that
@@ -228,11 +228,7 @@ def _retire(executor: Any, node: Optional[Node]) -> None:
     try:
         executor.shutdown()
     except Exception as err:  # noqa: BLE001 - shutting down: report it, go on with the node and the context
-        text = f"executor shutdown: {type(err).__name__}: {err}"
-        if node is not None:
-            node.get_logger().warning(text)
-        else:
-            print(f"localisation node: {text}", file=sys.stderr)
+        node.get_logger().warning(f"executor shutdown: {type(err).__name__}: {err}")
     if not isinstance(executor, Executor):  # the C++ EventsExecutor (the Python executors are safe to drop)
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(executor))
 
