@@ -23,7 +23,10 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
 # Run the test suite (installs or refreshes the venv first);
 # e.g. make test PYTEST_ARGS='-x -k colcon'.
+# The sources are byte-compiled first: with PYTHONDONTWRITEBYTECODE set (as on the CI machines) every Python
+# process the tests start (CLI commands, node processes) would otherwise compile the package again (~0.3 s each).
 test: $(VENV)/.stamp-package
+	$(PY) -m compileall -q lie_estimation nodes scripts bench test
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 # The live node on a bundled bag replayed in real time x4, with its accuracy as it runs (make demo SPEED=10).

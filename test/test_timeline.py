@@ -12,7 +12,7 @@ from lie_estimation import SE2, SE3
 from lie_estimation.filter.factory import make_eskf
 from lie_estimation.sensors.cartesian import observe
 from lie_estimation.sensors.landmarks import LandmarkMap
-from lie_estimation.filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from lie_estimation.filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline, stack_estimates
 
 MS = 1_000_000
 LANDMARKS = LandmarkMap({i: (5 * math.cos(i), 5 * math.sin(i)) for i in range(8)})
@@ -346,3 +346,40 @@ def test_se3_timeline() -> None:
     tl.flush()
     assert tl.eskf.stats.accepted == 20 * 6
     assert np.linalg.norm(X - tl.eskf.X) < 0.05
+
+
+def _se3_events() -> tuple[LandmarkMap, list]:
+    lm = LandmarkMap({i: (3 * math.cos(i), 3 * math.sin(i), 0.5 * (i % 3 - 1)) for i in range(6)})
+    X, twist, events = SE3.identity(), np.array([0.5, 0.0, 0.05, 0.0, 0.02, 0.3]), []
+    for k in range(60):
+        X = X.rplus(twist * 0.02)
+        events.append(OdometryEvent(k * 20 * MS, twist, np.eye(6) * 1e-3))
+        if k % 5 == 0:
+            events.append(LandmarkEvent(k * 20 * MS + 5 * MS, lm.ids, observe(X, lm.positions)[0], 0.01))
+    return lm, events
+
+
+@pytest.mark.parametrize("group", [SE2, SE3])
+@pytest.mark.parametrize("kw", [{}, {"fast": False}, {"adaptation": {"method": "auto", "window": 500, "q0": 1.0, "s0": 1.0}}], ids=["lean", "generic", "auto"])
+def test_stacked_estimates_are_each_estimates_numbers(group, kw) -> None:
+    """stack_estimates (what replay reports) gives every estimate's X and P, bit for bit, on each filter class."""
+    if group is SE2:
+        lm, events, X0, P = LANDMARKS, _scenario(), SE2.identity(), P0
+    else:
+        (lm, events), X0, P = _se3_events(), SE3.identity(), np.eye(6) * 1e-3
+    tl = Timeline(make_eskf(X0, P, **kw), lm, lag=0.3)
+    out = [e for ev in events for e in tl.add(ev)] + tl.flush()
+    assert len(out) == len(events) and tl.eskf.stats.accepted > 0
+    fresh = [Estimate(e.stamp_ns, e.kind, e._state, e._eskf, e.revised) for e in out]  # nothing built yet
+    params, covs = stack_estimates(fresh)
+    assert np.array_equal(params, np.stack([e.X.params for e in out]))
+    assert np.array_equal(covs, np.stack([e.P for e in out]))
+    # a list that mixes filters (the auto start hands over to a new one) takes the one-by-one path, same numbers
+    other = Timeline(make_eskf(X0, P, **kw), lm, lag=0.3)
+    mixed = out[:3] + [e for e in other.add(events[0])]
+    p2, c2 = stack_estimates(mixed)
+    assert np.array_equal(p2, np.stack([e.X.params for e in mixed])) and np.array_equal(c2, np.stack([e.P for e in mixed]))
+    with pytest.raises(ValueError, match="at least one"):
+        stack_estimates([])
+    with pytest.raises(ValueError, match="at least one"):
+        tl.eskf.stack_states([])

@@ -70,6 +70,22 @@ def test_from_sequence_last_keeps_the_sample_emitted_last_per_stamp():
         Trajectory.from_sequence(stamps, [SE2.from_xytheta(x, 0.0, 0.0) for x in xs])
 
 
+def test_from_sequence_takes_one_batch_as_it_takes_its_elements():
+    stamps = [10, 20, 30, 20, 30, 40]
+    xs = np.array([1.0, 2.0, 3.0, 2.5, 3.5, 4.0])
+    batch, covs = SE2.from_xytheta(xs, 0.5 * xs, 0.1 * xs), np.eye(3) * xs[:, None, None]
+    a = Trajectory.from_sequence(stamps, batch, covs, duplicates="last")
+    b = Trajectory.from_sequence(stamps, list(batch), list(covs), duplicates="last")
+    assert np.array_equal(a.stamps, b.stamps) and np.array_equal(a.poses.params, b.poses.params)
+    assert np.array_equal(a.covariances, b.covariances) and not np.shares_memory(a.covariances, covs)
+    with pytest.raises(ValueError, match="6 stamps for 5 poses"):
+        Trajectory.from_sequence(stamps, batch[:5])
+    with pytest.raises(ValueError, match="5 covariances for 6 poses"):
+        Trajectory.from_sequence(stamps, batch, covs[:5], duplicates="last")
+    with pytest.raises(ValueError, match="at least one pose"):
+        Trajectory.from_sequence([], batch[:0])
+
+
 def test_path_length_and_indexing():
     tr = Trajectory(np.arange(4), SE2.from_xytheta([0, 3, 3, 0], [0, 4, 0, 0], 0.0))
     np.testing.assert_allclose(tr.path_length(), [0, 5, 9, 12])

@@ -110,7 +110,7 @@ class Trajectory:
 
         Args:
             stamps: nanosecond stamps, one per pose.
-            poses: single SE2 or SE3 elements, all of the same group.
+            poses: single SE2 or SE3 elements, all of the same group, or one batch of them (shape (n,)).
             covariances: None or one (DoF, DoF) matrix per pose.
             duplicates: ``"error"`` (default) requires strictly increasing stamps; ``"last"`` sorts by stamp (stably)
                 and keeps, for each stamp, the sample given last. That is the right choice for the output of a filter
@@ -120,19 +120,25 @@ class Trajectory:
         if st.size and not np.issubdtype(st.dtype, np.integer):
             raise TypeError(f"stamps must be integer nanoseconds, got dtype {st.dtype}")
         st = st.astype(np.int64).reshape(-1)
-        ps = list(poses)
-        if len(ps) != st.size:
-            raise ValueError(f"{st.size} stamps for {len(ps)} poses")
-        if not ps:
+        if isinstance(poses, (SE2, SE3)) and len(poses.shape) == 1:  # one batch: its parameters as they are
+            group, params = type(poses), np.asarray(poses.params)
+        else:
+            ps = list(poses)
+            group = type(ps[0]) if ps else None
+            if ps and group not in (SE2, SE3):
+                raise TypeError(f"poses must be SE2 or SE3 elements, got {group.__name__}")
+            for p in ps:
+                if type(p) is not group or p.shape != ():
+                    raise TypeError(f"every pose must be a single {group.__name__} element")
+            params = np.stack([p.params for p in ps]) if ps else np.zeros((0, 0))
+        if len(params) != st.size:
+            raise ValueError(f"{st.size} stamps for {len(params)} poses")
+        if not len(params):
             raise ValueError("a trajectory needs at least one pose")
-        group = type(ps[0])
-        if group not in (SE2, SE3):
-            raise TypeError(f"poses must be SE2 or SE3 elements, got {group.__name__}")
-        for p in ps:
-            if type(p) is not group or p.shape != ():
-                raise TypeError(f"every pose must be a single {group.__name__} element")
-        params = np.stack([p.params for p in ps])
-        P = None if covariances is None else np.array([np.asarray(c, dtype=np.float64) for c in covariances])
+        if covariances is None or isinstance(covariances, np.ndarray):  # an array: one copy, not n
+            P = None if covariances is None else np.array(covariances, dtype=np.float64)
+        else:
+            P = np.array([np.asarray(c, dtype=np.float64) for c in covariances])
         if P is not None and P.shape[0] != st.size:
             raise ValueError(f"{P.shape[0]} covariances for {st.size} poses")
         if duplicates == "last":

@@ -247,6 +247,14 @@ class ESKF:
         """The estimate X̂ and covariance P (read-only) held by a snapshot of this filter."""
         return state.x, state.p
 
+    def stack_states(self, states: Sequence[FilterState]) -> tuple[np.ndarray, np.ndarray]:
+        """The parameters (n, k) and covariances (n, d, d) of n snapshots of this filter, the numbers
+        :meth:`state_estimate` gives one by one (the lean filters gather them in a few numpy calls)."""
+        if not states:
+            raise ValueError("stack_states needs at least one snapshot")
+        pairs = [self.state_estimate(s) for s in states]
+        return np.stack([X.params for X, _ in pairs]), np.stack([P for _, P in pairs])
+
     def restore_state(self, state: FilterState) -> None:
         """Return exactly (bit for bit) to a snapshot of this filter."""
         self._X, self._P = state.x, state.p

@@ -15,7 +15,7 @@ landmark model other than the plain ones, an extrinsic, and every other method g
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -63,6 +63,13 @@ class FastSE3ESKF(ESKF):
         """Return exactly (bit for bit) to a snapshot of this filter."""
         super().restore_state(state)
         self._x = tuple(state.x.params.tolist())
+
+    def stack_states(self, states: Sequence[FilterState]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`ESKF.stack_states <lie_estimation.filter.eskf.ESKF.stack_states>` from the estimates' own
+        parameters (a tuple fresh from a kernel, or an array) in one call."""
+        if not states:
+            raise ValueError("stack_states needs at least one snapshot")
+        return np.array([s.x._v for s in states], dtype=np.float64), np.stack([s.p for s in states])
 
     def _set(self, x: tuple, P: np.ndarray) -> None:
         self._x = x

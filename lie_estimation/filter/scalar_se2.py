@@ -12,7 +12,7 @@ method, go to the generic implementation, which reads and writes the state throu
 from __future__ import annotations
 
 import math
-from typing import Any, Optional
+from typing import Any, Optional, Sequence
 
 import numpy as np
 
@@ -47,6 +47,10 @@ def _scaled_psd3(w: Optional[tuple], s: float) -> Optional[tuple]:
 
 _NO_COVARIANCE = object()
 """Initial key of the twist covariance cache: matches no argument (not even None)."""
+
+
+_SYM3_GATHER = [0, 1, 2, 1, 3, 4, 2, 4, 5]
+"""Where the 9 entries of a 3x3 come from in the 6-tuple of its upper triangle (:func:`_sym3_to_array`)."""
 
 
 def _sym3_to_array(p: tuple) -> np.ndarray:
@@ -95,6 +99,14 @@ class ScalarSE2ESKF(ESKF):
     def state_estimate(self, state: FilterState) -> tuple[LieGroup, np.ndarray]:
         """The estimate X̂ and covariance P (read-only) held by a snapshot of this filter."""
         return SE2._wrap(state.x), readonly(_sym3_to_array(state.p))
+
+    def stack_states(self, states: Sequence[FilterState]) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`ESKF.stack_states <lie_estimation.filter.eskf.ESKF.stack_states>`: two arrays of the snapshots'
+        tuples, the covariances' 6 entries gathered into 3x3 as :func:`_sym3_to_array` places them."""
+        if not states:
+            raise ValueError("stack_states needs at least one snapshot")
+        return (np.array([s.x for s in states], dtype=np.float64),
+                np.array([s.p for s in states], dtype=np.float64)[:, _SYM3_GATHER].reshape(-1, 3, 3))
 
     def restore_state(self, state: FilterState) -> None:
         """Return exactly (bit for bit) to a snapshot of this filter."""

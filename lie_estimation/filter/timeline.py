@@ -33,7 +33,7 @@ from __future__ import annotations
 import bisect
 import logging
 import math
-from typing import Any, Callable, Iterable, NamedTuple, Optional
+from typing import Any, Callable, Iterable, NamedTuple, Optional, Sequence
 
 import numpy as np
 
@@ -41,7 +41,8 @@ from ..lie.base import LieGroup
 from .eskf import ESKF, measurement_dim
 from .events import Event, LandmarkEvent, OdometryEvent, coalesce_odometry, odometry_ok
 
-__all__ = ["Timeline", "OdometryEvent", "LandmarkEvent", "Estimate", "TimelineStats", "coalesce_odometry"]
+__all__ = ["Timeline", "OdometryEvent", "LandmarkEvent", "Estimate", "TimelineStats", "coalesce_odometry",
+           "stack_estimates"]
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +95,17 @@ class Estimate:
             f"Estimate(stamp_ns={self.stamp_ns}, kind={self.kind!r}, X={self.X!r}, revised={self.revised}, "
             f"corrections={len(self.corrections)})"
         )
+
+
+def stack_estimates(estimates: Sequence[Estimate]) -> tuple[np.ndarray, np.ndarray]:
+    """The parameters (n, k) and covariances (n, d, d) of ``estimates``, their ``X`` and ``P``: one filter's
+    snapshots gathered by its ``stack_states`` (not n estimates built one by one; the mapping filter has none)."""
+    if not estimates:
+        raise ValueError("stack_estimates needs at least one estimate")
+    stack = getattr(estimates[0]._eskf, "stack_states", None)
+    if stack is not None and all(e._eskf is estimates[0]._eskf for e in estimates):
+        return stack([e._state for e in estimates])
+    return np.stack([e.X.params for e in estimates]), np.stack([e.P for e in estimates])
 
 
 class TimelineStats:

@@ -27,12 +27,15 @@ from ..filter.adaptation import noise_summary
 from ..filter.assembly import calibration_estimate, make_filter
 from ..filter.auto_start import describe_start, make_auto_filter, resolve_start
 from ..filter.params import ParameterValueError, initial_state
-from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline
+from ..filter.timeline import Estimate, LandmarkEvent, OdometryEvent, Timeline, stack_estimates
 from ..io import bagio
 from ..io.cdr import pose_stamped_cdr
 from ..io.clouds import decode_landmarks
 from ..io.messages import MessageError, MessageTypes, pose_from_message, pose_with_covariance_stamped
+from ..lie import se2 as _se2
+from ..lie import se3 as _se3
 from ..lie.bundle import Bundle
+from ..lie.kernels import SCALAR
 from ..lie.se2 import SE2
 from ..lie.se23 import SE23
 from ..lie.se3 import SE3
@@ -253,20 +256,18 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
                     nis_dofs.append(c.dof)
     stamps = [e.stamp_ns for e in out]
     group = timeline.eskf.group
-    if issubclass(group, Bundle) and group.types[0] is SE23:  # the IMU filter: the SE3 pose of the extended pose
-        group, idx = SE3, [0, 1, 2, 6, 7, 8]
-        if out:
-            poses = SE3(np.stack([e.X.params[:7] for e in out]))  # the Bundle's parameters start with SE23's
-            covs = np.stack([e.P for e in out])[:, idx][:, :, idx]  # one gather for all, not one np.ix_ each
-    elif issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
-        group = group.types[0]
-        k = group.DoF
-        if out:
-            poses = group(np.stack([e.X.elements[0].params for e in out]))
-            covs = np.stack([e.P[:k, :k] for e in out])
-    elif out:
-        poses = group(np.stack([e.X.params for e in out]))
-        covs = np.stack([e.P for e in out])
+    if out:
+        params, P = stack_estimates(out)
+        if issubclass(group, Bundle) and group.types[0] is SE23:  # the IMU filter: the SE3 pose of the extended pose
+            idx = [0, 1, 2, 6, 7, 8]
+            poses, covs = SE3(params[:, :7]), P[:, idx][:, :, idx]  # the Bundle's parameters start with SE23's
+        elif issubclass(group, Bundle):  # a self-calibrating filter: report the pose (block 0) and its marginal
+            k = group.types[0].DoF
+            poses, covs = group.types[0](params[:, group._param_slices[0]]), P[:, :k, :k]
+        else:
+            poses, covs = group(params), P
+    if issubclass(group, Bundle):
+        group = SE3 if group.types[0] is SE23 else group.types[0]
     if out:
         est = Trajectory.from_sequence(stamps, poses, covs, duplicates="last")
     else:
@@ -275,6 +276,9 @@ def run_filter(events: Sequence, timeline: Timeline, progress: Progress = None) 
     counters.update({f"timeline_{k}": v for k, v in timeline.stats.as_dict().items()})
     return FilterRun(est, (np.asarray(nis_values), np.asarray(nis_dofs, dtype=int)), counters, run_time, out,
                      calibration_estimate(timeline), noise_summary(timeline.eskf))
+
+
+_COMPOSE = {SE2: _se2._compose, SE3: _se3._compose}
 
 
 def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajectory]:
@@ -288,14 +292,15 @@ def dead_reckoning(events: Sequence, X0: Any, group: type) -> Optional[Trajector
     if group is SE2 and tw.shape[1] == 6:
         tw = tw[:, [0, 1, 5]]
     dt = np.diff(stamps) * 1e-9
-    # One Exp per step in a batch, then the running product on single elements (tuples: no arrays in the loop).
-    steps = [group._wrap(tuple(r)) for r in group.exp(tw[1:] * dt[:, None]).params.tolist()]
-    X = group._wrap(tuple(X0.params.tolist()))
-    poses = [X]
-    for E in steps:
-        X = X @ E
-        poses.append(X)
-    params = np.array([P._v for P in poses])
+    # One Exp per step in a batch, then the running product X ∘ E (eqs. 155, 171) on Python floats: the group's own
+    # component kernel, which is what X @ E runs for single elements, without the dispatch of each product.
+    compose = _COMPOSE[group]
+    x = tuple(X0.params.tolist())
+    params = [x]
+    for e in group.exp(tw[1:] * dt[:, None]).params.tolist():
+        x = compose(SCALAR, *x, *e)
+        params.append(x)
+    params = np.array(params)
     keep = np.concatenate([[True], np.diff(stamps) > 0])
     return Trajectory(stamps[keep], group(params[keep]))
 
