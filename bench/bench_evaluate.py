@@ -6,9 +6,11 @@
 * the runner's overhead per task on 1 local worker against ``replay()`` called on the same bag in one process
   (target ≤ 5%), and against ``localisation replay`` as a command (which also pays the interpreter start).
 
-The bags are written once to a temporary directory (the simulator is not what is measured). The machine's load
-average is recorded: on a shared machine the ratios are only indicative. Usage: ``python bench/bench_evaluate.py
-[--bags N] [--duration S]``; ``make bench`` runs it with the defaults.
+The bags are written once to a temporary directory (the simulator is not what is measured). The local pool's runs
+and the bare replays are the best of ``--rounds`` (3) interleaved rounds; the clusters run once each, after a
+warm-up task per worker. The machine's load average is recorded: on a shared machine the ratios are only
+indicative. Usage: ``python bench/bench_evaluate.py [--bags N] [--duration S] [--rounds R]``; ``make bench`` runs it
+with the defaults.
 """
 
 from __future__ import annotations
@@ -53,25 +55,39 @@ def _timed_run(tasks, root: Path, name: str, executor) -> float:
     return dt
 
 
-def run(*, write_json: bool = True, quiet: bool = False, bags: int = 20, duration: float = 60.0) -> dict:
+def run(*, write_json: bool = True, quiet: bool = False, bags: int = 20, duration: float = 60.0,
+        rounds: int = 3) -> dict:
     from lie_estimation.experiments import load_experiment
     from lie_estimation.experiments.runner import dask_executor, local_executor
     from lie_estimation.pipelines.replay import replay
 
     root = Path(tempfile.mkdtemp(prefix="bench-evaluate-"))
-    result: dict = {"bags": bags, "duration_s": duration, "load_average_before": os.getloadavg()[0]}
+    result: dict = {"bags": bags, "duration_s": duration, "rounds": rounds,
+                    "load_average_before": os.getloadavg()[0]}
     try:
         exp = _bags(root, bags, duration)
         tasks = load_experiment(exp).tasks()
-        wall = {}
-        for w in (1, 2):
-            with local_executor(w) as pool:
-                wall[f"local_{w}"] = _timed_run(tasks, root, f"local{w}", pool)
+        # best of `rounds` interleaved rounds of the local pool (1 and 2 workers) and of the bare replays, so that a
+        # slow spell of the shared machine (which swings by ±10 % over a minute here) hits every side of a ratio
+        wall: dict = {}
+
+        def best(name: str, seconds: float) -> None:
+            wall[name] = min(wall.get(name, seconds), seconds)
+
+        for r in range(rounds):
+            for w in (1, 2):
+                with local_executor(w) as pool:
+                    best(f"local_{w}", _timed_run(tasks, root, f"local{w}-{r}", pool))
+            # the same bags replayed in this process, one after the other: the work without any runner
+            t0 = time.perf_counter()
+            for t in tasks:
+                replay(t.source.bag, t.source.map)
+            best("in_process", time.perf_counter() - t0)
         try:
             from dask.distributed import LocalCluster
         except ImportError:
             LocalCluster = None
-        if LocalCluster is not None:
+        if LocalCluster is not None:  # one round: a cluster's start-up is long, and not what is measured
             for w in (1, 2):
                 with LocalCluster(n_workers=w, threads_per_worker=1, processes=True, host="127.0.0.1",
                                   dashboard_address=None) as cluster:
@@ -81,11 +97,6 @@ def run(*, write_json: bool = True, quiet: bool = False, bags: int = 20, duratio
                         wall[f"dask_{w}"] = _timed_run(tasks, root, f"dask{w}", ex)
                     finally:
                         client.close()
-        # the same bags replayed in this process, one after the other: the work without any runner
-        t0 = time.perf_counter()
-        for t in tasks:
-            replay(t.source.bag, t.source.map)
-        wall["in_process"] = time.perf_counter() - t0
         # `localisation replay` as a command, on the first bag (3 runs, the median)
         cli = []
         for _ in range(3):
@@ -139,6 +150,7 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bags", type=int, default=20)
     ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the local pool and the bare replays (best)")
     ap.add_argument("--no-json", action="store_true", help="do not write bench/results/evaluate.json")
     a = ap.parse_args()
-    run(write_json=not a.no_json, bags=a.bags, duration=a.duration)
+    run(write_json=not a.no_json, bags=a.bags, duration=a.duration, rounds=a.rounds)
