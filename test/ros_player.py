@@ -247,6 +247,13 @@ class RosSession:
 # ------------------------------------------------------------------------------------------------------------------
 # The bag player
 # ------------------------------------------------------------------------------------------------------------------
+FOLLOW_TIMEOUT = 30.0
+"""Seconds the player waits for the answer to a message it follows before it carries on (a stall, counted). Long,
+because a stall reorders what the receiver gets (the next messages go out with the last one unanswered) and a loaded
+machine answers late, never wrongly: 2 s once stalled the live-equals-replay test in CI beside other load. A lost
+message still ends the wait, 30 s later, and is counted."""
+
+
 @dataclass
 class PlayStats:
     """What :meth:`BagPlayer.play` sent: messages per topic, /clock messages, wall time, ack timeouts, and
@@ -354,7 +361,7 @@ class BagPlayer:
         follow: Optional[Callable[[], int]] = None,
         follow_topics: Optional[Iterable[str]] = None,
         window: int = 20,
-        follow_timeout: float = 2.0,
+        follow_timeout: float = FOLLOW_TIMEOUT,
     ) -> PlayStats:
         """Publish every message ``loops`` times (each loop starts again at the first log time: a backwards jump).
 
@@ -748,8 +755,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--follow-topics", nargs="*", default=None, metavar="TOPIC",
                         help="recorded topics whose messages are each answered on --follow (default all)")
     parser.add_argument("--window", type=int, default=20, help="messages in flight with --follow")
-    parser.add_argument("--follow-timeout", type=float, default=2.0,
-                        help="seconds without an answer after which --follow carries on (counted as a stall)")
+    parser.add_argument("--follow-timeout", type=float, default=FOLLOW_TIMEOUT,
+                        help="seconds without an answer after which --follow carries on (counted as a stall; "
+                             f"default {FOLLOW_TIMEOUT:g})")
     parser.add_argument("--no-clock", action="store_true")
     parser.add_argument("--wait-subscribers", nargs="*", default=None, metavar="TOPIC",
                         help="recorded topics that must have a subscriber before playing (default: none)")

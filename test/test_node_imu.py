@@ -97,7 +97,7 @@ def play(tmp_path: Path, bag: Path, topics: list) -> dict:
     gyro_odometry is not), paced by the node's poses (waiting up to 30 s for each: a loaded machine is slower, the
     order must not change); returns its summary."""
     return run_player([bag, "--topics", *topics, "--rate", "0", "--follow", POSE_TOPIC, "--follow-topics", "/imu",
-                       "/landmarks", "--window", "1", "--follow-timeout", "30", "--wait-subscribers", *topics], DOMAIN,
+                       "/landmarks", "--window", "1", "--wait-subscribers", *topics], DOMAIN,
                       tmp_path, PLAY_TIMEOUT)
 
 
