@@ -11,6 +11,9 @@ from scipy.stats import chi2
 
 from lie_estimation.lie.se3 import SE3
 from lie_estimation.lie.se23 import SE23
+from lie_estimation.lie.so3 import SO3
+from lie_estimation.filter.factory import make_eskf
+from lie_estimation.filter.imu import ImuModel, imu_state
 from lie_estimation.pipelines.imu_bag import write_imu_bag
 from lie_estimation.pipelines.replay import ReplayParams, replay
 from lie_estimation.pipelines.simulate_imu import ImuSimConfig, simulate_imu_3d
@@ -23,6 +26,9 @@ from lie_estimation.smoothing.imu_factors import (BIAS_GROUP, ImuFactors, Positi
                                                   preintegrate)
 
 PARAMS = PreintegrationParams(2e-3, 2e-2, 2e-5, 4e-4, gravity=9.81)
+# an IMU mounted rotated and 0.3 m off base_link, with per-axis densities (the readings' noise in the IMU's axes)
+MOUNT = SE3.from_rotation_translation(SO3.from_rpy(0.3, -0.2, 1.1), [0.3, -0.1, 0.05])
+PARAMS_EXT = PreintegrationParams([2e-3, 3e-3, 1e-3], [2e-2, 1e-2, 3e-2], 2e-5, 4e-4, gravity=9.81, extrinsic=MOUNT)
 PERM = [6, 7, 8, 0, 1, 2, 3, 4, 5]  # GTSAM's NavState tangent (θ, p, v) from ours (ρ, ν, θ)
 
 
@@ -72,16 +78,17 @@ def test_padding_changes_nothing():
     assert pim.n.tolist() == [30, 20, 30, 30]
 
 
-def test_bias_jacobians_match_reintegration():
+@pytest.mark.parametrize("prm", [PARAMS, PARAMS_EXT], ids=["base_link", "extrinsic"])
+def test_bias_jacobians_match_reintegration(prm):
     """∂ΔX/∂b (the factor's bias correction at b = b̂) equals the finite difference of integrating again with
-    b̂ ± ε: the corrected deltas are first-order exact."""
+    b̂ ± ε: the corrected deltas are first-order exact (with an extrinsic too: biases in the IMU's axes)."""
     rng = np.random.default_rng(7)
     r, dt = _readings(rng, 1, 40)
     b0 = 0.01 * rng.standard_normal(6)
     eps = 1e-6
     E = np.concatenate([eps * np.eye(6), -eps * np.eye(6)])
-    runs = preintegrate(np.repeat(r, 12, axis=0), np.repeat(dt, 12, axis=0), PARAMS, b0 + E)
-    base = preintegrate(r, dt, PARAMS, b0)
+    runs = preintegrate(np.repeat(r, 12, axis=0), np.repeat(dt, 12, axis=0), prm, b0 + E)
+    base = preintegrate(r, dt, prm, b0)
     X0 = base.delta()
     num = ((runs.delta()[:6].rminus(X0) - runs.delta()[6:].rminus(X0)) / (2 * eps)).T  # (9, 6)
     # the factor's correction, as the right perturbation of ΔX(b): the blocks of ImuFactors' ∂X̂/∂b at b = b̂
@@ -93,15 +100,16 @@ def test_bias_jacobians_match_reintegration():
     assert np.allclose(num, ana, atol=1e-7)
     # and the corrected deltas at a bias 1e-3 away are second-order close to a new integration
     db = 1e-3 * rng.standard_normal(6)
-    again = preintegrate(r, dt, PARAMS, b0 + db)
+    again = preintegrate(r, dt, prm, b0 + db)
     dR, dv, dp, _ = base.corrected((b0 + db)[None])
     assert np.allclose(dR, again.dR, atol=1e-5) and np.allclose(dv, again.dv, atol=1e-5)
     assert np.allclose(dp, again.dp, atol=1e-5)
 
 
-def test_covariance_is_the_linear_propagation_of_the_reading_noise():
+@pytest.mark.parametrize("prm", [PARAMS, PARAMS_EXT], ids=["base_link", "extrinsic"])
+def test_covariance_is_the_linear_propagation_of_the_reading_noise(prm):
     """Σ = Σ_k J_k (N²/dt) J_kᵀ with J_k = ∂ΔX/∂(reading k) by finite differences (all readings perturbed at once
-    as one batch of intervals)."""
+    as one batch of intervals; with an extrinsic, N is in the IMU's axes and J passes the mounting)."""
     rng = np.random.default_rng(11)
     N = 12
     r, dt = _readings(rng, 1, N, dt=0.02)
@@ -111,14 +119,35 @@ def test_covariance_is_the_linear_propagation_of_the_reading_noise():
         for c in range(6):
             pert[2 * (6 * k + c), k, c] += eps
             pert[2 * (6 * k + c) + 1, k, c] -= eps
-    runs = preintegrate(pert, np.repeat(dt, 2 * 6 * N, axis=0), PARAMS)
-    base = preintegrate(r, dt, PARAMS)
+    runs = preintegrate(pert, np.repeat(dt, 2 * 6 * N, axis=0), prm)
+    base = preintegrate(r, dt, prm)
     D = runs.delta().rminus(base.delta())
     J = ((D[0::2] - D[1::2]) / (2 * eps)).reshape(N, 6, 9)  # (k, input, tangent)
-    S = np.concatenate([PARAMS.accel_noise_density, PARAMS.gyro_noise_density]) ** 2 / 0.02
+    S = np.concatenate([prm.accel_noise_density, prm.gyro_noise_density]) ** 2 / 0.02
     expected = np.einsum("kci,c,kcj->ij", J, S, J)
     # central differences are exact to ~1e-9 of the largest entry; the tiny cross terms only to that absolute level
     assert np.max(np.abs(base.cov[0] - expected)) <= 1e-7 * np.max(np.abs(expected))
+
+
+@pytest.mark.parametrize("mount", [None, MOUNT], ids=["base_link", "extrinsic"])
+def test_preintegrated_prediction_is_the_filters_steps(mount):
+    """Γ·f_T(X_i)·ΔX(b̂) equals the IMU filter's own predictions over the same readings from X_i with the biases b̂
+    (the same body inputs, the same zero-order hold), for an IMU at base_link and one mounted off it."""
+    rng = np.random.default_rng(5)
+    r, dt = _readings(rng, 1, 50)
+    bias = np.concatenate([0.01 * rng.standard_normal(3), 0.1 * rng.standard_normal(3)])  # (b_g, b_a)
+    model = ImuModel(2e-3, 2e-2, 2e-5, 4e-4, gravity=9.81, extrinsic=mount)
+    pim = preintegrate(r, dt, PreintegrationParams.from_model(model), bias)
+    Xi = SE23.from_parts(SO3.from_rpy(0.2, -0.1, 0.7), [1.0, 2.0, 0.5], [0.4, -0.2, 0.1])
+    X, P = imu_state(Xi, np.eye(9) * 1e-2, 1e-2, 1e-1, bias[:3], bias[3:])
+    flt = make_eskf(X, P, process_model=model)
+    for reading, h in zip(r[0], dt[0]):
+        assert flt.predict_twist(reading, None, float(h))
+    predicted = pim.predict(SE23(Xi.params[None]), bias[None])
+    assert np.linalg.norm(predicted.rminus(SE23(flt.X.elements[0].params[None]))) < 1e-10
+    assert pim.params.extrinsic is mount  # the model's, and None for base_link (identity)
+    with pytest.raises(TypeError, match="extrinsic"):
+        PreintegrationParams(extrinsic=SO3.identity())
 
 
 def test_invalid_inputs_are_refused():

@@ -22,6 +22,13 @@ default). The first-order bias Jacobians (Forster eqs. 44-45, Appendix B) are ac
     ∂Δv/∂b_a ← ∂Δv/∂b_a − ΔR dt,    ∂Δv/∂b_g ← ∂Δv/∂b_g − ΔR [a]ₓ ∂ΔR/∂b_g dt
     ∂Δp/∂b_a ← ∂Δp/∂b_a + ∂Δv/∂b_a dt − ½ ΔR dt²,  ∂Δp/∂b_g ← ∂Δp/∂b_g + ∂Δv/∂b_g dt − ½ ΔR [a]ₓ ∂ΔR/∂b_g dt²
 
+With an IMU mounted off base_link (``PreintegrationParams.extrinsic``, the filter's ``imu_extrinsic``), a and ω are
+the readings in base_link as the filter forms them (:meth:`~lie_estimation.filter.imu.ImuModel.body_inputs`:
+rotated, less the lever arm's centripetal term), the biases and densities stay in the IMU's axes, and each −I
+above (and −I in J_a, J_ω for the noise) becomes the input's Jacobian in its bias: ∂a/∂b_a = −R_BI,
+∂ω/∂b_g = −R_BI, plus the lever arm's ∂a/∂b_g, which adds ΔR (∂a/∂b_g) dt to ∂Δv/∂b_g (½ dt² to ∂Δp/∂b_g) and
+couples the gyro's noise into ρ and ν.
+
 Bias correction (Forster eq. 44): for a bias b = b̂ + δb, ΔR(b) = ΔR Exp(∂ΔR/∂b_g δb_g), Δv(b) = Δv + ∂Δv/∂b δb,
 Δp(b) = Δp + ∂Δp/∂b δb, so the factor never re-integrates.
 
@@ -51,6 +58,7 @@ import numpy as np
 from ..filter.imu import STANDARD_GRAVITY, ImuModel
 from ..lie.rn import Rn
 from ..lie.se23 import SE23
+from ..lie.se3 import SE3
 from ..lie.so3 import SO3
 from .factors import BetweenFactors, FactorBatch, sqrt_info_of
 from .losses import Loss
@@ -84,7 +92,10 @@ class PreintegrationParams:
     gyro_noise_density: rad/s/√Hz; accel_noise_density: m/s²/√Hz; gyro_bias_density: rad/s²/√Hz and
     accel_bias_density: m/s³/√Hz (the bias random walks, used by :func:`bias_random_walk_factors`);
     gravity: a magnitude along −z of ``map`` or a 3-vector in ``map`` (m/s²); integration_density: m/s/√Hz of extra
-    white noise on the position increment (GTSAM's integrationCovariance = its square), 0 by default.
+    white noise on the position increment (GTSAM's integrationCovariance = its square), 0 by default; extrinsic:
+    the IMU's pose in base_link (an SE3; None, the default, is the identity), applied to the readings as the
+    filter's :class:`~lie_estimation.filter.imu.ImuModel` does (rotation, and the lever arm's centripetal term
+    without ω̇), so that the densities and biases stay in the IMU's axes.
     """
 
     gyro_noise_density: Any = 1e-3
@@ -93,6 +104,7 @@ class PreintegrationParams:
     accel_bias_density: Any = 1e-4
     gravity: Any = STANDARD_GRAVITY
     integration_density: Any = 0.0
+    extrinsic: Any = None
 
     def __post_init__(self) -> None:
         for name in ("gyro_noise_density", "accel_noise_density", "gyro_bias_density", "accel_bias_density",
@@ -101,17 +113,20 @@ class PreintegrationParams:
         g = np.asarray(self.gravity, dtype=np.float64)
         g = np.array([0.0, 0.0, -float(g)]) if g.ndim == 0 else g.reshape(-1)
         object.__setattr__(self, "gravity", _vec3("gravity", g, nonnegative=False))
+        T = self.extrinsic
+        if T is not None and not (isinstance(T, SE3) and T.shape == ()):
+            raise TypeError("extrinsic must be None or a single SE3 (the IMU's pose in base_link)")
+        if T is not None and np.array_equal(T.params, SE3.identity().params):
+            T = None
+        object.__setattr__(self, "extrinsic", T)
+        # the readings in base_link are the filter's (ImuModel.body_inputs), with their Jacobians in the biases
+        object.__setattr__(self, "_inputs", None if T is None else ImuModel(extrinsic=T))
 
     @classmethod
     def from_model(cls, model: ImuModel, integration_density: Any = 0.0) -> "PreintegrationParams":
-        """The densities and gravity of the filter's IMU model. Its extrinsic must be the identity (the factor
-        integrates in the IMU frame; express the readings in base_link first)."""
-        T = model.extrinsic
-        if not np.allclose(T.params, T.identity().params):
-            raise ValueError("preintegration with an IMU extrinsic is not supported: rotate the readings into "
-                             "base_link first (the lever arm's centripetal term needs ω̇)")
+        """The densities, gravity and extrinsic of the filter's IMU model."""
         return cls(model.gyro_noise_density, model.accel_noise_density, model.gyro_bias_density,
-                   model.accel_bias_density, model.gravity, integration_density)
+                   model.accel_bias_density, model.gravity, integration_density, model.extrinsic)
 
 
 @dataclasses.dataclass
@@ -190,10 +205,17 @@ def preintegrate(readings: Any, dt: Any, params: PreintegrationParams, bias: Any
     Ni2 = params.integration_density ** 2
     A = np.zeros((F, 9, 9))
     G = np.zeros((F, 9, 6))  # noise input per unit density: columns (n_a, n_ω), scaled by √dt below
+    inputs = params._inputs
+    minus_I = -np.array(I3)
+    Dw, Dag, Daa = minus_I, np.zeros((F, 3, 3)), minus_I  # ∂ω/∂b_g, ∂a/∂b_g, ∂a/∂b_a without an extrinsic
     for k in range(N):
         h = dts[:, k]
-        a = a_all[:, k, :3] - b[:, 3:]
-        w = a_all[:, k, 3:] - b[:, :3]
+        if inputs is None:
+            a = a_all[:, k, :3] - b[:, 3:]
+            w = a_all[:, k, 3:] - b[:, :3]
+        else:  # in base_link, as the filter's step (one call per reading: only with an extrinsic)
+            w, a, Dw, Dag, Daa = (np.array(v) for v in zip(*(inputs.body_inputs(a_all[f, k], b[f, :3], b[f, 3:])
+                                                              for f in range(F))))
         h1, h2 = h[:, None, None], (0.5 * h * h)[:, None, None]
         theta = w * h[:, None]
         Rk = SO3.exp(theta).matrix()
@@ -211,22 +233,27 @@ def preintegrate(readings: Any, dt: Any, params: PreintegrationParams, bias: Any
         A[:, 0:3, 6:9] = _skew(tU) @ Rkt
         A[:, 3:6, 6:9] = _skew(vU) @ Rkt
         A[:, 0:3, 3:6] = h1 * Rkt  # F_dt: ρ += ν dt, then Ad_{U⁻¹}'s diagonal block
-        # noise of density N over one sample has covariance N²/dt: J (N²/dt) Jᵀ = (J/√dt) N² (J/√dt)ᵀ, and J ∝ dt
+        # noise of density N over one sample has covariance N²/dt: J (N²/dt) Jᵀ = (J/√dt) N² (J/√dt)ᵀ, and J ∝ dt;
+        # a reading's noise enters as its bias does, with the opposite sign (∂a/∂n_a = −∂a/∂b_a, ...)
         sq = np.sqrt(h)[:, None, None]
-        G[:, 0:3, 0:3] = 0.5 * h1 * sq * Rkt
-        G[:, 3:6, 0:3] = sq * Rkt
-        G[:, 6:9, 3:6] = sq * Jr
+        Ma, Mg = Rkt @ -Daa, Rkt @ -Dag
+        G[:, 0:3, 0:3] = 0.5 * h1 * sq * Ma
+        G[:, 3:6, 0:3] = sq * Ma
+        G[:, 0:3, 3:6] = 0.5 * h1 * sq * Mg
+        G[:, 3:6, 3:6] = sq * Mg
+        G[:, 6:9, 3:6] = sq * (Jr @ -Dw)
         cov = A @ cov @ np.swapaxes(A, 1, 2)
         cov += np.einsum("fik,k,fjk->fij", G, np.concatenate([Na2, Ng2]), G)
         cov[:, 0:3, 0:3] += h1 * np.diag(Ni2)
         # bias Jacobians (module docstring), with the rotation before the step
         dRg = J["dR_dbg"]
         RaX_Rg = RaX @ dRg
-        J["dp_dba"] += J["dv_dba"] * h1 - h2 * dR
-        J["dp_dbg"] += J["dv_dbg"] * h1 - h2 * RaX_Rg
-        J["dv_dba"] -= dR * h1
-        J["dv_dbg"] -= RaX_Rg * h1
-        J["dR_dbg"] = Rkt @ dRg - Jr * h1
+        dRa, dRg_a = dR @ Daa, dR @ Dag  # ∂(ΔR a)/∂b_a and the lever arm's ∂(ΔR a)/∂b_g
+        J["dp_dba"] += J["dv_dba"] * h1 + h2 * dRa
+        J["dp_dbg"] += J["dv_dbg"] * h1 - h2 * RaX_Rg + h2 * dRg_a
+        J["dv_dba"] += dRa * h1
+        J["dv_dbg"] += (dRg_a - RaX_Rg) * h1
+        J["dR_dbg"] = Rkt @ dRg + (Jr @ Dw) * h1
         # the deltas
         dp += dv * h[:, None] + 0.5 * Ra * (h * h)[:, None]
         dv += Ra * h[:, None]
